@@ -1,0 +1,175 @@
+"""Forward dispersion model: the steady advection-diffusion operator and its banded solve (eqs. 1-2)."""
+
+from __future__ import annotations
+
+import functools
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from gsljax.grid import OFFSETS, Boundary, check_field, check_wind, shift
+from gsljax.linalg import inverse_no_pivot
+
+
+def stencil(wind: jax.Array, shape: tuple[int, int], boundary: Boundary | None = None, xp=jnp) -> jax.Array:
+    """Coefficients of the discretised operator ``A`` row by row (MODEL.md §2).
+
+    Row ``(x, y)`` of ``A f = u`` reads ``Σ_k coef[k, x, y] f[(x, y) + OFFSETS[k]]``. This is the
+    finite-volume form of ``∇·(-∇f + v f) = u`` with central face fluxes
+    ``J_{x+1/2} = -(f[x+1] - f[x]) + vx (f[x+1] + f[x]) / 2``; a zero-flux wall drops its face flux,
+    which only changes the diagonal (``2 -> 1 ± v/2`` along that axis). Neighbours off the grid get 0
+    (Dirichlet ``f = 0`` outside, or no coupling through a wall).
+
+    Args:
+        wind: ``(..., 2)`` wind ``(vx, vy)`` in cells per unit time (not validated here).
+        shape: grid ``(nx, ny)``.
+        boundary: which sides are zero-flux walls.
+        xp: array module, ``jax.numpy`` (default) or ``numpy`` for float64 reference work.
+
+    Returns:
+        ``(..., 5, nx, ny)`` coefficients in the order of ``grid.OFFSETS``.
+    """
+    boundary = boundary or Boundary()
+    nx, ny = shape
+    vx = wind[..., 0, None, None]
+    vy = wind[..., 1, None, None]
+    ones = xp.ones(wind.shape[:-1] + (nx, ny), wind.dtype)
+    xi = np.arange(nx)[:, None]
+    yi = np.arange(ny)[None, :]
+    centre = 4.0 * ones
+    if boundary.x_lo:
+        centre = centre + xp.where(xi == 0, vx / 2 - 1, 0.0)
+    if boundary.x_hi:
+        centre = centre + xp.where(xi == nx - 1, -vx / 2 - 1, 0.0)
+    if boundary.y_lo:
+        centre = centre + xp.where(yi == 0, vy / 2 - 1, 0.0)
+    if boundary.y_hi:
+        centre = centre + xp.where(yi == ny - 1, -vy / 2 - 1, 0.0)
+    east = xp.where(xi < nx - 1, -1 + vx / 2, 0.0) * ones
+    west = xp.where(xi > 0, -1 - vx / 2, 0.0) * ones
+    north = xp.where(yi < ny - 1, -1 + vy / 2, 0.0) * ones
+    south = xp.where(yi > 0, -1 - vy / 2, 0.0) * ones
+    return xp.stack([centre, east, west, north, south], axis=-3)
+
+
+def apply_stencil(coef: jax.Array, f: jax.Array) -> jax.Array:
+    """``A f`` for stencil coefficients ``coef`` ``(..., 5, nx, ny)`` and a field ``f`` ``(..., nx, ny)``."""
+    return sum(coef[..., k, :, :] * shift(f, dx, dy) for k, (dx, dy) in enumerate(OFFSETS))
+
+
+def residual(f, u, wind, *, boundary="dirichlet") -> jax.Array:
+    """Residual ``A f - u`` of eq. (2) on every cell, shape ``(..., nx, ny)``.
+
+    Example:
+        >>> import jax.numpy as jnp
+        >>> u = jnp.zeros((14, 14)).at[7, 7].set(1.0)
+        >>> f = solve(u, jnp.array([0.5, -0.3]))
+        >>> float(jnp.abs(residual(f, u, jnp.array([0.5, -0.3]))).max()) < 1e-5
+        True
+    """
+    b = Boundary.parse(boundary)
+    f = check_field("f", f)
+    u = check_field("u", u, f.shape[-2:])
+    w = check_wind(wind, b)
+    return apply_stencil(stencil(w, f.shape[-2:], b), f) - u
+
+
+def operator_dense(wind, shape, *, boundary="dirichlet") -> np.ndarray:
+    """The operator ``A`` as a dense ``(C, C)`` NumPy matrix in flat order ``c = x * ny + y``.
+
+    For tests, small grids and export to other tools; never used on a hot path.
+    """
+    b = Boundary.parse(boundary)
+    check_wind(wind, b)
+    w = np.asarray(wind, np.float64)
+    if w.shape != (2,):
+        raise ValueError(f"wind: expected shape (2,), got {w.shape}")
+    nx, ny = shape
+    coef = stencil(w, (nx, ny), b, xp=np)
+    a = np.zeros((nx * ny, nx * ny))
+    for k, (dx, dy) in enumerate(OFFSETS):
+        for x in range(nx):
+            for y in range(ny):
+                if 0 <= x + dx < nx and 0 <= y + dy < ny:
+                    a[x * ny + y, (x + dx) * ny + y + dy] += coef[k, x, y]
+    return a
+
+
+def _line_blocks(coef: jax.Array):
+    """Splits ``A`` into x-line blocks: ``T[i]`` (ny × ny tridiagonal), east/west couplings (diagonal)."""
+    centre, east, west, north, south = (coef[..., k, :, :] for k in range(5))
+    ny = coef.shape[-1]
+    eye = jnp.eye(ny, dtype=coef.dtype)
+    up = jnp.eye(ny, k=1, dtype=coef.dtype)
+    down = jnp.eye(ny, k=-1, dtype=coef.dtype)
+    t = centre[..., None] * eye + north[..., None] * up + south[..., None] * down
+    return t, east, west
+
+
+@functools.partial(jax.jit, static_argnames=("boundary",))
+def _solve(u: jax.Array, wind: jax.Array, boundary: Boundary) -> jax.Array:
+    # Block Thomas over x-lines: A is block tridiagonal with ny × ny tridiagonal diagonal blocks and
+    # diagonal off-diagonal blocks. Cost nx · ny³; every Schur complement is an M-matrix, so no pivoting.
+    nx, ny = u.shape[-2:]
+    coef = stencil(wind, (nx, ny), boundary)
+    t, east, west = _line_blocks(coef)
+    # Move the line axis first for the scan: (nx, batch..., ny[, ny]).
+    t = jnp.moveaxis(t, -3, 0)
+    east = jnp.moveaxis(east, -2, 0)
+    west = jnp.moveaxis(west, -2, 0)
+    rhs = jnp.moveaxis(u, -2, 0)
+
+    def forward(carry, xs):
+        s_inv_prev, y_prev, e_prev = carry
+        t_i, w_i, e_i, u_i = xs
+        # S_i = T_i - W_i S_{i-1}^{-1} E_{i-1},  y_i = u_i - W_i S_{i-1}^{-1} y_{i-1}
+        s_i = t_i - w_i[..., :, None] * s_inv_prev * e_prev[..., None, :]
+        y_i = u_i - w_i * jnp.einsum("...ij,...j->...i", s_inv_prev, y_prev)
+        s_inv = inverse_no_pivot(s_i)
+        return (s_inv, y_i, e_i), (s_inv, y_i)
+
+    zero_m = jnp.zeros_like(t[0])
+    zero_v = jnp.zeros_like(rhs[0])
+    _, (s_inv, y) = jax.lax.scan(forward, (zero_m, zero_v, zero_v), (t, west, east, rhs))
+
+    def backward(f_next, xs):
+        s_inv_i, y_i, e_i = xs
+        f_i = jnp.einsum("...ij,...j->...i", s_inv_i, y_i - e_i * f_next)
+        return f_i, f_i
+
+    _, f = jax.lax.scan(backward, zero_v, (s_inv, y, east), reverse=True)
+    return jnp.moveaxis(f, 0, -2)
+
+
+def solve(u, wind, *, boundary="dirichlet") -> jax.Array:
+    """Concentration field ``f`` solving ``A f = u`` (eqs. 1-2, MODEL.md §2).
+
+    A jitted block-tridiagonal (banded) solve over x-lines, cost ``O(nx · ny³)``, batched over all
+    leading dimensions. For ``|vx|, |vy| <= 2`` the operator is an M-matrix, so ``u >= 0`` gives ``f >= 0``.
+
+    Args:
+        u: ``(..., nx, ny)`` source strengths per cell.
+        wind: ``(..., 2)`` constant wind ``(vx, vy)``; its leading dims broadcast against ``u``'s.
+        boundary: ``"dirichlet"`` (f = 0 outside the grid, the default), or a mapping of sides to
+            ``"neumann"`` for zero-flux walls, e.g. ``{"x_lo": "neumann"}``.
+
+    Returns:
+        ``(..., nx, ny)`` concentrations, the broadcast batch shape of ``u`` and ``wind``.
+
+    Example:
+        >>> import jax.numpy as jnp
+        >>> from gsljax import forward
+        >>> u = jnp.zeros((14, 14)).at[5, 6].set(1.0)
+        >>> f = forward.solve(u, jnp.array([1.0, 0.0]))
+        >>> f.shape, bool((f >= 0).all())
+        ((14, 14), True)
+    """
+    b = Boundary.parse(boundary)
+    u = check_field("u", u)
+    w = check_wind(wind, b)
+    batch = jnp.broadcast_shapes(u.shape[:-2], w.shape[:-1])
+    dtype = jnp.result_type(u.dtype, w.dtype)
+    u = jnp.broadcast_to(u, batch + u.shape[-2:]).astype(dtype)
+    w = jnp.broadcast_to(w, batch + (2,)).astype(dtype)
+    return _solve(u, w, b)
