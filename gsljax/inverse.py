@@ -96,8 +96,9 @@ def _diag(vals: jax.Array, k: int) -> jax.Array:
 
 def _take_diag(m: jax.Array, k: int) -> jax.Array:
     """``out[..., y] = m[..., y, y + k]`` (0 where ``y + k`` is outside)."""
-    ny = m.shape[-1]
-    return jnp.sum(m * jnp.eye(ny, k=k, dtype=m.dtype), axis=-1)
+    d = jnp.diagonal(m, offset=k, axis1=-2, axis2=-1)
+    pad = [(0, 0)] * (d.ndim - 1) + [(0, abs(k)) if k >= 0 else (abs(k), 0)]
+    return jnp.pad(d, pad)
 
 
 def _precision_bands(coef: jax.Array, weight: jax.Array) -> dict:
@@ -139,13 +140,13 @@ def _gaussian_posterior(coef, counts, sums, gamma, tau_s: float, tau_m: float):
         + jnp.swapaxes(_diag(q[(0, 2)], 2), -1, -2)
     )
     q1 = _diag(q[(1, 0)], 0) + _diag(q[(1, 1)], 1) + _diag(q[(1, -1)], -1)
-    q2 = _diag(q[(2, 0)], 0)
+    q2d = q[(2, 0)]
     rhs = tau_m * sums
 
     # Lines first, padded with two decoupled identity lines so every step sees lines i, i+1, i+2.
     qd = jnp.moveaxis(qd, -3, 0)
     q1 = jnp.moveaxis(q1, -3, 0)
-    q2 = jnp.moveaxis(q2, -3, 0)
+    q2d = jnp.moveaxis(q2d, -2, 0)
     rhs = jnp.moveaxis(rhs, -2, 0)
     eye = jnp.broadcast_to(jnp.eye(ny, dtype=qd.dtype), qd.shape[1:])
     zm = jnp.zeros_like(eye)
@@ -162,19 +163,30 @@ def _gaussian_posterior(coef, counts, sums, gamma, tau_s: float, tau_m: float):
     w0 = block2(qd_p[0], q1_p[0], qd_p[1])
     r0 = jnp.concatenate([rhs_p[0], rhs_p[1]], -1)
 
-    # FORWARD SWEEP: block LDLᵀ, eliminating one x-line per step.
+    # FORWARD SWEEP: block LDLᵀ, eliminating one x-line per step. Line i couples to line i+2 only
+    # through the diagonal Q[i, i+2], so that part of the rank-ny update is elementwise.
     def eliminate(carry, xs):
         w, r = carry
         q2_i, q1_next, qd_next2, rhs_next2 = xs
         p_inv = inverse_no_pivot(w[..., :ny, :ny])
-        coupling = jnp.concatenate([w[..., ny:, :ny], q2_i], -2)  # lines i+1, i+2 against line i
-        l = coupling @ p_inv
-        w_new = block2(w[..., ny:, ny:], q1_next, qd_next2) - l @ jnp.swapaxes(coupling, -1, -2)
+        r1 = w[..., ny:, :ny]  # Schur block of line i+1 against line i
+        l1 = r1 @ p_inv
+        l2 = q2_i[..., :, None] * p_inv  # diag(Q[i+2, i]) P⁻¹
+        u11 = l1 @ jnp.swapaxes(r1, -1, -2)
+        u12 = l1 * q2_i[..., None, :]
+        u22 = l2 * q2_i[..., None, :]
+        w_new = block2(w[..., ny:, ny:] - u11, q1_next - u12, qd_next2 - u22)
         z = r[..., :ny]
-        r_new = jnp.concatenate([r[..., ny:], rhs_next2], -1) - jnp.einsum("...ij,...j->...i", l, z)
-        return (w_new, r_new), (p_inv, l, z)
+        r_new = jnp.concatenate(
+            [
+                r[..., ny:] - jnp.einsum("...ij,...j->...i", l1, z),
+                rhs_next2 - q2_i * (p_inv @ z[..., None])[..., 0],
+            ],
+            -1,
+        )
+        return (w_new, r_new), (p_inv, jnp.concatenate([l1, l2], -2), z)
 
-    _, (p_inv, l, z) = jax.lax.scan(eliminate, (w0, r0), (q2, q1_p[1 : nx + 1], qd_p[2:], rhs_p[2:]))
+    _, (p_inv, l, z) = jax.lax.scan(eliminate, (w0, r0), (q2d, q1_p[1 : nx + 1], qd_p[2:], rhs_p[2:]))
 
     # BACKWARD SWEEP: back substitution for the mean and Takahashi recursion for the band of Σ.
     def select(carry, xs):

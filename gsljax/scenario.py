@@ -1,0 +1,138 @@
+"""Random gas dispersion scenarios: sources, wind, true concentration and start cell (paper Sec. V-A)."""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+
+import flax.struct
+import jax
+import jax.numpy as jnp
+
+from gsljax import forward
+from gsljax.grid import MAX_WIND, Boundary, check_shape
+
+
+@dataclasses.dataclass(frozen=True)
+class ScenarioConfig:
+    """Distribution of scenarios (MODEL.md §3; defaults are the paper's).
+
+    Attributes:
+        shape: grid ``(nx, ny)``.
+        min_sources, max_sources: the number of sources is uniform on ``{min..max}``.
+        border: sources avoid a border of this many cells (paper: 2).
+        min_strength, max_strength: source strengths are uniform on this interval.
+        max_wind: each wind component is uniform on ``[-max_wind, max_wind]`` (``<= 2``).
+        boundary: ``"dirichlet"`` or a mapping of sides to ``"neumann"`` (see :class:`gsljax.grid.Boundary`).
+    """
+
+    shape: tuple[int, int] = (14, 14)
+    min_sources: int = 1
+    max_sources: int = 5
+    border: int = 2
+    min_strength: float = 0.1
+    max_strength: float = 1.0
+    max_wind: float = 1.0
+    boundary: object = "dirichlet"
+
+    def __post_init__(self):
+        object.__setattr__(self, "shape", check_shape(self.shape))
+        object.__setattr__(self, "boundary", Boundary.parse(self.boundary))
+        nx, ny = self.shape
+        for name in ("min_sources", "max_sources", "border"):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, int) or v < 0:
+                raise ValueError(f"ScenarioConfig.{name}: must be an integer >= 0, got {v!r}")
+        if not 1 <= self.min_sources <= self.max_sources:
+            raise ValueError(
+                f"ScenarioConfig: need 1 <= min_sources <= max_sources, got {self.min_sources}, {self.max_sources}"
+            )
+        free = (nx - 2 * self.border) * (ny - 2 * self.border)
+        if nx - 2 * self.border < 1 or ny - 2 * self.border < 1 or free < self.max_sources:
+            raise ValueError(
+                f"ScenarioConfig: a border of {self.border} on a {nx}x{ny} grid leaves {max(free, 0)} cells "
+                f"for {self.max_sources} distinct sources"
+            )
+        if not 0 < self.min_strength <= self.max_strength:
+            raise ValueError(
+                f"ScenarioConfig: need 0 < min_strength <= max_strength, got {self.min_strength}, {self.max_strength}"
+            )
+        if not 0 <= self.max_wind <= MAX_WIND:
+            raise ValueError(f"ScenarioConfig.max_wind: must be in [0, {MAX_WIND}], got {self.max_wind}")
+
+
+@flax.struct.dataclass
+class Scenario:
+    """One scenario (or a batch along leading dims).
+
+    Attributes:
+        u: ``(..., nx, ny)`` true source strengths.
+        f: ``(..., nx, ny)`` true concentration, ``A f = u``.
+        wind: ``(..., 2)`` wind ``(vx, vy)``.
+        start: ``(..., 2)`` int32 start cell ``(x, y)``.
+        source_cells: ``(..., max_sources, 2)`` int32 source cells; rows past ``n_sources`` are padding.
+        n_sources: ``(...)`` int32 number of sources.
+    """
+
+    u: jax.Array
+    f: jax.Array
+    wind: jax.Array
+    start: jax.Array
+    source_cells: jax.Array
+    n_sources: jax.Array
+
+
+def sample_sources(key: jax.Array, config: ScenarioConfig):
+    """Source map ``u`` ``(nx, ny)``, padded source cells and their count (distinct cells)."""
+    nx, ny = config.shape
+    b = config.border
+    k_n, k_cell, k_s = jax.random.split(key, 3)
+    n = jax.random.randint(k_n, (), config.min_sources, config.max_sources + 1)
+    wx, wy = nx - 2 * b, ny - 2 * b
+    flat = jax.random.choice(k_cell, wx * wy, (config.max_sources,), replace=False)
+    cells = jnp.stack([flat // wy + b, flat % wy + b], -1).astype(jnp.int32)
+    strength = jax.random.uniform(
+        k_s, (config.max_sources,), minval=config.min_strength, maxval=config.max_strength
+    )
+    used = jnp.arange(config.max_sources) < n
+    u = jnp.zeros(config.shape).at[cells[:, 0], cells[:, 1]].add(jnp.where(used, strength, 0.0))
+    return u, cells, n
+
+
+@functools.partial(jax.jit, static_argnames=("config",))
+def _sample(key, config):
+    k_src, k_wind, k_start = jax.random.split(key, 3)
+    u, cells, n = sample_sources(k_src, config)
+    wind = jax.random.uniform(k_wind, (2,), minval=-config.max_wind, maxval=config.max_wind)
+    nx, ny = config.shape
+    start = jnp.stack(
+        [
+            jax.random.randint(k_start, (), 0, nx),
+            jax.random.randint(jax.random.fold_in(k_start, 1), (), 0, ny),
+        ]
+    ).astype(jnp.int32)
+    f = forward._solve(u, wind, config.boundary)
+    return Scenario(u=u, f=f, wind=wind, start=start, source_cells=cells, n_sources=n.astype(jnp.int32))
+
+
+def sample(key: jax.Array, config: ScenarioConfig = ScenarioConfig()) -> Scenario:
+    """Draws one scenario: ``n_s ~ U{min..max}`` distinct sources in the interior, strengths, wind, start.
+
+    Pure and key-first; ``jax.vmap(sample, in_axes=(0, None))(keys, config)`` draws a batch.
+
+    Args:
+        key: a ``jax.random`` key.
+        config: :class:`ScenarioConfig` (static).
+
+    Returns:
+        :class:`Scenario`.
+
+    Example:
+        >>> import jax
+        >>> s = sample(jax.random.PRNGKey(0))
+        >>> s.u.shape, s.f.shape, bool((s.f >= 0).all())
+        ((14, 14), (14, 14), True)
+    """
+    if not isinstance(config, ScenarioConfig):
+        raise ValueError(f"config: expected a ScenarioConfig, got {type(config).__name__}")
+    return _sample(key, config)
