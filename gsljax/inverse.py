@@ -97,7 +97,8 @@ def _diag(vals: jax.Array, k: int) -> jax.Array:
 def _take_diag(m: jax.Array, k: int) -> jax.Array:
     """``out[..., y] = m[..., y, y + k]`` (0 where ``y + k`` is outside)."""
     d = jnp.diagonal(m, offset=k, axis1=-2, axis2=-1)
-    pad = [(0, 0)] * (d.ndim - 1) + [(0, abs(k)) if k >= 0 else (abs(k), 0)]
+    missing = m.shape[-1] - d.shape[-1]
+    pad = [(0, 0)] * (d.ndim - 1) + [(0, missing) if k >= 0 else (missing, 0)]
     return jnp.pad(d, pad)
 
 
@@ -263,9 +264,7 @@ def _check_measurements(cells, values, mask, shape):
         raise ValueError(f"cells: expected shape (..., T, 2), got {cells.shape}")
     values = jnp.asarray(values)
     if values.shape != cells.shape[:-1]:
-        raise ValueError(
-            f"values: expected shape {cells.shape[:-1]} to match cells {cells.shape}, got {values.shape}"
-        )
+        raise ValueError(f"values: expected shape {cells.shape[:-1]} to match cells {cells.shape}, got {values.shape}")
     if not jnp.issubdtype(values.dtype, jnp.floating):
         values = values.astype(jnp.result_type(float))
     if mask is None:
@@ -273,9 +272,7 @@ def _check_measurements(cells, values, mask, shape):
     else:
         mask = jnp.asarray(mask)
         if mask.shape != values.shape or mask.dtype != bool:
-            raise ValueError(
-                f"mask: expected a boolean array of shape {values.shape}, got {mask.dtype}{mask.shape}"
-            )
+            raise ValueError(f"mask: expected a boolean array of shape {values.shape}, got {mask.dtype}{mask.shape}")
     # Masked-out slots may hold anything (e.g. padding); only the used values must be finite.
     check_finite("values", jnp.where(mask, values, 0.0))
     return cells, jnp.where(mask, values, 0.0), mask
@@ -418,17 +415,13 @@ def init(wind, shape, *, config: SBLConfig = SBLConfig(), gamma=None, boundary="
 def update_unchecked(state: SBLState, cell: jax.Array, value: jax.Array, valid=True) -> SBLState:
     """:func:`update` without input validation, for use inside jitted code (the environment)."""
     nx, ny = state.counts.shape[-2:]
-    hit = (jnp.arange(nx)[:, None] == cell[..., 0, None, None]) & (
-        jnp.arange(ny)[None, :] == cell[..., 1, None, None]
-    )
+    hit = (jnp.arange(nx)[:, None] == cell[..., 0, None, None]) & (jnp.arange(ny)[None, :] == cell[..., 1, None, None])
     valid = jnp.asarray(valid)
     hit = hit & valid[..., None, None]
     value = jnp.asarray(value, state.sums.dtype)
     counts = state.counts + hit
     sums = state.sums + jnp.where(hit, value[..., None, None], 0.0)
-    f_mean, f_var, u_mean, u_var = _gaussian_posterior(
-        state.coef, counts, sums, state.gamma, state.tau_s, state.tau_m
-    )
+    f_mean, f_var, u_mean, u_var = _gaussian_posterior(state.coef, counts, sums, state.gamma, state.tau_s, state.tau_m)
     n = state.n_updates + valid.astype(jnp.int32)
     # γ is refreshed on every prior_every-th measurement (paper Sec. V-B: once every 5 steps).
     refresh = valid & (n % state.prior_every == 0)

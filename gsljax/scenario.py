@@ -91,9 +91,7 @@ def sample_sources(key: jax.Array, config: ScenarioConfig):
     wx, wy = nx - 2 * b, ny - 2 * b
     flat = jax.random.choice(k_cell, wx * wy, (config.max_sources,), replace=False)
     cells = jnp.stack([flat // wy + b, flat % wy + b], -1).astype(jnp.int32)
-    strength = jax.random.uniform(
-        k_s, (config.max_sources,), minval=config.min_strength, maxval=config.max_strength
-    )
+    strength = jax.random.uniform(k_s, (config.max_sources,), minval=config.min_strength, maxval=config.max_strength)
     used = jnp.arange(config.max_sources) < n
     u = jnp.zeros(config.shape).at[cells[:, 0], cells[:, 1]].add(jnp.where(used, strength, 0.0))
     return u, cells, n

@@ -1,0 +1,50 @@
+"""Dense float64 reference computations the tests compare against (never used by the library)."""
+
+import numpy as np
+
+from gsljax import forward
+
+
+def dense_posterior(cells, values, wind, shape, gamma, tau_s, tau_m, *, boundary="dirichlet", mask=None):
+    """Gaussian posterior over z = [f; u] from the joint precision of MODEL.md §5a (O(C³))."""
+    nx, ny = shape
+    c = nx * ny
+    a = forward.operator_dense(wind, shape, boundary=boundary)
+    n = np.zeros(c)
+    b = np.zeros(c)
+    for t, (x, y) in enumerate(np.asarray(cells)):
+        if mask is None or mask[t]:
+            n[x * ny + y] += 1
+            b[x * ny + y] += values[t]
+    g = np.broadcast_to(np.asarray(gamma, np.float64), shape).ravel()
+    lam = np.block(
+        [
+            [tau_s * a.T @ a + tau_m * np.diag(n), -tau_s * a.T],
+            [-tau_s * a, tau_s * np.eye(c) + np.diag(1.0 / g)],
+        ]
+    )
+    cov = np.linalg.inv(lam)
+    mu = cov @ np.concatenate([tau_m * b, np.zeros(c)])
+    var = np.diag(cov)
+    return {
+        "f_mean": mu[:c].reshape(shape),
+        "u_mean": mu[c:].reshape(shape),
+        "f_var": var[:c].reshape(shape),
+        "u_var": var[c:].reshape(shape),
+        "gamma": (mu[c:] ** 2 + var[c:]).reshape(shape),
+    }
+
+
+def dense_sbl(cells, values, wind, shape, gamma0, tau_s, tau_m, iterations, **kw):
+    """``iterations`` SBL iterations with the dense oracle; returns the last posterior dict."""
+    g = np.broadcast_to(np.asarray(gamma0, np.float64), shape)
+    for _ in range(iterations):
+        post = dense_posterior(cells, values, wind, shape, g, tau_s, tau_m, **kw)
+        g = post["gamma"]
+    return post
+
+
+def rel_err(a, b):
+    a = np.asarray(a, np.float64)
+    b = np.asarray(b, np.float64)
+    return np.abs(a - b).max() / max(np.abs(b).max(), 1e-12)

@@ -1,0 +1,205 @@
+"""SBL inverse model against the dense joint oracle (MODEL.md §5a), incremental == one-shot, recovery."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from gsljax import forward, inverse
+from tests.helpers import dense_posterior, dense_sbl, rel_err
+
+FIELDS = ("f_mean", "f_var", "u_mean", "u_var", "gamma")
+
+
+def _log(rng, shape, t, revisits=True):
+    nx, ny = shape
+    cells = np.stack([rng.integers(0, nx, t), rng.integers(0, ny, t)], -1)
+    if revisits:
+        cells[t // 2] = cells[0]  # at least one revisit
+    return cells, rng.uniform(0, 1, t)
+
+
+@pytest.mark.parametrize("shape", [(5, 4), (1, 3), (2, 2), (3, 1), (6, 7)])
+@pytest.mark.parametrize("tau_s, tau_m", [(1.0, 10.0), (10.0, 100.0), (100.0, 1e4)])
+def test_gaussian_posterior_matches_dense_oracle(shape, tau_s, tau_m):
+    rng = np.random.default_rng(hash((shape, tau_s)) % 2**32)
+    cells, vals = _log(rng, shape, 9)
+    wind = rng.uniform(-1.5, 1.5, 2)
+    gamma = rng.uniform(0.01, 2.0, shape)
+    cfg = inverse.SBLConfig(tau_s=tau_s, tau_m=tau_m, iterations=1)
+    post = inverse.estimate(
+        jnp.asarray(cells), jnp.asarray(vals), jnp.asarray(wind), shape, config=cfg, gamma=jnp.asarray(gamma)
+    )
+    ref = dense_posterior(cells, vals, wind, shape, gamma, tau_s, tau_m)
+    for k in FIELDS:
+        assert rel_err(getattr(post, k), ref[k]) < 2e-4, k
+
+
+@pytest.mark.parametrize("boundary", [{"x_lo": "neumann"}, {"y_lo": "wall", "y_hi": "wall"}])
+def test_oracle_with_walls_and_mask(boundary):
+    rng = np.random.default_rng(3)
+    shape = (6, 5)
+    cells, vals = _log(rng, shape, 12)
+    mask = rng.uniform(size=12) < 0.7
+    vals_in = np.where(mask, vals, np.nan)  # masked slots may hold garbage
+    wind = np.array([0.4, -0.6])
+    cfg = inverse.SBLConfig(tau_s=10.0, tau_m=50.0, gamma0=0.5, iterations=4)
+    post = inverse.estimate(
+        jnp.asarray(cells),
+        jnp.asarray(vals_in),
+        jnp.asarray(wind),
+        shape,
+        mask=jnp.asarray(mask),
+        config=cfg,
+        boundary=boundary,
+    )
+    ref = dense_sbl(cells, vals, wind, shape, 0.5, 10.0, 50.0, 4, boundary=boundary, mask=mask)
+    for k in FIELDS:
+        assert rel_err(getattr(post, k), ref[k]) < 1e-3, k
+
+
+@pytest.mark.parametrize("iterations", [1, 3, 8])
+def test_iterations_match_dense_sbl(iterations):
+    rng = np.random.default_rng(iterations)
+    shape = (5, 6)
+    cells, vals = _log(rng, shape, 15)
+    wind = np.array([-0.7, 0.3])
+    cfg = inverse.SBLConfig(tau_s=20.0, tau_m=200.0, iterations=iterations)
+    post = inverse.estimate(jnp.asarray(cells), jnp.asarray(vals), jnp.asarray(wind), shape, config=cfg)
+    ref = dense_sbl(cells, vals, wind, shape, 1.0, 20.0, 200.0, iterations)
+    for k in FIELDS:
+        assert rel_err(getattr(post, k), ref[k]) < 2e-3, k
+
+
+def test_no_measurements_is_the_prior():
+    shape = (4, 5)
+    wind = np.array([0.5, 0.5])
+    cfg = inverse.SBLConfig(tau_s=5.0, iterations=1)
+    post = inverse.estimate(jnp.zeros((0, 2), jnp.int32), jnp.zeros((0,)), jnp.asarray(wind), shape, config=cfg)
+    a = forward.operator_dense(wind, shape)
+    # Prior: A f = u + r, u ~ N(0, γ0 I), r ~ N(0, I/τs)  =>  Cov f = A⁻¹ (γ0 + 1/τs) A⁻ᵀ.
+    cov = np.linalg.inv(a) @ np.linalg.inv(a).T * (1.0 + 1 / 5.0)
+    np.testing.assert_allclose(np.asarray(post.f_var).ravel(), np.diag(cov), rtol=1e-4)
+    assert float(jnp.abs(post.f_mean).max()) == 0.0
+
+
+def test_incremental_equals_one_shot():
+    rng = np.random.default_rng(7)
+    shape = (6, 6)
+    cfg = inverse.SBLConfig(tau_s=30.0, tau_m=300.0, prior_every=3)
+    wind = jnp.array([0.8, -0.2])
+    cells, vals = _log(rng, shape, 11)
+    state = inverse.init(wind, shape, config=cfg)
+    gamma_used = np.asarray(state.gamma)
+    for t in range(11):
+        state = inverse.update(state, jnp.asarray(cells[t]), vals[t])
+        ref = dense_posterior(cells[: t + 1], vals[: t + 1], np.asarray(wind), shape, gamma_used, 30.0, 300.0)
+        post = inverse.posterior(state)
+        for k in ("f_mean", "f_var", "u_mean", "u_var"):
+            assert rel_err(getattr(post, k), ref[k]) < 1e-3, (t, k)
+        if (t + 1) % 3 == 0:
+            np.testing.assert_allclose(state.gamma, ref["gamma"], rtol=2e-3, atol=1e-7)
+            gamma_used = np.asarray(state.gamma)
+        else:
+            np.testing.assert_array_equal(state.gamma, gamma_used)
+    # And the one-shot estimate from the same γ reproduces the incremental posterior.
+    one_cfg = inverse.SBLConfig(tau_s=30.0, tau_m=300.0, iterations=1)
+    one = inverse.estimate(
+        jnp.asarray(cells), jnp.asarray(vals), wind, shape, config=one_cfg, gamma=jnp.asarray(gamma_used)
+    )
+    np.testing.assert_allclose(one.f_mean, inverse.posterior(state).f_mean, rtol=1e-4, atol=1e-6)
+
+
+def test_invalid_update_leaves_state():
+    state = inverse.init(jnp.array([0.1, 0.2]), (4, 4))
+    new = inverse.update(state, jnp.array([1, 1]), 0.5, valid=False)
+    np.testing.assert_array_equal(new.counts, state.counts)
+    assert int(new.n_updates) == 0
+
+
+def test_planted_sources_recovered_with_full_coverage():
+    # Every cell measured without noise: the SBL source map puts its mass on the planted cells.
+    rng = np.random.default_rng(11)
+    shape = (14, 14)
+    for trial in range(3):
+        u = np.zeros(shape)
+        planted = [(int(rng.integers(2, 12)), int(rng.integers(2, 12))) for _ in range(3)]
+        for x, y in planted:
+            u[x, y] = rng.uniform(0.3, 1.0)
+        wind = rng.uniform(-1, 1, 2)
+        f = np.asarray(forward.solve(jnp.asarray(u), jnp.asarray(wind)))
+        cells = np.array([[x, y] for x in range(14) for y in range(14)])
+        post = inverse.estimate(jnp.asarray(cells), jnp.asarray(f[cells[:, 0], cells[:, 1]]), jnp.asarray(wind), shape)
+        est = np.asarray(post.u_mean)
+        mass = np.maximum(est, 0)
+        on_sources = sum(mass[x, y] for x, y in set(planted))
+        assert on_sources / mass.sum() > 0.9, trial
+        np.testing.assert_allclose(np.asarray(post.f_mean), f, atol=0.02 * f.max())
+
+
+def test_vmap_equals_loop_and_batching():
+    rng = np.random.default_rng(5)
+    shape = (5, 5)
+    b = 4
+    cells = np.stack([_log(rng, shape, 8)[0] for _ in range(b)])
+    vals = rng.uniform(0, 1, (b, 8))
+    winds = rng.uniform(-1, 1, (b, 2))
+    cfg = inverse.SBLConfig(iterations=3)
+    batched = inverse.estimate(jnp.asarray(cells), jnp.asarray(vals), jnp.asarray(winds), shape, config=cfg)
+    vm = jax.vmap(lambda c, v, w: inverse.estimate(c, v, w, shape, config=cfg))(
+        jnp.asarray(cells), jnp.asarray(vals), jnp.asarray(winds)
+    )
+    for i in range(b):
+        one = inverse.estimate(jnp.asarray(cells[i]), jnp.asarray(vals[i]), jnp.asarray(winds[i]), shape, config=cfg)
+        for k in FIELDS:
+            np.testing.assert_allclose(getattr(batched, k)[i], getattr(one, k), rtol=1e-4, atol=1e-6)
+            np.testing.assert_allclose(getattr(vm, k)[i], getattr(one, k), rtol=1e-4, atol=1e-6)
+    # Incremental under vmap == loop.
+    states = jax.vmap(lambda w: inverse.init(w, shape))(jnp.asarray(winds))
+    upd = jax.jit(jax.vmap(inverse.update_unchecked))
+    for t in range(8):
+        states = upd(states, jnp.asarray(cells[:, t]), jnp.asarray(vals[:, t]))
+    for i in range(b):
+        s = inverse.init(jnp.asarray(winds[i]), shape)
+        for t in range(8):
+            s = inverse.update(s, jnp.asarray(cells[i, t]), vals[i, t])
+        np.testing.assert_allclose(states.post.f_var[i], s.post.f_var, rtol=1e-4, atol=1e-7)
+        np.testing.assert_allclose(states.gamma[i], s.gamma, rtol=1e-4, atol=1e-7)
+
+
+def test_disable_jit_tiny_grid():
+    rng = np.random.default_rng(2)
+    shape = (3, 3)
+    cells, vals = _log(rng, shape, 5)
+    wind = np.array([0.3, -0.4])
+    cfg = inverse.SBLConfig(tau_s=10.0, tau_m=100.0, iterations=2, prior_every=2)
+    with jax.disable_jit():
+        post = inverse.estimate(jnp.asarray(cells), jnp.asarray(vals), jnp.asarray(wind), shape, config=cfg)
+        state = inverse.init(jnp.asarray(wind), shape, config=cfg)
+        for t in range(5):
+            state = inverse.update(state, jnp.asarray(cells[t]), vals[t])
+    ref = dense_sbl(cells, vals, wind, shape, 1.0, 10.0, 100.0, 2)
+    for k in FIELDS:
+        assert rel_err(getattr(post, k), ref[k]) < 1e-3, k
+    assert bool(jnp.isfinite(state.post.f_var).all())
+
+
+def test_float64_agrees_with_oracle_tightly():
+    rng = np.random.default_rng(9)
+    shape = (5, 6)
+    cells, vals = _log(rng, shape, 10)
+    wind = np.array([1.2, -0.8])
+    gamma = rng.uniform(0.01, 1.0, shape)
+    with jax.enable_x64(True):
+        post = inverse.estimate(
+            jnp.asarray(cells),
+            jnp.asarray(vals, jnp.float64),
+            jnp.asarray(wind, jnp.float64),
+            shape,
+            config=inverse.SBLConfig(tau_s=100.0, tau_m=1e4, iterations=1),
+            gamma=jnp.asarray(gamma, jnp.float64),
+        )
+        assert post.f_mean.dtype == jnp.float64
+    ref = dense_posterior(cells, vals, wind, shape, gamma, 100.0, 1e4)
+    for k in FIELDS:
+        assert rel_err(getattr(post, k), ref[k]) < 1e-9, k

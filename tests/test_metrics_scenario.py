@@ -1,0 +1,135 @@
+"""EMD against POT's exact solver, L1/L2, episode scores by hand, and scenario sampling."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import ot
+import pytest
+
+from gsljax import forward, metrics, scenario
+
+RNG = np.random.default_rng(0)
+SHAPE = (14, 14)
+COORDS = np.stack(np.meshgrid(np.arange(14), np.arange(14), indexing="ij"), -1).reshape(-1, 2).astype(float)
+COST = ot.dist(COORDS, COORDS, metric="euclidean")
+
+
+def _exact(est, true):
+    def norm(u):
+        p = np.maximum(u, 0).ravel()
+        return p / p.sum() if p.sum() > 0 else np.full(p.size, 1 / p.size)
+
+    return ot.emd2(norm(est), norm(true), COST)
+
+
+def _truth(k):
+    t = np.zeros(SHAPE)
+    for _ in range(k):
+        t[RNG.integers(2, 12), RNG.integers(2, 12)] = RNG.uniform(0.1, 1)
+    return t
+
+
+def _cases():
+    cases = []
+    for _ in range(30):
+        t = _truth(int(RNG.integers(1, 6)))
+        cases.append((RNG.normal(0, 0.1, SHAPE) + 0.5 * (t > 0), t))  # random noisy estimate
+        cases.append((np.roll(t, int(RNG.integers(-3, 4)), axis=int(RNG.integers(0, 2))), t))  # shifted
+        blob = np.exp(-((COORDS[:, 0] - RNG.uniform(2, 11)) ** 2 + (COORDS[:, 1] - RNG.uniform(2, 11)) ** 2) / 4)
+        cases.append((blob.reshape(SHAPE), t))  # blob
+    t = _truth(3)
+    cases.append((t.copy(), t))  # identical
+    cases.append((-np.abs(RNG.normal(size=SHAPE)), t))  # no positive mass -> uniform
+    return cases
+
+
+def test_emd_against_exact_pot():
+    cases = _cases()
+    est = np.stack([c[0] for c in cases])
+    true = np.stack([c[1] for c in cases])
+    got = np.asarray(metrics.emd(jnp.asarray(est), jnp.asarray(true)))
+    ref = np.array([_exact(e, t) for e, t in cases])
+    rel = np.abs(got - ref) / np.maximum(ref, 0.1)
+    assert np.percentile(rel, 99) <= 0.03, np.percentile(rel, 99)
+    assert rel.max() < 0.12
+    # identical maps: distance ~0 (entropic bias only)
+    assert got[-2] < 0.1
+
+
+def test_emd_single_source_moved_by_d():
+    a = np.zeros(SHAPE)
+    a[3, 4] = 0.7
+    for dx, dy in [(0, 1), (0, 5), (3, 4), (6, 0), (7, 7)]:
+        b = np.zeros(SHAPE)
+        b[3 + dx, 4 + dy] = 0.2
+        d = float(metrics.emd(jnp.asarray(b), jnp.asarray(a)))
+        assert d == pytest.approx(np.hypot(dx, dy), rel=0.01, abs=0.02)
+
+
+def test_emd_symmetry_and_full_mode():
+    for _ in range(5):
+        a, b = _truth(3), _truth(4)
+        ab = float(metrics.emd(jnp.asarray(a), jnp.asarray(b)))
+        ba = float(metrics.emd(jnp.asarray(b), jnp.asarray(a)))
+        full = float(metrics.emd(jnp.asarray(a), jnp.asarray(b), truth_support=None, iterations=200))
+        assert ab == pytest.approx(ba, rel=0.02, abs=0.02)
+        assert full == pytest.approx(_exact(a, b), rel=0.03, abs=0.03)
+
+
+def test_emd_vmap_equals_loop():
+    est = jnp.asarray(RNG.uniform(-0.2, 1, (4,) + SHAPE))
+    true = jnp.asarray(np.stack([_truth(2) for _ in range(4)]))
+    batched = metrics.emd(est, true)
+    vm = jax.vmap(metrics.emd)(est, true)
+    loop = jnp.stack([metrics.emd(est[i], true[i]) for i in range(4)])
+    np.testing.assert_allclose(batched, loop, rtol=1e-5)
+    np.testing.assert_allclose(vm, loop, rtol=1e-5)
+
+
+def test_l1_l2():
+    a = jnp.asarray(RNG.normal(size=(3, 5, 4)))
+    b = jnp.asarray(RNG.normal(size=(3, 5, 4)))
+    np.testing.assert_allclose(metrics.l1_error(a, b), np.abs(np.asarray(a - b)).sum((1, 2)), rtol=1e-6)
+    np.testing.assert_allclose(
+        metrics.l2_error(a, b), np.linalg.norm(np.asarray(a - b).reshape(3, -1), axis=1), rtol=1e-6
+    )
+
+
+def test_episode_score_by_hand():
+    e = jnp.array([[4.0, 3.0, 2.0, 1.0, 7.0, 7.0], [2.0, 2.0, 2.0, 2.0, 2.0, 1.0]])
+    # first: ends at t'=3 -> (4+3+2+1 + 1*(5-3)) / 4 = 3.0 ; second: runs to T_max=5 -> (11)/2
+    got = metrics.episode_score(e, jnp.array([3, 5]), 5)
+    np.testing.assert_allclose(got, [12.0 / 4.0, 11.0 / 2.0])
+    # constant error never improving scores T_max + 1
+    assert float(metrics.episode_score(jnp.ones(11), 10, 10)) == 11.0
+
+
+def test_scenario_matches_paper_ranges():
+    cfg = scenario.ScenarioConfig()
+    s = jax.vmap(scenario.sample, in_axes=(0, None))(jax.random.split(jax.random.PRNGKey(1), 512), cfg)
+    n = np.asarray(s.n_sources)
+    assert n.min() == 1 and n.max() == 5
+    u = np.asarray(s.u)
+    assert ((u > 0).sum((1, 2)) == n).all()  # distinct cells
+    pos = u > 0
+    assert not pos[:, :2].any() and not pos[:, -2:].any() and not pos[:, :, :2].any() and not pos[:, :, -2:].any()
+    vals = u[pos]
+    assert vals.min() >= 0.1 and vals.max() <= 1.0
+    w = np.asarray(s.wind)
+    assert np.abs(w).max() <= 1.0 and np.abs(w).max() > 0.9
+    st = np.asarray(s.start)
+    assert st.min() == 0 and st[:, 0].max() == 13 and st[:, 1].max() == 13
+    # the true field solves the forward model
+    np.testing.assert_allclose(s.f[7], forward.solve(s.u[7], s.wind[7]), rtol=1e-5, atol=1e-7)
+    # source cells agree with the map
+    for i in range(5):
+        cells = np.asarray(s.source_cells[i, : n[i]])
+        assert np.all(u[i, cells[:, 0], cells[:, 1]] > 0)
+
+
+def test_scenario_is_deterministic_in_key():
+    a = scenario.sample(jax.random.PRNGKey(3))
+    b = scenario.sample(jax.random.PRNGKey(3))
+    c = scenario.sample(jax.random.PRNGKey(4))
+    np.testing.assert_array_equal(a.u, b.u)
+    assert not np.array_equal(np.asarray(a.u), np.asarray(c.u))
