@@ -9,17 +9,21 @@ import jax.numpy as jnp
 import numpy as np
 from ott.geometry import epsilon_scheduler, geometry
 from ott.problems.linear import linear_problem
-from ott.solvers.linear import sinkhorn
+from ott.solvers.linear import acceleration, sinkhorn
 
 from gsljax.grid import check_field, is_concrete
 
 # Sinkhorn settings, chosen against POT's exact solver (benchmarks/emd.py, README "Model choices"):
+# ε-scaling from 100 ε down to ε, over-relaxation (momentum 1.5) from the first iteration, and 100
+# iterations reach p99 relative error < 3 %; without momentum 80 iterations left 5 %.
 # ε is in cell units of the Euclidean cost; a fixed iteration count keeps Sinkhorn a scan under vmap.
 EPSILON = 0.05
-ITERATIONS = 80
+ITERATIONS = 100
 TRUTH_SUPPORT = 5
 EPS_INIT = 100.0
 EPS_DECAY = 0.8
+MOMENTUM = 1.5
+MOMENTUM_START = 0
 
 
 def _normalise(u: jax.Array) -> jax.Array:
@@ -38,10 +42,29 @@ def _sinkhorn_cost(x, a, y, b, epsilon, iterations):
     geom = geometry.Geometry(cost_matrix=cost, epsilon=eps)
     prob = linear_problem.LinearProblem(geom, a=a, b=b)
     solver = sinkhorn.Sinkhorn(
-        min_iterations=iterations, max_iterations=iterations, inner_iterations=iterations, implicit_diff=None
+        min_iterations=iterations,
+        max_iterations=iterations,
+        inner_iterations=iterations,
+        implicit_diff=None,
+        momentum=acceleration.Momentum(start=MOMENTUM_START, value=MOMENTUM),
     )
     out = solver(prob)
-    return jnp.sum(out.matrix * geom.cost_matrix)
+    return jnp.sum(_round_to_feasible(out.matrix, a, b) * cost)
+
+
+def _round_to_feasible(p, a, b):
+    """Altschuler-Weed-Rigollet rounding: the nearest feasible coupling of marginals ``a``, ``b``.
+
+    A finite Sinkhorn run leaves one marginal off; the cost of the rounded plan is an upper bound on
+    the exact EMD that is much tighter than the cost of the unrounded plan.
+    """
+    x = jnp.minimum(a / jnp.maximum(p.sum(1), 1e-30), 1.0)
+    p = p * x[:, None]
+    y = jnp.minimum(b / jnp.maximum(p.sum(0), 1e-30), 1.0)
+    p = p * y[None, :]
+    err_a = a - p.sum(1)
+    err_b = b - p.sum(0)
+    return p + err_a[:, None] * err_b[None, :] / jnp.maximum(err_a.sum(), 1e-30)
 
 
 @functools.partial(jax.jit, static_argnames=("support", "epsilon", "iterations"))

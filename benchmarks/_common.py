@@ -1,0 +1,45 @@
+"""Shared timing helpers for the benchmark scripts (compile excluded, block_until_ready, best of N)."""
+
+import platform
+import time
+
+import jax
+
+
+def machine() -> str:
+    import os
+
+    cpu = platform.processor() or platform.machine()
+    return f"{cpu}, {os.cpu_count()} cores, jax {jax.__version__}, {jax.devices()[0].platform}"
+
+
+def time_jax(fn, *args, repeats: int = 5):
+    """Returns (compile+first-call seconds, best steady-state seconds per call)."""
+    t0 = time.perf_counter()
+    jax.block_until_ready(fn(*args))
+    compile_s = time.perf_counter() - t0
+    best = float("inf")
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        jax.block_until_ready(fn(*args))
+        best = min(best, time.perf_counter() - t0)
+    return compile_s, best
+
+
+def time_py(fn, n_items: int, budget_s: float = 3.0):
+    """Seconds per item of a plain Python/NumPy loop over ``n_items`` items (stops early after budget)."""
+    t0 = time.perf_counter()
+    done = 0
+    for i in range(n_items):
+        fn(i)
+        done += 1
+        if time.perf_counter() - t0 > budget_s:
+            break
+    return (time.perf_counter() - t0) / done
+
+
+def report(name: str, items_per_s: float, baseline_per_s: float, unit: str = "items/s", extra: str = ""):
+    print(
+        f"{name:<44} {items_per_s:>12.1f} {unit}   baseline {baseline_per_s:>10.1f} {unit}   "
+        f"ratio {items_per_s / baseline_per_s:>7.1f}x {extra}"
+    )

@@ -1,0 +1,57 @@
+"""Forward-model throughput: batched banded solve vs scipy.sparse.linalg.spsolve per scenario."""
+
+import argparse
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import scipy.sparse as sp
+import scipy.sparse.linalg as spla
+
+from _common import machine, report, time_jax, time_py
+from gsljax import forward
+
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__)
+    ap.add_argument("--batch", type=int, default=1024)
+    ap.add_argument("--grids", type=int, nargs="+", default=[14, 20])
+    args = ap.parse_args()
+    print("machine:", machine())
+    rng = np.random.default_rng(0)
+    for n in args.grids:
+        u = jnp.asarray(rng.uniform(0, 1, (args.batch, n, n)) * (rng.uniform(size=(args.batch, n, n)) < 0.03))
+        w = jnp.asarray(rng.uniform(-1, 1, (args.batch, 2)))
+        solve = jax.jit(forward.solve)
+        comp, t = time_jax(solve, u, w)
+        mats = [sp.csr_matrix(forward.operator_dense(np.asarray(w[i]), (n, n))) for i in range(64)]
+        un = np.asarray(u)
+        base = time_py(lambda i, mats=mats, un=un: spla.spsolve(mats[i % 64], un[i % 64].ravel()), 200)
+        report(
+            f"forward.solve {n}x{n} batch {args.batch}", args.batch / t, 1 / base, "solves/s", f"(compile {comp:.2f}s)"
+        )
+    # One big grid, after compilation.
+    n = 200
+    u = jnp.zeros((n, n)).at[100, 80].set(1.0)
+    comp, t = time_jax(jax.jit(forward.solve), u, jnp.array([0.5, -0.5]), repeats=3)
+    from time import perf_counter
+
+    # sparse baseline for the big grid: assemble the operator from the same stencil
+    coef = np.asarray(forward.stencil(np.array([0.5, -0.5]), (n, n), xp=np))
+    rows, cols, vals = [], [], []
+    idx = np.arange(n * n).reshape(n, n)
+    for k, (dx, dy) in enumerate(((0, 0), (1, 0), (-1, 0), (0, 1), (0, -1))):
+        xs, ys = np.meshgrid(np.arange(n), np.arange(n), indexing="ij")
+        ok = (xs + dx >= 0) & (xs + dx < n) & (ys + dy >= 0) & (ys + dy < n)
+        rows.append(idx[ok])
+        cols.append(idx[xs[ok] + dx, ys[ok] + dy])
+        vals.append(coef[k][ok])
+    a = sp.csr_matrix((np.concatenate(vals), (np.concatenate(rows), np.concatenate(cols))), shape=(n * n, n * n))
+    t0 = perf_counter()
+    spla.spsolve(a, np.asarray(u).ravel())
+    base = perf_counter() - t0
+    report("forward.solve 200x200 single", 1 / t, 1 / base, "solves/s", f"({t * 1e3:.0f} ms; compile {comp:.1f}s)")
+
+
+if __name__ == "__main__":
+    main()
