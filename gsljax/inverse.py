@@ -53,10 +53,10 @@ class SBLConfig:
     and ``benchmarks/RESULTS.md``.
     """
 
-    tau_s: float = 100.0
+    tau_s: float = 1000.0
     tau_m: float = 1.0e4
-    gamma0: float = 1.0
-    iterations: int = 10
+    gamma0: float = 0.1
+    iterations: int = 30
     prior_every: int = 5
 
     def __post_init__(self):

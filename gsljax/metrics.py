@@ -62,8 +62,9 @@ def _round_to_feasible(p, a, b):
     p = p * x[:, None]
     y = jnp.minimum(b / jnp.maximum(p.sum(0), 1e-30), 1.0)
     p = p * y[None, :]
-    err_a = a - p.sum(1)
-    err_b = b - p.sum(0)
+    # Clipped at 0: rounding error must not turn the correction negative (it would blow up below).
+    err_a = jnp.maximum(a - p.sum(1), 0.0)
+    err_b = jnp.maximum(b - p.sum(0), 0.0)
     return p + err_a[:, None] * err_b[None, :] / jnp.maximum(err_a.sum(), 1e-30)
 
 

@@ -64,7 +64,7 @@ def test_iterations_match_dense_sbl(iterations):
     shape = (5, 6)
     cells, vals = _log(rng, shape, 15)
     wind = np.array([-0.7, 0.3])
-    cfg = inverse.SBLConfig(tau_s=20.0, tau_m=200.0, iterations=iterations)
+    cfg = inverse.SBLConfig(tau_s=20.0, tau_m=200.0, gamma0=1.0, iterations=iterations)
     post = inverse.estimate(jnp.asarray(cells), jnp.asarray(vals), jnp.asarray(wind), shape, config=cfg)
     ref = dense_sbl(cells, vals, wind, shape, 1.0, 20.0, 200.0, iterations)
     for k in FIELDS:
@@ -74,7 +74,7 @@ def test_iterations_match_dense_sbl(iterations):
 def test_no_measurements_is_the_prior():
     shape = (4, 5)
     wind = np.array([0.5, 0.5])
-    cfg = inverse.SBLConfig(tau_s=5.0, iterations=1)
+    cfg = inverse.SBLConfig(tau_s=5.0, gamma0=1.0, iterations=1)
     post = inverse.estimate(jnp.zeros((0, 2), jnp.int32), jnp.zeros((0,)), jnp.asarray(wind), shape, config=cfg)
     a = forward.operator_dense(wind, shape)
     # Prior: A f = u + r, u ~ N(0, γ0 I), r ~ N(0, I/τs)  =>  Cov f = A⁻¹ (γ0 + 1/τs) A⁻ᵀ.
@@ -172,7 +172,7 @@ def test_disable_jit_tiny_grid():
     shape = (3, 3)
     cells, vals = _log(rng, shape, 5)
     wind = np.array([0.3, -0.4])
-    cfg = inverse.SBLConfig(tau_s=10.0, tau_m=100.0, iterations=2, prior_every=2)
+    cfg = inverse.SBLConfig(tau_s=10.0, tau_m=100.0, gamma0=1.0, iterations=2, prior_every=2)
     with jax.disable_jit():
         post = inverse.estimate(jnp.asarray(cells), jnp.asarray(vals), jnp.asarray(wind), shape, config=cfg)
         state = inverse.init(jnp.asarray(wind), shape, config=cfg)

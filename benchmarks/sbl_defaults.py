@@ -1,0 +1,57 @@
+"""Chooses the SBL defaults (τs, τm, γ0, K) by recovery error on held-out simulated scenarios.
+
+Each scenario is measured along a random walk of T steps (revisits allowed, noise-free as in the paper);
+we report the mean EMD(û, u) and the relative L2 error of f̂, both with standard errors.
+"""
+
+import argparse
+import itertools
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from gsljax import inverse, metrics, scenario
+
+
+def random_walks(key, starts, steps, shape):
+    moves = jnp.array([[1, 0], [-1, 0], [0, 1], [0, -1]])
+    k = jax.random.randint(key, (starts.shape[0], steps - 1), 0, 4)
+    pos = [starts]
+    for t in range(steps - 1):
+        nxt = pos[-1] + moves[k[:, t]]
+        # reflect off the border instead of leaving the grid
+        nxt = jnp.where((nxt < 0) | (nxt >= jnp.array(shape)), pos[-1] - moves[k[:, t]], nxt)
+        pos.append(nxt)
+    return jnp.stack(pos, 1)
+
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__)
+    ap.add_argument("--scenarios", type=int, default=256)
+    ap.add_argument("--steps", type=int, nargs="+", default=[30, 100])
+    ap.add_argument("--seed", type=int, default=12345, help="held out: training/evaluation never use it")
+    args = ap.parse_args()
+    cfg_s = scenario.ScenarioConfig()
+    keys = jax.random.split(jax.random.PRNGKey(args.seed), args.scenarios)
+    scen = jax.vmap(scenario.sample, in_axes=(0, None))(keys, cfg_s)
+    print(f"{'tau_s':>7} {'tau_m':>7} {'gamma0':>6} {'K':>3} {'T':>4}   EMD(u) ± se      relL2(f) ± se")
+    grid = itertools.product([10.0, 100.0, 1000.0], [1e2, 1e4], [1.0, 0.1], [3, 10, 30])
+    for tau_s, tau_m, g0, k in grid:
+        cfg = inverse.SBLConfig(tau_s=tau_s, tau_m=tau_m, gamma0=g0, iterations=k)
+        for steps in args.steps:
+            cells = random_walks(jax.random.PRNGKey(1), scen.start, steps, cfg_s.shape)
+            vals = scen.f[jnp.arange(args.scenarios)[:, None], cells[..., 0], cells[..., 1]]
+            post = inverse.estimate(cells, vals, scen.wind, cfg_s.shape, config=cfg)
+            e = np.asarray(metrics.emd(post.u_mean, scen.u))
+            l2 = np.asarray(metrics.l2_error(post.f_mean, scen.f) / metrics.l2_error(0 * scen.f, scen.f))
+            if not np.isfinite(e).all():
+                print(f"{tau_s:7g} {tau_m:7g} {g0:6g} {k:3d} {steps:4d}   non-finite")
+                continue
+            se = lambda a: a.std(ddof=1) / np.sqrt(a.size)  # noqa: E731
+            print(f"{tau_s:7g} {tau_m:7g} {g0:6g} {k:3d} {steps:4d}   {e.mean():.3f} ± {se(e):.3f}   "
+                  f"{l2.mean():.3f} ± {se(l2):.3f}")
+
+
+if __name__ == "__main__":
+    main()
