@@ -1,0 +1,21 @@
+# Core numerics: the scenario distribution (paper Sec. V-A) and the SBL inverse model (MODEL.md §5).
+# Loaded by `python -m gsljax --config configs/core.yaml`; these values equal the library defaults
+# (tests/test_configs.py keeps them in sync). Unknown keys are rejected.
+scenario:
+  shape: [14, 14]
+  min_sources: 1
+  max_sources: 5
+  border: 2          # sources avoid a 2-cell border
+  min_strength: 0.1
+  max_strength: 1.0
+  max_wind: 1.0      # each wind component ~ U[-1, 1]
+  boundary: dirichlet
+inverse:
+  # Chosen by benchmarks/sbl_defaults.py (256 held-out scenarios, random walks of 30 and 100 steps):
+  # tau_s 1000 / tau_m 1e4 / gamma0 0.1 gave the lowest EMD(u_hat, u) at both lengths
+  # (1.94 ± 0.07 at T=100, vs 2.25 for tau_s 100, 2.51 for tau_s 10); float32 stays within 6e-4 of float64.
+  tau_s: 1000.0
+  tau_m: 10000.0
+  gamma0: 0.1
+  iterations: 30     # 30 beat 10 (2.07) and 3 (2.29) at T=100; one-shot cost is linear in it
+  prior_every: 5     # paper: gamma refreshed once every 5 steps

@@ -1,0 +1,70 @@
+"""``python -m gsljax``: simulate scenarios, localise their sources with the SBL model, print the scores."""
+
+from __future__ import annotations
+
+import argparse
+import time
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from gsljax import config as config_lib
+from gsljax import inverse, metrics, scenario
+
+
+def _random_walk(key, start, steps, shape):
+    moves = jnp.array([[1, 0], [-1, 0], [0, 1], [0, -1]])
+
+    def step(pos, k):
+        nxt = pos + moves[k]
+        nxt = jnp.where((nxt < 0) | (nxt >= jnp.array(shape)), pos - moves[k], nxt)  # reflect at the border
+        return nxt, nxt
+
+    _, path = jax.lax.scan(step, start, jax.random.randint(key, (steps - 1,), 0, 4))
+    return jnp.concatenate([start[None], path], 0)
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(prog="python -m gsljax", description=__doc__)
+    ap.add_argument("--scenarios", type=int, default=1000)
+    ap.add_argument("--steps", type=int, default=100, help="measurements per scenario (random walk)")
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--config", help="YAML with optional 'scenario:' and 'inverse:' sections")
+    args = ap.parse_args(argv)
+    if args.scenarios < 1 or args.steps < 1:
+        ap.error("--scenarios and --steps must be >= 1")
+    sc_cfg, sbl_cfg = scenario.ScenarioConfig(), inverse.SBLConfig()
+    if args.config:
+        import yaml
+
+        with open(args.config) as fh:
+            data = yaml.safe_load(fh) or {}
+        unknown = set(data) - {"scenario", "inverse"}
+        if unknown:
+            ap.error(f"{args.config}: unknown section(s) {sorted(unknown)}; allowed: scenario, inverse")
+        sc_cfg = config_lib.from_dict(scenario.ScenarioConfig, data.get("scenario", {}), where="scenario")
+        sbl_cfg = config_lib.from_dict(inverse.SBLConfig, data.get("inverse", {}), where="inverse")
+    k_s, k_w = jax.random.split(jax.random.PRNGKey(args.seed))
+    scen = jax.vmap(scenario.sample, in_axes=(0, None))(jax.random.split(k_s, args.scenarios), sc_cfg)
+    walks = jax.vmap(_random_walk, in_axes=(0, 0, None, None))(
+        jax.random.split(k_w, args.scenarios), scen.start, args.steps, sc_cfg.shape
+    )
+    values = scen.f[jnp.arange(args.scenarios)[:, None], walks[..., 0], walks[..., 1]]
+    t0 = time.perf_counter()
+    post = jax.block_until_ready(inverse.estimate(walks, values, scen.wind, sc_cfg.shape, config=sbl_cfg))
+    dt = time.perf_counter() - t0
+    emd = np.asarray(metrics.emd(post.u_mean, scen.u))
+    rel = np.asarray(metrics.l2_error(post.f_mean, scen.f) / metrics.l2_error(jnp.zeros_like(scen.f), scen.f))
+    prior = np.asarray(metrics.emd(jnp.zeros_like(scen.u), scen.u))  # no information: uniform estimate
+    se = lambda a: a.std(ddof=1) / np.sqrt(a.size) if a.size > 1 else float("nan")  # noqa: E731
+    print(
+        f"{args.scenarios} scenarios on {sc_cfg.shape[0]}x{sc_cfg.shape[1]}, {args.steps} random-walk measurements each"
+    )
+    print(f"  SBL estimate ({sbl_cfg.iterations} iterations, incl. compile): {dt:.2f} s")
+    print(f"  EMD(u_hat, u)        {emd.mean():.3f} ± {se(emd):.3f} cells   (uniform guess: {prior.mean():.3f})")
+    print(f"  ||f_hat - f|| / ||f|| {rel.mean():.3f} ± {se(rel):.3f}")
+
+
+if __name__ == "__main__":
+    main()
