@@ -14,18 +14,6 @@ import numpy as np
 from gsljax import inverse, metrics, scenario
 
 
-def random_walks(key, starts, steps, shape):
-    moves = jnp.array([[1, 0], [-1, 0], [0, 1], [0, -1]])
-    k = jax.random.randint(key, (starts.shape[0], steps - 1), 0, 4)
-    pos = [starts]
-    for t in range(steps - 1):
-        nxt = pos[-1] + moves[k[:, t]]
-        # reflect off the border instead of leaving the grid
-        nxt = jnp.where((nxt < 0) | (nxt >= jnp.array(shape)), pos[-1] - moves[k[:, t]], nxt)
-        pos.append(nxt)
-    return jnp.stack(pos, 1)
-
-
 def main():
     ap = argparse.ArgumentParser(description=__doc__)
     ap.add_argument("--scenarios", type=int, default=256)
@@ -40,7 +28,10 @@ def main():
     for tau_s, tau_m, g0, k in grid:
         cfg = inverse.SBLConfig(tau_s=tau_s, tau_m=tau_m, gamma0=g0, iterations=k)
         for steps in args.steps:
-            cells = random_walks(jax.random.PRNGKey(1), scen.start, steps, cfg_s.shape)
+            walk_keys = jax.random.split(jax.random.PRNGKey(1), args.scenarios)
+            cells = jax.vmap(scenario.random_walk, in_axes=(0, 0, None, None))(
+                walk_keys, scen.start, steps, cfg_s.shape
+            )
             vals = scen.f[jnp.arange(args.scenarios)[:, None], cells[..., 0], cells[..., 1]]
             post = inverse.estimate(cells, vals, scen.wind, cfg_s.shape, config=cfg)
             e = np.asarray(metrics.emd(post.u_mean, scen.u))
@@ -49,8 +40,10 @@ def main():
                 print(f"{tau_s:7g} {tau_m:7g} {g0:6g} {k:3d} {steps:4d}   non-finite")
                 continue
             se = lambda a: a.std(ddof=1) / np.sqrt(a.size)  # noqa: E731
-            print(f"{tau_s:7g} {tau_m:7g} {g0:6g} {k:3d} {steps:4d}   {e.mean():.3f} ± {se(e):.3f}   "
-                  f"{l2.mean():.3f} ± {se(l2):.3f}")
+            print(
+                f"{tau_s:7g} {tau_m:7g} {g0:6g} {k:3d} {steps:4d}   {e.mean():.3f} ± {se(e):.3f}   "
+                f"{l2.mean():.3f} ± {se(l2):.3f}"
+            )
 
 
 if __name__ == "__main__":

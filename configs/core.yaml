@@ -13,9 +13,9 @@ scenario:
 inverse:
   # Chosen by benchmarks/sbl_defaults.py (256 held-out scenarios, random walks of 30 and 100 steps):
   # tau_s 1000 / tau_m 1e4 / gamma0 0.1 gave the lowest EMD(u_hat, u) at both lengths
-  # (1.94 ± 0.07 at T=100, vs 2.25 for tau_s 100, 2.51 for tau_s 10); float32 stays within 6e-4 of float64.
+  # (1.84 ± 0.08 at T=100, vs 2.12 for tau_s 100, 2.54 for tau_s 10); float32 stays within 6e-4 of float64.
   tau_s: 1000.0
   tau_m: 10000.0
   gamma0: 0.1
-  iterations: 30     # 30 beat 10 (2.07) and 3 (2.29) at T=100; one-shot cost is linear in it
+  iterations: 30     # 30 beat 10 (2.01) and 3 (2.23) at T=100; one-shot cost is linear in it
   prior_every: 5     # paper: gamma refreshed once every 5 steps

@@ -13,18 +13,6 @@ from gsljax import config as config_lib
 from gsljax import inverse, metrics, scenario
 
 
-def _random_walk(key, start, steps, shape):
-    moves = jnp.array([[1, 0], [-1, 0], [0, 1], [0, -1]])
-
-    def step(pos, k):
-        nxt = pos + moves[k]
-        nxt = jnp.where((nxt < 0) | (nxt >= jnp.array(shape)), pos - moves[k], nxt)  # reflect at the border
-        return nxt, nxt
-
-    _, path = jax.lax.scan(step, start, jax.random.randint(key, (steps - 1,), 0, 4))
-    return jnp.concatenate([start[None], path], 0)
-
-
 def main(argv=None):
     ap = argparse.ArgumentParser(prog="python -m gsljax", description=__doc__)
     ap.add_argument("--scenarios", type=int, default=1000)
@@ -47,7 +35,7 @@ def main(argv=None):
         sbl_cfg = config_lib.from_dict(inverse.SBLConfig, data.get("inverse", {}), where="inverse")
     k_s, k_w = jax.random.split(jax.random.PRNGKey(args.seed))
     scen = jax.vmap(scenario.sample, in_axes=(0, None))(jax.random.split(k_s, args.scenarios), sc_cfg)
-    walks = jax.vmap(_random_walk, in_axes=(0, 0, None, None))(
+    walks = jax.vmap(scenario.random_walk, in_axes=(0, 0, None, None))(
         jax.random.split(k_w, args.scenarios), scen.start, args.steps, sc_cfg.shape
     )
     values = scen.f[jnp.arange(args.scenarios)[:, None], walks[..., 0], walks[..., 1]]

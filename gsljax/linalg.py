@@ -23,7 +23,7 @@ def inverse_no_pivot(m: jax.Array) -> jax.Array:
         ``(..., n, n)`` inverses.
     """
     n = m.shape[-1]
-    if n > _UNROLL_MAX or m.ndim == 2 and n > 8:
+    if n > _UNROLL_MAX:
         return jnp.linalg.inv(m)
     a = jnp.moveaxis(jnp.moveaxis(m, -1, 0), -1, 0)  # (n, n, ...): batch in the minor (vector) dims
     for k in range(n):

@@ -134,3 +134,32 @@ def sample(key: jax.Array, config: ScenarioConfig = ScenarioConfig()) -> Scenari
     if not isinstance(config, ScenarioConfig):
         raise ValueError(f"config: expected a ScenarioConfig, got {type(config).__name__}")
     return _sample(key, config)
+
+
+_MOVES = jnp.array([[1, 0], [-1, 0], [0, 1], [0, -1]], jnp.int32)
+
+
+def random_walk(key: jax.Array, start: jax.Array, steps: int, shape: tuple[int, int]) -> jax.Array:
+    """A measurement path of ``steps`` cells: a random walk from ``start`` that reflects off the border.
+
+    For offline studies of the inverse model (and the defaults sweep); not the paper's Random agent,
+    which prefers unvisited neighbours.
+
+    Args:
+        key: a ``jax.random`` key.
+        start: ``(2,)`` int start cell.
+        steps: path length ``T >= 1`` (static).
+        shape: grid ``(nx, ny)`` (static).
+
+    Returns:
+        ``(T, 2)`` int32 cells, ``path[0] == start``.
+    """
+
+    def step(pos, k):
+        nxt = pos + _MOVES[k]
+        nxt = jnp.where((nxt < 0) | (nxt >= jnp.array(shape)), pos - _MOVES[k], nxt)
+        return nxt, nxt
+
+    start = jnp.asarray(start, jnp.int32)
+    _, path = jax.lax.scan(step, start, jax.random.randint(key, (steps - 1,), 0, 4))
+    return jnp.concatenate([start[None], path], 0)

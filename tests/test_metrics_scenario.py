@@ -133,3 +133,10 @@ def test_scenario_is_deterministic_in_key():
     c = scenario.sample(jax.random.PRNGKey(4))
     np.testing.assert_array_equal(a.u, b.u)
     assert not np.array_equal(np.asarray(a.u), np.asarray(c.u))
+
+
+def test_random_walk_stays_on_grid_and_moves_one_cell():
+    path = np.asarray(scenario.random_walk(jax.random.PRNGKey(0), jnp.array([0, 13]), 500, (14, 14)))
+    assert path.shape == (500, 2) and tuple(path[0]) == (0, 13)
+    assert path.min() >= 0 and path.max() <= 13
+    assert (np.abs(np.diff(path, axis=0)).sum(1) == 1).all()
