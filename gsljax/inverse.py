@@ -28,6 +28,7 @@ from gsljax.grid import (
     check_positive,
     check_shape,
     check_wind,
+    flat_index,
     is_concrete,
     shift,
 )
@@ -245,7 +246,7 @@ def _sbl_iteration(coef, counts, sums, gamma, tau_s, tau_m):
 def _estimate(cells, values, mask, wind, gamma, shape, boundary, config):
     nx, ny = shape
     coef = stencil(wind, shape, boundary)
-    flat = cells[..., 0] * ny + cells[..., 1]
+    flat = flat_index(cells, shape)
     onehot = jax.nn.one_hot(flat, nx * ny, dtype=values.dtype) * mask[..., None]
     counts = jnp.sum(onehot, axis=-2).reshape(onehot.shape[:-2] + shape)
     sums = jnp.einsum("...tc,...t->...c", onehot, values).reshape(counts.shape)
