@@ -24,7 +24,8 @@ def main():
         w = jnp.asarray(rng.uniform(-1, 1, (args.batch, 2)))
         solve = jax.jit(forward.solve)
         comp, t = time_jax(solve, u, w)
-        mats = [sp.csr_matrix(forward.operator_dense(np.asarray(w[i]), (n, n))) for i in range(64)]
+        coo = [forward.operator_coo(np.asarray(w[i]), (n, n)) for i in range(64)]
+        mats = [sp.csr_matrix((v, (r, c)), shape=(n * n, n * n)) for r, c, v in coo]
         un = np.asarray(u)
         base = time_py(lambda i, mats=mats, un=un: spla.spsolve(mats[i % 64], un[i % 64].ravel()), 200)
         report(
@@ -36,17 +37,8 @@ def main():
     comp, t = time_jax(jax.jit(forward.solve), u, jnp.array([0.5, -0.5]), repeats=3)
     from time import perf_counter
 
-    # sparse baseline for the big grid: assemble the operator from the same stencil
-    coef = np.asarray(forward.stencil(np.array([0.5, -0.5]), (n, n), xp=np))
-    rows, cols, vals = [], [], []
-    idx = np.arange(n * n).reshape(n, n)
-    for k, (dx, dy) in enumerate(((0, 0), (1, 0), (-1, 0), (0, 1), (0, -1))):
-        xs, ys = np.meshgrid(np.arange(n), np.arange(n), indexing="ij")
-        ok = (xs + dx >= 0) & (xs + dx < n) & (ys + dy >= 0) & (ys + dy < n)
-        rows.append(idx[ok])
-        cols.append(idx[xs[ok] + dx, ys[ok] + dy])
-        vals.append(coef[k][ok])
-    a = sp.csr_matrix((np.concatenate(vals), (np.concatenate(rows), np.concatenate(cols))), shape=(n * n, n * n))
+    rows, cols, vals = forward.operator_coo(np.array([0.5, -0.5]), (n, n))
+    a = sp.csr_matrix((vals, (rows, cols)), shape=(n * n, n * n))
     t0 = perf_counter()
     spla.spsolve(a, np.asarray(u).ravel())
     base = perf_counter() - t0

@@ -75,10 +75,11 @@ def residual(f, u, wind, *, boundary="dirichlet") -> jax.Array:
     return apply_stencil(stencil(w, f.shape[-2:], b), f) - u
 
 
-def operator_dense(wind, shape, *, boundary="dirichlet") -> np.ndarray:
-    """The operator ``A`` as a dense ``(C, C)`` NumPy matrix in flat order ``c = x * ny + y``.
+def operator_coo(wind, shape, *, boundary="dirichlet") -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The operator ``A`` as float64 COO triplets ``(rows, cols, values)`` in flat order ``c = x * ny + y``.
 
-    For tests, small grids and export to other tools; never used on a hot path.
+    Feed them to ``scipy.sparse.coo_matrix((values, (rows, cols)), shape=(C, C))`` for a sparse reference
+    or export; never used on a hot path.
     """
     b = Boundary.parse(boundary)
     check_wind(wind, b)
@@ -87,12 +88,25 @@ def operator_dense(wind, shape, *, boundary="dirichlet") -> np.ndarray:
         raise ValueError(f"wind: expected shape (2,), got {w.shape}")
     nx, ny = shape
     coef = stencil(w, (nx, ny), b, xp=np)
-    a = np.zeros((nx * ny, nx * ny))
+    xs, ys = np.meshgrid(np.arange(nx), np.arange(ny), indexing="ij")
+    rows, cols, vals = [], [], []
     for k, (dx, dy) in enumerate(OFFSETS):
-        for x in range(nx):
-            for y in range(ny):
-                if 0 <= x + dx < nx and 0 <= y + dy < ny:
-                    a[x * ny + y, (x + dx) * ny + y + dy] += coef[k, x, y]
+        inside = (xs + dx >= 0) & (xs + dx < nx) & (ys + dy >= 0) & (ys + dy < ny)
+        rows.append(xs[inside] * ny + ys[inside])
+        cols.append((xs[inside] + dx) * ny + ys[inside] + dy)
+        vals.append(coef[k][inside])
+    return np.concatenate(rows), np.concatenate(cols), np.concatenate(vals)
+
+
+def operator_dense(wind, shape, *, boundary="dirichlet") -> np.ndarray:
+    """The operator ``A`` as a dense ``(C, C)`` NumPy matrix in flat order ``c = x * ny + y``.
+
+    For tests, small grids and export to other tools; never used on a hot path.
+    """
+    rows, cols, vals = operator_coo(wind, shape, boundary=boundary)
+    c = shape[0] * shape[1]
+    a = np.zeros((c, c))
+    np.add.at(a, (rows, cols), vals)
     return a
 
 
