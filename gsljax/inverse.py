@@ -134,13 +134,8 @@ def _gaussian_posterior(coef, counts, sums, gamma, tau_s: float, tau_m: float):
     q00 = q[(0, 0)] + tau_m * counts
 
     # Line blocks: diagonal Q[i,i], first off-diagonal Q[i,i+1], second off-diagonal Q[i,i+2].
-    qd = (
-        _diag(q00, 0)
-        + _diag(q[(0, 1)], 1)
-        + jnp.swapaxes(_diag(q[(0, 1)], 1), -1, -2)
-        + _diag(q[(0, 2)], 2)
-        + jnp.swapaxes(_diag(q[(0, 2)], 2), -1, -2)
-    )
+    upper = _diag(q[(0, 1)], 1) + _diag(q[(0, 2)], 2)
+    qd = _diag(q00, 0) + upper + jnp.swapaxes(upper, -1, -2)
     q1 = _diag(q[(1, 0)], 0) + _diag(q[(1, 1)], 1) + _diag(q[(1, -1)], -1)
     q2d = q[(2, 0)]
     rhs = tau_m * sums
@@ -415,10 +410,10 @@ def init(wind, shape, *, config: SBLConfig = SBLConfig(), gamma=None, boundary="
 
 def update_unchecked(state: SBLState, cell: jax.Array, value: jax.Array, valid=True) -> SBLState:
     """:func:`update` without input validation, for use inside jitted code (the environment)."""
-    nx, ny = state.counts.shape[-2:]
-    hit = (jnp.arange(nx)[:, None] == cell[..., 0, None, None]) & (jnp.arange(ny)[None, :] == cell[..., 1, None, None])
+    shape = state.counts.shape[-2:]
     valid = jnp.asarray(valid)
-    hit = hit & valid[..., None, None]
+    onehot = jax.nn.one_hot(flat_index(cell, shape), shape[0] * shape[1], dtype=bool)
+    hit = onehot.reshape(onehot.shape[:-1] + shape) & valid[..., None, None]
     value = jnp.asarray(value, state.sums.dtype)
     counts = state.counts + hit
     sums = state.sums + jnp.where(hit, value[..., None, None], 0.0)
