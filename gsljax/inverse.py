@@ -408,8 +408,12 @@ def init(wind, shape, *, config: SBLConfig = SBLConfig(), gamma=None, boundary="
     return _init(w, g, shape, b, config)
 
 
-def update_unchecked(state: SBLState, cell: jax.Array, value: jax.Array, valid=True) -> SBLState:
-    """:func:`update` without input validation, for use inside jitted code (the environment)."""
+def record_unchecked(state: SBLState, cell: jax.Array, value: jax.Array, valid=True) -> SBLState:
+    """Adds one measurement to ``N`` and ``b`` without recomputing the posterior (``post`` goes stale).
+
+    Pair with :func:`recompute_unchecked`; the environment uses the split to choose, per scenario,
+    between a continuing and a freshly reset state before paying for one posterior.
+    """
     shape = state.counts.shape[-2:]
     valid = jnp.asarray(valid)
     onehot = jax.nn.one_hot(flat_index(cell, shape), shape[0] * shape[1], dtype=bool)
@@ -417,13 +421,38 @@ def update_unchecked(state: SBLState, cell: jax.Array, value: jax.Array, valid=T
     value = jnp.asarray(value, state.sums.dtype)
     counts = state.counts + hit
     sums = state.sums + jnp.where(hit, value[..., None, None], 0.0)
-    f_mean, f_var, u_mean, u_var = _gaussian_posterior(state.coef, counts, sums, state.gamma, state.tau_s, state.tau_m)
     n = state.n_updates + valid.astype(jnp.int32)
+    return state.replace(counts=counts, sums=sums, n_updates=n)
+
+
+def recompute_unchecked(state: SBLState, refresh=True) -> SBLState:
+    """The Gaussian posterior for the current ``N``, ``b``, ``γ``; then ``γ <- E[u²]`` where due.
+
+    ``γ`` is refreshed where ``refresh`` holds and the measurement count is a multiple of ``prior_every``.
+    """
+    f_mean, f_var, u_mean, u_var = _gaussian_posterior(
+        state.coef, state.counts, state.sums, state.gamma, state.tau_s, state.tau_m
+    )
     # γ is refreshed on every prior_every-th measurement (paper Sec. V-B: once every 5 steps).
-    refresh = valid & (n % state.prior_every == 0)
-    gamma = jnp.where(refresh[..., None, None], u_mean**2 + u_var, state.gamma)
-    post = Posterior(f_mean, f_var, u_mean, u_var, gamma)
-    return state.replace(counts=counts, sums=sums, gamma=gamma, n_updates=n, post=post)
+    due = jnp.asarray(refresh) & (state.n_updates % state.prior_every == 0)
+    gamma = jnp.where(due[..., None, None], u_mean**2 + u_var, state.gamma)
+    return state.replace(gamma=gamma, post=Posterior(f_mean, f_var, u_mean, u_var, gamma))
+
+
+def update_unchecked(state: SBLState, cell: jax.Array, value: jax.Array, valid=True) -> SBLState:
+    """:func:`update` without input validation, for use inside jitted code (the environment)."""
+    return recompute_unchecked(record_unchecked(state, cell, value, valid), valid)
+
+
+def empty_unchecked(coef: jax.Array, gamma: jax.Array, config: SBLConfig) -> SBLState:
+    """An :class:`SBLState` with no measurements for stencil ``coef`` ``(..., 5, nx, ny)``.
+
+    Its ``post`` is all zeros (not yet computed): record measurements, then :func:`recompute_unchecked`.
+    """
+    zeros = jnp.zeros_like(gamma)
+    n = jnp.zeros(gamma.shape[:-2], jnp.int32)
+    post = Posterior(zeros, zeros, zeros, zeros, gamma)
+    return SBLState(coef, zeros, zeros, gamma, n, post, config.tau_s, config.tau_m, config.prior_every)
 
 
 _update_jit = jax.jit(update_unchecked)

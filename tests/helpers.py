@@ -48,3 +48,16 @@ def rel_err(a, b):
     a = np.asarray(a, np.float64)
     b = np.asarray(b, np.float64)
     return np.abs(a - b).max() / max(np.abs(b).max(), 1e-12)
+
+
+def dense_incremental(cells, values, wind, shape, gamma0, tau_s, tau_m, prior_every):
+    """The environment's inverse-model schedule with the dense oracle: after each measurement the
+    Gaussian posterior for the current γ, then γ <- E[u²] on every ``prior_every``-th measurement."""
+    g = np.full(shape, float(gamma0))
+    posts = []
+    for t in range(len(cells)):
+        post = dense_posterior(cells[: t + 1], values[: t + 1], wind, shape, g, tau_s, tau_m)
+        if (t + 1) % prior_every == 0:
+            g = post["gamma"]
+        posts.append(post)
+    return posts

@@ -1,0 +1,18 @@
+"""The gas source localization environment, its observations and its rewards."""
+
+from gsljax.env.core import MOVES, NUM_ACTIONS, EnvConfig, EnvParams, EnvState, GasSourceEnv
+from gsljax.env.observations import OBSERVATIONS
+from gsljax.env.rewards import REWARDS, Reward, StepInfo
+
+__all__ = [
+    "MOVES",
+    "NUM_ACTIONS",
+    "OBSERVATIONS",
+    "REWARDS",
+    "EnvConfig",
+    "EnvParams",
+    "EnvState",
+    "GasSourceEnv",
+    "Reward",
+    "StepInfo",
+]

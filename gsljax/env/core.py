@@ -1,0 +1,288 @@
+"""The gas source localization task as a pure, vmappable, gymnax-style environment (paper Sec. IV-V).
+
+One episode: a scenario is drawn (Sec. V-A), the robot measures its start cell (``t = 0``), then each
+step moves one cell, measures ``o_t = f[c_a[t]]`` and updates the SBL inverse model (γ every
+``prior_every`` measurements). The episode ends when the robot leaves the grid (reward -1, eq. 16),
+when every cell is visited, or after ``T_max`` moves.
+
+Implementation notes. Every step computes exactly one Gaussian posterior: on a step that ends the
+episode the environment resets inside ``step`` and the posterior it computes is the new episode's
+``t = 0`` one. To make that possible an episode that ends by ``T_max`` or by covering the grid takes its
+last measurement normally (reward as usual) and is then *closed* by the following step, whatever its
+action: that step has reward 0, ``done = True`` and returns the next episode's first observation.
+Leaving the grid ends the episode on the step that leaves.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+
+import flax.struct
+import jax
+import jax.numpy as jnp
+
+from gsljax import forward, inverse, scenario
+from gsljax.env.observations import OBSERVATIONS
+from gsljax.env.rewards import REWARDS, StepInfo
+from gsljax.grid import check_positive
+
+# Actions (the paper's four moves): 0 = +x, 1 = -x, 2 = +y, 3 = -y.
+MOVES = jnp.array([[1, 0], [-1, 0], [0, 1], [0, -1]], jnp.int32)
+NUM_ACTIONS = 4
+
+
+@dataclasses.dataclass(frozen=True)
+class EnvConfig:
+    """Static environment configuration (never traced; ``configs/*.yaml`` ``env:`` sections).
+
+    Attributes:
+        scenario: the scenario distribution (paper Sec. V-A).
+        inverse: the SBL inverse model the robot runs.
+        t_max: ``T_max``, moves per episode (eqs. 17-18). 200, see README "Model choices".
+        reward: a name in :data:`gsljax.env.rewards.REWARDS`.
+        observation: a name in :data:`gsljax.env.observations.OBSERVATIONS`.
+        pixels_per_cell: image resolution ``p`` (image observations).
+        conc_scale: concentration mapped to the top of the observation range (about the 99.9th percentile
+            of cell concentrations under the default scenarios, 0.57).
+        emd_epsilon, emd_iterations: Sinkhorn settings of the sources reward (as :func:`gsljax.metrics.emd`).
+    """
+
+    scenario: scenario.ScenarioConfig = scenario.ScenarioConfig()
+    inverse: inverse.SBLConfig = inverse.SBLConfig()
+    t_max: int = 200
+    reward: str = "concentration"
+    observation: str = "image"
+    pixels_per_cell: int = 4
+    conc_scale: float = 0.6
+    emd_epsilon: float = 0.05
+    emd_iterations: int = 100
+
+    def __post_init__(self):
+        if not isinstance(self.scenario, scenario.ScenarioConfig):
+            raise ValueError(f"EnvConfig.scenario: expected a ScenarioConfig, got {type(self.scenario).__name__}")
+        if not isinstance(self.inverse, inverse.SBLConfig):
+            raise ValueError(f"EnvConfig.inverse: expected an SBLConfig, got {type(self.inverse).__name__}")
+        for name in ("t_max", "pixels_per_cell", "emd_iterations"):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, int) or v < 1:
+                raise ValueError(f"EnvConfig.{name}: must be an integer >= 1, got {v!r}")
+        if self.reward not in REWARDS:
+            raise ValueError(f"EnvConfig.reward: unknown reward {self.reward!r}; choose one of {sorted(REWARDS)}")
+        if self.observation not in OBSERVATIONS:
+            raise ValueError(
+                f"EnvConfig.observation: unknown observation {self.observation!r}; choose one of {sorted(OBSERVATIONS)}"
+            )
+        check_positive("EnvConfig.conc_scale", self.conc_scale)
+        check_positive("EnvConfig.emd_epsilon", self.emd_epsilon)
+
+    @property
+    def shape(self) -> tuple[int, int]:
+        return self.scenario.shape
+
+
+@flax.struct.dataclass
+class EnvParams:
+    """Numeric parameters that may be traced or vmapped (gymnax ``EnvParams``).
+
+    Attributes:
+        mf_baseline: ``b < 0`` of the model-free reward (eq. 9).
+        lower_bound: the lower bound 0.1 of eqs. (11), (13), (15).
+        leave_penalty: reward for leaving the grid (eq. 16: -1).
+        noise_std: standard deviation of Gaussian measurement noise (MODEL.md §4; off by default).
+    """
+
+    mf_baseline: float = -0.1
+    lower_bound: float = 0.1
+    leave_penalty: float = -1.0
+    noise_std: float = 0.0
+
+
+@flax.struct.dataclass
+class EnvState:
+    """One environment's state (a batch along leading dims under ``vmap``).
+
+    Attributes:
+        scenario: the episode's :class:`gsljax.scenario.Scenario` (sources, wind, ``f``).
+        pos: ``(2,)`` int32 robot cell ``(x, y)``.
+        visited: ``(nx, ny)`` bool, cells measured at least once.
+        measured: ``(nx, ny)`` last value measured in each cell (0 where unvisited).
+        sbl: the robot's :class:`gsljax.inverse.SBLState` after the latest measurement.
+        error: the reward's tracked error after the latest measurement (0 if it tracks none).
+        t: int32 moves taken in this episode (index of the latest measurement).
+        closing: bool, the episode took its last measurement; the next step closes it.
+        ep_return: float, reward summed over this episode so far.
+    """
+
+    scenario: scenario.Scenario
+    pos: jax.Array
+    visited: jax.Array
+    measured: jax.Array
+    sbl: inverse.SBLState
+    error: jax.Array
+    t: jax.Array
+    closing: jax.Array
+    ep_return: jax.Array
+
+
+class GasSourceEnv:
+    """Gas source localization on an ``nx × ny`` grid, gymnax-style: stateless, pure, jittable, vmappable.
+
+    Example:
+        >>> import jax
+        >>> from gsljax.env import GasSourceEnv, EnvConfig
+        >>> env = GasSourceEnv(EnvConfig(observation="compact"))
+        >>> obs, state = env.reset(jax.random.PRNGKey(0))
+        >>> obs, state, reward, done, info = env.step(jax.random.PRNGKey(1), state, 0)
+        >>> obs.shape
+        (14, 14, 3)
+    """
+
+    num_actions = NUM_ACTIONS
+
+    def __init__(self, config: EnvConfig = EnvConfig()):
+        if not isinstance(config, EnvConfig):
+            raise ValueError(f"config: expected an EnvConfig, got {type(config).__name__}")
+        self.config = config
+        self._reward = REWARDS[config.reward]
+        self._obs = OBSERVATIONS[config.observation]
+
+    @property
+    def default_params(self) -> EnvParams:
+        return EnvParams()
+
+    def observation_shape(self) -> tuple[int, ...]:
+        """Shape of one observation."""
+        _, state = jax.eval_shape(self.reset, jax.random.PRNGKey(0))
+        return jax.eval_shape(self.get_obs, state).shape
+
+    def get_obs(self, state: EnvState) -> jax.Array:
+        return self._obs(state, self.config)
+
+    def _error(self, scen, post):
+        if self._reward.error is None:
+            return jnp.zeros((), post.f_mean.dtype)
+        return self._reward.error(scen, post, self.config).astype(post.f_mean.dtype)
+
+    def _measure(self, key, scen, pos, params):
+        value = scen.f[pos[0], pos[1]]
+        return value + params.noise_std * jax.random.normal(key, value.shape, value.dtype)
+
+    def _new_episode(self, key, params):
+        """A new scenario and the SBL state holding its start measurement (posterior not yet computed)."""
+        k_scen, k_noise = jax.random.split(key)
+        cfg = self.config
+        scen = scenario._sample(k_scen, cfg.scenario)
+        coef = forward.stencil(scen.wind, cfg.shape, cfg.scenario.boundary)
+        gamma = jnp.full(cfg.shape, cfg.inverse.gamma0, scen.f.dtype)
+        value = self._measure(k_noise, scen, scen.start, params)
+        sbl = inverse.record_unchecked(inverse.empty_unchecked(coef, gamma, cfg.inverse), scen.start, value)
+        return scen, value, sbl
+
+    def reset(self, key: jax.Array, params: EnvParams | None = None):
+        """Draws a scenario and measures the start cell (``t = 0``).
+
+        Args:
+            key: a ``jax.random`` key.
+            params: :class:`EnvParams` (``default_params`` if ``None``).
+
+        Returns:
+            ``(obs, state)``.
+        """
+        params = self.default_params if params is None else params
+        return self._reset(key, params)
+
+    @functools.partial(jax.jit, static_argnums=0)
+    def _reset(self, key, params):
+        cfg = self.config
+        scen, value, sbl = self._new_episode(key, params)
+        sbl = inverse.recompute_unchecked(sbl)
+        hit = _onehot(scen.start, cfg.shape)
+        state = EnvState(
+            scenario=scen,
+            pos=scen.start,
+            visited=hit,
+            measured=jnp.where(hit, value, 0.0),
+            sbl=sbl,
+            error=self._error(scen, sbl.post),
+            t=jnp.zeros((), jnp.int32),
+            closing=jnp.zeros((), bool),
+            ep_return=jnp.zeros((), scen.f.dtype),
+        )
+        return self.get_obs(state), state
+
+    def step(self, key: jax.Array, state: EnvState, action, params: EnvParams | None = None):
+        """Moves, measures, updates the inverse model and rewards; resets automatically when done.
+
+        Args:
+            key: a ``jax.random`` key.
+            state: the :class:`EnvState` (one environment; ``jax.vmap`` for a batch).
+            action: int in ``{0: +x, 1: -x, 2: +y, 3: -y}``.
+            params: :class:`EnvParams` (``default_params`` if ``None``).
+
+        Returns:
+            ``(obs, state, reward, done, info)``; when ``done`` the observation and state are the next
+            episode's first. ``info`` holds ``episode_return`` and ``episode_length`` (of the episode
+            that just ended; meaningful where ``done``), ``left_grid`` and ``t``.
+        """
+        params = self.default_params if params is None else params
+        return self._step(key, state, jnp.asarray(action, jnp.int32), params)
+
+    @functools.partial(jax.jit, static_argnums=0)
+    def _step(self, key, state, action, params):
+        cfg = self.config
+        shape = jnp.array(cfg.shape)
+        k_meas, k_reset = jax.random.split(key)
+        target = state.pos + MOVES[action]
+        left = jnp.any((target < 0) | (target >= shape)) & ~state.closing
+        done = left | state.closing
+        pos = jnp.where(done, state.pos, target)
+
+        # CONTINUE: measure the new cell (its posterior is computed below, once, for whichever branch).
+        value = self._measure(k_meas, state.scenario, pos, params)
+        hit = _onehot(pos, cfg.shape)
+        fresh = ~jnp.any(state.visited & hit)
+        sbl_cont = inverse.record_unchecked(state.sbl, pos, value)
+
+        # RESET: the next episode's scenario and start measurement.
+        scen_new, value_new, sbl_new = self._new_episode(k_reset, params)
+
+        pick = lambda a, b: jax.tree.map(lambda x, y: jnp.where(done, x, y), a, b)  # noqa: E731
+        sbl = inverse.recompute_unchecked(pick(sbl_new, sbl_cont))
+        scen = pick(scen_new, state.scenario)
+        error = self._error(scen, sbl.post)
+
+        info = StepInfo(value, fresh, state.scenario.u[pos[0], pos[1]], state.error, error)
+        reward = jnp.where(done, jnp.where(left, params.leave_penalty, 0.0), self._reward.fn(info, params)).astype(
+            state.ep_return.dtype
+        )
+        hit_new = _onehot(scen_new.start, cfg.shape)
+        visited = jnp.where(done, hit_new, state.visited | hit)
+        measured = jnp.where(done, jnp.where(hit_new, value_new, 0.0), jnp.where(hit, value, state.measured))
+        t = jnp.where(done, 0, state.t + 1)
+        closing = ~done & ((t >= cfg.t_max) | jnp.all(visited))
+        ep_return = state.ep_return + reward
+        new_state = EnvState(
+            scenario=scen,
+            pos=jnp.where(done, scen_new.start, pos),
+            visited=visited,
+            measured=measured,
+            sbl=sbl,
+            error=error,
+            t=t.astype(jnp.int32),
+            closing=closing,
+            ep_return=jnp.where(done, 0.0, ep_return),
+        )
+        out = {
+            "episode_return": ep_return,
+            "episode_length": state.t + 1,
+            "left_grid": left,
+            "t": state.t,
+        }
+        return self.get_obs(new_state), new_state, reward, done, out
+
+
+def _onehot(pos, shape):
+    x = jnp.arange(shape[0])[:, None]
+    y = jnp.arange(shape[1])[None, :]
+    return (x == pos[0]) & (y == pos[1])

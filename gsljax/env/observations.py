@@ -1,0 +1,120 @@
+"""The observations of the paper (eq. 8, the image I1, Agents A/B, GT) and compact grids, as a registry.
+
+Each observation is a pure function ``fn(state, config) -> array`` of one environment's state. Images are
+``(H, W, channels)`` float32 in ``[0, 255]`` with ``H = nx·p + 2``, ``W = ny·p + 2`` for ``p`` pixels per
+cell; image axis 0 is ``x`` and axis 1 is ``y``, like the fields. Pixel value 0 is reserved for the
+markers: the one-pixel frame around the grid (the boundaries) and the agent, a line of ``p`` zeros along
+``x`` through the middle of its cell (horizontal when plotted with ``x`` to the right). Cell values map to
+``[16, 255]``: unvisited cells (``O = -0.5``, eq. 8) are 16, a concentration ``v`` is
+``32 + 223·clip(v / conc_scale, 0, 1)``; source maps use the largest source strength as their scale.
+
+Compact observations are ``(nx, ny, channels)`` float32: ``O`` over ``conc_scale`` (unvisited -0.5),
+visited (0/1), agent (one-hot), and optionally model outputs.
+
+Adding an observation is one function plus one :data:`OBSERVATIONS` line.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+
+UNVISITED = -0.5  # eq. (8)
+_UNVISITED_PIXEL = 16.0
+_LO, _HI = 32.0, 255.0
+
+
+def measurements(state, config) -> jax.Array:
+    """``O`` of eq. (8), ``(nx, ny)``: the measured concentration in visited cells, -0.5 elsewhere."""
+    del config
+    return jnp.where(state.visited, state.measured, UNVISITED)
+
+
+def _pixels(values, scale):
+    return _LO + (_HI - _LO) * jnp.clip(values / scale, 0.0, 1.0)
+
+
+def _agent_mask(pos, shape):
+    nx, ny = shape
+    x = jnp.arange(nx)[:, None]
+    y = jnp.arange(ny)[None, :]
+    return (x == pos[0]) & (y == pos[1])
+
+
+def _to_image(cells, pos, p):
+    """Upsamples ``(nx, ny)`` pixel values to the image, draws the agent line and the zero frame."""
+    nx, ny = cells.shape
+    img = jnp.repeat(jnp.repeat(cells, p, axis=0), p, axis=1)
+    px = jnp.arange(nx * p)[:, None]
+    py = jnp.arange(ny * p)[None, :]
+    line = (px // p == pos[0]) & (py == pos[1] * p + p // 2)
+    img = jnp.where(line, 0.0, img)
+    return jnp.pad(img, 1)
+
+
+def _image_measurements(state, config):
+    o = jnp.where(state.visited, _pixels(state.measured, config.conc_scale), _UNVISITED_PIXEL)
+    return _to_image(o, state.pos, config.pixels_per_cell)
+
+
+def _image_of(field, scale, state, config):
+    return _to_image(_pixels(field, scale), state.pos, config.pixels_per_cell)
+
+
+def image(state, config) -> jax.Array:
+    """The paper's ``I1`` (Sec. IV-B), ``(H, W, 1)``: ``O`` as pixels, agent line and frame at 0."""
+    return _image_measurements(state, config)[..., None]
+
+
+def image_sources(state, config) -> jax.Array:
+    """Agent A (Sec. V-C), ``(H, W, 2)``: ``I1`` and ``I3``, the estimated sources ``û``."""
+    u_img = _image_of(state.sbl.post.u_mean, config.scenario.max_strength, state, config)
+    return jnp.stack([_image_measurements(state, config), u_img], -1)
+
+
+def image_concentration(state, config) -> jax.Array:
+    """Agent B (Sec. V-C), ``(H, W, 2)``: ``I1`` and ``I2``, the estimated concentration ``f̂``."""
+    f_img = _image_of(state.sbl.post.f_mean, config.conc_scale, state, config)
+    return jnp.stack([_image_measurements(state, config), f_img], -1)
+
+
+def image_ground_truth(state, config) -> jax.Array:
+    """GT agent, ``(H, W, 2)``: ``I1`` (position, what was sampled) and the true concentration ``f``."""
+    f_img = _image_of(state.scenario.f, config.conc_scale, state, config)
+    return jnp.stack([_image_measurements(state, config), f_img], -1)
+
+
+def _compact_base(state, config):
+    o = jnp.where(state.visited, state.measured / config.conc_scale, UNVISITED)
+    agent = _agent_mask(state.pos, state.visited.shape)
+    return [o, state.visited.astype(o.dtype), agent.astype(o.dtype)]
+
+
+def compact(state, config) -> jax.Array:
+    """``(nx, ny, 3)``: ``O / conc_scale`` (-0.5 unvisited), visited, agent position."""
+    return jnp.stack(_compact_base(state, config), -1)
+
+
+def compact_model(state, config) -> jax.Array:
+    """``(nx, ny, 6)``: :func:`compact` plus ``f̂ / conc_scale``, ``û / max_strength`` and ``h / max(h)``."""
+    post = state.sbl.post
+    h = post.f_var / jnp.maximum(jnp.max(post.f_var), 1e-12)
+    extra = [post.f_mean / config.conc_scale, post.u_mean / config.scenario.max_strength, h]
+    return jnp.stack(_compact_base(state, config) + extra, -1)
+
+
+def compact_ground_truth(state, config) -> jax.Array:
+    """``(nx, ny, 4)``: :func:`compact` plus the true ``f / conc_scale`` (GT agent)."""
+    return jnp.stack(_compact_base(state, config) + [state.scenario.f / config.conc_scale], -1)
+
+
+OBSERVATIONS = {
+    "measurements": measurements,
+    "image": image,
+    "image_sources": image_sources,
+    "image_concentration": image_concentration,
+    "image_ground_truth": image_ground_truth,
+    "compact": compact,
+    "compact_model": compact_model,
+    "compact_ground_truth": compact_ground_truth,
+}

@@ -1,0 +1,285 @@
+"""Scores policies the way the paper does (eqs. 17-18): one jitted, batched rollout over many episodes.
+
+``python -m gsljax.evaluate --policy greedy random --episodes 1000 --out results.json`` runs every
+episode at once (``vmap`` over episodes, ``lax.scan`` over time, a Python loop over chunks of steps for
+the progress bar), records ``e_source[t] = EMD(û[t], u)`` and ``e_con[t] = ‖f̂[t] - f‖₂`` for
+``t = 0 … T_max`` (the last value repeated after the episode ends) and writes the scores, their standard
+errors, the per-step curves and two figures.
+
+Evaluation episodes are drawn from ``fold_in(PRNGKey(seed), EVAL_STREAM)``; the trainer draws from other
+streams, so evaluation scenarios are never trained on.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import time
+from collections.abc import Callable
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import yaml
+
+from gsljax import config as config_lib
+from gsljax import metrics, policies
+from gsljax.env import EnvConfig, EnvParams, GasSourceEnv
+
+EVAL_STREAM = 0x0E7A1  # fold_in tag of the evaluation episodes
+DEFAULT_SEED = 0
+CONFIG_SECTIONS = ("env",)
+
+
+def episode_keys(seed: int) -> jax.Array:
+    """The root key of the evaluation episodes for ``seed`` (disjoint from training's streams)."""
+    return jax.random.fold_in(jax.random.PRNGKey(seed), EVAL_STREAM)
+
+
+def _errors(state):
+    post, scen = state.sbl.post, state.scenario
+    e_src = metrics._emd(post.u_mean, scen.u, scen.source_cells.shape[-2], metrics.EPSILON, metrics.ITERATIONS)
+    return e_src, metrics.l2_error(post.f_mean, scen.f)
+
+
+def _frozen(alive, new, old):
+    return jax.tree.map(lambda a, b: jnp.where(alive.reshape(alive.shape + (1,) * (a.ndim - 1)), a, b), new, old)
+
+
+def make_rollout(env: GasSourceEnv, policy: Callable, chunk: int):
+    """Jitted ``start(key, n)`` and ``advance(carry, t0)``: ``chunk`` steps of all episodes per call."""
+
+    def start(key, params):
+        obs, state = jax.vmap(env.reset, in_axes=(0, None))(key, params)
+        e_src, e_con = jax.vmap(_errors)(state)
+        n = e_src.shape[0]
+        carry = {
+            "key": jax.random.fold_in(key[0], 1),
+            "obs": obs,
+            "state": state,
+            "alive": jnp.ones(n, bool),
+            "t_end": jnp.zeros(n, jnp.int32),
+            "left": jnp.zeros(n, bool),
+            "last": {
+                "e_source": e_src,
+                "e_con": e_con,
+                "pos": state.pos,
+                "u_mean": state.sbl.post.u_mean,
+                "f_var": state.sbl.post.f_var,
+            },
+        }
+        return carry, {"e_source": e_src, "e_con": e_con, "pos": state.pos}
+
+    def one(carry, t, params):
+        n = carry["alive"].shape[0]
+        k_pol, k_env = jax.random.split(jax.random.fold_in(carry["key"], t))
+        actions = jax.vmap(policy)(jax.random.split(k_pol, n), carry["obs"], carry["state"])
+        obs, state, _, done, info = jax.vmap(env.step, in_axes=(0, 0, 0, None))(
+            jax.random.split(k_env, n), carry["state"], actions, params
+        )
+        alive = carry["alive"] & ~done
+        e_src, e_con = jax.vmap(_errors)(state)
+        new = {
+            "e_source": e_src,
+            "e_con": e_con,
+            "pos": state.pos,
+            "u_mean": state.sbl.post.u_mean,
+            "f_var": state.sbl.post.f_var,
+        }
+        last = _frozen(alive, new, carry["last"])
+        carry = {
+            "key": carry["key"],
+            "obs": obs,
+            "state": state,
+            "alive": alive,
+            "t_end": jnp.where(alive, t, carry["t_end"]),
+            "left": carry["left"] | (carry["alive"] & info["left_grid"]),
+            "last": last,
+        }
+        return carry, {k: last[k] for k in ("e_source", "e_con", "pos")}
+
+    start = jax.jit(start)
+
+    @jax.jit
+    def advance(carry, t0, params):
+        return jax.lax.scan(lambda c, t: one(c, t, params), carry, t0 + jnp.arange(chunk))
+
+    return start, advance
+
+
+def rollout(
+    env: GasSourceEnv,
+    policy: Callable,
+    episodes: int,
+    seed: int = DEFAULT_SEED,
+    params: EnvParams | None = None,
+    *,
+    chunk: int = 20,
+    progress: bool = True,
+) -> dict:
+    """Runs ``episodes`` evaluation episodes of ``policy`` to ``T_max`` and returns NumPy arrays.
+
+    Returns:
+        dict with ``e_source``, ``e_con`` ``(episodes, T_max + 1)`` (held at the last value after the
+        episode ends), ``t_end`` ``(episodes,)`` (``t'`` of eqs. 17-18), ``left_grid`` ``(episodes,)``,
+        ``pos`` ``(episodes, T_max + 1, 2)``, the example episode's final ``u_mean``, ``f_var`` and its
+        true ``u`` (episode 0).
+    """
+    if not (isinstance(episodes, int) and episodes >= 1):
+        raise ValueError(f"episodes: must be an integer >= 1, got {episodes!r}")
+    params = env.default_params if params is None else params
+    t_max = env.config.t_max
+    chunk = max(1, min(chunk, t_max))
+    start, advance = make_rollout(env, policy, chunk)
+    keys = jax.random.split(jax.random.PRNGKey(0) if seed is None else episode_keys(seed), episodes)
+    carry, first = start(keys, params)
+    scen0 = jax.tree.map(lambda a: np.asarray(a[0]), carry["state"].scenario)
+    out = [jax.tree.map(lambda a: np.asarray(a)[None], first)]
+    bar = _progress(t_max, progress, f"{episodes} episodes")
+    t = 1
+    while t <= t_max:
+        carry, ys = advance(carry, t, params)
+        n = min(chunk, t_max - t + 1)
+        out.append({k: np.asarray(v)[:n] for k, v in ys.items()})
+        t += chunk
+        bar.update(n)
+    bar.close()
+    ys = {k: np.concatenate([o[k] for o in out], 0).swapaxes(0, 1) for k in out[0]}
+    return {
+        "e_source": ys["e_source"],
+        "e_con": ys["e_con"],
+        "pos": ys["pos"],
+        "t_end": np.asarray(carry["t_end"]),
+        "left_grid": np.asarray(carry["left"]),
+        "example": {
+            "u_true": scen0.u,
+            "u_mean": np.asarray(carry["last"]["u_mean"][0]),
+            "f_var": np.asarray(carry["last"]["f_var"][0]),
+            "t_end": int(carry["t_end"][0]),
+            "pos": ys["pos"][0],
+        },
+    }
+
+
+def _progress(total, enabled, desc):
+    from tqdm.auto import tqdm
+
+    return tqdm(total=total, desc=desc, unit="step", disable=not enabled, leave=False)
+
+
+def _se(a: np.ndarray) -> float:
+    return float(a.std(ddof=1) / np.sqrt(a.size)) if a.size > 1 else float("nan")
+
+
+def summarise(name: str, roll: dict, t_max: int, seed: int, config: EnvConfig, **extra) -> dict:
+    """Episode scores (eqs. 17-18) with standard errors and the mean normalised per-step curves."""
+    t_end = jnp.asarray(roll["t_end"])
+    result = {"policy": name, "episodes": int(roll["t_end"].size), "seed": seed}
+    per_step = {}
+    for key, err in (("E_source", "e_source"), ("E_con", "e_con")):
+        e = jnp.asarray(roll[err])
+        scores = np.asarray(metrics.episode_score(e, t_end, t_max))
+        result[key] = {"mean": float(scores.mean()), "se": _se(scores)}
+        # Per-step curve: e[t] / e[0] with the last error held after t', so the curve sums to E.
+        per_step[err] = (roll[err] / roll[err][:, :1]).mean(0).tolist()
+    result["per_step"] = per_step
+    result["mean_episode_length"] = float(roll["t_end"].mean())
+    result["left_grid_fraction"] = float(roll["left_grid"].mean())
+    result.update(extra)
+    result["config"] = _jsonable(dataclasses.asdict(config))
+    return result
+
+
+def _jsonable(x):
+    if isinstance(x, dict):
+        return {k: _jsonable(v) for k, v in x.items()}
+    if isinstance(x, list | tuple):
+        return [_jsonable(v) for v in x]
+    if isinstance(x, float | int | str | bool) or x is None:
+        return x
+    return str(x)
+
+
+def load_env_config(path: str | None, grid: int | None = None) -> EnvConfig:
+    """The ``env:`` section of a YAML config (unknown sections and keys rejected), ``--grid`` applied."""
+    data = {}
+    if path:
+        with open(path) as fh:
+            raw = yaml.safe_load(fh) or {}
+        if not isinstance(raw, dict):
+            raise ValueError(f"{path}: expected a mapping with sections {list(CONFIG_SECTIONS)}")
+        unknown = set(raw) - set(CONFIG_SECTIONS)
+        if unknown:
+            raise ValueError(f"{path}: unknown section(s) {sorted(unknown)}; allowed: {list(CONFIG_SECTIONS)}")
+        data = raw.get("env") or {}
+    cfg = config_lib.from_dict(EnvConfig, data, where="env")
+    if grid is not None:
+        if not (isinstance(grid, int) and grid >= 5):
+            raise ValueError(f"--grid: must be an integer >= 5, got {grid!r}")
+        cfg = dataclasses.replace(cfg, scenario=dataclasses.replace(cfg.scenario, shape=(grid, grid)))
+    return cfg
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(prog="python -m gsljax.evaluate", description=__doc__.split("\n\n")[0])
+    ap.add_argument(
+        "--policy",
+        nargs="+",
+        default=["greedy", "random"],
+        choices=sorted(policies.POLICIES),
+        help="one or more baseline policies (default: greedy random)",
+    )
+    ap.add_argument("--episodes", type=int, default=1000)
+    ap.add_argument("--seed", type=int, default=DEFAULT_SEED, help="evaluation seed (disjoint from training)")
+    ap.add_argument("--out", default="results.json", help="JSON path; figures are written beside it")
+    ap.add_argument("--config", help="YAML with an 'env:' section (see configs/env.yaml)")
+    ap.add_argument("--grid", type=int, help="square grid size, e.g. 20 for the 20 x 20 variant (Fig. 3)")
+    ap.add_argument("--greedy-length", type=float, default=1.0, help="Greedy's region length in cells")
+    ap.add_argument("--no-figures", action="store_true")
+    ap.add_argument("--quiet", action="store_true", help="no progress bar")
+    args = ap.parse_args(argv)
+    if args.episodes < 1:
+        ap.error("--episodes must be >= 1")
+    try:
+        cfg = load_env_config(args.config, args.grid)
+        # Scores do not depend on the reward; the cheapest one keeps the rollout fast.
+        env = GasSourceEnv(dataclasses.replace(cfg, reward="model_free"))
+        options = {"greedy": {"length": args.greedy_length}}
+        pols = {name: policies.make(name, env.config, **options.get(name, {})) for name in args.policy}
+    except ValueError as err:
+        ap.error(str(err))
+
+    results, rolls = [], {}
+    for name, pol in pols.items():
+        t0 = time.perf_counter()
+        roll = rollout(env, pol, args.episodes, args.seed, progress=not args.quiet)
+        wall = time.perf_counter() - t0
+        res = summarise(name, roll, cfg.t_max, args.seed, cfg, wall_time_s=wall, policy_options=options.get(name, {}))
+        results.append(res)
+        rolls[name] = roll
+        print(
+            f"{name:>8}: E_source {res['E_source']['mean']:8.2f} ± {res['E_source']['se']:.2f}   "
+            f"E_con {res['E_con']['mean']:8.2f} ± {res['E_con']['se']:.2f}   "
+            f"({args.episodes} episodes, T_max {cfg.t_max}, {wall:.1f} s)"
+        )
+    out = Path(args.out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    payload = results[0] if len(results) == 1 else {"runs": results}
+    out.write_text(json.dumps(payload, indent=1))
+    print(f"wrote {out}")
+    if not args.no_figures:
+        from gsljax import plots
+
+        curves = out.with_name(out.stem + "_per_step.png")
+        plots.per_step_errors(results, curves)
+        first = next(iter(rolls))
+        example = out.with_name(out.stem + f"_episode_{first}.png")
+        plots.example_episode(rolls[first]["example"], example, title=f"{first}, evaluation episode 0")
+        print(f"wrote {curves} and {example}")
+    return payload
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,67 @@
+"""Matplotlib figures: the paper's per-step error curves (Fig. 2c/2d) and one example episode."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+
+def _plt():
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    return plt
+
+
+def per_step_errors(results: list[dict], path: str | Path) -> None:
+    """Mean normalised ``e_source[t]`` and ``e_con[t]`` per time step for each evaluated policy.
+
+    Args:
+        results: dicts from :func:`gsljax.evaluate.summarise`.
+        path: output image path.
+    """
+    plt = _plt()
+    fig, axes = plt.subplots(1, 2, figsize=(10, 3.6), constrained_layout=True)
+    for res in results:
+        for ax, key, score in ((axes[0], "e_source", "E_source"), (axes[1], "e_con", "E_con")):
+            curve = np.asarray(res["per_step"][key])
+            ax.plot(curve, label=f"{res['policy']} ({score} {res[score]['mean']:.1f})")
+    axes[0].set_title("sources: mean EMD(û[t], u) / EMD(û[0], u)")
+    axes[1].set_title("concentration: mean ‖f̂[t] − f‖₂ / ‖f̂[0] − f‖₂")
+    for ax in axes:
+        ax.set_xlabel("time step t")
+        ax.grid(alpha=0.3)
+        ax.legend()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def example_episode(example: dict, path: str | Path, title: str = "") -> None:
+    """True sources, estimated sources and uncertainty at the end of one episode, with its trajectory."""
+    plt = _plt()
+    u, u_hat, h = example["u_true"], example["u_mean"], example["f_var"]
+    pos = np.asarray(example["pos"])[: example["t_end"] + 1]
+    fig, axes = plt.subplots(1, 3, figsize=(12, 3.8), constrained_layout=True)
+    panels = (
+        ("true sources u", u, "viridis"),
+        ("estimated sources û", u_hat, "viridis"),
+        ("uncertainty h", h, "magma"),
+    )
+    for ax, (name, field, cmap) in zip(axes, panels, strict=True):
+        im = ax.imshow(np.asarray(field).T, origin="lower", cmap=cmap)
+        fig.colorbar(im, ax=ax, shrink=0.8)
+        ax.plot(pos[:, 0], pos[:, 1], "-", color="w", lw=1.0, alpha=0.8)
+        ax.plot(pos[0, 0], pos[0, 1], "o", color="lime", ms=5, label="start")
+        ax.plot(pos[-1, 0], pos[-1, 1], "s", color="red", ms=5, label="end")
+        src = np.argwhere(np.asarray(u) > 0)
+        ax.plot(src[:, 0], src[:, 1], "x", color="cyan", ms=7, mew=2, label="true source")
+        ax.set_title(name)
+        ax.set_xlabel("x")
+        ax.set_ylabel("y")
+    axes[0].legend(loc="upper right", fontsize=7)
+    fig.suptitle(f"{title} — {len(pos) - 1} moves")
+    fig.savefig(path, dpi=110)
+    plt.close(fig)

@@ -1,0 +1,123 @@
+"""The non-learned policies: Random and Greedy (the paper's baselines) and a source-knowing oracle.
+
+A policy is a pure function ``policy(key, obs, state) -> action`` of one environment (``jax.vmap`` it
+for a batch), with actions as in :mod:`gsljax.env` (0 = +x, 1 = -x, 2 = +y, 3 = -y). Build one with
+:func:`make` (a name in :data:`POLICIES` and its options).
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+
+from gsljax.env.core import MOVES, EnvConfig
+
+
+def _neighbours(pos, shape):
+    """``(4, 2)`` neighbour cells (clipped into the grid) and ``(4,)`` whether each is inside."""
+    target = pos[None, :] + MOVES
+    inside = jnp.all((target >= 0) & (target < jnp.array(shape)), axis=-1)
+    return jnp.clip(target, 0, jnp.array(shape) - 1), inside
+
+
+def _pick(key, allowed, score=None):
+    """Argmax of ``score`` over allowed actions, ties broken uniformly at random."""
+    noise = jax.random.uniform(key, (4,))
+    score = jnp.zeros(4) if score is None else score
+    # Ties within a relative 1e-6 are broken by the noise; disallowed actions never win.
+    scale = jnp.maximum(jnp.max(jnp.abs(jnp.where(allowed, score, 0.0))), 1e-30)
+    total = jnp.where(allowed, score / scale + 1e-6 * noise, -jnp.inf)
+    return jnp.argmax(total).astype(jnp.int32)
+
+
+def random_policy(config: EnvConfig, fallback: str = "any"):
+    """The paper's Random agent: a uniformly random unvisited neighbour cell if there is one.
+
+    Otherwise (every in-grid neighbour visited) it picks a uniformly random move among ``fallback``:
+    ``"any"`` (default) all four, so at the border it may leave the grid and end the episode, or
+    ``"inside"``, the in-grid neighbours only. ``"any"`` was chosen by measurement: with it the
+    Greedy/Random ratios on 1000 evaluation episodes come out at the paper's (README "Model choices").
+    """
+    if fallback not in ("any", "inside"):
+        raise ValueError(f"fallback: must be 'any' or 'inside', got {fallback!r}")
+
+    def policy(key, obs, state):
+        del obs
+        cells, inside = _neighbours(state.pos, config.shape)
+        unvisited = inside & ~state.visited[cells[:, 0], cells[:, 1]]
+        otherwise = jnp.ones(4, bool) if fallback == "any" else inside
+        allowed = jnp.where(jnp.any(unvisited), unvisited, otherwise)
+        return _pick(key, allowed)
+
+    return policy
+
+
+def greedy_policy(config: EnvConfig, length: float = 1.0):
+    """The benchmark of [18]: move towards the neighbouring region of highest uncertainty.
+
+    The *region* of a neighbour cell ``n`` is a Gaussian window around it: its uncertainty is
+    ``Σ_c h_c exp(-|c - n|² / (2 ℓ²))`` with ``h = Var(f)`` from the robot's current posterior and
+    ``ℓ = length`` cells (cells off the grid contribute nothing). The move with the largest value
+    wins; moves off the grid are never taken.
+
+    Args:
+        config: the environment's :class:`EnvConfig`.
+        length: window length ``ℓ`` in cells, > 0 (1 chosen by measurement; see README "Model choices").
+    """
+    if not float(length) > 0:
+        raise ValueError(f"length: must be > 0, got {length!r}")
+    nx, ny = config.shape
+    kx = jnp.exp(-((jnp.arange(nx)[:, None] - jnp.arange(nx)[None, :]) ** 2) / (2.0 * length**2))
+    ky = jnp.exp(-((jnp.arange(ny)[:, None] - jnp.arange(ny)[None, :]) ** 2) / (2.0 * length**2))
+
+    def policy(key, obs, state):
+        del obs
+        cells, inside = _neighbours(state.pos, config.shape)
+        region = kx @ state.sbl.post.f_var @ ky  # separable Gaussian window, region[n] for every cell n
+        return _pick(key, inside, region[cells[:, 0], cells[:, 1]])
+
+    return policy
+
+
+def oracle_policy(config: EnvConfig):
+    """A sanity reference that knows the true sources: walk to the nearest unsampled source cell.
+
+    Distances are in moves (Manhattan); the step reduces the larger of the two coordinate gaps. Once
+    every source cell has been sampled it behaves like :func:`random_policy` that stays on the grid.
+    """
+    fallback = random_policy(config, fallback="inside")
+
+    def policy(key, obs, state):
+        scen = state.scenario
+        n = scen.source_cells.shape[0]
+        live = (jnp.arange(n) < scen.n_sources) & ~state.visited[scen.source_cells[:, 0], scen.source_cells[:, 1]]
+        gap = scen.source_cells - state.pos[None, :]
+        dist = jnp.where(live, jnp.abs(gap).sum(-1), jnp.iinfo(jnp.int32).max)
+        g = gap[jnp.argmin(dist)]
+        along_x = jnp.abs(g[0]) >= jnp.abs(g[1])
+        toward = jnp.where(along_x, jnp.where(g[0] > 0, 0, 1), jnp.where(g[1] > 0, 2, 3)).astype(jnp.int32)
+        return jnp.where(jnp.any(live), toward, fallback(key, obs, state))
+
+    return policy
+
+
+POLICIES = {"random": random_policy, "greedy": greedy_policy, "oracle": oracle_policy}
+
+
+def make(name: str, config: EnvConfig, **options):
+    """Builds the policy ``name`` for an environment configured by ``config``.
+
+    Example:
+        >>> import jax
+        >>> from gsljax import policies
+        >>> from gsljax.env import GasSourceEnv
+        >>> env = GasSourceEnv()
+        >>> obs, state = env.reset(jax.random.PRNGKey(0))
+        >>> int(policies.make("greedy", env.config)(jax.random.PRNGKey(1), obs, state)) in range(4)
+        True
+    """
+    if name not in POLICIES:
+        raise ValueError(f"policy: unknown policy {name!r}; choose one of {sorted(POLICIES)}")
+    if not isinstance(config, EnvConfig):
+        raise ValueError(f"config: expected an EnvConfig, got {type(config).__name__}")
+    return POLICIES[name](config, **options)
