@@ -28,3 +28,10 @@ def test_demo_cli_end_to_end(capsys):
     demo.main(["--scenarios", "8", "--steps", "20", "--config", str(ROOT / "configs" / "core.yaml")])
     out = capsys.readouterr().out
     assert "EMD(u_hat, u)" in out and "nan" not in out.lower()
+
+
+def test_env_yaml_equals_defaults():
+    from gsljax import evaluate
+    from gsljax.env import EnvConfig
+
+    assert evaluate.load_env_config(str(ROOT / "configs" / "env.yaml")) == EnvConfig()

@@ -1,0 +1,152 @@
+"""Environment throughput: env-steps/s with random actions, per reward and batch size, vs a NumPy loop.
+
+gsljax: ``jax.vmap(env.step)`` scanned over ``--steps`` steps inside one ``jax.jit`` (compile excluded).
+Baseline: the same task written plainly in NumPy/SciPy, one environment at a time (banded-form
+posterior with a dense ``Q⁻¹``, ``spsolve`` for the forward model at reset, POT for the EMD reward).
+"""
+
+import argparse
+import sys
+import time
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from _common import machine, report, time_jax
+from gsljax.env import REWARDS, EnvConfig, GasSourceEnv
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+
+def gsljax_rate(reward, batch, steps, observation):
+    env = GasSourceEnv(EnvConfig(reward=reward, observation=observation))
+    keys = jax.random.split(jax.random.PRNGKey(0), batch)
+    _, state = jax.vmap(env.reset)(keys)
+
+    @jax.jit
+    def run(state, key):
+        def body(s, k):
+            k_a, k_s = jax.random.split(k)
+            actions = jax.random.randint(k_a, (batch,), 0, 4)
+            obs, s, r, d, _ = jax.vmap(env.step)(jax.random.split(k_s, batch), s, actions)
+            return s, r.sum() + obs.sum()
+
+        return jax.lax.scan(body, state, jax.random.split(key, steps))
+
+    comp, t = time_jax(run, state, jax.random.PRNGKey(1), repeats=3)
+    return batch * steps / t, comp
+
+
+class NumpyEnv:
+    """One environment in plain NumPy/SciPy, same task and inverse-model schedule as gsljax.env."""
+
+    def __init__(self, cfg: EnvConfig, reward: str, rng):
+        import ot
+        from scipy.sparse.linalg import spsolve
+
+        from gsljax import forward
+
+        self.cfg, self.reward, self.rng, self.ot, self.spsolve, self.fwd = cfg, reward, rng, ot, spsolve, forward
+        nx, ny = cfg.shape
+        xy = np.stack(np.meshgrid(np.arange(nx), np.arange(ny), indexing="ij"), -1).reshape(-1, 2)
+        self.cost = np.sqrt(((xy[:, None] - xy[None]) ** 2).sum(-1))
+        self.reset()
+
+    def reset(self):
+        cfg, rng = self.cfg, self.rng
+        nx, ny = cfg.shape
+        sc = cfg.scenario
+        n = rng.integers(sc.min_sources, sc.max_sources + 1)
+        b = sc.border
+        flat = rng.choice((nx - 2 * b) * (ny - 2 * b), n, replace=False)
+        self.u = np.zeros(nx * ny)
+        self.u[(flat // (ny - 2 * b) + b) * ny + flat % (ny - 2 * b) + b] = rng.uniform(0.1, 1.0, n)
+        wind = rng.uniform(-1, 1, 2)
+        rows, cols, vals = self.fwd.operator_coo(wind, cfg.shape)
+        from scipy.sparse import csr_matrix
+
+        self.a = csr_matrix((vals, (rows, cols)), shape=(nx * ny, nx * ny)).toarray()
+        self.f = self.spsolve(csr_matrix(self.a), self.u)
+        self.gamma = np.full(nx * ny, cfg.inverse.gamma0)
+        self.counts = np.zeros(nx * ny)
+        self.sums = np.zeros(nx * ny)
+        self.visited = np.zeros(nx * ny, bool)
+        self.pos = np.array([rng.integers(0, nx), rng.integers(0, ny)])
+        self.n, self.t = 0, 0
+        self.err = self._measure()
+
+    def _measure(self):
+        inv = self.cfg.inverse
+        c = self.pos[0] * self.cfg.shape[1] + self.pos[1]
+        self.visited[c] = True
+        self.counts[c] += 1
+        self.sums[c] += self.f[c]
+        self.n += 1
+        d = self.gamma + 1.0 / inv.tau_s
+        q = self.a.T @ (self.a / d[:, None]) + inv.tau_m * np.diag(self.counts)
+        sig = np.linalg.inv(q)
+        mu = sig @ (inv.tau_m * self.sums)
+        ratio = self.gamma / d
+        u_mean = ratio * (self.a @ mu)
+        u_var = self.gamma / (1 + inv.tau_s * self.gamma) + ratio**2 * np.einsum("ij,jk,ik->i", self.a, sig, self.a)
+        if self.n % inv.prior_every == 0:
+            self.gamma = u_mean**2 + u_var
+        if self.reward == "sources":
+            a = np.maximum(u_mean, 0)
+            a = a / a.sum() if a.sum() > 0 else np.full(a.size, 1 / a.size)
+            return self.ot.emd2(a, self.u / self.u.sum(), self.cost)
+        if self.reward == "uncertainty":
+            return np.diag(sig).sum()
+        return np.abs(mu - self.f).sum()
+
+    def step(self, action):
+        move = [(1, 0), (-1, 0), (0, 1), (0, -1)][action]
+        target = self.pos + move
+        if self.t >= self.cfg.t_max or (target < 0).any() or (target >= self.cfg.shape).any():
+            self.reset()
+            return -1.0
+        c = target[0] * self.cfg.shape[1] + target[1]
+        fresh = not self.visited[c]
+        self.pos, self.t = target, self.t + 1
+        err = self._measure()
+        r = max(self.err - err + 0.1, 0.1) if fresh else 0.0
+        self.err = err
+        return r
+
+
+def numpy_rate(reward, n_envs=8, budget_s=4.0):
+    rng = np.random.default_rng(0)
+    envs = [NumpyEnv(EnvConfig(), reward, rng) for _ in range(n_envs)]
+    t0, steps = time.perf_counter(), 0
+    while time.perf_counter() - t0 < budget_s:
+        for e in envs:
+            e.step(int(rng.integers(0, 4)))
+            steps += 1
+    return steps / (time.perf_counter() - t0)
+
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--batch", type=int, nargs="+", default=[256, 1024, 4096])
+    ap.add_argument("--rewards", nargs="+", default=sorted(REWARDS), choices=sorted(REWARDS))
+    ap.add_argument("--steps", type=int, default=20, help="env steps per timed call (scan length)")
+    ap.add_argument("--observation", default="compact")
+    args = ap.parse_args()
+    print("machine:", machine())
+    for reward in args.rewards:
+        base = numpy_rate(reward)
+        for b in args.batch:
+            rate, comp = gsljax_rate(reward, b, args.steps, args.observation)
+            report(
+                f"env step, reward {reward}, batch {b}",
+                rate,
+                base,
+                "steps/s",
+                f"{1e6 / rate:.0f} us/env-step; compile {comp:.1f}s; obs {args.observation}",
+            )
+
+
+if __name__ == "__main__":
+    main()

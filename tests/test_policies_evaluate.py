@@ -1,0 +1,200 @@
+"""Baseline policies by construction, the evaluator's bookkeeping against hand computations, and its CLI."""
+
+import dataclasses
+import json
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from gsljax import evaluate, metrics, policies
+from gsljax.env import EnvConfig, GasSourceEnv
+from gsljax.scenario import ScenarioConfig
+
+SMALL = EnvConfig(scenario=ScenarioConfig(shape=(8, 7), border=1, max_sources=3), t_max=10, reward="model_free")
+
+
+def _state_at(env, pos, key=0):
+    _, state = env.reset(jax.random.PRNGKey(key))
+    pos = jnp.asarray(pos, jnp.int32)
+    visited = jnp.zeros(env.config.shape, bool).at[pos[0], pos[1]].set(True)
+    return state.replace(pos=pos, visited=visited)
+
+
+def _actions(policy, state, n=200):
+    keys = jax.random.split(jax.random.PRNGKey(1), n)
+    return np.asarray(jax.jit(jax.vmap(policy, in_axes=(0, None, None)))(keys, None, state))
+
+
+@pytest.mark.parametrize("name", sorted(policies.POLICIES))
+def test_every_policy_gives_valid_actions_under_vmap(name):
+    env = GasSourceEnv(SMALL)
+    pol = policies.make(name, env.config)
+    obs, state = jax.vmap(env.reset)(jax.random.split(jax.random.PRNGKey(0), 16))
+    a = jax.jit(jax.vmap(pol))(jax.random.split(jax.random.PRNGKey(1), 16), obs, state)
+    assert a.shape == (16,) and a.dtype == jnp.int32
+    assert ((np.asarray(a) >= 0) & (np.asarray(a) < 4)).all()
+
+
+def test_random_prefers_unvisited_neighbours():
+    env = GasSourceEnv(SMALL)
+    state = _state_at(env, (3, 3))
+    state = state.replace(visited=state.visited.at[4, 3].set(True).at[3, 4].set(True))  # +x and +y visited
+    acts = _actions(policies.make("random", env.config), state)
+    assert set(acts.tolist()) == {1, 3}  # only -x, -y; both used
+    # Corner (0, 0) with both in-grid neighbours visited: "any" may leave the grid, "inside" never does.
+    corner = _state_at(env, (0, 0))
+    corner = corner.replace(visited=corner.visited.at[1, 0].set(True).at[0, 1].set(True))
+    assert set(_actions(policies.make("random", env.config), corner).tolist()) == {0, 1, 2, 3}
+    assert set(_actions(policies.make("random", env.config, fallback="inside"), corner).tolist()) == {0, 2}
+
+
+def test_greedy_moves_towards_the_uncertain_region_and_stays_inside():
+    env = GasSourceEnv(SMALL)
+    state = _state_at(env, (0, 3))
+    post = state.sbl.post
+    for bump, expect in (((0, 6), 2), ((0, 0), 3), ((7, 3), 0)):
+        h = jnp.full(env.config.shape, 1e-4).at[bump].set(1.0)
+        s = state.replace(sbl=state.sbl.replace(post=post.replace(f_var=h)))
+        assert set(_actions(policies.make("greedy", env.config), s, 20).tolist()) == {expect}
+    flat = state.replace(sbl=state.sbl.replace(post=post.replace(f_var=jnp.ones(env.config.shape))))
+    acts = set(_actions(policies.make("greedy", env.config, length=0.3), flat).tolist())
+    assert 1 not in acts  # -x would leave the grid
+
+
+def test_oracle_samples_every_source_in_the_manhattan_bound():
+    env = GasSourceEnv(dataclasses.replace(SMALL, t_max=60))
+    pol = jax.jit(policies.make("oracle", env.config))
+    step = jax.jit(env.step)
+    obs, state = env.reset(jax.random.PRNGKey(3))
+    src = np.asarray(state.scenario.source_cells)[: int(state.scenario.n_sources)]
+    # Nearest-first tour length bounds the steps needed.
+    pos, left, bound = np.asarray(state.pos), [tuple(c) for c in src], 0
+    while left:
+        d = [abs(c[0] - pos[0]) + abs(c[1] - pos[1]) for c in left]
+        bound += min(d)
+        pos = np.array(left.pop(int(np.argmin(d))))
+    for i in range(bound):
+        obs, state, r, d, _ = step(jax.random.PRNGKey(i), state, pol(jax.random.PRNGKey(i), obs, state))
+        assert not bool(d)
+    assert all(bool(state.visited[c[0], c[1]]) for c in src)
+
+
+def test_bad_policy_options():
+    with pytest.raises(ValueError, match="unknown policy"):
+        policies.make("smart", SMALL)
+    with pytest.raises(ValueError, match="length: must be > 0"):
+        policies.make("greedy", SMALL, length=0.0)
+    with pytest.raises(ValueError, match="fallback"):
+        policies.make("random", SMALL, fallback="stay")
+    with pytest.raises(ValueError, match="config: expected an EnvConfig"):
+        policies.make("random", {"t_max": 3})
+
+
+def test_rollout_bookkeeping_and_scores_by_hand():
+    env = GasSourceEnv(SMALL)
+
+    def plus_x(key, obs, state):  # walks off the +x border: every episode ends early
+        return jnp.int32(0)
+
+    n = 6
+    roll = evaluate.rollout(env, plus_x, n, seed=5, progress=False, chunk=3)
+    t_max = SMALL.t_max
+    assert roll["e_source"].shape == (n, t_max + 1) and roll["pos"].shape == (n, t_max + 1, 2)
+    keys = jax.random.split(evaluate.episode_keys(5), n)
+    for i in range(n):
+        _, s0 = env.reset(keys[i])
+        t_end = SMALL.shape[0] - 1 - int(s0.pos[0])
+        assert roll["t_end"][i] == min(t_end, t_max) and roll["left_grid"][i] == (t_end < t_max)
+        e0 = float(metrics.emd(s0.sbl.post.u_mean, s0.scenario.u, truth_support=3))
+        np.testing.assert_allclose(roll["e_source"][i, 0], e0, rtol=1e-4)
+        np.testing.assert_allclose(
+            roll["e_con"][i, 0], float(metrics.l2_error(s0.sbl.post.f_mean, s0.scenario.f)), rtol=1e-5
+        )
+        te = roll["t_end"][i]
+        assert (roll["e_source"][i, te:] == roll["e_source"][i, te]).all()  # held after t'
+        assert (roll["pos"][i, : te + 1, 0] == s0.pos[0] + np.arange(te + 1)).all()
+    res = evaluate.summarise("plus_x", roll, t_max, 5, SMALL)
+    for key, err in (("E_source", "e_source"), ("E_con", "e_con")):
+        e = roll[err].astype(np.float64)
+        hand = [
+            (e[i, : roll["t_end"][i] + 1].sum() + e[i, roll["t_end"][i]] * (t_max - roll["t_end"][i])) / e[i, 0]
+            for i in range(n)
+        ]  # eqs. (17)-(18)
+        np.testing.assert_allclose(res[key]["mean"], np.mean(hand), rtol=1e-5)
+        np.testing.assert_allclose(res[key]["se"], np.std(hand, ddof=1) / np.sqrt(n), rtol=1e-4)
+        np.testing.assert_allclose(np.sum(res["per_step"][err]), np.mean(hand), rtol=1e-5)
+
+
+def test_greedy_beats_random():
+    cfg = dataclasses.replace(EnvConfig(), t_max=60, reward="model_free")
+    env = GasSourceEnv(cfg)
+    scores = {}
+    for name in ("greedy", "random"):
+        roll = evaluate.rollout(env, policies.make(name, cfg), 48, seed=3, progress=False)
+        scores[name] = evaluate.summarise(name, roll, cfg.t_max, 3, cfg)["E_source"]["mean"]
+    assert scores["greedy"] < 0.8 * scores["random"]
+
+
+def test_cli_end_to_end(tmp_path, capsys):
+    cfg = tmp_path / "small.yaml"
+    cfg.write_text("env:\n  t_max: 8\n  scenario:\n    shape: [8, 8]\n    border: 1\n")
+    out = tmp_path / "r.json"
+    evaluate.main(
+        [
+            "--policy",
+            "greedy",
+            "random",
+            "--episodes",
+            "5",
+            "--seed",
+            "2",
+            "--out",
+            str(out),
+            "--config",
+            str(cfg),
+            "--quiet",
+        ]
+    )
+    runs = json.loads(out.read_text())["runs"]
+    assert [r["policy"] for r in runs] == ["greedy", "random"]
+    for r in runs:
+        assert r["episodes"] == 5 and r["seed"] == 2 and r["config"]["t_max"] == 8
+        assert set(r["E_source"]) == {"mean", "se"} and set(r["E_con"]) == {"mean", "se"}
+        assert len(r["per_step"]["e_source"]) == len(r["per_step"]["e_con"]) == 9
+        assert np.isfinite(r["E_source"]["mean"]) and r["E_source"]["mean"] > 0
+    assert (tmp_path / "r_per_step.png").stat().st_size > 1000
+    assert (tmp_path / "r_episode_greedy.png").stat().st_size > 1000
+    out1 = tmp_path / "one.json"
+    evaluate.main(
+        [
+            "--policy",
+            "oracle",
+            "--episodes",
+            "3",
+            "--out",
+            str(out1),
+            "--config",
+            str(cfg),
+            "--grid",
+            "9",
+            "--no-figures",
+            "--quiet",
+        ]
+    )
+    one = json.loads(out1.read_text())
+    assert one["policy"] == "oracle" and one["config"]["scenario"]["shape"] == [9, 9]
+    assert "oracle" in capsys.readouterr().out
+
+
+@pytest.mark.parametrize(
+    "text, match",
+    [("train:\n  lr: 1\n", "unknown section"), ("env:\n  tmax: 3\n", "unknown key"), ("env:\n  t_max: 0\n", "t_max")],
+)
+def test_cli_rejects_bad_configs(tmp_path, capsys, text, match):
+    bad = tmp_path / "bad.yaml"
+    bad.write_text(text)
+    with pytest.raises(SystemExit):
+        evaluate.main(["--config", str(bad), "--episodes", "2", "--out", str(tmp_path / "x.json")])
+    assert match in capsys.readouterr().err
