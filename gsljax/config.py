@@ -29,12 +29,26 @@ def from_dict(cls, data: Mapping, *, where: str = ""):
     kw = {}
     for name, value in data.items():
         hint = hints.get(name)
-        if dataclasses.is_dataclass(hint):
-            value = from_dict(hint, value, where=f"{where}.{name}" if where else name)
+        if dataclasses.is_dataclass(hint) and not isinstance(value, hint):
+            # A nested section overrides the field's own default instance key by key.
+            default = fields[name].default
+            base = _shallow(default) if dataclasses.is_dataclass(default) else {}
+            merged = {**base, **value} if isinstance(value, Mapping) else value
+            value = from_dict(hint, merged, where=f"{where}.{name}" if where else name)
         elif isinstance(value, list):
             value = tuple(value)
         kw[name] = value
     return cls(**kw)
+
+
+def _shallow(instance) -> dict:
+    """Field values of a dataclass instance whose differences from the class defaults matter."""
+    out = {}
+    for f in dataclasses.fields(instance):
+        v = getattr(instance, f.name)
+        if f.default is dataclasses.MISSING or v != f.default:
+            out[f.name] = v
+    return out
 
 
 def load_yaml(cls, path: str | Path):

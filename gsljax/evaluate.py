@@ -49,7 +49,9 @@ def _frozen(alive, new, old):
 
 
 def make_rollout(env: GasSourceEnv, policy: Callable, chunk: int):
-    """Jitted ``start(key, n)`` and ``advance(carry, t0)``: ``chunk`` steps of all episodes per call."""
+    """Jitted ``start(keys, params)`` and ``advance(carry, t0, params, policy_params)``: ``chunk`` steps of
+    every episode per call. ``policy(key, obs, state, policy_params)``; ``policy_params`` (e.g. network
+    weights) is traced, so new weights never recompile."""
 
     def start(key, params):
         obs, state = jax.vmap(env.reset, in_axes=(0, None))(key, params)
@@ -72,10 +74,12 @@ def make_rollout(env: GasSourceEnv, policy: Callable, chunk: int):
         }
         return carry, {"e_source": e_src, "e_con": e_con, "pos": state.pos}
 
-    def one(carry, t, params):
+    def one(carry, t, params, pp):
         n = carry["alive"].shape[0]
         k_pol, k_env = jax.random.split(jax.random.fold_in(carry["key"], t))
-        actions = jax.vmap(policy)(jax.random.split(k_pol, n), carry["obs"], carry["state"])
+        actions = jax.vmap(policy, in_axes=(0, 0, 0, None))(
+            jax.random.split(k_pol, n), carry["obs"], carry["state"], pp
+        )
         obs, state, _, done, info = jax.vmap(env.step, in_axes=(0, 0, 0, None))(
             jax.random.split(k_env, n), carry["state"], actions, params
         )
@@ -103,8 +107,8 @@ def make_rollout(env: GasSourceEnv, policy: Callable, chunk: int):
     start = jax.jit(start)
 
     @jax.jit
-    def advance(carry, t0, params):
-        return jax.lax.scan(lambda c, t: one(c, t, params), carry, t0 + jnp.arange(chunk))
+    def advance(carry, t0, params, policy_params):
+        return jax.lax.scan(lambda c, t: one(c, t, params, policy_params), carry, t0 + jnp.arange(chunk))
 
     return start, advance
 
@@ -118,21 +122,38 @@ def rollout(
     *,
     chunk: int = 20,
     progress: bool = True,
+    policy_params=None,
+    compiled=None,
 ) -> dict:
     """Runs ``episodes`` evaluation episodes of ``policy`` to ``T_max`` and returns NumPy arrays.
+
+    Args:
+        env: the environment.
+        policy: ``policy(key, obs, state) -> action`` (a baseline from :mod:`gsljax.policies`), or
+            ``policy(key, obs, state, policy_params)`` when ``policy_params`` is given (a trained agent).
+        episodes: number of episodes (all run at once).
+        seed: evaluation seed; episodes come from :func:`episode_keys`.
+        params: :class:`EnvParams`.
+        chunk: steps per jitted call (the progress bar ticks once per call).
+        progress: show a progress bar.
+        policy_params: traced policy parameters (network weights).
+        compiled: ``make_rollout(...)`` output to reuse (avoids recompiling between calls).
 
     Returns:
         dict with ``e_source``, ``e_con`` ``(episodes, T_max + 1)`` (held at the last value after the
         episode ends), ``t_end`` ``(episodes,)`` (``t'`` of eqs. 17-18), ``left_grid`` ``(episodes,)``,
-        ``pos`` ``(episodes, T_max + 1, 2)``, the example episode's final ``u_mean``, ``f_var`` and its
-        true ``u`` (episode 0).
+        ``pos`` ``(episodes, T_max + 1, 2)``, and ``example``: episode 0's true ``u``, final ``u_mean``,
+        ``f_var``, ``t_end`` and path.
     """
     if not (isinstance(episodes, int) and episodes >= 1):
         raise ValueError(f"episodes: must be an integer >= 1, got {episodes!r}")
     params = env.default_params if params is None else params
     t_max = env.config.t_max
     chunk = max(1, min(chunk, t_max))
-    start, advance = make_rollout(env, policy, chunk)
+    if policy_params is None:
+        base = policy
+        policy = lambda k, o, s, pp: base(k, o, s)  # noqa: E731
+    start, advance = compiled if compiled is not None else make_rollout(env, policy, chunk)
     keys = jax.random.split(jax.random.PRNGKey(0) if seed is None else episode_keys(seed), episodes)
     carry, first = start(keys, params)
     scen0 = jax.tree.map(lambda a: np.asarray(a[0]), carry["state"].scenario)
@@ -140,7 +161,7 @@ def rollout(
     bar = _progress(t_max, progress, f"{episodes} episodes")
     t = 1
     while t <= t_max:
-        carry, ys = advance(carry, t, params)
+        carry, ys = advance(carry, t, params, policy_params)
         n = min(chunk, t_max - t + 1)
         out.append({k: np.asarray(v)[:n] for k, v in ys.items()})
         t += chunk

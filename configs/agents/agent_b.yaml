@@ -1,0 +1,11 @@
+# Observation Agent B: the Concentration Agent's reward, observation I1 stacked with the estimated concentration f_hat.
+# Paper Sec. IV-C / V: A3C hyperparameters (lr 1e-4, discount 0.95, entropy 0.01, value 0.5, GAE tau 1,
+# 20 forward steps, max grad norm 50) are the TrainConfig defaults; run with
+#   python -m gsljax.train --config configs/agents/agent_b.yaml --out runs/agent_b
+env:
+  reward: concentration
+  observation: image_concentration
+algorithm: a2c
+num_envs: 256
+num_steps: 20
+total_env_steps: 20000000

@@ -1,0 +1,11 @@
+# Concentration Agent: reward eq. (11) (decrease of |f - f_hat|_1), observation I1 (eq. 8 as an image).
+# Paper Sec. IV-C / V: A3C hyperparameters (lr 1e-4, discount 0.95, entropy 0.01, value 0.5, GAE tau 1,
+# 20 forward steps, max grad norm 50) are the TrainConfig defaults; run with
+#   python -m gsljax.train --config configs/agents/concentration.yaml --out runs/concentration
+env:
+  reward: concentration
+  observation: image
+algorithm: a2c
+num_envs: 256
+num_steps: 20
+total_env_steps: 20000000

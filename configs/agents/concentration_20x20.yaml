@@ -1,0 +1,11 @@
+# Concentration Agent on the 20 x 20 grid of the paper's Fig. 3 (sources keep the 2-cell border).
+#   python -m gsljax.train --config configs/agents/concentration_20x20.yaml --out runs/concentration_20x20
+env:
+  scenario:
+    shape: [20, 20]
+  reward: concentration
+  observation: image
+algorithm: a2c
+num_envs: 256
+num_steps: 20
+total_env_steps: 20000000

@@ -1,0 +1,11 @@
+# Ground-truth (GT) Agent: reward 1 for a true source cell sampled the first time, observation I1 with the true f.
+# Paper Sec. IV-C / V: A3C hyperparameters (lr 1e-4, discount 0.95, entropy 0.01, value 0.5, GAE tau 1,
+# 20 forward steps, max grad norm 50) are the TrainConfig defaults; run with
+#   python -m gsljax.train --config configs/agents/ground_truth.yaml --out runs/ground_truth
+env:
+  reward: ground_truth
+  observation: image_ground_truth
+algorithm: a2c
+num_envs: 256
+num_steps: 20
+total_env_steps: 20000000

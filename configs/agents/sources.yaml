@@ -1,0 +1,11 @@
+# Sources Agent: reward eq. (13) (decrease of EMD(u_hat, u)), observation I1.
+# Paper Sec. IV-C / V: A3C hyperparameters (lr 1e-4, discount 0.95, entropy 0.01, value 0.5, GAE tau 1,
+# 20 forward steps, max grad norm 50) are the TrainConfig defaults; run with
+#   python -m gsljax.train --config configs/agents/sources.yaml --out runs/sources
+env:
+  reward: sources
+  observation: image
+algorithm: a2c
+num_envs: 256
+num_steps: 20
+total_env_steps: 20000000

@@ -1,0 +1,160 @@
+"""The trainer: GAE and the loss by hand, learning on a tiny grid, no recompiles, resume equality, configs, CLI."""
+
+import csv
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from gsljax import train
+
+ROOT = Path(__file__).resolve().parents[1]
+TINY = [
+    "env.scenario.shape=[5, 5]",
+    "env.scenario.border=1",
+    "env.scenario.max_sources=1",
+    "env.t_max=8",
+    "env.reward=model_free",
+    "num_envs=32",
+    "num_steps=8",
+    "updates_per_chunk=4",
+    "eval_episodes=0",
+]
+
+
+def test_gae_against_direct_sums():
+    rng = np.random.default_rng(0)
+    t_len, n, gamma, lam = 7, 3, 0.9, 0.8
+    r = rng.normal(size=(t_len, n))
+    v = rng.normal(size=(t_len, n))
+    d = rng.uniform(size=(t_len, n)) < 0.25
+    last = rng.normal(size=n)
+    adv, targets = train.gae(jnp.asarray(r), jnp.asarray(v), jnp.asarray(d), jnp.asarray(last), gamma, lam)
+    v_next = np.concatenate([v[1:], last[None]], 0)
+    delta = r + gamma * v_next * (1 - d) - v
+    expect = np.zeros_like(r)
+    for t in range(t_len):  # A_t = Σ_k (γλ)^k δ_{t+k}, cut after the first done
+        acc, w = 0.0, 1.0
+        for k in range(t, t_len):
+            acc = acc + w * delta[k]
+            w = w * gamma * lam * (1 - d[k])
+        expect[t] = acc
+    np.testing.assert_allclose(np.asarray(adv), expect, rtol=1e-5, atol=1e-6)
+    np.testing.assert_allclose(np.asarray(targets), expect + v, rtol=1e-5, atol=1e-6)
+    # λ = 1 (the paper's τ = 1): targets are the bootstrapped discounted returns.
+    _, g = train.gae(jnp.asarray(r), jnp.asarray(v), jnp.asarray(d), jnp.asarray(last), gamma, 1.0)
+    ret = last.copy()
+    for t in reversed(range(t_len)):
+        ret = r[t] + gamma * (1 - d[t]) * ret
+        np.testing.assert_allclose(np.asarray(g[t]), ret, rtol=1e-5, atol=1e-6)
+
+
+def test_categorical_logp_and_entropy():
+    logits = jnp.array([[0.0, 1.0, -2.0, 0.5], [3.0, 3.0, 3.0, 3.0]])
+    logp, ent = train.categorical(logits)
+    p = np.exp(np.asarray(logits)) / np.exp(np.asarray(logits)).sum(-1, keepdims=True)
+    np.testing.assert_allclose(np.asarray(logp), np.log(p), rtol=1e-5)
+    np.testing.assert_allclose(np.asarray(ent), -(p * np.log(p)).sum(-1), rtol=1e-5)
+    np.testing.assert_allclose(float(ent[1]), np.log(4), rtol=1e-6)
+
+
+@pytest.mark.parametrize("algorithm", ["a2c", "ppo"])
+def test_loss_by_hand(algorithm):
+    cfg = train.load_config(None, [f"algorithm={algorithm}", "ent_coef=0.02", "vf_coef=0.7", "ppo_clip=0.2"])
+    logits = jnp.array([[0.0, 1.0, 0.0, 0.0], [2.0, 0.0, 0.0, 1.0], [0.0, 0.0, 0.0, 0.0]])
+    values = jnp.array([0.5, -0.2, 1.0])
+    apply_fn = lambda params, obs: (logits * params, values * params)  # noqa: E731
+    action = jnp.array([1, 0, 3], jnp.int32)
+    old_logp = jnp.array([-1.0, -0.1, -3.0])  # ratios e^{0.26}, e^{-0.21}, e^{1.61}: clipping matters
+    batch = train.Transition(jnp.zeros((3, 1)), action, None, None, None, old_logp, None, None)
+    adv = jnp.array([1.0, -2.0, 0.5])
+    targets = jnp.array([1.0, 0.0, 0.0])
+    total, parts = train.actor_critic_loss(1.0, apply_fn, batch, adv, targets, cfg)
+    lp = np.asarray(jax.nn.log_softmax(logits))
+    logp = lp[np.arange(3), np.asarray(action)]
+    ent = -(np.exp(lp) * lp).sum(-1).mean()
+    if algorithm == "a2c":
+        pg = -(logp * np.asarray(adv)).mean()
+    else:
+        ratio = np.exp(logp - np.asarray(old_logp))
+        pg = -np.minimum(ratio * adv, np.clip(ratio, 0.8, 1.2) * adv).mean()
+    vl = 0.5 * ((np.asarray(values) - np.asarray(targets)) ** 2).mean()
+    np.testing.assert_allclose(float(parts["pg_loss"]), pg, rtol=1e-5)
+    np.testing.assert_allclose(float(parts["value_loss"]), vl, rtol=1e-6)
+    np.testing.assert_allclose(float(parts["entropy"]), ent, rtol=1e-6)
+    np.testing.assert_allclose(float(total), pg + 0.7 * vl - 0.02 * ent, rtol=1e-5)
+
+
+def test_short_run_improves_the_return_without_recompiling():
+    cfg = train.load_config(None, TINY + ["lr=3e-3", "total_env_steps=30000"])
+    _, init, update_chunk = train.make_train(cfg)
+    runner = init(jax.random.PRNGKey(0))
+    returns, lengths = [], []
+    for _ in range(cfg.num_chunks):
+        runner, m = update_chunk(runner)
+        returns.append(float(m["mean_return"]))
+        lengths.append(float(m["mean_length"]))
+    assert update_chunk._cache_size() == 1  # one compile for every chunk
+    # A uniform policy leaves the 5 x 5 grid within a few steps (reward -1); learning stays on it.
+    assert np.mean(returns[-3:]) > np.mean(returns[:2]) + 0.2, returns
+    assert np.mean(lengths[-3:]) > np.mean(lengths[:2]), lengths
+
+
+def _params(runner):
+    return [np.asarray(x) for x in jax.tree.leaves(runner.train_state.params)]
+
+
+def test_resume_equals_an_uninterrupted_run(tmp_path):
+    cfg = train.load_config(None, TINY + ["total_env_steps=3000", "algorithm=ppo", "ppo_minibatches=2"])
+    assert cfg.num_chunks == 3
+    full = train.run(cfg, tmp_path / "full", progress=False)
+    train.run(cfg, tmp_path / "cut", progress=False, stop_after=1)  # "killed" after one chunk
+    resumed = train.run(cfg, tmp_path / "cut", resume=True, progress=False)
+    for a, b in zip(_params(full), _params(resumed), strict=True):
+        np.testing.assert_array_equal(a, b)
+    rows = list(csv.DictReader(open(tmp_path / "cut" / "metrics.csv")))
+    assert [int(r["chunk"]) for r in rows] == [0, 1, 2]
+
+
+@pytest.mark.parametrize(
+    "sets, match",
+    [
+        (["algorithm=dqn"], "TrainConfig.algorithm"),
+        (["lrate=1e-3"], r"unknown key\(s\) \['lrate'\]"),
+        (["env.rewardd=sources"], r"env: unknown key"),
+        (["env.reward=speed"], "EnvConfig.reward"),
+        (["gamma=1.5"], "TrainConfig.gamma"),
+        (["num_envs=0"], "TrainConfig.num_envs"),
+        (["lr=-1"], "TrainConfig.lr"),
+        (["algorithm=ppo", "num_envs=3", "num_steps=5", "ppo_minibatches=4"], "ppo_minibatches"),
+        (["network=transformer"], "TrainConfig.network"),
+        (["novalue"], "key=value"),
+    ],
+)
+def test_bad_config_rejected(sets, match):
+    with pytest.raises(ValueError, match=match):
+        train.load_config(None, sets)
+
+
+def test_shipped_agent_configs_load():
+    paths = sorted((ROOT / "configs" / "agents").glob("*.yaml"))
+    assert len(paths) >= 8
+    for p in paths:
+        cfg = train.load_config(str(p))
+        assert cfg.total_env_steps > 0
+
+
+def test_cli_end_to_end(tmp_path, capsys):
+    out = tmp_path / "run"
+    sets = sum((["--set", s] for s in TINY + ["total_env_steps=1000", "eval_episodes=4"]), [])
+    train.main(sets + ["--out", str(out), "--quiet"])
+    assert (out / "config.yaml").exists() and (out / "checkpoints").is_dir()
+    rows = list(csv.DictReader(open(out / "metrics.csv")))
+    assert len(rows) == 1 and np.isfinite(float(rows[0]["eval_E_source"]))
+    # The saved config round-trips: resuming a finished run does nothing more and succeeds.
+    train.main(["--resume", str(out), "--quiet"])
+    with pytest.raises(SystemExit):
+        train.main(["--resume", str(tmp_path / "nowhere"), "--quiet"])
+    assert "no config.yaml" in capsys.readouterr().err
