@@ -1,6 +1,7 @@
 """Scores policies the way the paper does (eqs. 17-18): one jitted, batched rollout over many episodes.
 
-``python -m gsljax.evaluate --policy greedy random --episodes 1000 --out results.json`` runs every
+``python -m gsljax.evaluate --policy greedy random --episodes 1000 --out results.json`` (or
+``--checkpoint RUN_DIR`` for an agent trained by ``python -m gsljax.train``) runs every
 episode at once (``vmap`` over episodes, ``lax.scan`` over time, a Python loop over chunks of steps for
 the progress bar), records ``e_source[t] = EMD(û[t], u)`` and ``e_con[t] = ‖f̂[t] - f‖₂`` for
 ``t = 0 … T_max`` (the last value repeated after the episode ends) and writes the scores, their standard
@@ -248,10 +249,10 @@ def main(argv=None):
     ap.add_argument(
         "--policy",
         nargs="+",
-        default=["greedy", "random"],
         choices=sorted(policies.POLICIES),
-        help="one or more baseline policies (default: greedy random)",
+        help="one or more baseline policies (default: greedy random, or none with --checkpoint)",
     )
+    ap.add_argument("--checkpoint", metavar="DIR", help="a `python -m gsljax.train --out` run: score its agent")
     ap.add_argument("--episodes", type=int, default=1000)
     ap.add_argument("--seed", type=int, default=DEFAULT_SEED, help="evaluation seed (disjoint from training)")
     ap.add_argument("--out", default="results.json", help="JSON path; figures are written beside it")
@@ -263,21 +264,35 @@ def main(argv=None):
     args = ap.parse_args(argv)
     if args.episodes < 1:
         ap.error("--episodes must be >= 1")
+    names = args.policy if args.policy is not None else ([] if args.checkpoint else ["greedy", "random"])
     try:
-        cfg = load_env_config(args.config, args.grid)
+        pols = {}
+        if args.checkpoint:
+            from gsljax import train
+
+            if args.config or args.grid:
+                raise ValueError("--checkpoint: the run's own config.yaml sets the environment; drop --config/--grid")
+            tcfg, net_params = train.load_agent(args.checkpoint)
+            cfg = tcfg.env
+        else:
+            cfg = load_env_config(args.config, args.grid)
         # Scores do not depend on the reward; the cheapest one keeps the rollout fast.
         env = GasSourceEnv(dataclasses.replace(cfg, reward="model_free"))
+        if args.checkpoint:
+            pols["agent"] = (train.agent_policy(tcfg, env), net_params)
         options = {"greedy": {"length": args.greedy_length}}
-        pols = {name: policies.make(name, env.config, **options.get(name, {})) for name in args.policy}
+        for name in names:
+            pols[name] = (policies.make(name, env.config, **options.get(name, {})), None)
     except ValueError as err:
         ap.error(str(err))
 
     results, rolls = [], {}
-    for name, pol in pols.items():
+    for name, (pol, pp) in pols.items():
         t0 = time.perf_counter()
-        roll = rollout(env, pol, args.episodes, args.seed, progress=not args.quiet)
+        roll = rollout(env, pol, args.episodes, args.seed, progress=not args.quiet, policy_params=pp)
         wall = time.perf_counter() - t0
-        res = summarise(name, roll, cfg.t_max, args.seed, cfg, wall_time_s=wall, policy_options=options.get(name, {}))
+        opts = options.get(name, {}) if pp is None else {"checkpoint": args.checkpoint}
+        res = summarise(name, roll, cfg.t_max, args.seed, cfg, wall_time_s=wall, policy_options=opts)
         results.append(res)
         rolls[name] = roll
         print(

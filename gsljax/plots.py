@@ -65,3 +65,30 @@ def example_episode(example: dict, path: str | Path, title: str = "") -> None:
     fig.suptitle(f"{title} — {len(pos) - 1} moves")
     fig.savefig(path, dpi=110)
     plt.close(fig)
+
+
+def learning_curve(metrics_csv: str | Path, path: str | Path, reference: dict | None = None) -> None:
+    """Training curves from ``metrics.csv``: mean episode return and the running ``E_source`` per env step.
+
+    ``reference`` (an ``eval.json`` summary) adds Greedy's and Random's final ``E_source`` as lines.
+    """
+    import csv
+
+    plt = _plt()
+    with open(metrics_csv) as fh:
+        rows = list(csv.DictReader(fh))
+    steps = np.array([float(r["env_steps"]) for r in rows])
+    fig, axes = plt.subplots(1, 2, figsize=(10, 3.6), constrained_layout=True)
+    axes[0].plot(steps, [float(r["mean_return"]) for r in rows])
+    axes[0].set_title("mean episode return (training episodes)")
+    axes[1].plot(steps, [float(r["eval_E_source"]) for r in rows], label="agent (running eval)")
+    for name, style in (("greedy", "--"), ("random", ":")):
+        if reference and name in reference:
+            axes[1].axhline(reference[name]["E_source"]["mean"], ls=style, color="k", label=name)
+    axes[1].set_title("E_source")
+    axes[1].legend()
+    for ax in axes:
+        ax.set_xlabel("env steps")
+        ax.grid(alpha=0.3)
+    fig.savefig(path, dpi=110)
+    plt.close(fig)

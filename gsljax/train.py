@@ -494,6 +494,44 @@ def run(
     return runner
 
 
+def load_agent(run_dir: str | Path):
+    """``(config, params)`` of a training run directory: its ``config.yaml`` and the latest checkpoint."""
+    run_dir = Path(run_dir)
+    if not (run_dir / "config.yaml").exists():
+        raise ValueError(f"checkpoint: {run_dir} has no config.yaml (expected a `python -m gsljax.train --out` dir)")
+    cfg = load_config(str(run_dir / "config.yaml"))
+    ckpt = Checkpoints(run_dir / "checkpoints")
+    last = ckpt.latest()
+    if last is None:
+        raise ValueError(f"checkpoint: no checkpoint in {run_dir / 'checkpoints'}")
+    _, init, _ = make_train(cfg)
+    like = jax.eval_shape(init, jax.random.PRNGKey(0))
+    return cfg, ckpt.restore(last, like).train_state.params
+
+
+def final_evaluation(config: TrainConfig, params, out: Path, episodes: int, progress: bool = True) -> dict:
+    """The agent, Greedy and Random on the same held-out evaluation episodes -> ``eval.json`` and figures."""
+    from gsljax import evaluate, plots, policies
+
+    env = GasSourceEnv(dataclasses.replace(config.env, reward="model_free"))  # scores do not use the reward
+    runs = {"agent": (agent_policy(config, env), params)}
+    runs["greedy"] = (policies.make("greedy", env.config), None)
+    runs["random"] = (policies.make("random", env.config), None)
+    results, summary = [], {}
+    for name, (pol, pp) in runs.items():
+        roll = evaluate.rollout(env, pol, episodes, evaluate.DEFAULT_SEED, progress=progress, policy_params=pp)
+        res = evaluate.summarise(name, roll, config.env.t_max, evaluate.DEFAULT_SEED, config.env)
+        results.append(res)
+        summary[name] = {k: res[k] for k in ("E_source", "E_con", "mean_episode_length", "left_grid_fraction")}
+        summary[name]["per_step"] = res["per_step"]
+    summary["episodes"] = episodes
+    summary["seed"] = evaluate.DEFAULT_SEED
+    (out / "eval.json").write_text(json.dumps(summary, indent=1))
+    plots.per_step_errors(results, out / "eval_per_step.png")
+    plots.learning_curve(out / "metrics.csv", out / "learning_curve.png", reference=summary)
+    return summary
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(prog="python -m gsljax.train", description=__doc__.split("\n\n")[0])
     ap.add_argument("--config", help="YAML of TrainConfig fields (see configs/)")
@@ -506,8 +544,16 @@ def main(argv=None):
     )
     ap.add_argument("--out", default="runs/default", help="run directory (config, metrics.csv, checkpoints)")
     ap.add_argument("--resume", metavar="DIR", help="continue the run in DIR from its latest checkpoint")
+    ap.add_argument(
+        "--eval-episodes",
+        type=int,
+        default=1000,
+        help="held-out episodes for the final agent/Greedy/Random evaluation (0 skips it)",
+    )
     ap.add_argument("--quiet", action="store_true")
     args = ap.parse_args(argv)
+    if args.eval_episodes < 0:
+        ap.error("--eval-episodes must be >= 0")
     try:
         if args.resume:
             out = Path(args.resume)
@@ -524,8 +570,15 @@ def main(argv=None):
         f"observation {cfg.env.observation}: {cfg.num_chunks} chunks of "
         f"{cfg.updates_per_chunk * cfg.steps_per_update} env steps -> {out}"
     )
-    run(cfg, out, resume=bool(args.resume), progress=not args.quiet)
-    print(json.dumps({"out": str(out)}))
+    t0 = time.perf_counter()
+    runner = run(cfg, out, resume=bool(args.resume), progress=not args.quiet)
+    print(f"trained in {time.perf_counter() - t0:.0f} s")
+    if args.eval_episodes:
+        summary = final_evaluation(cfg, runner.train_state.params, out, args.eval_episodes, not args.quiet)
+        for name in ("agent", "greedy", "random"):
+            e, c = summary[name]["E_source"], summary[name]["E_con"]
+            print(f"{name:>7}: E_source {e['mean']:8.2f} ± {e['se']:.2f}   E_con {c['mean']:8.2f} ± {c['se']:.2f}")
+        print(f"wrote {out / 'eval.json'}, {out / 'eval_per_step.png'}, {out / 'learning_curve.png'}")
 
 
 if __name__ == "__main__":

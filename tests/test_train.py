@@ -1,6 +1,7 @@
 """The trainer: GAE and the loss by hand, learning on a tiny grid, no recompiles, resume equality, configs, CLI."""
 
 import csv
+import json
 from pathlib import Path
 
 import jax
@@ -8,7 +9,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from gsljax import train
+from gsljax import evaluate, train
 
 ROOT = Path(__file__).resolve().parents[1]
 TINY = [
@@ -149,12 +150,22 @@ def test_shipped_agent_configs_load():
 def test_cli_end_to_end(tmp_path, capsys):
     out = tmp_path / "run"
     sets = sum((["--set", s] for s in TINY + ["total_env_steps=1000", "eval_episodes=4"]), [])
-    train.main(sets + ["--out", str(out), "--quiet"])
+    train.main(sets + ["--out", str(out), "--quiet", "--eval-episodes", "6"])
     assert (out / "config.yaml").exists() and (out / "checkpoints").is_dir()
     rows = list(csv.DictReader(open(out / "metrics.csv")))
     assert len(rows) == 1 and np.isfinite(float(rows[0]["eval_E_source"]))
+    summary = json.loads((out / "eval.json").read_text())
+    for name in ("agent", "greedy", "random"):
+        assert set(summary[name]["E_source"]) == {"mean", "se"} and np.isfinite(summary[name]["E_con"]["mean"])
+    assert (out / "learning_curve.png").exists() and (out / "eval_per_step.png").exists()
+    # The evaluator scores the saved agent on the same episodes: the same number as the run's own eval.
+    res = evaluate.main(
+        ["--checkpoint", str(out), "--episodes", "6", "--out", str(tmp_path / "a.json"), "--no-figures", "--quiet"]
+    )
+    assert res["policy"] == "agent"
+    np.testing.assert_allclose(res["E_source"]["mean"], summary["agent"]["E_source"]["mean"], rtol=1e-5)
     # The saved config round-trips: resuming a finished run does nothing more and succeeds.
-    train.main(["--resume", str(out), "--quiet"])
+    train.main(["--resume", str(out), "--quiet", "--eval-episodes", "0"])
     with pytest.raises(SystemExit):
         train.main(["--resume", str(tmp_path / "nowhere"), "--quiet"])
     assert "no config.yaml" in capsys.readouterr().err
