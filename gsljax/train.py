@@ -20,6 +20,7 @@ from typing import NamedTuple
 import flax.struct
 import jax
 import jax.numpy as jnp
+import numpy as np
 import optax
 import yaml
 from flax.training.train_state import TrainState
@@ -306,6 +307,26 @@ def _reduce(m):
     }
 
 
+def shard(runner: RunnerState, config: TrainConfig) -> RunnerState:
+    """Places the environment batch over all devices (data parallel); parameters and keys replicated.
+
+    Under ``jax.jit`` the update then runs sharded and the batch means in the loss (hence the gradients)
+    become cross-device reductions. One device: returned unchanged.
+    """
+    devices = jax.devices()
+    if len(devices) == 1:
+        return runner
+    if config.num_envs % len(devices):
+        raise ValueError(f"TrainConfig.num_envs: {config.num_envs} does not split over {len(devices)} devices")
+    from jax.sharding import Mesh, NamedSharding, PartitionSpec
+
+    mesh = Mesh(np.array(devices), ("data",))
+    batch, repl = NamedSharding(mesh, PartitionSpec("data")), NamedSharding(mesh, PartitionSpec())
+    env_state, obs = jax.device_put((runner.env_state, runner.obs), batch)
+    ts, key, update = jax.device_put((runner.train_state, runner.key, runner.update), repl)
+    return RunnerState(ts, env_state, obs, key, update)
+
+
 def agent_policy(config: TrainConfig, env: GasSourceEnv, deterministic: bool = False):
     """``policy(key, obs, state, params) -> action`` for a trained network (for :mod:`gsljax.evaluate`)."""
     net, obs_ndim = make_network(config, env)
@@ -426,7 +447,7 @@ def run(
     (out / "config.yaml").write_text(yaml.safe_dump(_to_dict(config), sort_keys=False))
     _, init, update_chunk = make_train(config)
     ckpt = Checkpoints(out / "checkpoints")
-    runner = init(jax.random.PRNGKey(config.seed))
+    runner = shard(init(jax.random.PRNGKey(config.seed)), config)
     start = 0
     rows = []
     csv_path = out / "metrics.csv"
@@ -434,7 +455,7 @@ def run(
         last = ckpt.latest()
         if last is None:
             raise ValueError(f"--resume: no checkpoint in {out / 'checkpoints'}")
-        runner = ckpt.restore(last, runner)
+        runner = shard(ckpt.restore(last, runner), config)
         start = last + 1
         if csv_path.exists():
             with open(csv_path) as fh:
@@ -550,8 +571,15 @@ def main(argv=None):
         default=1000,
         help="held-out episodes for the final agent/Greedy/Random evaluation (0 skips it)",
     )
+    ap.add_argument(
+        "--distributed",
+        action="store_true",
+        help="call jax.distributed.initialize() first (one process per host; see README)",
+    )
     ap.add_argument("--quiet", action="store_true")
     args = ap.parse_args(argv)
+    if args.distributed:
+        jax.distributed.initialize()
     if args.eval_episodes < 0:
         ap.error("--eval-episodes must be >= 0")
     try:

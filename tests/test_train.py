@@ -169,3 +169,38 @@ def test_cli_end_to_end(tmp_path, capsys):
     with pytest.raises(SystemExit):
         train.main(["--resume", str(tmp_path / "nowhere"), "--quiet"])
     assert "no config.yaml" in capsys.readouterr().err
+
+
+_SHARD_SCRIPT = """
+import sys, jax
+jax.config.update("jax_num_cpu_devices", int(sys.argv[1]))
+import numpy as np
+from pathlib import Path
+from gsljax import train
+from tests.test_train import TINY
+assert len(jax.devices()) == int(sys.argv[1])
+cfg = train.load_config(None, TINY + ["total_env_steps=2000", "algorithm=ppo", "ppo_minibatches=2"])
+runner = train.run(cfg, Path(sys.argv[2]), progress=False)
+if int(sys.argv[1]) > 1:
+    assert len(runner.obs.sharding.device_set) == int(sys.argv[1])
+np.save(sys.argv[3], np.concatenate([np.ravel(x) for x in jax.tree.leaves(runner.train_state.params)]))
+"""
+
+
+def test_two_simulated_devices_match_one(tmp_path):
+    import subprocess
+    import sys
+
+    out = {}
+    for n in (1, 2):
+        path = tmp_path / f"p{n}.npy"
+        subprocess.run(
+            [sys.executable, "-c", _SHARD_SCRIPT, str(n), str(tmp_path / f"run{n}"), str(path)],
+            check=True,
+            cwd=ROOT,
+            capture_output=True,
+            timeout=600,
+        )
+        out[n] = np.load(path)
+    np.testing.assert_allclose(out[2], out[1], rtol=2e-4, atol=2e-5)
+    assert not np.allclose(out[1], 0)
