@@ -113,6 +113,21 @@ class TrainConfig:
         return max(1, math.ceil(self.total_env_steps / (self.steps_per_update * self.updates_per_chunk)))
 
 
+# The README's main job (`python -m gsljax.train` with no --config; = configs/default.yaml): the best agent
+# we have trained in about 15 minutes on the 2-core CPU. PPO on the compact observation with the model's
+# f_hat/u_hat/h channels learned fastest of what was tried; see README "Training agents".
+DEFAULT_RUN = {
+    "env": {"reward": "concentration", "observation": "compact_model"},
+    "algorithm": "ppo",
+    "lr": 3e-4,
+    "normalize_advantages": True,
+    "num_envs": 256,
+    "num_steps": 20,
+    "total_env_steps": 2_560_000,
+    "updates_per_chunk": 20,
+}
+
+
 class Transition(NamedTuple):
     """One collected step of every environment (leading axes ``(num_steps, num_envs)``)."""
 
@@ -353,10 +368,15 @@ def parse_value(text: str):
     return v
 
 
-def load_config(path: str | None = None, overrides: list[str] = ()) -> TrainConfig:
+def load_config(path: str | None = None, overrides: list[str] = (), base: dict | None = None) -> TrainConfig:
     """A :class:`TrainConfig` from YAML (top-level keys are its fields) plus ``key=value`` overrides
-    (dotted keys reach nested sections, e.g. ``env.reward=sources``). Unknown keys raise ``ValueError``."""
-    data = {}
+    (dotted keys reach nested sections, e.g. ``env.reward=sources``). Unknown keys raise ``ValueError``.
+
+    Without ``path`` the fields start from ``base`` (the CLI passes :data:`DEFAULT_RUN`) or the class defaults.
+    """
+    import copy
+
+    data = copy.deepcopy(base) if base and not path else {}
     if path:
         with open(path) as fh:
             data = yaml.safe_load(fh) or {}
@@ -590,7 +610,7 @@ def main(argv=None):
             cfg = load_config(str(out / "config.yaml"), args.set)
         else:
             out = Path(args.out)
-            cfg = load_config(args.config, args.set)
+            cfg = load_config(args.config, args.set, base=DEFAULT_RUN)
     except ValueError as err:
         ap.error(str(err))
     print(

@@ -35,3 +35,9 @@ def test_env_yaml_equals_defaults():
     from gsljax.env import EnvConfig
 
     assert evaluate.load_env_config(str(ROOT / "configs" / "env.yaml")) == EnvConfig()
+
+
+def test_default_yaml_is_the_cli_default():
+    from gsljax import train
+
+    assert train.load_config(str(ROOT / "configs" / "default.yaml")) == train.load_config(None, base=train.DEFAULT_RUN)
