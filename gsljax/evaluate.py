@@ -279,7 +279,10 @@ def main(argv=None):
         # Scores do not depend on the reward; the cheapest one keeps the rollout fast.
         env = GasSourceEnv(dataclasses.replace(cfg, reward="model_free"))
         if args.checkpoint:
-            pols["agent"] = (train.agent_policy(tcfg, env), net_params)
+            per_seed = train.seed_params(net_params, tcfg.seeds)
+            for i, p in enumerate(per_seed):
+                name = "agent" if len(per_seed) == 1 else f"agent_seed{tcfg.seed + i}"
+                pols[name] = (train.agent_policy(tcfg, env), p)
         options = {"greedy": {"length": args.greedy_length}}
         for name in names:
             pols[name] = (policies.make(name, env.config, **options.get(name, {})), None)

@@ -52,7 +52,8 @@ class TrainConfig:
         normalize_advantages: standardise advantages per update.
         network: ``"auto"``, ``"grid"`` or ``"image"`` (:mod:`gsljax.networks`).
         eval_episodes: episodes of the running ``E_source`` shown after every chunk (0 disables).
-        seed: training seed.
+        seed: training seed; with ``seeds > 1`` the seeds ``seed, seed + 1, …`` train side by side (vmapped).
+        seeds: independent runs in one program (``jax.vmap`` over the whole update; no device sharding).
     """
 
     env: EnvConfig = EnvConfig(observation="compact")
@@ -74,13 +75,22 @@ class TrainConfig:
     network: str = "auto"
     eval_episodes: int = 64
     seed: int = 0
+    seeds: int = 1
 
     def __post_init__(self):
         if not isinstance(self.env, EnvConfig):
             raise ValueError(f"TrainConfig.env: expected an EnvConfig, got {type(self.env).__name__}")
         if self.algorithm not in ("a2c", "ppo"):
             raise ValueError(f"TrainConfig.algorithm: must be 'a2c' or 'ppo', got {self.algorithm!r}")
-        for name in ("num_envs", "num_steps", "total_env_steps", "updates_per_chunk", "ppo_epochs", "ppo_minibatches"):
+        for name in (
+            "num_envs",
+            "num_steps",
+            "total_env_steps",
+            "updates_per_chunk",
+            "ppo_epochs",
+            "seeds",
+            "ppo_minibatches",
+        ):
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, int) or v < 1:
                 raise ValueError(f"TrainConfig.{name}: must be an integer >= 1, got {v!r}")
@@ -322,6 +332,13 @@ def _reduce(m):
     }
 
 
+def seed_params(params, seeds: int) -> list:
+    """The per-seed parameter trees of a (possibly seed-stacked) parameter tree."""
+    if seeds == 1:
+        return [params]
+    return [jax.tree.map(lambda x, i=i: x[i], params) for i in range(seeds)]
+
+
 def shard(runner: RunnerState, config: TrainConfig) -> RunnerState:
     """Places the environment batch over all devices (data parallel); parameters and keys replicated.
 
@@ -467,7 +484,12 @@ def run(
     (out / "config.yaml").write_text(yaml.safe_dump(_to_dict(config), sort_keys=False))
     _, init, update_chunk = make_train(config)
     ckpt = Checkpoints(out / "checkpoints")
-    runner = shard(init(jax.random.PRNGKey(config.seed)), config)
+    keys = jnp.stack([jax.random.PRNGKey(config.seed + i) for i in range(config.seeds)])
+    if config.seeds > 1:  # seeds side by side: the same update, vmapped
+        init, update_chunk = jax.jit(jax.vmap(init)), jax.jit(jax.vmap(update_chunk))
+        runner = init(keys)
+    else:
+        runner = shard(init(keys[0]), config)
     start = 0
     rows = []
     csv_path = out / "metrics.csv"
@@ -475,7 +497,8 @@ def run(
         last = ckpt.latest()
         if last is None:
             raise ValueError(f"--resume: no checkpoint in {out / 'checkpoints'}")
-        runner = shard(ckpt.restore(last, runner), config)
+        runner = ckpt.restore(last, runner)
+        runner = shard(runner, config) if config.seeds == 1 else runner
         start = last + 1
         if csv_path.exists():
             with open(csv_path) as fh:
@@ -488,30 +511,34 @@ def run(
         eval_run = evaluate.make_rollout(env, pol, min(20, config.env.t_max))
 
     bar = tqdm(total=config.num_chunks, initial=start, desc="train", unit="chunk", disable=not progress)
+    episodes = sum(int(r["episodes"]) for r in rows)
     done_chunks = 0
     for chunk in range(start, config.num_chunks):
         t0 = time.perf_counter()
         runner, m = update_chunk(runner)
-        m = jax.device_get(m)
+        m = {k: np.mean(v) if k != "episodes" else np.sum(v) for k, v in jax.device_get(m).items()}
         wall = time.perf_counter() - t0
         steps = config.steps_per_update * config.updates_per_chunk
         e_src = float("nan")
         if eval_run is not None:
-            roll = evaluate.rollout(
-                env,
-                None,
-                config.eval_episodes,
-                seed=evaluate.DEFAULT_SEED + 1,
-                progress=False,
-                policy_params=runner.train_state.params,
-                compiled=eval_run,
-            )
-            e_src = float(evaluate.summarise("agent", roll, config.env.t_max, 0, config.env)["E_source"]["mean"])
+            scores = []
+            for params in seed_params(runner.train_state.params, config.seeds):
+                roll = evaluate.rollout(
+                    env,
+                    None,
+                    config.eval_episodes,
+                    seed=evaluate.DEFAULT_SEED + 1,
+                    progress=False,
+                    policy_params=params,
+                    compiled=eval_run,
+                )
+                scores.append(evaluate.summarise("agent", roll, config.env.t_max, 0, config.env)["E_source"]["mean"])
+            e_src = float(np.mean(scores))
         ckpt.save(chunk, runner)
         row = {
             "chunk": chunk,
-            "update": int(runner.update),
-            "env_steps": int(runner.update) * config.steps_per_update,
+            "update": int(np.max(runner.update)),
+            "env_steps": int(np.max(runner.update)) * config.steps_per_update,
             "episodes": int(m["episodes"]),
             "wall_s": round(wall, 3),
             "steps_per_s": round(steps / wall, 1),
@@ -526,7 +553,13 @@ def run(
             w = csv.DictWriter(fh, CSV_FIELDS)
             w.writeheader()
             w.writerows(rows)
-        bar.set_postfix(steps_s=f"{row['steps_per_s']:.0f}", ret=f"{row['mean_return']:.2f}", E_src=f"{e_src:.1f}")
+        episodes += row["episodes"]
+        bar.set_postfix(
+            episodes=episodes,
+            steps_s=f"{row['steps_per_s']:.0f}",
+            ret=f"{row['mean_return']:.2f}",
+            E_src=f"{e_src:.1f}",
+        )
         bar.update(1)
         done_chunks += 1
         if stop_after is not None and done_chunks >= stop_after:
@@ -546,7 +579,8 @@ def load_agent(run_dir: str | Path):
     if last is None:
         raise ValueError(f"checkpoint: no checkpoint in {run_dir / 'checkpoints'}")
     _, init, _ = make_train(cfg)
-    like = jax.eval_shape(init, jax.random.PRNGKey(0))
+    keys = jnp.stack([jax.random.PRNGKey(i) for i in range(cfg.seeds)])
+    like = jax.eval_shape(jax.vmap(init), keys) if cfg.seeds > 1 else jax.eval_shape(init, keys[0])
     return cfg, ckpt.restore(last, like).train_state.params
 
 
@@ -555,7 +589,11 @@ def final_evaluation(config: TrainConfig, params, out: Path, episodes: int, prog
     from gsljax import evaluate, plots, policies
 
     env = GasSourceEnv(dataclasses.replace(config.env, reward="model_free"))  # scores do not use the reward
-    runs = {"agent": (agent_policy(config, env), params)}
+    agent = agent_policy(config, env)
+    per_seed = seed_params(params, config.seeds)
+    runs = {
+        ("agent" if len(per_seed) == 1 else f"agent_seed{config.seed + i}"): (agent, p) for i, p in enumerate(per_seed)
+    }
     runs["greedy"] = (policies.make("greedy", env.config), None)
     runs["random"] = (policies.make("random", env.config), None)
     results, summary = [], {}
@@ -565,6 +603,12 @@ def final_evaluation(config: TrainConfig, params, out: Path, episodes: int, prog
         results.append(res)
         summary[name] = {k: res[k] for k in ("E_source", "E_con", "mean_episode_length", "left_grid_fraction")}
         summary[name]["per_step"] = res["per_step"]
+    if len(per_seed) > 1:  # across seeds: mean of the per-seed scores, standard error over seeds
+        names = [n for n in summary if n.startswith("agent_seed")]
+        summary["agent"] = {"seeds": names}
+        for key in ("E_source", "E_con"):
+            v = np.array([summary[n][key]["mean"] for n in names])
+            summary["agent"][key] = {"mean": float(v.mean()), "se": float(v.std(ddof=1) / np.sqrt(v.size))}
     summary["episodes"] = episodes
     summary["seed"] = evaluate.DEFAULT_SEED
     (out / "eval.json").write_text(json.dumps(summary, indent=1))
@@ -591,6 +635,7 @@ def main(argv=None):
         default=1000,
         help="held-out episodes for the final agent/Greedy/Random evaluation (0 skips it)",
     )
+    ap.add_argument("--seeds", type=int, help="train this many seeds side by side (vmapped); sets `seeds`")
     ap.add_argument(
         "--distributed",
         action="store_true",
@@ -610,7 +655,7 @@ def main(argv=None):
             cfg = load_config(str(out / "config.yaml"), args.set)
         else:
             out = Path(args.out)
-            cfg = load_config(args.config, args.set, base=DEFAULT_RUN)
+            cfg = load_config(args.config, args.set + ([f"seeds={args.seeds}"] if args.seeds else []), base=DEFAULT_RUN)
     except ValueError as err:
         ap.error(str(err))
     print(

@@ -204,3 +204,19 @@ def test_two_simulated_devices_match_one(tmp_path):
         out[n] = np.load(path)
     np.testing.assert_allclose(out[2], out[1], rtol=2e-4, atol=2e-5)
     assert not np.allclose(out[1], 0)
+
+
+def test_vmapped_seeds_equal_separate_runs(tmp_path):
+    sets = TINY + ["total_env_steps=1000", "seed=3"]
+    both = train.run(train.load_config(None, sets + ["seeds=2"]), tmp_path / "both", progress=False)
+    for i in range(2):
+        one = train.run(
+            train.load_config(None, TINY + ["total_env_steps=1000", f"seed={3 + i}"]),
+            tmp_path / f"s{i}",
+            progress=False,
+        )
+        mine = train.seed_params(both.train_state.params, 2)[i]
+        for a, b in zip(jax.tree.leaves(mine), jax.tree.leaves(one.train_state.params), strict=True):
+            np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-4, atol=1e-6)
+    a0, a1 = (jax.tree.leaves(p)[0] for p in train.seed_params(both.train_state.params, 2))
+    assert not np.allclose(a0, a1)
