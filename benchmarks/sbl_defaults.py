@@ -39,7 +39,7 @@ def main():
             if not np.isfinite(e).all():
                 print(f"{tau_s:7g} {tau_m:7g} {g0:6g} {k:3d} {steps:4d}   non-finite")
                 continue
-            se = lambda a: a.std(ddof=1) / np.sqrt(a.size)  # noqa: E731
+            se = metrics.standard_error
             print(
                 f"{tau_s:7g} {tau_m:7g} {g0:6g} {k:3d} {steps:4d}   {e.mean():.3f} ± {se(e):.3f}   "
                 f"{l2.mean():.3f} ± {se(l2):.3f}"

@@ -45,7 +45,7 @@ def main(argv=None):
     emd = np.asarray(metrics.emd(post.u_mean, scen.u))
     rel = np.asarray(metrics.l2_error(post.f_mean, scen.f) / metrics.l2_error(jnp.zeros_like(scen.f), scen.f))
     prior = np.asarray(metrics.emd(jnp.zeros_like(scen.u), scen.u))  # no information: uniform estimate
-    se = lambda a: a.std(ddof=1) / np.sqrt(a.size) if a.size > 1 else float("nan")  # noqa: E731
+    se = metrics.standard_error
     print(
         f"{args.scenarios} scenarios on {sc_cfg.shape[0]}x{sc_cfg.shape[1]}, {args.steps} random-walk measurements each"
     )

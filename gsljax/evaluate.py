@@ -191,10 +191,6 @@ def _progress(total, enabled, desc):
     return tqdm(total=total, desc=desc, unit="step", disable=not enabled, leave=False)
 
 
-def _se(a: np.ndarray) -> float:
-    return float(a.std(ddof=1) / np.sqrt(a.size)) if a.size > 1 else float("nan")
-
-
 def summarise(name: str, roll: dict, t_max: int, seed: int, config: EnvConfig, **extra) -> dict:
     """Episode scores (eqs. 17-18) with standard errors and the mean normalised per-step curves."""
     t_end = jnp.asarray(roll["t_end"])
@@ -203,7 +199,7 @@ def summarise(name: str, roll: dict, t_max: int, seed: int, config: EnvConfig, *
     for key, err in (("E_source", "e_source"), ("E_con", "e_con")):
         e = jnp.asarray(roll[err])
         scores = np.asarray(metrics.episode_score(e, t_end, t_max))
-        result[key] = {"mean": float(scores.mean()), "se": _se(scores)}
+        result[key] = {"mean": float(scores.mean()), "se": metrics.standard_error(scores)}
         # Per-step curve: e[t] / e[0] with the last error held after t', so the curve sums to E.
         per_step[err] = (roll[err] / roll[err][:, :1]).mean(0).tolist()
     result["per_step"] = per_step

@@ -149,6 +149,12 @@ def emd(
     return _emd(u_est, u_true, truth_support, float(epsilon), iterations)
 
 
+def standard_error(a) -> float:
+    """Standard error of the mean of a 1-D sample (``std(ddof=1) / sqrt(n)``; NaN for fewer than 2)."""
+    a = np.asarray(a, np.float64).ravel()
+    return float(a.std(ddof=1) / np.sqrt(a.size)) if a.size > 1 else float("nan")
+
+
 def l1_error(f_est, f_true) -> jax.Array:
     """``‖f_est - f_true‖₁`` over the grid, shape ``(...)`` (eq. 10)."""
     return jnp.sum(jnp.abs(jnp.asarray(f_est) - jnp.asarray(f_true)), axis=(-2, -1))
