@@ -249,6 +249,7 @@ def main(argv=None):
         help="one or more baseline policies (default: greedy random, or none with --checkpoint)",
     )
     ap.add_argument("--checkpoint", metavar="DIR", help="a `python -m gsljax.train --out` run: score its agent")
+    ap.add_argument("--sample-actions", action="store_true", help="sample the agent's actions (default: argmax)")
     ap.add_argument("--episodes", type=int, default=1000)
     ap.add_argument("--seed", type=int, default=DEFAULT_SEED, help="evaluation seed (disjoint from training)")
     ap.add_argument("--out", default="results.json", help="JSON path; figures are written beside it")
@@ -278,7 +279,7 @@ def main(argv=None):
             per_seed = train.seed_params(net_params, tcfg.seeds)
             for i, p in enumerate(per_seed):
                 name = "agent" if len(per_seed) == 1 else f"agent_seed{tcfg.seed + i}"
-                pols[name] = (train.agent_policy(tcfg, env), p)
+                pols[name] = (train.agent_policy(tcfg, env, deterministic=not args.sample_actions), p)
         options = {"greedy": {"length": args.greedy_length}}
         for name in names:
             pols[name] = (policies.make(name, env.config, **options.get(name, {})), None)
@@ -290,7 +291,11 @@ def main(argv=None):
         t0 = time.perf_counter()
         roll = rollout(env, pol, args.episodes, args.seed, progress=not args.quiet, policy_params=pp)
         wall = time.perf_counter() - t0
-        opts = options.get(name, {}) if pp is None else {"checkpoint": args.checkpoint}
+        opts = (
+            options.get(name, {})
+            if pp is None
+            else {"checkpoint": args.checkpoint, "actions": "sampled" if args.sample_actions else "argmax"}
+        )
         res = summarise(name, roll, cfg.t_max, args.seed, cfg, wall_time_s=wall, policy_options=opts)
         results.append(res)
         rolls[name] = roll

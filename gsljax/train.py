@@ -359,8 +359,13 @@ def shard(runner: RunnerState, config: TrainConfig) -> RunnerState:
     return RunnerState(ts, env_state, obs, key, update)
 
 
-def agent_policy(config: TrainConfig, env: GasSourceEnv, deterministic: bool = False):
-    """``policy(key, obs, state, params) -> action`` for a trained network (for :mod:`gsljax.evaluate`)."""
+def agent_policy(config: TrainConfig, env: GasSourceEnv, deterministic: bool = True):
+    """``policy(key, obs, state, params) -> action`` for a trained network (for :mod:`gsljax.evaluate`).
+
+    ``deterministic`` (default, as A3C's usual test loop) takes the most probable action; ``False`` samples.
+    Measured on a PPO agent (1000 episodes): argmax 38.1 ± 0.6 ``E_source`` and 7 % of episodes leaving the
+    grid, sampling 40.4 ± 0.8 and 25 %.
+    """
     net, obs_ndim = make_network(config, env)
 
     def policy(key, obs, state, params):
@@ -584,12 +589,14 @@ def load_agent(run_dir: str | Path):
     return cfg, ckpt.restore(last, like).train_state.params
 
 
-def final_evaluation(config: TrainConfig, params, out: Path, episodes: int, progress: bool = True) -> dict:
+def final_evaluation(
+    config: TrainConfig, params, out: Path, episodes: int, progress: bool = True, deterministic: bool = True
+) -> dict:
     """The agent, Greedy and Random on the same held-out evaluation episodes -> ``eval.json`` and figures."""
     from gsljax import evaluate, plots, policies
 
     env = GasSourceEnv(dataclasses.replace(config.env, reward="model_free"))  # scores do not use the reward
-    agent = agent_policy(config, env)
+    agent = agent_policy(config, env, deterministic)
     per_seed = seed_params(params, config.seeds)
     runs = {
         ("agent" if len(per_seed) == 1 else f"agent_seed{config.seed + i}"): (agent, p) for i, p in enumerate(per_seed)
@@ -611,6 +618,7 @@ def final_evaluation(config: TrainConfig, params, out: Path, episodes: int, prog
             summary["agent"][key] = {"mean": float(v.mean()), "se": float(v.std(ddof=1) / np.sqrt(v.size))}
     summary["episodes"] = episodes
     summary["seed"] = evaluate.DEFAULT_SEED
+    summary["agent_actions"] = "argmax" if deterministic else "sampled"
     (out / "eval.json").write_text(json.dumps(summary, indent=1))
     plots.per_step_errors(results, out / "eval_per_step.png")
     plots.learning_curve(out / "metrics.csv", out / "learning_curve.png", reference=summary)
