@@ -485,6 +485,8 @@ def run(
 
     from gsljax import evaluate
 
+    if not resume and (out / "checkpoints").is_dir() and any((out / "checkpoints").iterdir()):
+        raise ValueError(f"--out: {out} already holds a run; continue it with --resume {out} or pick another --out")
     out.mkdir(parents=True, exist_ok=True)
     (out / "config.yaml").write_text(yaml.safe_dump(_to_dict(config), sort_keys=False))
     _, init, update_chunk = make_train(config)
@@ -672,7 +674,10 @@ def main(argv=None):
         f"{cfg.updates_per_chunk * cfg.steps_per_update} env steps -> {out}"
     )
     t0 = time.perf_counter()
-    runner = run(cfg, out, resume=bool(args.resume), progress=not args.quiet)
+    try:
+        runner = run(cfg, out, resume=bool(args.resume), progress=not args.quiet)
+    except ValueError as err:
+        ap.error(str(err))
     print(f"trained in {time.perf_counter() - t0:.0f} s")
     if args.eval_episodes:
         summary = final_evaluation(cfg, runner.train_state.params, out, args.eval_episodes, not args.quiet)

@@ -169,6 +169,9 @@ def test_cli_end_to_end(tmp_path, capsys):
     with pytest.raises(SystemExit):
         train.main(["--resume", str(tmp_path / "nowhere"), "--quiet"])
     assert "no config.yaml" in capsys.readouterr().err
+    with pytest.raises(SystemExit):  # a second run into the same directory would clobber the first
+        train.main(sets + ["--out", str(out), "--quiet"])
+    assert "already holds a run" in capsys.readouterr().err
 
 
 _SHARD_SCRIPT = """
