@@ -185,3 +185,14 @@ def shift(field: jax.Array, dx: int, dy: int) -> jax.Array:
 def flat_index(cells: jax.Array, shape: tuple[int, int]) -> jax.Array:
     """Flat cell index ``c = x * ny + y`` of ``(..., 2)`` integer cells (MODEL.md §1)."""
     return cells[..., 0] * shape[1] + cells[..., 1]
+
+
+# The four moves of the paper, as (dx, dy): action 0 = +x, 1 = -x, 2 = +y, 3 = -y.
+MOVES = jnp.array([[1, 0], [-1, 0], [0, 1], [0, -1]], jnp.int32)
+
+
+def cell_mask(cell: jax.Array, shape: tuple[int, int]) -> jax.Array:
+    """``(nx, ny)`` boolean mask that is True only at ``cell = (x, y)`` (branch-free, traceable)."""
+    x = jnp.arange(shape[0])[:, None]
+    y = jnp.arange(shape[1])[None, :]
+    return (x == cell[0]) & (y == cell[1])

@@ -10,7 +10,8 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
-from gsljax.env.core import MOVES, EnvConfig
+from gsljax.env.core import EnvConfig
+from gsljax.grid import MOVES
 
 
 def _neighbours(pos, shape):

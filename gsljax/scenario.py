@@ -10,7 +10,7 @@ import jax
 import jax.numpy as jnp
 
 from gsljax import forward
-from gsljax.grid import MAX_WIND, Boundary, check_shape
+from gsljax.grid import MAX_WIND, MOVES, Boundary, check_shape
 
 
 @dataclasses.dataclass(frozen=True)
@@ -136,9 +136,6 @@ def sample(key: jax.Array, config: ScenarioConfig = ScenarioConfig()) -> Scenari
     return _sample(key, config)
 
 
-_MOVES = jnp.array([[1, 0], [-1, 0], [0, 1], [0, -1]], jnp.int32)
-
-
 def random_walk(key: jax.Array, start: jax.Array, steps: int, shape: tuple[int, int]) -> jax.Array:
     """A measurement path of ``steps`` cells: a random walk from ``start`` that reflects off the border.
 
@@ -156,8 +153,8 @@ def random_walk(key: jax.Array, start: jax.Array, steps: int, shape: tuple[int, 
     """
 
     def step(pos, k):
-        nxt = pos + _MOVES[k]
-        nxt = jnp.where((nxt < 0) | (nxt >= jnp.array(shape)), pos - _MOVES[k], nxt)
+        nxt = pos + MOVES[k]
+        nxt = jnp.where((nxt < 0) | (nxt >= jnp.array(shape)), pos - MOVES[k], nxt)
         return nxt, nxt
 
     start = jnp.asarray(start, jnp.int32)

@@ -213,6 +213,11 @@ def make_env(config: TrainConfig) -> GasSourceEnv:
     return GasSourceEnv(config.env)
 
 
+def scoring_env(config: TrainConfig) -> GasSourceEnv:
+    """The environment evaluations run: the training one with the cheapest reward (scores do not use it)."""
+    return GasSourceEnv(dataclasses.replace(config.env, reward="model_free"))
+
+
 def make_network(config: TrainConfig, env: GasSourceEnv):
     shape = env.observation_shape()
     net = networks.for_observation(config.env.observation, config.network, config.env.pixels_per_cell)
@@ -511,7 +516,7 @@ def run(
             with open(csv_path) as fh:
                 rows = [r for r in csv.DictReader(fh) if int(r["chunk"]) <= last]
 
-    env = make_env(config)
+    env = scoring_env(config)
     eval_run = None
     if config.eval_episodes:
         pol = agent_policy(config, env)
@@ -597,7 +602,7 @@ def final_evaluation(
     """The agent, Greedy and Random on the same held-out evaluation episodes -> ``eval.json`` and figures."""
     from gsljax import evaluate, plots, policies
 
-    env = GasSourceEnv(dataclasses.replace(config.env, reward="model_free"))  # scores do not use the reward
+    env = scoring_env(config)
     agent = agent_policy(config, env, deterministic)
     per_seed = seed_params(params, config.seeds)
     runs = {

@@ -9,7 +9,7 @@ import pytest
 
 from gsljax import metrics
 from gsljax.env import OBSERVATIONS, REWARDS, EnvConfig, EnvParams, GasSourceEnv
-from gsljax.env.core import MOVES
+from gsljax.grid import MOVES
 from gsljax.scenario import ScenarioConfig
 from tests.helpers import dense_incremental
 

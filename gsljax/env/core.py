@@ -25,10 +25,9 @@ import jax.numpy as jnp
 from gsljax import forward, inverse, scenario
 from gsljax.env.observations import OBSERVATIONS
 from gsljax.env.rewards import REWARDS, StepInfo
-from gsljax.grid import check_positive
+from gsljax.grid import MOVES, cell_mask, check_positive
 
-# Actions (the paper's four moves): 0 = +x, 1 = -x, 2 = +y, 3 = -y.
-MOVES = jnp.array([[1, 0], [-1, 0], [0, 1], [0, -1]], jnp.int32)
+# Actions (the paper's four moves): 0 = +x, 1 = -x, 2 = +y, 3 = -y (gsljax.grid.MOVES).
 NUM_ACTIONS = 4
 
 
@@ -197,7 +196,7 @@ class GasSourceEnv:
         cfg = self.config
         scen, value, sbl = self._new_episode(key, params)
         sbl = inverse.recompute_unchecked(sbl)
-        hit = _onehot(scen.start, cfg.shape)
+        hit = cell_mask(scen.start, cfg.shape)
         state = EnvState(
             scenario=scen,
             pos=scen.start,
@@ -240,7 +239,7 @@ class GasSourceEnv:
 
         # CONTINUE: measure the new cell (its posterior is computed below, once, for whichever branch).
         value = self._measure(k_meas, state.scenario, pos, params)
-        hit = _onehot(pos, cfg.shape)
+        hit = cell_mask(pos, cfg.shape)
         fresh = ~jnp.any(state.visited & hit)
         sbl_cont = inverse.record_unchecked(state.sbl, pos, value)
 
@@ -256,7 +255,7 @@ class GasSourceEnv:
         reward = jnp.where(done, jnp.where(left, params.leave_penalty, 0.0), self._reward.fn(info, params)).astype(
             state.ep_return.dtype
         )
-        hit_new = _onehot(scen_new.start, cfg.shape)
+        hit_new = cell_mask(scen_new.start, cfg.shape)
         visited = jnp.where(done, hit_new, state.visited | hit)
         measured = jnp.where(done, jnp.where(hit_new, value_new, 0.0), jnp.where(hit, value, state.measured))
         t = jnp.where(done, 0, state.t + 1)
@@ -280,9 +279,3 @@ class GasSourceEnv:
             "t": state.t,
         }
         return self.get_obs(new_state), new_state, reward, done, out
-
-
-def _onehot(pos, shape):
-    x = jnp.arange(shape[0])[:, None]
-    y = jnp.arange(shape[1])[None, :]
-    return (x == pos[0]) & (y == pos[1])

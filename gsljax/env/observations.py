@@ -19,6 +19,8 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
+from gsljax.grid import cell_mask
+
 UNVISITED = -0.5  # eq. (8)
 _UNVISITED_PIXEL = 16.0
 _LO, _HI = 32.0, 255.0
@@ -32,13 +34,6 @@ def measurements(state, config) -> jax.Array:
 
 def _pixels(values, scale):
     return _LO + (_HI - _LO) * jnp.clip(values / scale, 0.0, 1.0)
-
-
-def _agent_mask(pos, shape):
-    nx, ny = shape
-    x = jnp.arange(nx)[:, None]
-    y = jnp.arange(ny)[None, :]
-    return (x == pos[0]) & (y == pos[1])
 
 
 def _to_image(cells, pos, p):
@@ -86,7 +81,7 @@ def image_ground_truth(state, config) -> jax.Array:
 
 def _compact_base(state, config):
     o = jnp.where(state.visited, state.measured / config.conc_scale, UNVISITED)
-    agent = _agent_mask(state.pos, state.visited.shape)
+    agent = cell_mask(state.pos, state.visited.shape)
     return [o, state.visited.astype(o.dtype), agent.astype(o.dtype)]
 
 
