@@ -51,6 +51,24 @@ def _shallow(instance) -> dict:
     return out
 
 
+def to_dict(instance) -> dict:
+    """A config dataclass as plain YAML/JSON data that :func:`from_dict` reads back (tuples as lists,
+    a :class:`gsljax.grid.Boundary` as ``"dirichlet"`` or its mapping of wall sides)."""
+    from gsljax.grid import Boundary
+
+    def conv(x):
+        if isinstance(x, Boundary):
+            walls = {f.name: "neumann" for f in dataclasses.fields(x) if getattr(x, f.name)}
+            return walls or "dirichlet"
+        if dataclasses.is_dataclass(x):
+            return {f.name: conv(getattr(x, f.name)) for f in dataclasses.fields(x)}
+        if isinstance(x, tuple | list):
+            return [conv(v) for v in x]
+        return x
+
+    return conv(instance)
+
+
 def load_yaml(cls, path: str | Path):
     """Reads ``path`` and builds ``cls`` from it with :func:`from_dict`."""
     with open(path) as fh:

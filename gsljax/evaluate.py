@@ -45,6 +45,12 @@ def _errors(state):
     return e_src, metrics.l2_error(post.f_mean, scen.f)
 
 
+def _record(state, e_src, e_con):
+    """What the rollout keeps per episode while it is alive (held after it ends)."""
+    post = state.sbl.post
+    return {"e_source": e_src, "e_con": e_con, "pos": state.pos, "u_mean": post.u_mean, "f_var": post.f_var}
+
+
 def _frozen(alive, new, old):
     return jax.tree.map(lambda a, b: jnp.where(alive.reshape(alive.shape + (1,) * (a.ndim - 1)), a, b), new, old)
 
@@ -65,13 +71,7 @@ def make_rollout(env: GasSourceEnv, policy: Callable, chunk: int):
             "alive": jnp.ones(n, bool),
             "t_end": jnp.zeros(n, jnp.int32),
             "left": jnp.zeros(n, bool),
-            "last": {
-                "e_source": e_src,
-                "e_con": e_con,
-                "pos": state.pos,
-                "u_mean": state.sbl.post.u_mean,
-                "f_var": state.sbl.post.f_var,
-            },
+            "last": _record(state, e_src, e_con),
         }
         return carry, {"e_source": e_src, "e_con": e_con, "pos": state.pos}
 
@@ -86,14 +86,7 @@ def make_rollout(env: GasSourceEnv, policy: Callable, chunk: int):
         )
         alive = carry["alive"] & ~done
         e_src, e_con = jax.vmap(_errors)(state)
-        new = {
-            "e_source": e_src,
-            "e_con": e_con,
-            "pos": state.pos,
-            "u_mean": state.sbl.post.u_mean,
-            "f_var": state.sbl.post.f_var,
-        }
-        last = _frozen(alive, new, carry["last"])
+        last = _frozen(alive, _record(state, e_src, e_con), carry["last"])
         carry = {
             "key": carry["key"],
             "obs": obs,
@@ -155,7 +148,7 @@ def rollout(
         base = policy
         policy = lambda k, o, s, pp: base(k, o, s)  # noqa: E731
     start, advance = compiled if compiled is not None else make_rollout(env, policy, chunk)
-    keys = jax.random.split(jax.random.PRNGKey(0) if seed is None else episode_keys(seed), episodes)
+    keys = jax.random.split(episode_keys(seed), episodes)
     carry, first = start(keys, params)
     scen0 = jax.tree.map(lambda a: np.asarray(a[0]), carry["state"].scenario)
     out = [jax.tree.map(lambda a: np.asarray(a)[None], first)]
@@ -206,18 +199,8 @@ def summarise(name: str, roll: dict, t_max: int, seed: int, config: EnvConfig, *
     result["mean_episode_length"] = float(roll["t_end"].mean())
     result["left_grid_fraction"] = float(roll["left_grid"].mean())
     result.update(extra)
-    result["config"] = _jsonable(dataclasses.asdict(config))
+    result["config"] = config_lib.to_dict(config)
     return result
-
-
-def _jsonable(x):
-    if isinstance(x, dict):
-        return {k: _jsonable(v) for k, v in x.items()}
-    if isinstance(x, list | tuple):
-        return [_jsonable(v) for v in x]
-    if isinstance(x, float | int | str | bool) or x is None:
-        return x
-    return str(x)
 
 
 def load_env_config(path: str | None, grid: int | None = None) -> EnvConfig:

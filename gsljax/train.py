@@ -423,21 +423,6 @@ def load_config(path: str | None = None, overrides: list[str] = (), base: dict |
     return config_lib.from_dict(TrainConfig, data, where=str(path) if path else "config")
 
 
-def _to_dict(cfg) -> dict:
-    def conv(x):
-        if dataclasses.is_dataclass(x):
-            return {f.name: conv(getattr(x, f.name)) for f in dataclasses.fields(x)}
-        if isinstance(x, tuple):
-            return [conv(v) for v in x]
-        return x
-
-    d = conv(cfg)
-    b = cfg.env.scenario.boundary
-    walls = {s: "neumann" for s in ("x_lo", "x_hi", "y_lo", "y_hi") if getattr(b, s)}
-    d["env"]["scenario"]["boundary"] = walls or "dirichlet"
-    return d
-
-
 class Checkpoints:
     """Orbax checkpoints of the :class:`RunnerState` after every chunk (atomic: written, then renamed)."""
 
@@ -493,7 +478,7 @@ def run(
     if not resume and (out / "checkpoints").is_dir() and any((out / "checkpoints").iterdir()):
         raise ValueError(f"--out: {out} already holds a run; continue it with --resume {out} or pick another --out")
     out.mkdir(parents=True, exist_ok=True)
-    (out / "config.yaml").write_text(yaml.safe_dump(_to_dict(config), sort_keys=False))
+    (out / "config.yaml").write_text(yaml.safe_dump(config_lib.to_dict(config), sort_keys=False))
     _, init, update_chunk = make_train(config)
     ckpt = Checkpoints(out / "checkpoints")
     keys = jnp.stack([jax.random.PRNGKey(config.seed + i) for i in range(config.seeds)])
