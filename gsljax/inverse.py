@@ -18,6 +18,7 @@ import flax.struct
 import jax
 import jax.numpy as jnp
 
+from gsljax.batching import where_apply
 from gsljax.forward import apply_stencil, stencil
 from gsljax.grid import (
     OFFSETS,
@@ -126,8 +127,13 @@ def _sigma_full(bands: dict, delta: tuple[int, int]) -> jax.Array:
     return shift(bands[neg], delta[0], delta[1])
 
 
-def _gaussian_posterior(coef, counts, sums, gamma, tau_s: float, tau_m: float):
-    """Gaussian posterior marginals for fixed ``γ`` (MODEL.md §5b); all inputs ``(..., nx, ny)``."""
+def _factor_posterior(coef, counts, sums, gamma, tau_s: float, tau_m: float):
+    """Gaussian posterior marginals for fixed ``γ`` (MODEL.md §5b); all inputs ``(..., nx, ny)``.
+
+    Returns ``f_mean, f_var, u_mean, u_var`` and what the incremental update reuses: ``asa =
+    diag(A Σ_f Aᵀ)`` and the block LDLᵀ factors of ``Q`` (``p_inv`` ``(..., nx, ny, ny)``, the inverse
+    pivot blocks; ``l`` ``(..., nx, 2ny, ny)``, the multipliers of lines ``i+1`` and ``i+2``).
+    """
     nx, ny = counts.shape[-2:]
     d = gamma + 1.0 / tau_s
     q = _precision_bands(coef, 1.0 / d)
@@ -225,10 +231,46 @@ def _gaussian_posterior(coef, counts, sums, gamma, tau_s: float, tau_m: float):
             s12 = _sigma_full(sig, (o2[0] - o1[0], o2[1] - o1[1]))
             asa = asa + coef[..., k1, :, :] * coef[..., k2, :, :] * shift(s12, o1[0], o1[1])
 
-    ratio = gamma / d
-    u_mean = ratio * apply_stencil(coef, f_mean)
-    u_var = gamma / (1.0 + tau_s * gamma) + ratio**2 * asa
-    return f_mean, sig[(0, 0)], u_mean, u_var
+    u_mean, u_var = _source_marginals(coef, f_mean, asa, gamma, tau_s)
+    return f_mean, sig[(0, 0)], u_mean, u_var, asa, jnp.moveaxis(p_inv, 0, -3), jnp.moveaxis(l, 0, -3)
+
+
+def _source_marginals(coef, f_mean, asa, gamma, tau_s):
+    """``E[u] = Γ D⁻¹ A μ_f`` and ``Var(u) = γ/(1 + τs γ) + (γ/d)² diag(A Σ_f Aᵀ)`` (MODEL.md §5b)."""
+    ratio = gamma / (gamma + 1.0 / tau_s)
+    return ratio * apply_stencil(coef, f_mean), gamma / (1.0 + tau_s * gamma) + ratio**2 * asa
+
+
+def _gaussian_posterior(coef, counts, sums, gamma, tau_s: float, tau_m: float):
+    """``f_mean, f_var, u_mean, u_var`` of the Gaussian posterior for fixed ``γ`` (see :func:`_factor_posterior`)."""
+    return _factor_posterior(coef, counts, sums, gamma, tau_s, tau_m)[:4]
+
+
+def _column(p_inv, l, e):
+    """``Q⁻¹ e`` from the block LDLᵀ factors of :func:`_factor_posterior`; ``e`` ``(..., nx, ny)``.
+
+    Two sweeps of small matrix-vector products over the lines, about ``6 · nx · ny²`` flops. Unrolled
+    over the lines (``nx`` is static): a ``scan`` would transpose the factors to line-major order under
+    ``vmap`` on every call (measured 18 µs vs 11 µs per scenario at batch 1024 on 14 × 14).
+    """
+    nx, ny = e.shape[-2:]
+    zero = jnp.zeros_like(e[..., 0, :])
+    rhs = [e[..., i, :] for i in range(nx)] + [zero, zero]
+    mv = functools.partial(jnp.einsum, "...ij,...j->...i")
+    # Forward: z_i is line i of L⁻¹ e; r carries the partially eliminated lines i+1, i+2.
+    r = jnp.concatenate([rhs[0], rhs[1]], -1)
+    zs = []
+    for i in range(nx):
+        z = r[..., :ny]
+        zs.append(z)
+        r = jnp.concatenate([r[..., ny:], rhs[i + 2]], -1) - mv(l[..., i, :, :], z)
+    # Backward: x_i = P_i⁻¹ z_i - L_iᵀ [x_{i+1}; x_{i+2}].
+    x_next = jnp.zeros_like(r)
+    xs = [None] * nx
+    for i in reversed(range(nx)):
+        xs[i] = mv(p_inv[..., i, :, :], zs[i]) - mv(jnp.swapaxes(l[..., i, :, :], -1, -2), x_next)
+        x_next = jnp.concatenate([xs[i], x_next[..., :ny]], -1)
+    return jnp.stack(xs, -2)
 
 
 def _sbl_iteration(coef, counts, sums, gamma, tau_s, tau_m):
@@ -341,9 +383,19 @@ def estimate(
     return _estimate(cells, values, mask, w, g, shape, b, config)
 
 
+# Most rank-one updates kept before refactorising (bounds the chain's memory when prior_every is large).
+_MAX_CHAIN = 8
+
+
 @flax.struct.dataclass
 class SBLState:
     """State of the incremental inverse model (one scenario, or a batch along leading dims).
+
+    Between two γ refreshes ``Q`` changes by ``τm e_c e_cᵀ`` per measurement, so :func:`update` does
+    not refactorise: it keeps the block LDLᵀ factors of the last factorised ``Q`` (the *base*) and the
+    Sherman-Morrison corrections made since, ``Σ_f = Q_base⁻¹ - Σ_k s_k s_kᵀ``. A full factorisation
+    happens only when the base is stale (after a γ refresh, or for a state from
+    :func:`empty_unchecked`).
 
     Attributes:
         coef: ``(..., 5, nx, ny)`` operator stencil (the known wind and boundary).
@@ -352,6 +404,14 @@ class SBLState:
         gamma: ``(..., nx, ny)`` prior variances the next Gaussian posterior uses.
         n_updates: ``(...)`` int32 measurements added so far.
         post: the latest :class:`Posterior` (its ``gamma`` equals ``gamma`` above).
+        asa: ``(..., nx, ny)`` ``diag(A Σ_f Aᵀ)`` of the latest posterior (for ``Var(u)``).
+        p_inv, l: ``(..., nx, ny, ny)`` and ``(..., nx, 2ny, ny)`` block LDLᵀ factors of the base ``Q``.
+        chain: ``(..., m, nx, ny)`` Sherman-Morrison vectors ``s_k`` since the base (zeros after), with
+            ``m = min(prior_every, 8)``; a full chain forces a refactorisation.
+        chain_len: ``(...)`` int32 vectors used in ``chain``.
+        stale: ``(...)`` bool, the next posterior needs a full factorisation.
+        pending_cell, pending_value, pending: the measurement recorded by :func:`record_unchecked`
+            and not yet folded into ``post``.
         tau_s, tau_m, prior_every: static hyperparameters copied from the :class:`SBLConfig`.
     """
 
@@ -361,19 +421,101 @@ class SBLState:
     gamma: jax.Array
     n_updates: jax.Array
     post: Posterior
+    asa: jax.Array
+    p_inv: jax.Array
+    l: jax.Array
+    chain: jax.Array
+    chain_len: jax.Array
+    stale: jax.Array
+    pending_cell: jax.Array
+    pending_value: jax.Array
+    pending: jax.Array
     tau_s: float = flax.struct.field(pytree_node=False, default=SBLConfig.tau_s)
     tau_m: float = flax.struct.field(pytree_node=False, default=SBLConfig.tau_m)
     prior_every: int = flax.struct.field(pytree_node=False, default=SBLConfig.prior_every)
 
 
+def _blank(coef, gamma, config: SBLConfig, stale: bool) -> SBLState:
+    """A state with no measurements; factors, ``post`` and ``asa`` zero (to be filled by the caller)."""
+    nx, ny = gamma.shape[-2:]
+    batch = gamma.shape[:-2]
+    zeros = jnp.zeros_like(gamma)
+    return SBLState(
+        coef=coef,
+        counts=zeros,
+        sums=zeros,
+        gamma=gamma,
+        n_updates=jnp.zeros(batch, jnp.int32),
+        post=Posterior(zeros, zeros, zeros, zeros, gamma),
+        asa=zeros,
+        p_inv=jnp.zeros(batch + (nx, ny, ny), gamma.dtype),
+        l=jnp.zeros(batch + (nx, 2 * ny, ny), gamma.dtype),
+        chain=jnp.zeros(batch + (min(config.prior_every, _MAX_CHAIN), nx, ny), gamma.dtype),
+        chain_len=jnp.zeros(batch, jnp.int32),
+        stale=jnp.full(batch, stale),
+        pending_cell=jnp.zeros(batch + (2,), jnp.int32),
+        pending_value=jnp.zeros(batch, gamma.dtype),
+        pending=jnp.zeros(batch, bool),
+        tau_s=config.tau_s,
+        tau_m=config.tau_m,
+        prior_every=config.prior_every,
+    )
+
+
+def _refactor(state: SBLState) -> SBLState:
+    """The posterior by a full factorisation of the current ``Q``, which becomes the new base."""
+    f_mean, f_var, u_mean, u_var, asa, p_inv, l = _factor_posterior(
+        state.coef, state.counts, state.sums, state.gamma, state.tau_s, state.tau_m
+    )
+    return state.replace(
+        post=Posterior(f_mean, f_var, u_mean, u_var, state.gamma),
+        asa=asa,
+        p_inv=p_inv,
+        l=l,
+        chain=jnp.zeros_like(state.chain),
+        chain_len=jnp.zeros_like(state.chain_len),
+    )
+
+
+def _sherman_morrison(state: SBLState) -> SBLState:
+    """Folds the pending measurement into the posterior as a rank-one update of ``Q`` (one scenario).
+
+    With ``w = Σ_f e_c`` (from the base factors and the chain), ``β = τm / (1 + τm w_c)``:
+    ``μ += β (o - μ_c) w``, ``Var(f) -= β w²``, ``diag(A Σ_f Aᵀ) -= β (A w)²``; ``s = √β w`` joins the chain.
+    """
+    nx, ny = state.counts.shape[-2:]
+    cx, cy = state.pending_cell[0], state.pending_cell[1]
+    e = jax.nn.one_hot(cx * ny + cy, nx * ny, dtype=state.gamma.dtype).reshape(nx, ny)
+    w = _column(state.p_inv, state.l, e)
+    w = w - jnp.einsum("k,kxy->xy", state.chain[:, cx, cy], state.chain)
+    beta = state.tau_m / (1.0 + state.tau_m * w[cx, cy])
+    post = state.post
+    f_mean = post.f_mean + beta * (state.pending_value - post.f_mean[cx, cy]) * w
+    aw = apply_stencil(state.coef, w)
+    asa = state.asa - beta * aw**2
+    u_mean, u_var = _source_marginals(state.coef, f_mean, asa, state.gamma, state.tau_s)
+    slot = jnp.minimum(state.chain_len, state.chain.shape[0] - 1)
+    return state.replace(
+        post=Posterior(f_mean, post.f_var - beta * w**2, u_mean, u_var, state.gamma),
+        asa=asa,
+        chain=state.chain.at[slot].set(jnp.sqrt(beta) * w),
+        chain_len=state.chain_len + 1,
+    )
+
+
+def _fold(state: SBLState) -> SBLState:
+    """The posterior after the pending measurement, by refactorisation or rank-one update (one scenario)."""
+    full = state.stale | (state.chain_len >= state.chain.shape[0])
+    inc = _sherman_morrison(state)
+    return where_apply(full, _refactor, (state,), inc, chunk=1 / 16)
+
+
 @functools.partial(jax.jit, static_argnames=("shape", "boundary", "config"))
 def _init(wind, gamma, shape, boundary, config):
     coef = stencil(wind, shape, boundary)
-    zeros = jnp.zeros_like(gamma)
-    f_mean, f_var, u_mean, u_var = _gaussian_posterior(coef, zeros, zeros, gamma, config.tau_s, config.tau_m)
-    post = Posterior(f_mean, f_var, u_mean, u_var, gamma)
-    n = jnp.zeros(gamma.shape[:-2], jnp.int32)
-    return SBLState(coef, zeros, zeros, gamma, n, post, config.tau_s, config.tau_m, config.prior_every)
+    # The prior's Q = Aᵀ D⁻¹ A is the worst-conditioned base (no measurement pins any cell); the first
+    # update refactorises with its measurement in, as after a γ refresh.
+    return _refactor(_blank(coef, gamma, config, stale=True))
 
 
 def init(wind, shape, *, config: SBLConfig = SBLConfig(), gamma=None, boundary="dirichlet") -> SBLState:
@@ -411,8 +553,9 @@ def init(wind, shape, *, config: SBLConfig = SBLConfig(), gamma=None, boundary="
 def record_unchecked(state: SBLState, cell: jax.Array, value: jax.Array, valid=True) -> SBLState:
     """Adds one measurement to ``N`` and ``b`` without recomputing the posterior (``post`` goes stale).
 
-    Pair with :func:`recompute_unchecked`; the environment uses the split to choose, per scenario,
-    between a continuing and a freshly reset state before paying for one posterior.
+    Pair each call with one :func:`recompute_unchecked` (a second record before it makes the next
+    posterior a full refactorisation); the environment uses the split to choose, per scenario, between
+    a continuing and a freshly reset state before paying for one posterior.
     """
     shape = state.counts.shape[-2:]
     valid = jnp.asarray(valid)
@@ -422,37 +565,52 @@ def record_unchecked(state: SBLState, cell: jax.Array, value: jax.Array, valid=T
     counts = state.counts + hit
     sums = state.sums + jnp.where(hit, value[..., None, None], 0.0)
     n = state.n_updates + valid.astype(jnp.int32)
-    return state.replace(counts=counts, sums=sums, n_updates=n)
-
-
-def recompute_unchecked(state: SBLState, refresh=True) -> SBLState:
-    """The Gaussian posterior for the current ``N``, ``b``, ``γ``; then ``γ <- E[u²]`` where due.
-
-    ``γ`` is refreshed where ``refresh`` holds and the measurement count is a multiple of ``prior_every``.
-    """
-    f_mean, f_var, u_mean, u_var = _gaussian_posterior(
-        state.coef, state.counts, state.sums, state.gamma, state.tau_s, state.tau_m
+    cell = jnp.broadcast_to(jnp.asarray(cell, jnp.int32), state.pending_cell.shape)
+    return state.replace(
+        counts=counts,
+        sums=sums,
+        n_updates=n,
+        stale=state.stale | (state.pending & valid),
+        pending_cell=jnp.where(valid[..., None], cell, state.pending_cell),
+        pending_value=jnp.where(valid, value, state.pending_value),
+        pending=state.pending | valid,
     )
-    # γ is refreshed on every prior_every-th measurement (paper Sec. V-B: once every 5 steps).
-    due = jnp.asarray(refresh) & (state.n_updates % state.prior_every == 0)
-    gamma = jnp.where(due[..., None, None], u_mean**2 + u_var, state.gamma)
-    return state.replace(gamma=gamma, post=Posterior(f_mean, f_var, u_mean, u_var, gamma))
+
+
+def recompute_unchecked(state: SBLState) -> SBLState:
+    """Folds the recorded measurement into the Gaussian posterior; then ``γ <- E[u²]`` where due.
+
+    A scenario with nothing recorded is returned unchanged. ``γ`` is refreshed on every
+    ``prior_every``-th measurement (paper Sec. V-B: once every 5 steps), after its posterior, which
+    makes the next posterior a full refactorisation. Per scenario exactly one of the two posterior
+    routes runs under ``vmap`` (see :mod:`gsljax.batching`).
+    """
+    if state.n_updates.ndim:
+        return jax.vmap(recompute_unchecked)(state)
+    new = _fold(state)
+    due = state.n_updates % state.prior_every == 0
+    gamma = jnp.where(due, new.post.u_mean**2 + new.post.u_var, state.gamma)
+    new = new.replace(
+        gamma=gamma,
+        post=new.post.replace(gamma=gamma),
+        stale=due,
+        pending=jnp.zeros((), bool),
+    )
+    return jax.tree.map(lambda a, b: jnp.where(state.pending, a, b), new, state)
 
 
 def update_unchecked(state: SBLState, cell: jax.Array, value: jax.Array, valid=True) -> SBLState:
     """:func:`update` without input validation, for use inside jitted code (the environment)."""
-    return recompute_unchecked(record_unchecked(state, cell, value, valid), valid)
+    return recompute_unchecked(record_unchecked(state, cell, value, valid))
 
 
 def empty_unchecked(coef: jax.Array, gamma: jax.Array, config: SBLConfig) -> SBLState:
     """An :class:`SBLState` with no measurements for stencil ``coef`` ``(..., 5, nx, ny)``.
 
-    Its ``post`` is all zeros (not yet computed): record measurements, then :func:`recompute_unchecked`.
+    Its ``post`` is all zeros (not yet computed): record measurements, then :func:`recompute_unchecked`
+    (a full factorisation).
     """
-    zeros = jnp.zeros_like(gamma)
-    n = jnp.zeros(gamma.shape[:-2], jnp.int32)
-    post = Posterior(zeros, zeros, zeros, zeros, gamma)
-    return SBLState(coef, zeros, zeros, gamma, n, post, config.tau_s, config.tau_m, config.prior_every)
+    return _blank(coef, gamma, config, stale=True)
 
 
 _update_jit = jax.jit(update_unchecked)
@@ -463,14 +621,15 @@ def update(state: SBLState, cell, value, valid=True) -> SBLState:
 
     On every ``prior_every``-th measurement the prior variances are refreshed, ``γ <- E[u²]``, after the
     posterior is computed (so the returned posterior used the old ``γ`` and the next one uses the new).
-    Fixed shapes and branch-free: vmappable and usable inside ``jax.jit``/``lax.scan``.
+    Fixed shapes and branch-free: vmappable and usable inside ``jax.jit``/``lax.scan``. Between γ
+    refreshes the posterior is a Sherman-Morrison update of the last factorisation (exact, about a tenth
+    of a refactorisation's cost); under ``vmap`` only the scenarios due for a refactorisation pay for one.
 
     Args:
         state: an :class:`SBLState` from :func:`init` or :func:`update`.
         cell: ``(..., 2)`` integer cell ``(x, y)`` of the measurement.
         value: ``(...)`` measured concentration.
-        valid: ``(...)`` booleans; ``False`` leaves that scenario's state unchanged except the posterior,
-            which is recomputed identically.
+        valid: ``(...)`` booleans; ``False`` leaves that scenario's state unchanged.
 
     Returns:
         The new :class:`SBLState`.

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from gsljax import forward, inverse
-from tests.helpers import dense_posterior, dense_sbl, rel_err
+from tests.helpers import dense_incremental, dense_posterior, dense_sbl, rel_err
 
 FIELDS = ("f_mean", "f_var", "u_mean", "u_var", "gamma")
 
@@ -203,3 +203,58 @@ def test_float64_agrees_with_oracle_tightly():
     ref = dense_posterior(cells, vals, wind, shape, gamma, 100.0, 1e4)
     for k in FIELDS:
         assert rel_err(getattr(post, k), ref[k]) < 1e-9, k
+
+
+def test_rank_one_updates_match_dense_schedule_default_config():
+    # Default (float32-stressing) hyperparameters on the paper's grid: a 40-step walk with revisits.
+    # Between γ refreshes the posterior is a Sherman-Morrison update of the last factorisation.
+    rng = np.random.default_rng(3)
+    shape = (14, 14)
+    cfg = inverse.SBLConfig()
+    wind = np.array([0.7, -0.4])
+    pos, cells = np.array([7, 7]), []
+    for _ in range(40):
+        cells.append(pos.copy())
+        pos = np.clip(pos + [(1, 0), (-1, 0), (0, 1), (0, -1)][rng.integers(4)], 0, 13)
+    cells = np.array(cells)
+    u = np.zeros(shape)
+    u[4, 9], u[10, 3] = 0.8, 0.5
+    f = np.asarray(forward.solve(jnp.asarray(u), jnp.asarray(wind)))
+    vals = f[cells[:, 0], cells[:, 1]]
+    refs = dense_incremental(cells, vals, wind, shape, cfg.gamma0, cfg.tau_s, cfg.tau_m, cfg.prior_every)
+    state = inverse.init(jnp.asarray(wind), shape, config=cfg)
+    chain = []
+    for t in range(40):
+        state = inverse.update(state, jnp.asarray(cells[t]), vals[t])
+        chain.append(int(state.chain_len))
+        for k in ("f_mean", "f_var", "u_mean", "u_var"):
+            assert rel_err(getattr(state.post, k), refs[t][k]) < 2e-4, (t, k)
+    # One refactorisation per γ refresh, rank-one updates in between.
+    assert chain[:7] == [0, 1, 2, 3, 4, 0, 1]
+
+
+def test_vmapped_updates_with_mixed_phases_equal_loop():
+    # Scenarios skip measurements at random, so within the batch some are due for a refactorisation
+    # and others take a rank-one update on the same call (the where_apply batching rule).
+    rng = np.random.default_rng(8)
+    shape = (5, 6)
+    b, steps = 7, 14
+    cfg = inverse.SBLConfig(tau_s=100.0, tau_m=1e3, prior_every=3)
+    winds = rng.uniform(-1, 1, (b, 2))
+    cells = rng.integers(0, shape, (b, steps, 2))
+    vals = rng.uniform(0, 1, (b, steps))
+    valid = rng.uniform(size=(b, steps)) < 0.7
+    states = jax.vmap(lambda w: inverse.init(w, shape, config=cfg))(jnp.asarray(winds))
+    upd = jax.jit(jax.vmap(inverse.update_unchecked))
+    mixed = 0
+    for t in range(steps):
+        mixed += len(set(np.asarray(states.stale)[valid[:, t]].tolist())) > 1
+        states = upd(states, jnp.asarray(cells[:, t]), jnp.asarray(vals[:, t]), jnp.asarray(valid[:, t]))
+    assert mixed >= 3
+    for i in range(b):
+        s = inverse.init(jnp.asarray(winds[i]), shape, config=cfg)
+        for t in range(steps):
+            s = inverse.update(s, jnp.asarray(cells[i, t]), vals[i, t], valid=bool(valid[i, t]))
+        for k in FIELDS:
+            np.testing.assert_allclose(getattr(states.post, k)[i], getattr(s.post, k), rtol=2e-4, atol=1e-6)
+        assert int(states.n_updates[i]) == int(valid[i].sum())

@@ -5,7 +5,10 @@ step moves one cell, measures ``o_t = f[c_a[t]]`` and updates the SBL inverse mo
 ``prior_every`` measurements). The episode ends when the robot leaves the grid (reward -1, eq. 16),
 when every cell is visited, or after ``T_max`` moves.
 
-Implementation notes. Every step computes exactly one Gaussian posterior: on a step that ends the
+Implementation notes. Every step computes exactly one Gaussian posterior — a Sherman-Morrison update
+between γ refreshes, a refactorisation after one (gsljax.inverse) — and under ``vmap`` each
+environment pays only for the route it takes, and only ended episodes draw a scenario
+(gsljax.batching). On a step that ends the
 episode the environment resets inside ``step`` and the posterior it computes is the new episode's
 ``t = 0`` one. To make that possible an episode that ends by ``T_max`` or by covering the grid takes its
 last measurement normally (reward as usual) and is then *closed* by the following step, whatever its
@@ -23,6 +26,7 @@ import jax
 import jax.numpy as jnp
 
 from gsljax import forward, inverse, scenario
+from gsljax.batching import where_apply
 from gsljax.env.observations import OBSERVATIONS
 from gsljax.env.rewards import REWARDS, StepInfo
 from gsljax.grid import MOVES, cell_mask, check_positive
@@ -243,19 +247,19 @@ class GasSourceEnv:
         fresh = ~jnp.any(state.visited & hit)
         sbl_cont = inverse.record_unchecked(state.sbl, pos, value)
 
-        # RESET: the next episode's scenario and start measurement.
-        scen_new, value_new, sbl_new = self._new_episode(k_reset, params)
-
-        pick = lambda a, b: jax.tree.map(lambda x, y: jnp.where(done, x, y), a, b)  # noqa: E731
-        sbl = inverse.recompute_unchecked(pick(sbl_new, sbl_cont))
-        scen = pick(scen_new, state.scenario)
+        # RESET where done: the next episode's scenario and start measurement. Under vmap only the
+        # environments whose episode ended draw one (gsljax.batching.where_apply).
+        scen, value_new, sbl = where_apply(
+            done, self._new_episode, (k_reset, params), (state.scenario, value, sbl_cont), chunk=1 / 16
+        )
+        sbl = inverse.recompute_unchecked(sbl)
         error = self._error(scen, sbl.post)
 
         info = StepInfo(value, fresh, state.scenario.u[pos[0], pos[1]], state.error, error)
         reward = jnp.where(done, jnp.where(left, params.leave_penalty, 0.0), self._reward.fn(info, params)).astype(
             state.ep_return.dtype
         )
-        hit_new = cell_mask(scen_new.start, cfg.shape)
+        hit_new = cell_mask(scen.start, cfg.shape)
         visited = jnp.where(done, hit_new, state.visited | hit)
         measured = jnp.where(done, jnp.where(hit_new, value_new, 0.0), jnp.where(hit, value, state.measured))
         t = jnp.where(done, 0, state.t + 1)
@@ -263,7 +267,7 @@ class GasSourceEnv:
         ep_return = state.ep_return + reward
         new_state = EnvState(
             scenario=scen,
-            pos=jnp.where(done, scen_new.start, pos),
+            pos=jnp.where(done, scen.start, pos),
             visited=visited,
             measured=measured,
             sbl=sbl,
