@@ -48,7 +48,9 @@ def where_apply(mask, fn, args: tuple, base, *, chunk: float = 0.25):
     def rule(axis_size, in_batched, mask, args, base):
         leaves, treedef = jax.tree.flatten((mask, args, base))
         flags = jax.tree.leaves(in_batched)
-        leaves = [x if bat else jnp.broadcast_to(x, (axis_size,) + jnp.shape(x)) for x, bat in zip(leaves, flags)]
+        leaves = [
+            x if bat else jnp.broadcast_to(x, (axis_size,) + jnp.shape(x)) for x, bat in zip(leaves, flags, strict=True)
+        ]
         mask, args, base = jax.tree.unflatten(treedef, leaves)
         out = _chunked(fn, mask, args, base, chunk)
         return out, jax.tree.map(lambda _: True, out)

@@ -69,7 +69,7 @@ def test_nested_vmap_and_disable_jit():
     with jax.disable_jit():
         eager = f(mask, x, y, base)
     for i in range(3):
-        want = _ref(mask[i], x[i], y[i], jax.tree.map(lambda a: a[i], base))
+        want = _ref(mask[i], x[i], y[i], jax.tree.map(lambda a, i=i: a[i], base))
         for k in want:
             np.testing.assert_allclose(got[k][i], want[k], rtol=1e-6, atol=1e-7)
             np.testing.assert_allclose(eager[k][i], want[k], rtol=1e-6, atol=1e-7)
