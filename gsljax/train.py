@@ -124,16 +124,17 @@ class TrainConfig:
 
 
 # The README's main job (`python -m gsljax.train` with no --config; = configs/default.yaml): the best agent
-# we have trained in about 15 minutes on the 2-core CPU. PPO on the compact observation with the model's
-# f_hat/u_hat/h channels learned fastest of what was tried; see README "Training agents".
+# we have trained in about 15 minutes on the 2-core CPU. PPO on the egocentric window of the model's
+# f_hat/u_hat/h channels beat Greedy within 0.1 M env steps; the agent-centred grid was the change that
+# mattered (compact_model plateaued at ~38 vs Greedy's 31); see README "Training agents".
 DEFAULT_RUN = {
-    "env": {"reward": "concentration", "observation": "compact_model"},
+    "env": {"reward": "concentration", "observation": "egocentric_model"},
     "algorithm": "ppo",
     "lr": 3e-4,
     "normalize_advantages": True,
     "num_envs": 256,
     "num_steps": 20,
-    "total_env_steps": 2_560_000,
+    "total_env_steps": 5_120_000,
     "updates_per_chunk": 20,
 }
 

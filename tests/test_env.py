@@ -47,10 +47,36 @@ def test_every_observation_shape_range_finite(name):
     elif name == "measurements":
         assert o.shape == (nx, ny)
         assert (o >= -0.5).all()
+    elif name.startswith("egocentric"):
+        r = max(nx, ny) // 2
+        assert o.shape == (2 * r + 1, 2 * r + 1, 6)
+        assert set(np.unique(o[..., 0])) <= {0.0, 1.0} and o[r, r, 0] == 1
+        assert (o[o[..., 0] == 0] == 0).all()  # nothing outside the grid
     else:
         assert o.shape[:2] == (nx, ny)
         assert (o[..., 1] >= 0).all() and (o[..., 1] <= 1).all()
         assert o[..., 2].sum() == 1
+
+
+def test_egocentric_window_by_hand():
+    env = GasSourceEnv(dataclasses.replace(SMALL, observation="egocentric_model"))
+    _, state = env.reset(jax.random.PRNGKey(5))
+    nx, ny = SMALL.shape
+    r = max(nx, ny) // 2
+    full = np.asarray(OBSERVATIONS["compact_model"](state, env.config))
+    for pos in [(0, 0), (nx - 1, 0), (2, ny - 1), (nx // 2, ny // 2)]:
+        s = state.replace(pos=jnp.array(pos, jnp.int32))
+        o = np.asarray(OBSERVATIONS["egocentric_model"](s, env.config))
+        for dx in range(-r, r + 1):
+            for dy in range(-r, r + 1):
+                x, y = pos[0] + dx, pos[1] + dy
+                cell = o[r + dx, r + dy]
+                if 0 <= x < nx and 0 <= y < ny:
+                    # Same channels as compact_model without the agent one-hot.
+                    np.testing.assert_allclose(cell[1:], full[x, y, [0, 1, 3, 4, 5]], rtol=1e-6)
+                    assert cell[0] == 1
+                else:
+                    assert (cell == 0).all()
 
 
 def test_measurements_and_image_by_hand():

@@ -9,7 +9,8 @@ markers: the one-pixel frame around the grid (the boundaries) and the agent, a l
 ``32 + 223·clip(v / conc_scale, 0, 1)``; source maps use the largest source strength as their scale.
 
 Compact observations are ``(nx, ny, channels)`` float32: ``O`` over ``conc_scale`` (unvisited -0.5),
-visited (0/1), agent (one-hot), and optionally model outputs.
+visited (0/1), agent (one-hot), and optionally model outputs. ``egocentric_model`` is the same information
+in a window centred on the agent.
 
 Adding an observation is one function plus one :data:`OBSERVATIONS` line.
 """
@@ -98,6 +99,36 @@ def compact_model(state, config) -> jax.Array:
     return jnp.stack(_compact_base(state, config) + extra, -1)
 
 
+def egocentric_model(state, config) -> jax.Array:
+    """``(2r+1, 2r+1, 6)`` with ``r = max(nx, ny) // 2``: a window centred on the agent.
+
+    Channels: inside the grid (0/1), ``O / conc_scale`` (-0.5 unvisited), visited, ``f̂ / conc_scale``,
+    ``û / max_strength``, ``h / max(h)``; every channel is 0 outside the grid. The agent is always the
+    centre cell, so a small network need not learn where it is (what :func:`compact_model` one-hot
+    encodes), and leaving the grid is visible as the edge of the inside channel.
+    """
+    post = state.sbl.post
+    nx, ny = state.visited.shape
+    r = max(nx, ny) // 2
+    h = post.f_var / jnp.maximum(jnp.max(post.f_var), 1e-12)
+    o = jnp.where(state.visited, state.measured / config.conc_scale, UNVISITED)
+    inside = jnp.ones_like(o)
+    grid = jnp.stack(
+        [
+            inside,
+            o,
+            state.visited.astype(o.dtype),
+            post.f_mean / config.conc_scale,
+            post.u_mean / config.scenario.max_strength,
+            h,
+        ],
+        -1,
+    )
+    padded = jnp.pad(grid, ((r, r), (r, r), (0, 0)))
+    # Padded cell (x + r, y + r) is cell (x, y): the window from the agent's cell is centred on it.
+    return jax.lax.dynamic_slice(padded, (state.pos[0], state.pos[1], 0), (2 * r + 1, 2 * r + 1, grid.shape[-1]))
+
+
 def compact_ground_truth(state, config) -> jax.Array:
     """``(nx, ny, 4)``: :func:`compact` plus the true ``f / conc_scale`` (GT agent)."""
     return jnp.stack(_compact_base(state, config) + [state.scenario.f / config.conc_scale], -1)
@@ -111,5 +142,6 @@ OBSERVATIONS = {
     "image_ground_truth": image_ground_truth,
     "compact": compact,
     "compact_model": compact_model,
+    "egocentric_model": egocentric_model,
     "compact_ground_truth": compact_ground_truth,
 }
