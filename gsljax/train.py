@@ -465,16 +465,34 @@ CSV_FIELDS = [
 ]
 
 
+def _tensorboard_writer(out: Path):
+    """A ``tensorboardX.SummaryWriter`` on ``out / "tensorboard"`` (the optional ``tensorboard`` extra)."""
+    try:
+        from tensorboardX import SummaryWriter
+    except ImportError as err:
+        raise ValueError("--tensorboard needs the tensorboardX package: pip install -e '.[tensorboard]'") from err
+    return SummaryWriter(str(out / "tensorboard"))
+
+
 def run(
-    config: TrainConfig, out: Path, *, resume: bool = False, progress: bool = True, stop_after: int | None = None
+    config: TrainConfig,
+    out: Path,
+    *,
+    resume: bool = False,
+    progress: bool = True,
+    stop_after: int | None = None,
+    tensorboard: bool = False,
 ) -> RunnerState:
     """Trains with checkpoints and a CSV log in ``out``; ``resume`` continues from the latest checkpoint.
 
-    ``stop_after`` ends after that many chunks of this call (to test resuming).
+    ``stop_after`` ends after that many chunks of this call (to test resuming). ``tensorboard`` also writes
+    every ``metrics.csv`` column as a scalar (step = env steps) under ``out / "tensorboard"``.
     """
     from tqdm.auto import tqdm
 
     from gsljax import evaluate
+
+    writer = _tensorboard_writer(out) if tensorboard else None
 
     if not resume and (out / "checkpoints").is_dir() and any((out / "checkpoints").iterdir()):
         raise ValueError(f"--out: {out} already holds a run; continue it with --resume {out} or pick another --out")
@@ -547,6 +565,11 @@ def run(
             "eval_E_source": e_src,
         }
         rows.append(row)
+        if writer is not None:
+            for k, v in row.items():
+                if k not in ("chunk", "env_steps") and np.isfinite(v):
+                    writer.add_scalar(f"train/{k}", v, row["env_steps"])
+            writer.flush()
         with open(csv_path, "w", newline="") as fh:
             w = csv.DictWriter(fh, CSV_FIELDS)
             w.writeheader()
@@ -563,6 +586,8 @@ def run(
         if stop_after is not None and done_chunks >= stop_after:
             break
     bar.close()
+    if writer is not None:
+        writer.close()
     return runner
 
 
@@ -642,6 +667,11 @@ def main(argv=None):
         action="store_true",
         help="call jax.distributed.initialize() first (one process per host; see README)",
     )
+    ap.add_argument(
+        "--tensorboard",
+        action="store_true",
+        help="also log the metrics to OUT/tensorboard (needs the 'tensorboard' extra: tensorboardX)",
+    )
     ap.add_argument("--quiet", action="store_true")
     args = ap.parse_args(argv)
     if args.distributed:
@@ -666,7 +696,7 @@ def main(argv=None):
     )
     t0 = time.perf_counter()
     try:
-        runner = run(cfg, out, resume=bool(args.resume), progress=not args.quiet)
+        runner = run(cfg, out, resume=bool(args.resume), progress=not args.quiet, tensorboard=args.tensorboard)
     except ValueError as err:
         ap.error(str(err))
     print(f"trained in {time.perf_counter() - t0:.0f} s")

@@ -223,3 +223,38 @@ def test_vmapped_seeds_equal_separate_runs(tmp_path):
             np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-4, atol=1e-6)
     a0, a1 = (jax.tree.leaves(p)[0] for p in train.seed_params(both.train_state.params, 2))
     assert not np.allclose(a0, a1)
+
+
+def _read_events(path: Path):
+    """Scalars of a TensorBoard event file, parsed from its TFRecord framing (length, crc, data, crc)."""
+    import struct
+
+    from tensorboardX.proto import event_pb2
+
+    out = {}
+    data = path.read_bytes()
+    i = 0
+    while i < len(data):
+        (n,) = struct.unpack("<Q", data[i : i + 8])
+        ev = event_pb2.Event.FromString(data[i + 12 : i + 12 + n])
+        i += 12 + n + 4
+        for v in ev.summary.value:
+            out.setdefault(v.tag, []).append((ev.step, v.simple_value))
+    return out
+
+
+def test_tensorboard_logs_the_csv_metrics(tmp_path):
+    pytest.importorskip("tensorboardX")
+    out = tmp_path / "run"
+    cfg = train.load_config(None, TINY + ["total_env_steps=1000", "updates_per_chunk=2", "eval_episodes=0"])
+    train.run(cfg, out, progress=False, tensorboard=True)
+    rows = list(csv.DictReader(open(out / "metrics.csv")))
+    files = list((out / "tensorboard").glob("events.out.tfevents.*"))
+    assert len(files) == 1
+    scalars = _read_events(files[0])
+    assert len(rows) >= 2
+    for key in ("mean_return", "loss", "entropy", "steps_per_s"):
+        got = scalars[f"train/{key}"]
+        assert [s for s, _ in got] == [int(r["env_steps"]) for r in rows]
+        np.testing.assert_allclose([v for _, v in got], [float(r[key]) for r in rows], rtol=1e-6)
+    assert "train/eval_E_source" not in scalars  # NaN (no running evaluation) is not logged
