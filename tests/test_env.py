@@ -49,7 +49,7 @@ def test_every_observation_shape_range_finite(name):
         assert (o >= -0.5).all()
     elif name.startswith("egocentric"):
         r = max(nx, ny) // 2
-        assert o.shape == (2 * r + 1, 2 * r + 1, 6)
+        assert o.shape == (2 * r + 1, 2 * r + 1, 6 if name == "egocentric_model" else 4)
         assert set(np.unique(o[..., 0])) <= {0.0, 1.0} and o[r, r, 0] == 1
         assert (o[o[..., 0] == 0] == 0).all()  # nothing outside the grid
     else:
@@ -67,6 +67,8 @@ def test_egocentric_window_by_hand():
     for pos in [(0, 0), (nx - 1, 0), (2, ny - 1), (nx // 2, ny // 2)]:
         s = state.replace(pos=jnp.array(pos, jnp.int32))
         o = np.asarray(OBSERVATIONS["egocentric_model"](s, env.config))
+        gt = np.asarray(OBSERVATIONS["egocentric_ground_truth"](s, env.config))
+        assert (gt[o[..., 0] == 0] == 0).all()
         for dx in range(-r, r + 1):
             for dy in range(-r, r + 1):
                 x, y = pos[0] + dx, pos[1] + dy
@@ -75,6 +77,7 @@ def test_egocentric_window_by_hand():
                     # Same channels as compact_model without the agent one-hot.
                     np.testing.assert_allclose(cell[1:], full[x, y, [0, 1, 3, 4, 5]], rtol=1e-6)
                     assert cell[0] == 1
+                    np.testing.assert_allclose(gt[r + dx, r + dy, 3], state.scenario.f[x, y] / SMALL.conc_scale, rtol=1e-6)
                 else:
                     assert (cell == 0).all()
 

@@ -99,6 +99,17 @@ def compact_model(state, config) -> jax.Array:
     return jnp.stack(_compact_base(state, config) + extra, -1)
 
 
+def _window(channels, state) -> jax.Array:
+    """``(2r+1, 2r+1, k+1)``, ``r = max(nx, ny) // 2``: an inside-the-grid channel and ``channels``
+    ``(nx, ny, k)`` in the window centred on the agent, zeros off the grid."""
+    nx, ny = state.visited.shape
+    r = max(nx, ny) // 2
+    grid = jnp.concatenate([jnp.ones((nx, ny, 1), channels.dtype), channels], -1)
+    padded = jnp.pad(grid, ((r, r), (r, r), (0, 0)))
+    # Padded cell (x + r, y + r) is cell (x, y): the window from the agent's cell is centred on it.
+    return jax.lax.dynamic_slice(padded, (state.pos[0], state.pos[1], 0), (2 * r + 1, 2 * r + 1, grid.shape[-1]))
+
+
 def egocentric_model(state, config) -> jax.Array:
     """``(2r+1, 2r+1, 6)`` with ``r = max(nx, ny) // 2``: a window centred on the agent.
 
@@ -107,26 +118,15 @@ def egocentric_model(state, config) -> jax.Array:
     centre cell, so a small network need not learn where it is (what :func:`compact_model` one-hot
     encodes), and leaving the grid is visible as the edge of the inside channel.
     """
-    post = state.sbl.post
-    nx, ny = state.visited.shape
-    r = max(nx, ny) // 2
-    h = post.f_var / jnp.maximum(jnp.max(post.f_var), 1e-12)
-    o = jnp.where(state.visited, state.measured / config.conc_scale, UNVISITED)
-    inside = jnp.ones_like(o)
-    grid = jnp.stack(
-        [
-            inside,
-            o,
-            state.visited.astype(o.dtype),
-            post.f_mean / config.conc_scale,
-            post.u_mean / config.scenario.max_strength,
-            h,
-        ],
-        -1,
-    )
-    padded = jnp.pad(grid, ((r, r), (r, r), (0, 0)))
-    # Padded cell (x + r, y + r) is cell (x, y): the window from the agent's cell is centred on it.
-    return jax.lax.dynamic_slice(padded, (state.pos[0], state.pos[1], 0), (2 * r + 1, 2 * r + 1, grid.shape[-1]))
+    full = compact_model(state, config)
+    return _window(full[..., jnp.array([0, 1, 3, 4, 5])], state)
+
+
+def egocentric_ground_truth(state, config) -> jax.Array:
+    """``(2r+1, 2r+1, 4)``: inside, ``O / conc_scale``, visited and the true ``f / conc_scale`` in the
+    agent-centred window of :func:`egocentric_model` (the GT agent's information)."""
+    full = compact_ground_truth(state, config)
+    return _window(full[..., jnp.array([0, 1, 3])], state)
 
 
 def compact_ground_truth(state, config) -> jax.Array:
@@ -143,5 +143,6 @@ OBSERVATIONS = {
     "compact": compact,
     "compact_model": compact_model,
     "egocentric_model": egocentric_model,
+    "egocentric_ground_truth": egocentric_ground_truth,
     "compact_ground_truth": compact_ground_truth,
 }
