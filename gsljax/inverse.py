@@ -495,17 +495,26 @@ def _sherman_morrison(state: SBLState) -> SBLState:
     asa = state.asa - beta * aw**2
     u_mean, u_var = _source_marginals(state.coef, f_mean, asa, state.gamma, state.tau_s)
     slot = jnp.minimum(state.chain_len, state.chain.shape[0] - 1)
+    # Nothing pending: the same state (the factors are passed through untouched either way).
+    on = state.pending
+    keep = lambda new, old: jnp.where(on, new, old)  # noqa: E731
     return state.replace(
-        post=Posterior(f_mean, post.f_var - beta * w**2, u_mean, u_var, state.gamma),
-        asa=asa,
-        chain=state.chain.at[slot].set(jnp.sqrt(beta) * w),
-        chain_len=state.chain_len + 1,
+        post=Posterior(
+            keep(f_mean, post.f_mean),
+            keep(post.f_var - beta * w**2, post.f_var),
+            keep(u_mean, post.u_mean),
+            keep(u_var, post.u_var),
+            state.gamma,
+        ),
+        asa=keep(asa, state.asa),
+        chain=state.chain.at[slot].set(keep(jnp.sqrt(beta) * w, state.chain[slot])),
+        chain_len=state.chain_len + on.astype(jnp.int32),
     )
 
 
 def _fold(state: SBLState) -> SBLState:
     """The posterior after the pending measurement, by refactorisation or rank-one update (one scenario)."""
-    full = state.stale | (state.chain_len >= state.chain.shape[0])
+    full = state.pending & (state.stale | (state.chain_len >= state.chain.shape[0]))
     inc = _sherman_morrison(state)
     return where_apply(full, _refactor, (state,), inc, chunk=1 / 16)
 
@@ -587,16 +596,17 @@ def recompute_unchecked(state: SBLState) -> SBLState:
     """
     if state.n_updates.ndim:
         return jax.vmap(recompute_unchecked)(state)
+    # Without a pending measurement _fold returns the state as it was (no tree-wide select over the
+    # factors, which would copy them on every step).
     new = _fold(state)
-    due = state.n_updates % state.prior_every == 0
+    due = state.pending & (state.n_updates % state.prior_every == 0)
     gamma = jnp.where(due, new.post.u_mean**2 + new.post.u_var, state.gamma)
-    new = new.replace(
+    return new.replace(
         gamma=gamma,
         post=new.post.replace(gamma=gamma),
-        stale=due,
-        pending=jnp.zeros((), bool),
+        stale=jnp.where(state.pending, due, state.stale),
+        pending=jnp.zeros_like(state.pending),
     )
-    return jax.tree.map(lambda a, b: jnp.where(state.pending, a, b), new, state)
 
 
 def update_unchecked(state: SBLState, cell: jax.Array, value: jax.Array, valid=True) -> SBLState:

@@ -77,7 +77,9 @@ def test_egocentric_window_by_hand():
                     # Same channels as compact_model without the agent one-hot.
                     np.testing.assert_allclose(cell[1:], full[x, y, [0, 1, 3, 4, 5]], rtol=1e-6)
                     assert cell[0] == 1
-                    np.testing.assert_allclose(gt[r + dx, r + dy, 3], state.scenario.f[x, y] / SMALL.conc_scale, rtol=1e-6)
+                    np.testing.assert_allclose(
+                        gt[r + dx, r + dy, 3], state.scenario.f[x, y] / SMALL.conc_scale, rtol=1e-6
+                    )
                 else:
                     assert (cell == 0).all()
 
