@@ -1,6 +1,7 @@
 """The trainer: GAE and the loss by hand, learning on a tiny grid, no recompiles, resume equality, configs, CLI."""
 
 import csv
+import dataclasses
 import json
 from pathlib import Path
 
@@ -145,6 +146,16 @@ def test_shipped_agent_configs_load():
     for p in paths:
         cfg = train.load_config(str(p))
         assert cfg.total_env_steps > 0
+    # The Table 1 agents of the README: the default run with another reward (and, for GT, observation).
+    default = train.load_config(None, base=train.DEFAULT_RUN)
+    ego = sorted((ROOT / "configs" / "egocentric").glob("*.yaml"))
+    assert {p.stem for p in ego} == {"concentration", "sources", "model_free", "uncertainty", "ground_truth"}
+    for p in ego:
+        cfg = train.load_config(str(p))
+        assert cfg.env.reward == p.stem and cfg.total_env_steps == 1_536_000
+        gt = p.stem == "ground_truth"
+        assert cfg.env.observation == ("egocentric_ground_truth" if gt else "egocentric_model")
+        assert dataclasses.replace(cfg, env=default.env, total_env_steps=default.total_env_steps) == default
 
 
 def test_cli_end_to_end(tmp_path, capsys):
