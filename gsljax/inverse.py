@@ -249,7 +249,7 @@ def _gaussian_posterior(coef, counts, sums, gamma, tau_s: float, tau_m: float):
 def _column(p_inv, l, e):
     """``Q⁻¹ e`` from the block LDLᵀ factors of :func:`_factor_posterior`; ``e`` ``(..., nx, ny)``.
 
-    Two sweeps of small matrix-vector products over the lines, about ``6 · nx · ny²`` flops. Unrolled
+    Two sweeps of small matrix-vector products over the lines, about ``10 · nx · ny²`` flops. Unrolled
     over the lines (``nx`` is static): a ``scan`` would transpose the factors to line-major order under
     ``vmap`` on every call (measured 18 µs vs 11 µs per scenario at batch 1024 on 14 × 14).
     """
