@@ -102,7 +102,8 @@ def make_rollout(env: GasSourceEnv, policy: Callable, chunk: int):
 
     @jax.jit
     def advance(carry, t0, params, policy_params):
-        return jax.lax.scan(lambda c, t: one(c, t, params, policy_params), carry, t0 + jnp.arange(chunk))
+        steps = jnp.asarray(t0, jnp.int32) + jnp.arange(chunk, dtype=jnp.int32)
+        return jax.lax.scan(lambda c, t: one(c, t, params, policy_params), carry, steps)
 
     return start, advance
 

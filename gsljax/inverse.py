@@ -236,8 +236,15 @@ def _factor_posterior(coef, counts, sums, gamma, tau_s: float, tau_m: float):
 
 
 def _source_marginals(coef, f_mean, asa, gamma, tau_s):
-    """``E[u] = Γ D⁻¹ A μ_f`` and ``Var(u) = γ/(1 + τs γ) + (γ/d)² diag(A Σ_f Aᵀ)`` (MODEL.md §5b)."""
-    ratio = gamma / (gamma + 1.0 / tau_s)
+    """``E[u] = Γ D⁻¹ A μ_f`` and ``Var(u) = γ/(1 + τs γ) + (γ/d)² diag(A Σ_f Aᵀ)`` (MODEL.md §5b).
+
+    ``A Σ_f Aᵀ = (D⁻¹ + A⁻ᵀ M A⁻¹)⁻¹`` lies between 0 and ``D`` (Loewner order), so its diagonal is
+    clipped to ``[0, d]``: float32 round-off in the stencil quadratic form must not make ``Var(u)``
+    negative (then ``γ = E[u²]`` would turn negative and the next factorisation indefinite).
+    """
+    d = gamma + 1.0 / tau_s
+    ratio = gamma / d
+    asa = jnp.clip(asa, 0.0, d)
     return ratio * apply_stencil(coef, f_mean), gamma / (1.0 + tau_s * gamma) + ratio**2 * asa
 
 
@@ -294,6 +301,24 @@ def _estimate(cells, values, mask, wind, gamma, shape, boundary, config):
 
     _, posts = jax.lax.scan(body, gamma, None, length=config.iterations)
     return jax.tree.map(lambda a: a[-1], posts)
+
+
+# Largest grid side the float32 posterior is accurate on. The banded form factorises Q = Aᵀ D⁻¹ A + M,
+# whose condition number grows like side⁴ · max(d)/min(d); measured against float64 on one-shot estimates
+# from random walks (30 SBL iterations): worst-case-of-90 % relative error of f_mean 1e-4 at 14 × 14, 8e-3 at
+# 16 × 16, 0.12 at 18 × 18, NaN posteriors at 20 × 20 (README "Model choices").
+FLOAT32_MAX_SIDE = 15
+
+
+def check_precision(shape: tuple[int, int], dtype) -> None:
+    """Raises ``ValueError`` when ``dtype`` is too coarse for an accurate posterior on ``shape``."""
+    if jnp.dtype(dtype) != jnp.float64 and max(shape) > FLOAT32_MAX_SIDE:
+        raise ValueError(
+            f"shape {tuple(shape)}: the {jnp.dtype(dtype).name} inverse model is ill-conditioned beyond "
+            f"{FLOAT32_MAX_SIDE} cells a side (its posterior goes wrong, then NaN, at 18-20); run in float64: "
+            "set JAX_ENABLE_X64=1 in the environment (or jax.config.update('jax_enable_x64', True) before "
+            "creating arrays) and pass float64 inputs"
+        )
 
 
 def _check_measurements(cells, values, mask, shape):
@@ -377,6 +402,7 @@ def estimate(
     values = jnp.broadcast_to(values, batch + (t,)).astype(dtype)
     mask = jnp.broadcast_to(mask, batch + (t,))
     w = jnp.broadcast_to(w, batch + (2,)).astype(dtype)
+    check_precision(shape, dtype)
     g = _check_gamma(gamma, shape, dtype, batch)
     if g is None:
         g = jnp.full(batch + shape, config.gamma0, dtype)
@@ -553,6 +579,7 @@ def init(wind, shape, *, config: SBLConfig = SBLConfig(), gamma=None, boundary="
     shape = check_shape(shape)
     b = Boundary.parse(boundary)
     w = check_wind(wind, b)
+    check_precision(shape, w.dtype)
     g = _check_gamma(gamma, shape, w.dtype, w.shape[:-1])
     if g is None:
         g = jnp.full(w.shape[:-1] + shape, config.gamma0, w.dtype)

@@ -35,3 +35,28 @@ def inverse_no_pivot(m: jax.Array) -> jax.Array:
         a = a.at[:, k].set(-col * piv)
         a = a.at[k, k].set(piv)
     return jnp.moveaxis(jnp.moveaxis(a, 0, -1), 0, -1)
+
+
+def solve_spd_unrolled(m: jax.Array, b: jax.Array) -> jax.Array:
+    """``m⁻¹ b`` for one small symmetric positive definite ``m`` ``(n, n)``, ``b`` ``(n,)``.
+
+    An unrolled Cholesky factorisation and two triangular sweeps, written element by element so that
+    under ``vmap`` every operation is one vector operation across the batch (for ``n`` up to ~8 this is
+    several times faster on CPU than XLA's batched ``solve``).
+    """
+    n = b.shape[-1]
+    low = [[None] * n for _ in range(n)]
+    inv_diag = [None] * n
+    for j in range(n):
+        d = m[j, j] - sum(low[j][k] * low[j][k] for k in range(j))
+        low[j][j] = jnp.sqrt(d)
+        inv_diag[j] = 1.0 / low[j][j]
+        for i in range(j + 1, n):
+            low[i][j] = (m[i, j] - sum(low[i][k] * low[j][k] for k in range(j))) * inv_diag[j]
+    y = [None] * n
+    for i in range(n):
+        y[i] = (b[i] - sum(low[i][k] * y[k] for k in range(i))) * inv_diag[i]
+    x = [None] * n
+    for i in reversed(range(n)):
+        x[i] = (y[i] - sum(low[k][i] * x[k] for k in range(i + 1, n))) * inv_diag[i]
+    return jnp.stack(x)

@@ -1,4 +1,4 @@
-"""Scores of an estimate: EMD of source maps (OTT Sinkhorn), L1/L2 errors, episode scores (eqs. 17-18)."""
+"""Scores of an estimate: EMD of source maps (OTT Sinkhorn or exact dual), L1/L2 errors, episode scores (eqs. 17-18)."""
 
 from __future__ import annotations
 
@@ -12,6 +12,7 @@ from ott.problems.linear import linear_problem
 from ott.solvers.linear import acceleration, sinkhorn
 
 from gsljax.grid import check_field, is_concrete
+from gsljax.linalg import solve_spd_unrolled
 
 # Sinkhorn settings, chosen against POT's exact solver (benchmarks/emd.py, README "Model choices"):
 # ε-scaling from 100 ε down to ε, over-relaxation (momentum 1.5) from the first iteration, and 100
@@ -24,6 +25,19 @@ EPS_INIT = 100.0
 EPS_DECAY = 0.8
 MOMENTUM = 1.5
 MOMENTUM_START = 0
+
+# The "dual" solver (a truth with at most TRUTH_SUPPORT cells): damped Newton on the entropic semi-dual in
+# the truth's k potentials, ε down a geometric ladder from DUAL_EPS_INIT to DUAL_EPSILON (DUAL_ITERATIONS
+# rungs of one Newton and one chord step), then the exact (unregularised) dual value of the last potentials.
+# Chosen against POT on the estimates Greedy episodes produce: 6 rungs p99 2.3 % relative error (floor 0.1
+# cell), 8 rungs 1.0 %, 5 rungs 4.2 %; OTT Sinkhorn at its defaults: 30 % there (its ~0.1-cell blur).
+DUAL_EPSILON = 1.0 / 32
+DUAL_ITERATIONS = 6
+DUAL_EPS_INIT = 1.0
+DUAL_STEP = 2.0  # largest potential change per Newton step, in units of the current ε
+DUAL_DAMPING = 1e-3  # Levenberg term (relative to 1/ε) on the Newton matrix
+SOLVERS = ("sinkhorn", "dual")
+_DEFAULTS = {"sinkhorn": (EPSILON, ITERATIONS), "dual": (DUAL_EPSILON, DUAL_ITERATIONS)}
 
 
 def _normalise(u: jax.Array) -> jax.Array:
@@ -68,24 +82,88 @@ def _round_to_feasible(p, a, b):
     return p + err_a[:, None] * err_b[None, :] / jnp.maximum(err_a.sum(), 1e-30)
 
 
-@functools.partial(jax.jit, static_argnames=("support", "epsilon", "iterations"))
-def _emd(u_est, u_true, support, epsilon, iterations):
+def _dual_schedule(epsilon, levels):
+    """ε of each rung: a geometric ladder from ``DUAL_EPS_INIT`` down to ``epsilon``."""
+    return np.geomspace(max(DUAL_EPS_INIT, epsilon), epsilon, levels)
+
+
+def _dual_cost(w, cost, a, epsilon, iterations):
+    """Exact-dual EMD of a truth with few cells: ``max_g Σ_i w_i g_i + Σ_j a_j min_i (c_ij - g_i)``.
+
+    The transport problem's dual with the estimate's potentials eliminated (the c-transform) has one
+    variable per truth cell (k ≤ 5). Its entropic smoothing (a log-sum-exp in place of the min) is smooth
+    and concave; damped Newton steps on it, with ε shrinking, bring ``g`` close to the maximiser. The value
+    returned is the *unregularised* dual at that ``g``: a lower bound on the exact EMD for any ``g`` (weak
+    duality), equal to it at the maximiser, so there is no entropic blur.
+
+    Args:
+        w: ``(k,)`` truth weights (sum 1; zeros for unused slots).
+        cost: ``(k, C)`` distances from the truth cells to every cell.
+        a: ``(C,)`` estimate weights (sum 1).
+    """
+    k = w.shape[0]
+    act = w > 0
+    logw = jnp.where(act, jnp.log(jnp.where(act, w, 1.0)), -1e9)
+    m = act.astype(a.dtype)
+    # The dual is invariant to adding a constant to every active g: this rank-one term fixes that
+    # direction without changing the step within the others (the gradient sums to zero over them).
+    gauge = m[:, None] * m[None, :] / jnp.sum(m)
+
+    def pieces(g, eps):
+        pi = jax.nn.softmax((g[:, None] - cost) / eps + logw[:, None], axis=0)  # (k, C) share of cell j
+        pa = pi * a[None, :]  # the plan with the estimate's marginal exact
+        rows = jnp.sum(pa, axis=1)
+        return pi, pa, rows, w - rows
+
+    def damped(g, dg, eps):
+        # A step changes no potential by more than DUAL_STEP·ε (the scale on which π moves).
+        big = jnp.max(jnp.abs(dg))
+        return g + dg * jnp.minimum(1.0, DUAL_STEP * eps / jnp.maximum(big, 1e-30))
+
+    def level(g, eps):
+        pi, pa, rows, grad = pieces(g, eps)
+        hess = (jnp.diag(rows) - pa @ pi.T) / eps  # minus the Hessian (positive semi-definite)
+        hess = hess + jnp.diag(jnp.where(act, DUAL_DAMPING / eps, 1.0)) + gauge
+        g = damped(g, solve_spd_unrolled(hess, grad), eps)
+        # Second step of the rung: the same matrix (a chord step), new gradient; saves the k×k×C product.
+        _, _, _, grad = pieces(g, eps)
+        return damped(g, solve_spd_unrolled(hess, grad), eps), None
+
+    sched = jnp.asarray(_dual_schedule(epsilon, iterations), a.dtype)
+    g, _ = jax.lax.scan(level, jnp.zeros(k, a.dtype), sched)
+    hard = jnp.min(jnp.where(act[:, None], cost - g[:, None], jnp.inf), axis=0)
+    return jnp.sum(w * g) + jnp.sum(a * hard)
+
+
+@functools.partial(jax.jit, static_argnames=("support", "epsilon", "iterations", "solver"))
+def _emd(u_est, u_true, support, epsilon, iterations, solver="sinkhorn"):
     nx, ny = u_est.shape[-2:]
     coords = jnp.stack(jnp.meshgrid(jnp.arange(nx), jnp.arange(ny), indexing="ij"), -1)
     coords = coords.reshape(nx * ny, 2).astype(u_est.dtype)
     est = _normalise(u_est.reshape(u_est.shape[:-2] + (nx * ny,)))
     true = _normalise(u_true.reshape(u_true.shape[:-2] + (nx * ny,)))
+    # Cell-to-cell distances, a compile-time constant (C × C), gathered by rows below.
+    dist = jnp.asarray(
+        np.hypot(*(np.indices((nx, ny)).reshape(2, -1)[:, :, None] - np.indices((nx, ny)).reshape(2, -1)[:, None, :])),
+        u_est.dtype,
+    )
     if support is None:
 
         def one(a, b):
             return _sinkhorn_cost(coords, b, coords, a, epsilon, iterations)
 
-    else:
+    elif solver == "sinkhorn":
 
         def one(a, b):
             # The truth has at most `support` cells with mass: a (support × C) cost matrix suffices.
             w, idx = jax.lax.top_k(b, support)
             return _sinkhorn_cost(coords[idx], w, coords, a, epsilon, iterations)
+
+    else:
+
+        def one(a, b):
+            w, idx = jax.lax.top_k(b, support)
+            return _dual_cost(w, dist[idx], a, epsilon, iterations)
 
     batch = est.shape[:-1]
     flat = jax.vmap(one)(est.reshape(-1, nx * ny), true.reshape(-1, nx * ny))
@@ -97,23 +175,33 @@ def emd(
     u_true,
     *,
     truth_support: int | None = TRUTH_SUPPORT,
-    epsilon: float = EPSILON,
-    iterations: int = ITERATIONS,
+    solver: str = "sinkhorn",
+    epsilon: float | None = None,
+    iterations: int | None = None,
 ) -> jax.Array:
     """Earth mover's distance between two source maps (paper Sec. II-B, MODEL.md §6).
 
     The 1-Wasserstein distance, in cell units, between the non-negative parts of ``u_est`` and ``u_true``
-    normalised to unit mass (a map with no positive mass counts as uniform over the grid). Computed by
-    OTT's entropic Sinkhorn at a fixed iteration count, so it vmaps as a scan.
+    normalised to unit mass (a map with no positive mass counts as uniform over the grid). Both solvers
+    run a fixed number of iterations, so they vmap as a scan:
+
+    - ``"sinkhorn"`` (MODEL.md's convention): OTT's entropic Sinkhorn and the cost of its rounded plan, an
+      upper bound that carries an entropic blur of ~0.1 cell at the default ε (README "Model choices").
+    - ``"dual"``: for a truth with at most ``truth_support`` cells, damped Newton on the k-variable
+      semi-dual and its exact dual value (a lower bound, no blur): 3-5× faster than Sinkhorn and ~10×
+      closer to the exact EMD on the estimates episodes produce.
 
     Args:
         u_est: ``(..., nx, ny)`` estimated sources.
         u_true: ``(..., nx, ny)`` true sources; broadcast against ``u_est``.
         truth_support: the most cells with positive mass in ``u_true``; the transport problem is then
-            ``truth_support × C`` instead of ``C × C``. ``None`` for the general ``C × C`` problem.
-        epsilon: entropic regularisation in cell units (smaller is closer to exact and needs more
-            iterations).
-        iterations: Sinkhorn iterations.
+            ``truth_support × C`` instead of ``C × C``. ``None`` for the general ``C × C`` problem
+            (``"sinkhorn"`` only).
+        solver: ``"sinkhorn"`` or ``"dual"``.
+        epsilon: entropic regularisation in cell units (Sinkhorn: its ε, default 0.05; dual: the last
+            rung of its ε ladder, default 1/64). Smaller is closer to exact and needs more iterations.
+        iterations: Sinkhorn iterations (default 100), or the dual's ε rungs (default 6; two Newton-type
+            steps each).
 
     Returns:
         ``(...)`` distances.
@@ -130,11 +218,10 @@ def emd(
     batch = jnp.broadcast_shapes(u_est.shape[:-2], u_true.shape[:-2])
     u_est = jnp.broadcast_to(u_est, batch + u_est.shape[-2:])
     u_true = jnp.broadcast_to(u_true, batch + u_est.shape[-2:]).astype(u_est.dtype)
-    if not (isinstance(iterations, int) and iterations >= 1):
-        raise ValueError(f"iterations: must be an integer >= 1, got {iterations!r}")
-    if not (float(epsilon) > 0):
-        raise ValueError(f"epsilon: must be > 0, got {epsilon!r}")
+    epsilon, iterations = check_solver(solver, epsilon, iterations)
     c = u_est.shape[-1] * u_est.shape[-2]
+    if truth_support is None and solver == "dual":
+        raise ValueError("solver='dual' needs a truth_support (the truth's most cells with mass); use 'sinkhorn'")
     if truth_support is not None:
         if not (isinstance(truth_support, int) and truth_support >= 1):
             raise ValueError(f"truth_support: must be an integer >= 1 or None, got {truth_support!r}")
@@ -146,7 +233,26 @@ def emd(
                     f"u_true: has {int(n_pos.max())} cells with positive mass, more than "
                     f"truth_support={truth_support}; raise truth_support or pass None"
                 )
-    return _emd(u_est, u_true, truth_support, float(epsilon), iterations)
+            if n_pos.size and n_pos.min() == 0:
+                raise ValueError(
+                    "u_true: a map with no positive mass (uniform over the grid) does not fit truth_support; "
+                    "pass truth_support=None"
+                )
+    return _emd(u_est, u_true, truth_support, epsilon, iterations, solver)
+
+
+def check_solver(solver, epsilon=None, iterations=None) -> tuple[float, int]:
+    """Validates EMD solver settings and fills in the solver's defaults; returns ``(epsilon, iterations)``."""
+    if solver not in SOLVERS:
+        raise ValueError(f"solver: unknown EMD solver {solver!r}; choose one of {list(SOLVERS)}")
+    eps0, it0 = _DEFAULTS[solver]
+    epsilon = eps0 if epsilon is None else epsilon
+    iterations = it0 if iterations is None else iterations
+    if isinstance(iterations, bool) or not (isinstance(iterations, int | np.integer) and iterations >= 1):
+        raise ValueError(f"iterations: must be an integer >= 1, got {iterations!r}")
+    if isinstance(epsilon, bool) or not (isinstance(epsilon, int | float) and np.isfinite(epsilon) and epsilon > 0):
+        raise ValueError(f"epsilon: must be a finite number > 0, got {epsilon!r}")
+    return float(epsilon), int(iterations)
 
 
 def standard_error(a) -> float:

@@ -170,7 +170,7 @@ def test_every_reward_by_hand_on_a_scripted_episode(name):
             expect = 1.0 if fresh and u[tuple(cells[t])] > 0 else 0.0
         else:  # eqs. (11), (13), (15): max{-Δe + 0.1, 0.1} on unvisited cells, 0 on revisits
             expect = max(err[t - 1] - err[t] + 0.1, 0.1) if fresh else 0.0
-        tol = 0.02 if name == "sources" else 2e-3 * max(1.0, abs(expect))
+        tol = 5e-3 if name == "sources" else 2e-3 * max(1.0, abs(expect))
         assert abs(rewards[t - 1] - expect) < tol, (t, rewards[t - 1], expect)
     assert not all(abs(r) < 1e-9 for r in rewards[:-1]) or name == "ground_truth"
     if name == "concentration":
@@ -268,10 +268,11 @@ def test_noise_param_changes_measurements_only_when_set():
     assert float(s1.measured[x, y]) != float(s.scenario.f[x, y])
 
 
-def test_sources_error_is_the_metric():
-    env = GasSourceEnv(dataclasses.replace(SMALL, reward="sources"))
+@pytest.mark.parametrize("solver", ["dual", "sinkhorn"])
+def test_sources_error_is_the_metric(solver):
+    env = GasSourceEnv(dataclasses.replace(SMALL, reward="sources", emd_solver=solver))
     _, state = env.reset(jax.random.PRNGKey(4))
-    ref = metrics.emd(state.sbl.post.u_mean, state.scenario.u, truth_support=SMALL.scenario.max_sources)
+    ref = metrics.emd(state.sbl.post.u_mean, state.scenario.u, truth_support=SMALL.scenario.max_sources, solver=solver)
     np.testing.assert_allclose(float(state.error), float(ref), rtol=1e-5)
 
 
@@ -284,6 +285,8 @@ def test_sources_error_is_the_metric():
         ({"pixels_per_cell": 1.5}, "EnvConfig.pixels_per_cell"),
         ({"conc_scale": -1.0}, "EnvConfig.conc_scale"),
         ({"emd_epsilon": 0.0}, "EnvConfig.emd_epsilon"),
+        ({"emd_solver": "pot"}, "EnvConfig.emd_solver"),
+        ({"emd_iterations": 0}, "EnvConfig.emd_iterations"),
         ({"scenario": {"shape": (5, 5)}}, "EnvConfig.scenario"),
     ],
 )
@@ -303,3 +306,17 @@ def test_env_config_from_dict_rejects_unknown_keys():
         config_lib.from_dict(EnvConfig, {"inverse": {"tau": 1.0}}, where="env")
     with pytest.raises(ValueError, match="config: expected an EnvConfig"):
         GasSourceEnv({"t_max": 3})
+
+
+def test_a_grid_float32_cannot_solve_needs_float64():
+    cfg = EnvConfig(scenario=ScenarioConfig(shape=(20, 20)), observation="compact")
+    with pytest.raises(ValueError, match="JAX_ENABLE_X64"):
+        GasSourceEnv(cfg)
+    with jax.enable_x64(True):
+        env = GasSourceEnv(cfg)
+        obs, state = env.reset(jax.random.PRNGKey(0))
+        for t in range(3):
+            obs, state, reward, done, _ = env.step(jax.random.PRNGKey(t), state, t % 4)
+        assert state.sbl.post.f_mean.dtype == jnp.float64
+        assert all(bool(jnp.all(jnp.isfinite(x))) for x in jax.tree.leaves(state.sbl.post))
+        assert bool(jnp.all(state.sbl.post.f_var >= 0))

@@ -258,3 +258,29 @@ def test_vmapped_updates_with_mixed_phases_equal_loop():
         for k in FIELDS:
             np.testing.assert_allclose(getattr(states.post, k)[i], getattr(s.post, k), rtol=2e-4, atol=1e-6)
         assert int(states.n_updates[i]) == int(valid[i].sum())
+
+
+def test_float32_refuses_grids_it_cannot_solve_and_float64_solves_them():
+    """Beyond FLOAT32_MAX_SIDE the float32 factorisation goes wrong (NaN at 20 × 20): a clear error
+    instead, and the same code in float64 matches the dense oracle there."""
+    shape = (20, 20)
+    rng = np.random.default_rng(3)
+    u = np.zeros(shape)
+    u[5, 7], u[13, 12] = 0.8, 0.4
+    wind = np.array([0.6, -0.4])
+    f = np.asarray(forward.solve(jnp.asarray(u), jnp.asarray(wind)), np.float64)
+    cells = np.stack([rng.integers(0, 20, 60), rng.integers(0, 20, 60)], -1)
+    vals = f[cells[:, 0], cells[:, 1]]
+    with pytest.raises(ValueError, match="JAX_ENABLE_X64"):
+        inverse.estimate(jnp.asarray(cells), jnp.asarray(vals, jnp.float32), jnp.asarray(wind, jnp.float32), shape)
+    with pytest.raises(ValueError, match="JAX_ENABLE_X64"):
+        inverse.init(jnp.asarray(wind, jnp.float32), shape)
+    cfg = inverse.SBLConfig(iterations=6)
+    with jax.enable_x64(True):
+        post = inverse.estimate(
+            jnp.asarray(cells), jnp.asarray(vals, jnp.float64), jnp.asarray(wind, jnp.float64), shape, config=cfg
+        )
+        assert post.f_mean.dtype == jnp.float64
+    ref = dense_sbl(cells, vals, wind, shape, cfg.gamma0, cfg.tau_s, cfg.tau_m, cfg.iterations)
+    for k in FIELDS:
+        assert rel_err(getattr(post, k), ref[k]) < 1e-6, (k, rel_err(getattr(post, k), ref[k]))

@@ -1,12 +1,14 @@
 """EMD against POT's exact solver, L1/L2, episode scores by hand, and scenario sampling."""
 
+import functools
+
 import jax
 import jax.numpy as jnp
 import numpy as np
 import ot
 import pytest
 
-from gsljax import forward, metrics, scenario
+from gsljax import forward, inverse, metrics, scenario
 
 RNG = np.random.default_rng(0)
 SHAPE = (14, 14)
@@ -56,6 +58,40 @@ def test_emd_against_exact_pot():
     assert got[-2] < 0.1
 
 
+def test_emd_dual_is_a_tight_lower_bound_on_the_exact_value():
+    cases = _cases()
+    est = jnp.asarray(np.stack([c[0] for c in cases]))
+    true = jnp.asarray(np.stack([c[1] for c in cases]))
+    ref = np.array([_exact(e, t) for e, t in cases])
+    got = np.asarray(metrics.emd(est, true, solver="dual"))
+    # weak duality: any potentials give a value <= the exact EMD (float32 round-off aside)
+    assert np.all(got <= ref + 1e-4 * np.maximum(ref, 1.0)), (got - ref).max()
+    rel = (ref - got) / np.maximum(ref, 0.1)
+    assert np.percentile(rel, 99) <= 0.03, np.percentile(rel, 99)
+    assert abs(got[-2]) < 1e-3  # identical maps: exactly 0, no entropic blur
+    # more rungs of Newton steps converge further (the error with 12 rungs is far below that with 2)
+    err = [np.mean(ref - np.asarray(metrics.emd(est, true, solver="dual", iterations=n))) for n in (2, 12)]
+    assert err[1] < 0.2 * err[0] and err[1] < 1e-3, err
+
+
+def test_emd_on_inverse_model_estimates_dual_beats_sinkhorn():
+    """The estimates episodes produce (SBL posteriors along random walks): where Sinkhorn's blur shows."""
+    cfg = scenario.ScenarioConfig()
+    scen = jax.vmap(scenario.sample, (0, None))(jax.random.split(jax.random.PRNGKey(5), 24), cfg)
+    rng = np.random.default_rng(1)
+    steps = rng.integers(0, 4, (24, 80))
+    moves = np.array([[1, 0], [-1, 0], [0, 1], [0, -1]])
+    cells = np.clip(np.asarray(scen.start)[:, None] + np.cumsum(moves[steps], 1), 0, 13)
+    values = np.take_along_axis(np.asarray(scen.f).reshape(24, -1), cells[..., 0] * 14 + cells[..., 1], 1)
+    post = inverse.estimate(jnp.asarray(cells), jnp.asarray(values), scen.wind, SHAPE)
+    est, true = np.asarray(post.u_mean), np.asarray(scen.u)
+    ref = np.array([_exact(e, t) for e, t in zip(est, true, strict=True)])
+    dual = np.asarray(metrics.emd(post.u_mean, scen.u, solver="dual"))
+    sink = np.asarray(metrics.emd(post.u_mean, scen.u))
+    assert np.all(dual <= ref + 1e-4) and np.max(ref - dual) < 0.03, np.max(ref - dual)
+    assert np.max(np.abs(sink - ref)) > np.max(ref - dual)
+
+
 def test_emd_single_source_moved_by_d():
     a = np.zeros(SHAPE)
     a[3, 4] = 0.7
@@ -64,6 +100,8 @@ def test_emd_single_source_moved_by_d():
         b[3 + dx, 4 + dy] = 0.2
         d = float(metrics.emd(jnp.asarray(b), jnp.asarray(a)))
         assert d == pytest.approx(np.hypot(dx, dy), rel=0.01, abs=0.02)
+        d = float(metrics.emd(jnp.asarray(b), jnp.asarray(a), solver="dual"))
+        assert d == pytest.approx(np.hypot(dx, dy), rel=1e-5, abs=1e-5)
 
 
 def test_emd_symmetry_and_full_mode():
@@ -79,11 +117,45 @@ def test_emd_symmetry_and_full_mode():
 def test_emd_vmap_equals_loop():
     est = jnp.asarray(RNG.uniform(-0.2, 1, (4,) + SHAPE))
     true = jnp.asarray(np.stack([_truth(2) for _ in range(4)]))
-    batched = metrics.emd(est, true)
-    vm = jax.vmap(metrics.emd)(est, true)
-    loop = jnp.stack([metrics.emd(est[i], true[i]) for i in range(4)])
-    np.testing.assert_allclose(batched, loop, rtol=1e-5)
-    np.testing.assert_allclose(vm, loop, rtol=1e-5)
+    for solver in metrics.SOLVERS:
+        batched = metrics.emd(est, true, solver=solver)
+        vm = jax.vmap(functools.partial(metrics.emd, solver=solver))(est, true)
+        loop = jnp.stack([metrics.emd(est[i], true[i], solver=solver) for i in range(4)])
+        np.testing.assert_allclose(batched, loop, rtol=1e-5)
+        np.testing.assert_allclose(vm, loop, rtol=1e-5)
+
+
+def test_emd_dual_without_jit_on_a_tiny_grid():
+    est = RNG.uniform(-0.1, 1, (5, 4))
+    true = np.zeros((5, 4))
+    true[1, 1], true[3, 2] = 0.3, 0.9
+    coords = np.indices((5, 4)).reshape(2, -1).T.astype(float)
+    a = np.maximum(est, 0).ravel()
+    ref = ot.emd2(a / a.sum(), true.ravel() / true.sum(), ot.dist(coords, coords, metric="euclidean"))
+    with jax.disable_jit():
+        got = float(metrics.emd(jnp.asarray(est), jnp.asarray(true), solver="dual", iterations=8))
+    assert got == pytest.approx(ref, rel=1e-3, abs=1e-4)
+
+
+@pytest.mark.parametrize(
+    "kwargs, match",
+    [
+        ({"solver": "exact"}, "unknown EMD solver"),
+        ({"solver": "dual", "truth_support": None}, "needs a truth_support"),
+        ({"solver": "dual", "iterations": 0}, "iterations"),
+        ({"epsilon": float("nan")}, "epsilon"),
+        ({"epsilon": -1.0}, "epsilon"),
+    ],
+)
+def test_emd_rejects_bad_settings(kwargs, match):
+    t = jnp.asarray(_truth(2))
+    with pytest.raises(ValueError, match=match):
+        metrics.emd(t, t, **kwargs)
+
+
+def test_emd_rejects_a_truth_without_mass_under_a_support():
+    with pytest.raises(ValueError, match="no positive mass"):
+        metrics.emd(jnp.asarray(_truth(2)), jnp.zeros(SHAPE))
 
 
 def test_l1_l2():

@@ -25,7 +25,7 @@ import flax.struct
 import jax
 import jax.numpy as jnp
 
-from gsljax import forward, inverse, scenario
+from gsljax import forward, inverse, metrics, scenario
 from gsljax.batching import where_apply
 from gsljax.env.observations import OBSERVATIONS
 from gsljax.env.rewards import REWARDS, StepInfo
@@ -48,7 +48,10 @@ class EnvConfig:
         pixels_per_cell: image resolution ``p`` (image observations).
         conc_scale: concentration mapped to the top of the observation range (about the 99.9th percentile
             of cell concentrations under the default scenarios, 0.57).
-        emd_epsilon, emd_iterations: Sinkhorn settings of the sources reward (as :func:`gsljax.metrics.emd`).
+        emd_solver: EMD solver of the sources reward (eq. 12), ``"dual"`` (default: exact dual, ~30 µs a
+            step) or ``"sinkhorn"`` (OTT, MODEL.md's convention, ~170 µs and ~0.1 cell of entropic blur);
+            see :func:`gsljax.metrics.emd`.
+        emd_epsilon, emd_iterations: that solver's ε and iteration count; ``None`` for its defaults.
     """
 
     scenario: scenario.ScenarioConfig = scenario.ScenarioConfig()
@@ -58,15 +61,16 @@ class EnvConfig:
     observation: str = "image"
     pixels_per_cell: int = 4
     conc_scale: float = 0.6
-    emd_epsilon: float = 0.05
-    emd_iterations: int = 100
+    emd_solver: str = "dual"
+    emd_epsilon: float | None = None
+    emd_iterations: int | None = None
 
     def __post_init__(self):
         if not isinstance(self.scenario, scenario.ScenarioConfig):
             raise ValueError(f"EnvConfig.scenario: expected a ScenarioConfig, got {type(self.scenario).__name__}")
         if not isinstance(self.inverse, inverse.SBLConfig):
             raise ValueError(f"EnvConfig.inverse: expected an SBLConfig, got {type(self.inverse).__name__}")
-        for name in ("t_max", "pixels_per_cell", "emd_iterations"):
+        for name in ("t_max", "pixels_per_cell"):
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, int) or v < 1:
                 raise ValueError(f"EnvConfig.{name}: must be an integer >= 1, got {v!r}")
@@ -77,7 +81,10 @@ class EnvConfig:
                 f"EnvConfig.observation: unknown observation {self.observation!r}; choose one of {sorted(OBSERVATIONS)}"
             )
         check_positive("EnvConfig.conc_scale", self.conc_scale)
-        check_positive("EnvConfig.emd_epsilon", self.emd_epsilon)
+        try:
+            metrics.check_solver(self.emd_solver, self.emd_epsilon, self.emd_iterations)
+        except ValueError as err:
+            raise ValueError(f"EnvConfig.emd_{err}") from None
 
     @property
     def shape(self) -> tuple[int, int]:
@@ -146,6 +153,8 @@ class GasSourceEnv:
     def __init__(self, config: EnvConfig = EnvConfig()):
         if not isinstance(config, EnvConfig):
             raise ValueError(f"config: expected an EnvConfig, got {type(config).__name__}")
+        # The robot's inverse model runs in the default float dtype (float64 under JAX_ENABLE_X64=1).
+        inverse.check_precision(config.shape, jnp.result_type(float))
         self.config = config
         self._reward = REWARDS[config.reward]
         self._obs = OBSERVATIONS[config.observation]

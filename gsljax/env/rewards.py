@@ -72,8 +72,9 @@ def concentration_error(scen, post, config) -> jax.Array:
 
 
 def sources_error(scen, post, config) -> jax.Array:
-    """``EMD(û[t], u)`` (eq. 12), with the environment's Sinkhorn settings."""
-    return metrics._emd(post.u_mean, scen.u, config.scenario.max_sources, config.emd_epsilon, config.emd_iterations)
+    """``EMD(û[t], u)`` (eq. 12), with the environment's EMD solver settings."""
+    eps, iters = metrics.check_solver(config.emd_solver, config.emd_epsilon, config.emd_iterations)
+    return metrics._emd(post.u_mean, scen.u, config.scenario.max_sources, eps, iters, config.emd_solver)
 
 
 def uncertainty_error(scen, post, config) -> jax.Array:
