@@ -166,6 +166,10 @@ def _emd(u_est, u_true, support, epsilon, iterations, solver="sinkhorn"):
             return _dual_cost(w, dist[idx], a, epsilon, iterations)
 
     batch = est.shape[:-1]
+    if not batch:
+        # One pair (e.g. under the caller's vmap): no inner vmap over a batch of one, whose extra unit
+        # axis made the dual solver ~3x slower under an outer vmap.
+        return one(est, true)
     flat = jax.vmap(one)(est.reshape(-1, nx * ny), true.reshape(-1, nx * ny))
     return flat.reshape(batch)
 
