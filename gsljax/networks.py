@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import flax.linen as nn
 import jax
+import jax.numpy as jnp
 
 
 def _heads(x, num_actions):
@@ -31,6 +32,32 @@ class GridActorCritic(nn.Module):
         return _heads(x, self.num_actions)
 
 
+class PatchConv(nn.Module):
+    """A convolution with kernel = stride = ``patch`` and ``"SAME"`` padding, as one matmul on patches.
+
+    The same function and parameters (``kernel`` ``(p, p, c, features)``, ``bias``) as
+    ``nn.Conv(features, (p, p), strides=(p, p))``, computed by cutting the padded image into its
+    non-overlapping ``p × p`` patches: on this CPU XLA's convolution and above all its gradient are much
+    slower than the equivalent matmul (gradient of the image network 107 -> 82 µs per sample).
+    """
+
+    features: int
+    patch: int
+
+    @nn.compact
+    def __call__(self, x: jax.Array) -> jax.Array:
+        p = self.patch
+        h, w, c = x.shape[-3:]
+        oh, ow = -(-h // p), -(-w // p)
+        ph, pw = oh * p - h, ow * p - w  # "SAME": the smaller half of the padding before
+        x = jnp.pad(x, [(0, 0)] * (x.ndim - 3) + [(ph // 2, ph - ph // 2), (pw // 2, pw - pw // 2), (0, 0)])
+        x = x.reshape(x.shape[:-3] + (oh, p, ow, p, c))
+        x = jnp.swapaxes(x, -4, -3).reshape(x.shape[:-5] + (oh, ow, p * p * c))
+        kernel = self.param("kernel", nn.initializers.lecun_normal(), (p, p, c, self.features))
+        bias = self.param("bias", nn.initializers.zeros, (self.features,))
+        return x @ kernel.reshape(p * p * c, self.features) + bias
+
+
 class ImageActorCritic(nn.Module):
     """For ``(H, W, c)`` images in ``[0, 255]`` (the paper's ``I1`` and the Agent A/B/GT stacks).
 
@@ -47,7 +74,7 @@ class ImageActorCritic(nn.Module):
     @nn.compact
     def __call__(self, obs: jax.Array) -> tuple[jax.Array, jax.Array]:
         x = obs / 255.0
-        x = nn.relu(nn.Conv(self.channels, (self.patch, self.patch), strides=(self.patch, self.patch))(x))
+        x = nn.relu(PatchConv(self.channels, self.patch, name="Conv_0")(x))
         x = x.reshape(x.shape[:-3] + (-1,))
         for width in self.hidden:
             x = nn.relu(nn.Dense(width)(x))
@@ -74,4 +101,4 @@ def add_channel(obs: jax.Array, ndim: int) -> jax.Array:
     return obs[..., None] if ndim == 2 else obs
 
 
-__all__ = ["NETWORKS", "GridActorCritic", "ImageActorCritic", "add_channel", "for_observation"]
+__all__ = ["NETWORKS", "GridActorCritic", "ImageActorCritic", "PatchConv", "add_channel", "for_observation"]
