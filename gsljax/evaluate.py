@@ -26,7 +26,7 @@ import numpy as np
 import yaml
 
 from gsljax import config as config_lib
-from gsljax import metrics, policies
+from gsljax import inverse, metrics, policies
 from gsljax.env import EnvConfig, EnvParams, GasSourceEnv
 
 EVAL_STREAM = 0x0E7A1  # fold_in tag of the evaluation episodes
@@ -257,6 +257,8 @@ def main(argv=None):
             cfg = tcfg.env
         else:
             cfg = load_env_config(args.config, args.grid)
+        if inverse.enable_float64_if_needed(cfg.shape):
+            print(f"note: {cfg.shape[0]}x{cfg.shape[1]} needs the inverse model in float64; running in float64")
         # Scores do not depend on the reward; the cheapest one keeps the rollout fast.
         env = GasSourceEnv(dataclasses.replace(cfg, reward="model_free"))
         if args.checkpoint:

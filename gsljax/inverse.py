@@ -321,6 +321,18 @@ def check_precision(shape: tuple[int, int], dtype) -> None:
         )
 
 
+def enable_float64_if_needed(shape: tuple[int, int]) -> bool:
+    """For command-line entry points: turns on float64 (``jax_enable_x64``) when float32 cannot solve ``shape``.
+
+    Call before creating arrays; returns whether it switched. Library code instead raises (see
+    :func:`check_precision`), leaving the choice to the caller.
+    """
+    if max(shape) > FLOAT32_MAX_SIDE and not jax.config.read("jax_enable_x64"):
+        jax.config.update("jax_enable_x64", True)
+        return True
+    return False
+
+
 def _check_measurements(cells, values, mask, shape):
     cells = check_cells("cells", cells, shape)
     if cells.ndim < 2:

@@ -26,7 +26,7 @@ import yaml
 from flax.training.train_state import TrainState
 
 from gsljax import config as config_lib
-from gsljax import networks
+from gsljax import inverse, networks
 from gsljax.env import EnvConfig, GasSourceEnv
 from gsljax.grid import check_positive
 
@@ -689,6 +689,8 @@ def main(argv=None):
             cfg = load_config(args.config, args.set + ([f"seeds={args.seeds}"] if args.seeds else []), base=DEFAULT_RUN)
     except ValueError as err:
         ap.error(str(err))
+    if inverse.enable_float64_if_needed(cfg.env.shape):
+        print(f"note: {cfg.env.shape[0]}x{cfg.env.shape[1]} needs the inverse model in float64; running in float64")
     print(
         f"training {cfg.algorithm} on {cfg.env.shape[0]}x{cfg.env.shape[1]}, reward {cfg.env.reward}, "
         f"observation {cfg.env.observation}: {cfg.num_chunks} chunks of "

@@ -2,6 +2,7 @@
 
 import dataclasses
 import json
+from pathlib import Path
 
 import jax
 import jax.numpy as jnp
@@ -198,3 +199,20 @@ def test_cli_rejects_bad_configs(tmp_path, capsys, text, match):
     with pytest.raises(SystemExit):
         evaluate.main(["--config", str(bad), "--episodes", "2", "--out", str(tmp_path / "x.json")])
     assert match in capsys.readouterr().err
+
+
+def test_cli_runs_a_grid_float32_cannot_solve_in_float64(tmp_path):
+    """--grid 16 is beyond float32's reach: the CLI switches to float64 (in its own process) and scores."""
+    import subprocess
+    import sys
+
+    cfg = tmp_path / "short.yaml"
+    cfg.write_text("env:\n  t_max: 4\n")
+    out = tmp_path / "g16.json"
+    cmd = [sys.executable, "-m", "gsljax.evaluate", "--policy", "greedy", "--episodes", "2", "--grid", "16"]
+    cmd += ["--config", str(cfg), "--out", str(out), "--no-figures", "--quiet"]
+    res = subprocess.run(cmd, capture_output=True, text=True, timeout=600, cwd=Path(__file__).parent.parent)
+    assert res.returncode == 0, res.stderr[-2000:]
+    assert "running in float64" in res.stdout
+    r = json.loads(out.read_text())
+    assert r["config"]["scenario"]["shape"] == [16, 16] and np.isfinite(r["E_con"]["mean"])
