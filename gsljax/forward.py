@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import functools
+import math
 
 import jax
 import jax.numpy as jnp
@@ -121,8 +122,28 @@ def _line_blocks(coef: jax.Array):
     return t, east, west
 
 
+# Batches larger than this are solved a chunk at a time: the sweep's working set (the Schur inverses of a
+# chunk) then stays in cache. Measured at batch 1024 on 14 × 14: 40 µs per solve unchunked, 25 / 26 / 23 µs
+# with chunks of 64 / 128 / 256.
+_CHUNK = 256
+
+
 @functools.partial(jax.jit, static_argnames=("boundary",))
 def _solve(u: jax.Array, wind: jax.Array, boundary: Boundary) -> jax.Array:
+    batch = u.shape[:-2]
+    n = math.prod(batch)
+    if n <= _CHUNK:
+        return _block_thomas(u, wind, boundary)
+    chunks = -(-n // _CHUNK)
+    pad = chunks * _CHUNK - n  # padded scenarios solve u = 0 in still air (harmless, dropped below)
+    uf = jnp.pad(u.reshape((n,) + u.shape[-2:]), ((0, pad), (0, 0), (0, 0)))
+    wf = jnp.pad(wind.reshape(n, 2), ((0, pad), (0, 0)))
+    xs = (uf.reshape((chunks, _CHUNK) + u.shape[-2:]), wf.reshape(chunks, _CHUNK, 2))
+    f = jax.lax.map(lambda x: _block_thomas(x[0], x[1], boundary), xs)
+    return f.reshape((chunks * _CHUNK,) + u.shape[-2:])[:n].reshape(u.shape)
+
+
+def _block_thomas(u: jax.Array, wind: jax.Array, boundary: Boundary) -> jax.Array:
     # Block Thomas over x-lines: A is block tridiagonal with ny × ny tridiagonal diagonal blocks and
     # diagonal off-diagonal blocks. Cost nx · ny³; every Schur complement is an M-matrix, so no pivoting.
     nx, ny = u.shape[-2:]

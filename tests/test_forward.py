@@ -158,3 +158,18 @@ def test_large_grid_solves():
     f = forward.solve(u, jnp.array([0.5, 0.5]))
     assert bool(jnp.isfinite(f).all()) and float(f.min()) >= -1e-7
     assert float(jnp.abs(forward.residual(f, u, jnp.array([0.5, 0.5]))).max()) < 1e-4
+
+
+def test_large_batches_are_solved_in_chunks_equal_to_one_at_a_time():
+    """Batches above forward._CHUNK go through the chunked path, padded to whole chunks."""
+    rng = np.random.default_rng(4)
+    n = forward._CHUNK + 44  # one full chunk and a padded one (300 = 5 × 60 for the 2-d batch below)
+    u = jnp.asarray(rng.uniform(0, 1, (n, 6, 5)), jnp.float32)
+    w = jnp.asarray(rng.uniform(-1.5, 1.5, (n, 2)), jnp.float32)
+    f = forward.solve(u, w)
+    for i in (0, forward._CHUNK - 1, forward._CHUNK, n - 1):
+        np.testing.assert_allclose(f[i], forward.solve(u[i], w[i]), rtol=1e-5, atol=1e-6)
+    f2 = forward.solve(u.reshape(5, n // 5, 6, 5), w.reshape(5, n // 5, 2))
+    np.testing.assert_allclose(f2.reshape(f.shape), f, rtol=1e-6, atol=1e-7)
+    a = forward.operator_dense(np.asarray(w[-1], np.float64), (6, 5))
+    np.testing.assert_allclose(a @ np.asarray(f[-1], np.float64).ravel(), np.asarray(u[-1]).ravel(), atol=1e-4)
