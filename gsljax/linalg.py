@@ -41,8 +41,8 @@ def solve_spd_unrolled(m: jax.Array, b: jax.Array) -> jax.Array:
     """``m⁻¹ b`` for one small symmetric positive definite ``m`` ``(n, n)``, ``b`` ``(n,)``.
 
     An unrolled Cholesky factorisation and two triangular sweeps, written element by element so that
-    under ``vmap`` every operation is one vector operation across the batch (for ``n`` up to ~8 this is
-    several times faster on CPU than XLA's batched ``solve``).
+    under ``vmap`` every operation is one vector operation across the batch (in the dual EMD solver's
+    5 × 5 Newton systems: 53 vs 61 µs per pair with XLA's batched ``solve``, 18 steps, batch 1024).
     """
     n = b.shape[-1]
     low = [[None] * n for _ in range(n)]

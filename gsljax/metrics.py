@@ -29,8 +29,9 @@ MOMENTUM_START = 0
 # The "dual" solver (a truth with at most TRUTH_SUPPORT cells): damped Newton on the entropic semi-dual in
 # the truth's k potentials, ε down a geometric ladder from DUAL_EPS_INIT to DUAL_EPSILON (DUAL_ITERATIONS
 # rungs of one Newton and one chord step), then the exact (unregularised) dual value of the last potentials.
-# Chosen against POT on the estimates Greedy episodes produce: 6 rungs p99 2.3 % relative error (floor 0.1
-# cell), 8 rungs 1.0 %, 5 rungs 4.2 %; OTT Sinkhorn at its defaults: 30 % there (its ~0.1-cell blur).
+# Chosen against POT on the estimates episodes produce (Greedy episodes; SBL along random walks): the ladder
+# 1 -> 1/32 in 6 rungs gives p99 relative error 1.3 % / 0.5 % (floor 0.1 cell), 2 -> 1/64 gave 2.3 % /
+# 2.1 % with some pairs far from converged; OTT Sinkhorn at its defaults: 30 % / 10 % (its ~0.1-cell blur).
 DUAL_EPSILON = 1.0 / 32
 DUAL_ITERATIONS = 6
 DUAL_EPS_INIT = 1.0
@@ -142,11 +143,6 @@ def _emd(u_est, u_true, support, epsilon, iterations, solver="sinkhorn"):
     coords = coords.reshape(nx * ny, 2).astype(u_est.dtype)
     est = _normalise(u_est.reshape(u_est.shape[:-2] + (nx * ny,)))
     true = _normalise(u_true.reshape(u_true.shape[:-2] + (nx * ny,)))
-    # Cell-to-cell distances, a compile-time constant (C × C), gathered by rows below.
-    dist = jnp.asarray(
-        np.hypot(*(np.indices((nx, ny)).reshape(2, -1)[:, :, None] - np.indices((nx, ny)).reshape(2, -1)[:, None, :])),
-        u_est.dtype,
-    )
     if support is None:
 
         def one(a, b):
@@ -160,6 +156,10 @@ def _emd(u_est, u_true, support, epsilon, iterations, solver="sinkhorn"):
             return _sinkhorn_cost(coords[idx], w, coords, a, epsilon, iterations)
 
     else:
+        # Cell-to-cell distances as a compile-time constant (C × C): gathering the truth's rows is cheaper
+        # than recomputing them from the coordinates (measured 3.8 µs per pair).
+        xy = np.indices((nx, ny)).reshape(2, -1)
+        dist = jnp.asarray(np.hypot(*(xy[:, :, None] - xy[:, None, :])), u_est.dtype)
 
         def one(a, b):
             w, idx = jax.lax.top_k(b, support)
@@ -192,7 +192,7 @@ def emd(
     - ``"sinkhorn"`` (MODEL.md's convention): OTT's entropic Sinkhorn and the cost of its rounded plan, an
       upper bound that carries an entropic blur of ~0.1 cell at the default ε (README "Model choices").
     - ``"dual"``: for a truth with at most ``truth_support`` cells, damped Newton on the k-variable
-      semi-dual and its exact dual value (a lower bound, no blur): 3-5× faster than Sinkhorn and ~10×
+      semi-dual and its exact dual value (a lower bound, no blur): ~6× faster than Sinkhorn and ~10×
       closer to the exact EMD on the estimates episodes produce.
 
     Args:

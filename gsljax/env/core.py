@@ -48,7 +48,7 @@ class EnvConfig:
         pixels_per_cell: image resolution ``p`` (image observations).
         conc_scale: concentration mapped to the top of the observation range (about the 99.9th percentile
             of cell concentrations under the default scenarios, 0.57).
-        emd_solver: EMD solver of the sources reward (eq. 12), ``"dual"`` (default: exact dual, ~30 µs a
+        emd_solver: EMD solver of the sources reward (eq. 12), ``"dual"`` (default: exact dual, ~25-30 µs a
             step) or ``"sinkhorn"`` (OTT, MODEL.md's convention, ~170 µs and ~0.1 cell of entropic blur);
             see :func:`gsljax.metrics.emd`.
         emd_epsilon, emd_iterations: that solver's ε and iteration count; ``None`` for its defaults.
