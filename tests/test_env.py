@@ -49,7 +49,8 @@ def test_every_observation_shape_range_finite(name):
         assert (o >= -0.5).all()
     elif name.startswith("egocentric"):
         r = max(nx, ny) // 2
-        assert o.shape == (2 * r + 1, 2 * r + 1, 6 if name == "egocentric_model" else 4)
+        channels = {"egocentric": 3, "egocentric_model": 6}.get(name, 4)
+        assert o.shape == (2 * r + 1, 2 * r + 1, channels)
         assert set(np.unique(o[..., 0])) <= {0.0, 1.0} and o[r, r, 0] == 1
         assert (o[o[..., 0] == 0] == 0).all()  # nothing outside the grid
     else:
@@ -68,6 +69,13 @@ def test_egocentric_window_by_hand():
         s = state.replace(pos=jnp.array(pos, jnp.int32))
         o = np.asarray(OBSERVATIONS["egocentric_model"](s, env.config))
         gt = np.asarray(OBSERVATIONS["egocentric_ground_truth"](s, env.config))
+        # The paper's O alone and Agents A / B: the same window with fewer (or other) model channels.
+        ego = np.asarray(OBSERVATIONS["egocentric"](s, env.config))
+        np.testing.assert_array_equal(ego, o[..., :3])
+        agent_a = np.asarray(OBSERVATIONS["egocentric_sources"](s, env.config))
+        agent_b = np.asarray(OBSERVATIONS["egocentric_concentration"](s, env.config))
+        np.testing.assert_array_equal(agent_a, o[..., [0, 1, 2, 4]])
+        np.testing.assert_array_equal(agent_b, o[..., [0, 1, 2, 3]])
         assert (gt[o[..., 0] == 0] == 0).all()
         for dx in range(-r, r + 1):
             for dy in range(-r, r + 1):

@@ -149,12 +149,21 @@ def test_shipped_agent_configs_load():
     # The Table 1 agents of the README: the default run with another reward (and, for GT, observation).
     default = train.load_config(None, base=train.DEFAULT_RUN)
     ego = sorted((ROOT / "configs" / "egocentric").glob("*.yaml"))
-    assert {p.stem for p in ego} == {"concentration", "sources", "model_free", "uncertainty", "ground_truth"}
+    # The paper's agents (Sec. IV-C, V-C): reward and observation, on the agent-centred window.
+    paper = {
+        "concentration": ("concentration", "egocentric"),
+        "sources": ("sources", "egocentric"),
+        "uncertainty": ("uncertainty", "egocentric"),
+        "model_free": ("model_free", "egocentric"),
+        "agent_a": ("concentration", "egocentric_sources"),
+        "agent_b": ("concentration", "egocentric_concentration"),
+        "ground_truth": ("ground_truth", "egocentric_ground_truth"),
+        "concentration_model": ("concentration", "egocentric_model"),
+    }
+    assert {p.stem for p in ego} == set(paper)
     for p in ego:
         cfg = train.load_config(str(p))
-        assert cfg.env.reward == p.stem and cfg.total_env_steps == 1_536_000
-        gt = p.stem == "ground_truth"
-        assert cfg.env.observation == ("egocentric_ground_truth" if gt else "egocentric_model")
+        assert (cfg.env.reward, cfg.env.observation) == paper[p.stem] and cfg.total_env_steps == 1_536_000
         assert dataclasses.replace(cfg, env=default.env, total_env_steps=default.total_env_steps) == default
 
 

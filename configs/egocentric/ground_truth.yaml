@@ -1,6 +1,7 @@
-# README Table 1 (ours): the ground_truth agent as trained for the table — the default run's settings
-# (configs/default.yaml) with reward ground_truth, observation egocentric_ground_truth, 1.54 M env steps (~4 min here, ~10 min with
-# the EMD reward), seed 0. Run: python -m gsljax.train --config configs/egocentric/ground_truth.yaml --out runs/ground_truth
+# README Table 1 (ours): the paper's GT agent: reward 1 per true source cell found, observation O + f.
+# The default run's PPO settings (configs/default.yaml) on the agent-centred window of that observation
+# (gsljax.env.observations.egocentric_ground_truth), 1.54 M env steps. The table's rows are 3 seeds:
+#   python -m gsljax.train --config configs/egocentric/ground_truth.yaml --seeds 3 --out runs/ground_truth
 env:
   reward: ground_truth
   observation: egocentric_ground_truth

@@ -1,9 +1,10 @@
-# README Table 1 (ours): the model_free agent as trained for the table — the default run's settings
-# (configs/default.yaml) with reward model_free, observation egocentric_model, 1.54 M env steps (~4 min here, ~10 min with
-# the EMD reward), seed 0. Run: python -m gsljax.train --config configs/egocentric/model_free.yaml --out runs/model_free
+# README Table 1 (ours): the paper's Model-free agent: reward eq. (9), observation O.
+# The default run's PPO settings (configs/default.yaml) on the agent-centred window of that observation
+# (gsljax.env.observations.egocentric), 1.54 M env steps. The table's rows are 3 seeds:
+#   python -m gsljax.train --config configs/egocentric/model_free.yaml --seeds 3 --out runs/model_free
 env:
   reward: model_free
-  observation: egocentric_model
+  observation: egocentric
 algorithm: ppo
 lr: 3.0e-4
 normalize_advantages: true

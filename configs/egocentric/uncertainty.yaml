@@ -1,9 +1,10 @@
-# README Table 1 (ours): the uncertainty agent as trained for the table — the default run's settings
-# (configs/default.yaml) with reward uncertainty, observation egocentric_model, 1.54 M env steps (~4 min here, ~10 min with
-# the EMD reward), seed 0. Run: python -m gsljax.train --config configs/egocentric/uncertainty.yaml --out runs/uncertainty
+# README Table 1 (ours): the paper's Uncertainty agent: reward eq. (15), observation O.
+# The default run's PPO settings (configs/default.yaml) on the agent-centred window of that observation
+# (gsljax.env.observations.egocentric), 1.54 M env steps. The table's rows are 3 seeds:
+#   python -m gsljax.train --config configs/egocentric/uncertainty.yaml --seeds 3 --out runs/uncertainty
 env:
   reward: uncertainty
-  observation: egocentric_model
+  observation: egocentric
 algorithm: ppo
 lr: 3.0e-4
 normalize_advantages: true

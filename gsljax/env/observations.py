@@ -9,8 +9,10 @@ markers: the one-pixel frame around the grid (the boundaries) and the agent, a l
 ``32 + 223·clip(v / conc_scale, 0, 1)``; source maps use the largest source strength as their scale.
 
 Compact observations are ``(nx, ny, channels)`` float32: ``O`` over ``conc_scale`` (unvisited -0.5),
-visited (0/1), agent (one-hot), and optionally model outputs. ``egocentric_model`` is the same information
-in a window centred on the agent.
+visited (0/1), agent (one-hot), and optionally model outputs. The ``egocentric*`` observations carry the
+same information in a window centred on the agent (``egocentric``: ``O`` alone, as the paper's ``I1``;
+``_sources`` / ``_concentration``: with ``û`` / ``f̂``, Agents A / B; ``_model``: with ``f̂``, ``û`` and ``h``;
+``_ground_truth``: with the true ``f``).
 
 Adding an observation is one function plus one :data:`OBSERVATIONS` line.
 """
@@ -110,6 +112,30 @@ def _window(channels, state) -> jax.Array:
     return jax.lax.dynamic_slice(padded, (state.pos[0], state.pos[1], 0), (2 * r + 1, 2 * r + 1, grid.shape[-1]))
 
 
+def _ego(state, config, *extra) -> jax.Array:
+    """:func:`_window` of ``O / conc_scale``, visited and ``extra`` ``(nx, ny)`` fields."""
+    return _window(jnp.stack(_compact_base(state, config)[:2] + list(extra), -1), state)
+
+
+def egocentric(state, config) -> jax.Array:
+    """``(2r+1, 2r+1, 3)``: the paper's observation ``O`` (eq. 8; what ``I1`` draws) centred on the agent.
+
+    Channels: inside the grid (0/1; ``I1``'s frame), ``O / conc_scale`` (-0.5 unvisited), visited; 0 outside
+    the grid. The Concentration, Sources, Uncertainty and Model-free agents of the paper see only this.
+    """
+    return _ego(state, config)
+
+
+def egocentric_sources(state, config) -> jax.Array:
+    """``(2r+1, 2r+1, 4)``: :func:`egocentric` plus ``û / max_strength`` (Agent A's ``I1`` + ``I3``)."""
+    return _ego(state, config, state.sbl.post.u_mean / config.scenario.max_strength)
+
+
+def egocentric_concentration(state, config) -> jax.Array:
+    """``(2r+1, 2r+1, 4)``: :func:`egocentric` plus ``f̂ / conc_scale`` (Agent B's ``I1`` + ``I2``)."""
+    return _ego(state, config, state.sbl.post.f_mean / config.conc_scale)
+
+
 def egocentric_model(state, config) -> jax.Array:
     """``(2r+1, 2r+1, 6)`` with ``r = max(nx, ny) // 2``: a window centred on the agent.
 
@@ -142,6 +168,9 @@ OBSERVATIONS = {
     "image_ground_truth": image_ground_truth,
     "compact": compact,
     "compact_model": compact_model,
+    "egocentric": egocentric,
+    "egocentric_sources": egocentric_sources,
+    "egocentric_concentration": egocentric_concentration,
     "egocentric_model": egocentric_model,
     "egocentric_ground_truth": egocentric_ground_truth,
     "compact_ground_truth": compact_ground_truth,
