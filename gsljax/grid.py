@@ -187,8 +187,10 @@ def flat_index(cells: jax.Array, shape: tuple[int, int]) -> jax.Array:
     return cells[..., 0] * shape[1] + cells[..., 1]
 
 
-# The four moves of the paper, as (dx, dy): action 0 = +x, 1 = -x, 2 = +y, 3 = -y.
-MOVES = jnp.array([[1, 0], [-1, 0], [0, 1], [0, -1]], jnp.int32)
+# The four moves of the paper, as (dx, dy): action 0 = +x, 1 = -x, 2 = +y, 3 = -y. A NumPy array: a
+# module-level jax array would start the XLA backend at import, before `jax.distributed.initialize()` or
+# `jax_num_cpu_devices` can be set (index it with a traced action as `jnp.asarray(MOVES)[a]`).
+MOVES = np.array([[1, 0], [-1, 0], [0, 1], [0, -1]], np.int32)
 
 
 def cell_mask(cell: jax.Array, shape: tuple[int, int]) -> jax.Array:

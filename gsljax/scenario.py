@@ -153,8 +153,9 @@ def random_walk(key: jax.Array, start: jax.Array, steps: int, shape: tuple[int, 
     """
 
     def step(pos, k):
-        nxt = pos + MOVES[k]
-        nxt = jnp.where((nxt < 0) | (nxt >= jnp.array(shape)), pos - MOVES[k], nxt)
+        move = jnp.asarray(MOVES)[k]
+        nxt = pos + move
+        nxt = jnp.where((nxt < 0) | (nxt >= jnp.array(shape)), pos - move, nxt)
         return nxt, nxt
 
     start = jnp.asarray(start, jnp.int32)

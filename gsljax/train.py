@@ -13,6 +13,7 @@ import csv
 import dataclasses
 import json
 import math
+import os
 import time
 from pathlib import Path
 from typing import NamedTuple
@@ -338,6 +339,12 @@ def _reduce(m):
     }
 
 
+def host_params(params):
+    """The parameters as NumPy arrays on this host (replicated over devices and processes when sharded), so
+    evaluation runs locally, whatever devices or processes trained them."""
+    return jax.device_get(params)
+
+
 def seed_params(params, seeds: int) -> list:
     """The per-seed parameter trees of a (possibly seed-stacked) parameter tree."""
     if seeds == 1:
@@ -443,8 +450,17 @@ class Checkpoints:
         return self.manager.latest_step()
 
     def restore(self, chunk: int, like: RunnerState) -> RunnerState:
-        abstract = jax.tree.map(lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype) if hasattr(x, "shape") else x, like)
-        return self.manager.restore(chunk, args=self.ocp.args.StandardRestore(abstract))
+        """The checkpoint laid out as ``like``'s arrays are (its shardings: resuming on the devices it runs
+        on), or on this host's first device for abstract leaves (scoring a run that trained on other devices
+        or hosts, whose saved layout does not exist here)."""
+        local = jax.sharding.SingleDeviceSharding(jax.local_devices()[0])
+
+        def abstract(x):
+            if not hasattr(x, "shape"):
+                return x
+            return jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=x.sharding if isinstance(x, jax.Array) else local)
+
+        return self.manager.restore(chunk, args=self.ocp.args.StandardRestore(jax.tree.map(abstract, like)))
 
 
 CSV_FIELDS = [
@@ -492,12 +508,17 @@ def run(
 
     from gsljax import evaluate
 
-    writer = _tensorboard_writer(out) if tensorboard else None
+    # Several processes (--distributed): every one trains (the update is one SPMD program) and saves the
+    # orbax checkpoint together (OUT must then be one shared directory); process 0 alone writes the config,
+    # the CSV, TensorBoard and runs the evaluations, on a host copy of the (replicated) parameters.
+    primary = jax.process_index() == 0
+    writer = _tensorboard_writer(out) if tensorboard and primary else None
 
     if not resume and (out / "checkpoints").is_dir() and any((out / "checkpoints").iterdir()):
         raise ValueError(f"--out: {out} already holds a run; continue it with --resume {out} or pick another --out")
     out.mkdir(parents=True, exist_ok=True)
-    (out / "config.yaml").write_text(yaml.safe_dump(config_lib.to_dict(config), sort_keys=False))
+    if primary:
+        (out / "config.yaml").write_text(yaml.safe_dump(config_lib.to_dict(config), sort_keys=False))
     _, init, update_chunk = make_train(config)
     ckpt = Checkpoints(out / "checkpoints")
     keys = jnp.stack([jax.random.PRNGKey(config.seed + i) for i in range(config.seeds)])
@@ -522,11 +543,11 @@ def run(
 
     env = scoring_env(config)
     eval_run = None
-    if config.eval_episodes:
+    if config.eval_episodes and primary:
         pol = agent_policy(config, env)
         eval_run = evaluate.make_rollout(env, pol, min(20, config.env.t_max))
 
-    bar = tqdm(total=config.num_chunks, initial=start, desc="train", unit="chunk", disable=not progress)
+    bar = tqdm(total=config.num_chunks, initial=start, desc="train", unit="chunk", disable=not (progress and primary))
     episodes = sum(int(r["episodes"]) for r in rows)
     done_chunks = 0
     for chunk in range(start, config.num_chunks):
@@ -538,7 +559,7 @@ def run(
         e_src = float("nan")
         if eval_run is not None:
             scores = []
-            for params in seed_params(runner.train_state.params, config.seeds):
+            for params in seed_params(host_params(runner.train_state.params), config.seeds):
                 roll = evaluate.rollout(
                     env,
                     None,
@@ -570,10 +591,11 @@ def run(
                 if k not in ("chunk", "env_steps") and np.isfinite(v):
                     writer.add_scalar(f"train/{k}", v, row["env_steps"])
             writer.flush()
-        with open(csv_path, "w", newline="") as fh:
-            w = csv.DictWriter(fh, CSV_FIELDS)
-            w.writeheader()
-            w.writerows(rows)
+        if primary:
+            with open(csv_path, "w", newline="") as fh:
+                w = csv.DictWriter(fh, CSV_FIELDS)
+                w.writeheader()
+                w.writerows(rows)
         episodes += row["episodes"]
         bar.set_postfix(
             episodes=episodes,
@@ -643,6 +665,14 @@ def final_evaluation(
     return summary
 
 
+def _env_int(name: str) -> int | None:
+    value = os.environ.get(name)
+    try:
+        return None if value in (None, "") else int(value)
+    except ValueError:
+        raise SystemExit(f"${name} must be an integer, got {value!r}") from None
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(prog="python -m gsljax.train", description=__doc__.split("\n\n")[0])
     ap.add_argument("--config", help="YAML of TrainConfig fields (see configs/)")
@@ -668,6 +698,24 @@ def main(argv=None):
         help="call jax.distributed.initialize() first (one process per host; see README)",
     )
     ap.add_argument(
+        "--coordinator",
+        default=os.environ.get("JAX_COORDINATOR_ADDRESS"),
+        metavar="HOST:PORT",
+        help="with --distributed: process 0's address (default $JAX_COORDINATOR_ADDRESS; none: auto-detect)",
+    )
+    ap.add_argument(
+        "--num-processes",
+        type=int,
+        default=_env_int("JAX_NUM_PROCESSES"),
+        help="with --distributed: how many processes (default $JAX_NUM_PROCESSES; none: auto-detect)",
+    )
+    ap.add_argument(
+        "--process-id",
+        type=int,
+        default=_env_int("JAX_PROCESS_ID"),
+        help="with --distributed: this process's index (default $JAX_PROCESS_ID; none: auto-detect)",
+    )
+    ap.add_argument(
         "--tensorboard",
         action="store_true",
         help="also log the metrics to OUT/tensorboard (needs the 'tensorboard' extra: tensorboardX)",
@@ -675,7 +723,11 @@ def main(argv=None):
     ap.add_argument("--quiet", action="store_true")
     args = ap.parse_args(argv)
     if args.distributed:
-        jax.distributed.initialize()
+        if args.num_processes is not None and not 0 <= (args.process_id or 0) < args.num_processes:
+            ap.error(f"--process-id must be in [0, {args.num_processes}), got {args.process_id}")
+        if "JAX_CPU_COLLECTIVES_IMPLEMENTATION" not in os.environ:  # CPU processes talk over gloo (GPUs: NCCL)
+            jax.config.update("jax_cpu_collectives_implementation", "gloo")
+        jax.distributed.initialize(args.coordinator, args.num_processes, args.process_id)
     if args.eval_episodes < 0:
         ap.error("--eval-episodes must be >= 0")
     try:
@@ -696,14 +748,19 @@ def main(argv=None):
         f"observation {cfg.env.observation}: {cfg.num_chunks} chunks of "
         f"{cfg.updates_per_chunk * cfg.steps_per_update} env steps -> {out}"
     )
+    if jax.process_count() > 1:
+        print(
+            f"process {jax.process_index()} of {jax.process_count()}: {len(jax.devices())} devices in all, "
+            f"{len(jax.local_devices())} here; the environment batch is split over all of them"
+        )
     t0 = time.perf_counter()
     try:
         runner = run(cfg, out, resume=bool(args.resume), progress=not args.quiet, tensorboard=args.tensorboard)
     except ValueError as err:
         ap.error(str(err))
     print(f"trained in {time.perf_counter() - t0:.0f} s")
-    if args.eval_episodes:
-        summary = final_evaluation(cfg, runner.train_state.params, out, args.eval_episodes, not args.quiet)
+    if args.eval_episodes and jax.process_index() == 0:
+        summary = final_evaluation(cfg, host_params(runner.train_state.params), out, args.eval_episodes, not args.quiet)
         for name in ("agent", "greedy", "random"):
             e, c = summary[name]["E_source"], summary[name]["E_con"]
             print(f"{name:>7}: E_source {e['mean']:8.2f} ± {e['se']:.2f}   E_con {c['mean']:8.2f} ± {c['se']:.2f}")

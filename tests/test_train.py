@@ -3,6 +3,7 @@
 import csv
 import dataclasses
 import json
+import os
 from pathlib import Path
 
 import jax
@@ -227,6 +228,51 @@ def test_two_simulated_devices_match_one(tmp_path):
         out[n] = np.load(path)
     np.testing.assert_allclose(out[2], out[1], rtol=2e-4, atol=2e-5)
     assert not np.allclose(out[1], 0)
+
+
+def test_two_processes_match_one(tmp_path):
+    """``--distributed`` for real: two processes on this machine (one CPU device each, gloo collectives)
+    train one run into one directory and end with the parameters of a single-process run."""
+    import socket
+    import subprocess
+    import sys
+
+    sets = TINY + ["total_env_steps=1024", "eval_episodes=2"]
+    with socket.socket() as s:
+        s.bind(("localhost", 0))
+        port = s.getsockname()[1]
+    out = tmp_path / "two"
+    cmd = [sys.executable, "-m", "gsljax.train", "--quiet", "--eval-episodes", "0", "--out", str(out)]
+    cmd += sum((["--set", s] for s in sets), []) + ["--distributed", "--coordinator", f"localhost:{port}"]
+    env = {k: v for k, v in os.environ.items() if not k.startswith(("JAX_", "XLA_FLAGS"))}
+    procs = [
+        subprocess.Popen(
+            cmd + ["--num-processes", "2", "--process-id", str(i)],
+            cwd=ROOT,
+            env=env,
+            stdout=subprocess.PIPE,
+            stderr=subprocess.STDOUT,
+            text=True,
+        )
+        for i in range(2)
+    ]
+    try:
+        logs = [p.communicate(timeout=600)[0] for p in procs]
+    finally:
+        for p in procs:
+            p.kill()
+    assert all(p.returncode == 0 for p in procs), "\n".join(log[-3000:] for log in logs)
+    for i, log in enumerate(logs):  # one program over both processes' devices, not two separate runs
+        assert f"process {i} of 2: 2 devices in all, 1 here" in log, log[-3000:]
+    # Process 0 alone wrote the CSV; both saved the checkpoint.
+    rows = list(csv.DictReader(open(out / "metrics.csv")))
+    assert len(rows) == train.load_config(None, sets, base=train.DEFAULT_RUN).num_chunks
+    _, two = train.load_agent(out)
+
+    one = train.run(train.load_config(None, sets, base=train.DEFAULT_RUN), tmp_path / "one", progress=False)
+    flat = [np.concatenate([np.ravel(x) for x in jax.tree.leaves(p)]) for p in (one.train_state.params, two)]
+    np.testing.assert_allclose(flat[1], flat[0], rtol=2e-4, atol=2e-5)
+    assert not np.allclose(flat[0], 0)
 
 
 def test_vmapped_seeds_equal_separate_runs(tmp_path):

@@ -245,7 +245,7 @@ class GasSourceEnv:
         cfg = self.config
         shape = jnp.array(cfg.shape)
         k_meas, k_reset = jax.random.split(key)
-        target = state.pos + MOVES[action]
+        target = state.pos + jnp.asarray(MOVES)[action]
         left = jnp.any((target < 0) | (target >= shape)) & ~state.closing
         done = left | state.closing
         pos = jnp.where(done, state.pos, target)
