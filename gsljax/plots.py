@@ -1,4 +1,5 @@
-"""Matplotlib figures: the paper's per-step error curves (Fig. 2c/2d) and one example episode."""
+"""Matplotlib figures: the paper's per-step error curves (Fig. 2c/2d), one example episode, and the
+comparison of training runs (Fig. 2; ``python -m gsljax.plots --run LABEL=DIR ... --out FIG.png``)."""
 
 from __future__ import annotations
 
@@ -92,3 +93,84 @@ def learning_curve(metrics_csv: str | Path, path: str | Path, reference: dict | 
         ax.grid(alpha=0.3)
     fig.savefig(path, dpi=110)
     plt.close(fig)
+
+
+def _agent_curves(summary: dict, key: str) -> np.ndarray:
+    """``(seeds, T + 1)`` per-step curves of a run's agent (one row per seed of a ``--seeds`` run)."""
+    names = summary["agent"].get("seeds", ["agent"])
+    return np.array([summary[n]["per_step"][key] for n in names], dtype=float)
+
+
+def compare_runs(runs: dict[str, dict], path: str | Path) -> None:
+    """Paper Fig. 2 for several training runs: ``E_source`` / ``E_con`` bars (± standard error; over seeds
+    for ``--seeds`` runs) and the mean per-step ``e_source[t]``, with Greedy and Random of the first run.
+
+    Args:
+        runs: label -> an ``eval.json`` summary of :func:`gsljax.train.final_evaluation` (the runs must
+            share the evaluation episodes for the comparison to mean anything: same ``episodes``, ``seed``).
+        path: output image path.
+    """
+    if not runs:
+        raise ValueError("compare_runs: no runs given")
+    first = next(iter(runs.values()))
+    for label, s in runs.items():
+        if (s.get("episodes"), s.get("seed")) != (first.get("episodes"), first.get("seed")):
+            raise ValueError(
+                f"compare_runs: {label!r} was evaluated on {s.get('episodes')} episodes of seed {s.get('seed')}, "
+                f"the first run on {first.get('episodes')} of seed {first.get('seed')}; scores would not compare"
+            )
+    rows = [(label, s["agent"]) for label, s in runs.items()]
+    rows += [("Greedy", first["greedy"]), ("Random", first["random"])]
+    plt = _plt()
+    fig, axes = plt.subplots(1, 3, figsize=(15, 4.2), constrained_layout=True)
+    y = np.arange(len(rows))[::-1]
+    for ax, score in ((axes[0], "E_source"), (axes[1], "E_con")):
+        means = [r[score]["mean"] for _, r in rows]
+        ses = [r[score]["se"] for _, r in rows]
+        colors = ["tab:blue"] * len(runs) + ["tab:gray", "tab:red"]
+        ax.barh(y, means, xerr=ses, color=colors, alpha=0.85, capsize=3)
+        ax.set_yticks(y, [label for label, _ in rows])
+        for yi, m, se in zip(y, means, ses, strict=True):
+            ax.text(m + se, yi, f"  {m:.1f}", va="center", fontsize=8)
+        ax.set_title(f"{score} (lower is better)")
+        ax.grid(axis="x", alpha=0.3)
+    for label, s in runs.items():
+        axes[2].plot(_agent_curves(s, "e_source").mean(0), label=label)
+    axes[2].plot(first["greedy"]["per_step"]["e_source"], "k--", label="Greedy")
+    axes[2].plot(first["random"]["per_step"]["e_source"], "r:", label="Random")
+    axes[2].set_xlabel("time step t")
+    axes[2].set_title("mean EMD(û[t], u) / EMD(û[0], u)")
+    axes[2].set_yscale("log")
+    axes[2].grid(alpha=0.3)
+    axes[2].legend(fontsize=7)
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+
+
+def main(argv=None) -> None:
+    """``python -m gsljax.plots --run LABEL=DIR ... --out FIG.png``: :func:`compare_runs` of training runs."""
+    import argparse
+    import json
+
+    ap = argparse.ArgumentParser(prog="python -m gsljax.plots", description=main.__doc__)
+    ap.add_argument("--run", action="append", required=True, metavar="LABEL=DIR", help="a `gsljax.train --out` dir")
+    ap.add_argument("--out", required=True, help="output image path")
+    args = ap.parse_args(argv)
+    runs = {}
+    for item in args.run:
+        label, sep, directory = item.partition("=")
+        if not sep or not label or not directory:
+            ap.error(f"--run: expected LABEL=DIR, got {item!r}")
+        path = Path(directory) / "eval.json"
+        if not path.exists():
+            ap.error(f"--run {item}: {path} does not exist (the run has not finished its final evaluation)")
+        runs[label] = json.loads(path.read_text())
+    try:
+        compare_runs(runs, args.out)
+    except ValueError as err:
+        ap.error(str(err))
+    print(f"wrote {args.out}")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,51 @@
+"""The comparison figure of training runs (``python -m gsljax.plots``): inputs checked, the figure written."""
+
+import json
+
+import numpy as np
+import pytest
+
+from gsljax import plots
+
+
+def _summary(mean, seeds=1, episodes=10, seed=0, t=8):
+    def score(m):
+        return {"E_source": {"mean": m, "se": 0.5}, "E_con": {"mean": m + 1, "se": 0.4}}
+
+    def entry(m):
+        curve = list(np.linspace(1.0, 0.1, t + 1))
+        return {**score(m), "per_step": {"e_source": curve, "e_con": curve}}
+
+    s = {"greedy": entry(30.0), "random": entry(75.0), "episodes": episodes, "seed": seed}
+    if seeds == 1:
+        s["agent"] = entry(mean)
+    else:
+        names = [f"agent_seed{i}" for i in range(seeds)]
+        s.update({n: entry(mean + i) for i, n in enumerate(names)})
+        s["agent"] = {"seeds": names, **score(mean + (seeds - 1) / 2)}
+    return s
+
+
+def test_agent_curves_one_row_per_seed():
+    assert plots._agent_curves(_summary(20.0), "e_source").shape == (1, 9)
+    assert plots._agent_curves(_summary(20.0, seeds=3), "e_source").shape == (3, 9)
+
+
+def test_compare_runs_cli(tmp_path, capsys):
+    for name, s in (("a", _summary(20.0)), ("b", _summary(25.0, seeds=3)), ("c", _summary(25.0, episodes=99))):
+        (tmp_path / name).mkdir()
+        (tmp_path / name / "eval.json").write_text(json.dumps(s))
+    out = tmp_path / "fig.png"
+    plots.main(["--run", f"A={tmp_path / 'a'}", "--run", f"B={tmp_path / 'b'}", "--out", str(out)])
+    assert out.stat().st_size > 10_000
+    bad = [
+        (["--run", f"A={tmp_path / 'a'}", "--run", f"C={tmp_path / 'c'}"], "scores would not compare"),
+        (["--run", f"A={tmp_path / 'nowhere'}"], "does not exist"),
+        (["--run", str(tmp_path / "a")], "expected LABEL=DIR"),
+    ]
+    for args, msg in bad:
+        with pytest.raises(SystemExit):
+            plots.main(args + ["--out", str(out)])
+        assert msg in capsys.readouterr().err
+    with pytest.raises(ValueError, match="no runs"):
+        plots.compare_runs({}, out)
