@@ -670,7 +670,7 @@ def _env_int(name: str) -> int | None:
     try:
         return None if value in (None, "") else int(value)
     except ValueError:
-        raise SystemExit(f"${name} must be an integer, got {value!r}") from None
+        raise SystemExit(f"--distributed: ${name} must be an integer, got {value!r}") from None
 
 
 def main(argv=None):
@@ -699,20 +699,17 @@ def main(argv=None):
     )
     ap.add_argument(
         "--coordinator",
-        default=os.environ.get("JAX_COORDINATOR_ADDRESS"),
         metavar="HOST:PORT",
         help="with --distributed: process 0's address (default $JAX_COORDINATOR_ADDRESS; none: auto-detect)",
     )
     ap.add_argument(
         "--num-processes",
         type=int,
-        default=_env_int("JAX_NUM_PROCESSES"),
         help="with --distributed: how many processes (default $JAX_NUM_PROCESSES; none: auto-detect)",
     )
     ap.add_argument(
         "--process-id",
         type=int,
-        default=_env_int("JAX_PROCESS_ID"),
         help="with --distributed: this process's index (default $JAX_PROCESS_ID; none: auto-detect)",
     )
     ap.add_argument(
@@ -722,7 +719,13 @@ def main(argv=None):
     )
     ap.add_argument("--quiet", action="store_true")
     args = ap.parse_args(argv)
+    multi = {"--coordinator": args.coordinator, "--num-processes": args.num_processes, "--process-id": args.process_id}
+    if not args.distributed and any(v is not None for v in multi.values()):
+        ap.error(f"{', '.join(k for k, v in multi.items() if v is not None)}: only with --distributed")
     if args.distributed:
+        args.coordinator = args.coordinator or os.environ.get("JAX_COORDINATOR_ADDRESS")
+        args.num_processes = args.num_processes if args.num_processes is not None else _env_int("JAX_NUM_PROCESSES")
+        args.process_id = args.process_id if args.process_id is not None else _env_int("JAX_PROCESS_ID")
         if args.num_processes is not None and not 0 <= (args.process_id or 0) < args.num_processes:
             ap.error(f"--process-id must be in [0, {args.num_processes}), got {args.process_id}")
         if "JAX_CPU_COLLECTIVES_IMPLEMENTATION" not in os.environ:  # CPU processes talk over gloo (GPUs: NCCL)

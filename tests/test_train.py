@@ -193,6 +193,14 @@ def test_cli_end_to_end(tmp_path, capsys):
     with pytest.raises(SystemExit):  # a second run into the same directory would clobber the first
         train.main(sets + ["--out", str(out), "--quiet"])
     assert "already holds a run" in capsys.readouterr().err
+    # Multi-process flags are checked before anything starts (jax.distributed.initialize is never reached).
+    for args, msg in (
+        (["--num-processes", "2"], "--num-processes: only with --distributed"),
+        (["--distributed", "--num-processes", "2", "--process-id", "2"], "--process-id must be in [0, 2)"),
+    ):
+        with pytest.raises(SystemExit):
+            train.main(args + ["--out", str(tmp_path / "x"), "--quiet"])
+        assert msg in capsys.readouterr().err
 
 
 _SHARD_SCRIPT = """
