@@ -253,6 +253,10 @@ def main(argv=None):
 
             if args.config or args.grid:
                 raise ValueError("--checkpoint: the run's own config.yaml sets the environment; drop --config/--grid")
+            run_cfg = Path(args.checkpoint) / "config.yaml"
+            # The precision comes before the agent is restored (its environment is built to restore it).
+            if run_cfg.exists() and inverse.enable_float64_if_needed(train.load_config(str(run_cfg)).env.shape):
+                print("note: the run's grid needs the inverse model in float64; running in float64")
             tcfg, net_params = train.load_agent(args.checkpoint)
             cfg = tcfg.env
         else:

@@ -11,6 +11,7 @@ from __future__ import annotations
 import argparse
 import csv
 import dataclasses
+import functools
 import json
 import math
 import os
@@ -264,7 +265,11 @@ def make_train(config: TrainConfig):
             obs2, env_state, reward, done, info = jax.vmap(env.step, in_axes=(0, 0, 0, None))(
                 jax.random.split(k_env, n_env), env_state, action, env_params
             )
-            tr = Transition(obs, action, reward, done, value, logp, info["episode_return"], info["episode_length"])
+            # The learner is float32 also where the model runs in float64 (grids above 15 cells a side).
+            f32 = functools.partial(jnp.asarray, dtype=jnp.float32)
+            tr = Transition(
+                obs, action, f32(reward), done, value, logp, f32(info["episode_return"]), info["episode_length"]
+            )
             return (env_state, obs2, key), tr
 
         (env_state, obs, key), traj = jax.lax.scan(env_step, (runner.env_state, runner.obs, runner.key), None, n_steps)

@@ -59,7 +59,32 @@ def test_every_observation_shape_range_finite(name):
         assert o[..., 2].sum() == 1
 
 
-def test_egocentric_window_by_hand():
+def test_every_observation_in_float64_is_float32_and_traces():
+    """Grids above 15 cells a side run in float64 (the CLIs switch it on): every observation must trace there
+    (the egocentric windows once failed: ``dynamic_slice`` of int32 positions beside an int64 literal) and
+    still reach the network as float32, of the shape ``observation_shape`` promises."""
+    with jax.enable_x64(True):
+        env = GasSourceEnv(dataclasses.replace(SMALL, observation="compact"))
+        step = jax.jit(env.step)
+        _, state = env.reset(jax.random.PRNGKey(0))
+        for i in range(4):
+            _, state, *_ = step(jax.random.PRNGKey(i), state, _toward_interior(np.asarray(state.pos), SMALL.shape))
+        assert state.sbl.post.f_mean.dtype == jnp.float64
+        for name in sorted(OBSERVATIONS):
+            env_n = GasSourceEnv(dataclasses.replace(SMALL, observation=name))
+            obs = jax.jit(env_n.get_obs)(state)
+            assert obs.dtype == jnp.float32, name
+            assert obs.shape == env_n.observation_shape(), name
+            assert np.isfinite(np.asarray(obs)).all(), name
+
+
+@pytest.mark.parametrize("x64", [False, True], ids=["float32", "float64"])
+def test_egocentric_window_by_hand(x64):
+    with jax.enable_x64(x64):
+        _egocentric_window_by_hand()
+
+
+def _egocentric_window_by_hand():
     env = GasSourceEnv(dataclasses.replace(SMALL, observation="egocentric_model"))
     _, state = env.reset(jax.random.PRNGKey(5))
     nx, ny = SMALL.shape

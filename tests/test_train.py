@@ -105,6 +105,31 @@ def test_short_run_improves_the_return_without_recompiling():
     assert np.mean(lengths[-3:]) > np.mean(lengths[:2]), lengths
 
 
+def test_clis_switch_to_float64_where_float32_cannot_solve(tmp_path, monkeypatch, capsys):
+    """Grids above ``FLOAT32_MAX_SIDE`` cells a side (20 x 20: the paper's Fig. 3) run in float64, which both
+    CLIs switch on themselves; here a 5 x 5 grid stands in. In float64 the rollout's rewards once broke the
+    GAE scan's float32 carry, the egocentric window failed to trace, and ``evaluate --checkpoint`` refused."""
+    from gsljax import inverse
+
+    monkeypatch.setattr(inverse, "FLOAT32_MAX_SIDE", 4)
+    out = tmp_path / "run"
+    sets = TINY + ["env.reward=concentration", "env.observation=egocentric", "total_env_steps=1024"]
+    try:
+        train.main(sum((["--set", s] for s in sets), []) + ["--out", str(out), "--quiet", "--eval-episodes", "0"])
+        assert "running in float64" in capsys.readouterr().out
+        rows = list(csv.DictReader(open(out / "metrics.csv")))
+        assert len(rows) == 1 and np.isfinite(float(rows[0]["loss"]))
+        jax.config.update("jax_enable_x64", False)  # a fresh process: the evaluator must switch it on itself
+        argv = ["--checkpoint", str(out), "--episodes", "4", "--out", str(tmp_path / "a.json"), "--no-figures"]
+        res = evaluate.main(argv + ["--quiet"])
+        assert "running in float64" in capsys.readouterr().out
+        assert np.isfinite(res["E_source"]["mean"]) and res["config"]["scenario"]["shape"] == [5, 5]
+        _, params = train.load_agent(out)
+        assert all(x.dtype == jnp.float32 and bool(jnp.all(jnp.isfinite(x))) for x in jax.tree.leaves(params))
+    finally:
+        jax.config.update("jax_enable_x64", False)
+
+
 def _params(runner):
     return [np.asarray(x) for x in jax.tree.leaves(runner.train_state.params)]
 
@@ -160,11 +185,13 @@ def test_shipped_agent_configs_load():
         "agent_b": ("concentration", "egocentric_concentration"),
         "ground_truth": ("ground_truth", "egocentric_ground_truth"),
         "concentration_model": ("concentration", "egocentric_model"),
+        "concentration_20x20": ("concentration", "egocentric"),  # the paper's Fig. 3
     }
     assert {p.stem for p in ego} == set(paper)
     for p in ego:
         cfg = train.load_config(str(p))
         assert (cfg.env.reward, cfg.env.observation) == paper[p.stem] and cfg.total_env_steps == 1_536_000
+        assert cfg.env.shape == ((20, 20) if p.stem.endswith("20x20") else (14, 14))
         assert dataclasses.replace(cfg, env=default.env, total_env_steps=default.total_env_steps) == default
 
 

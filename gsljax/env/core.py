@@ -169,7 +169,9 @@ class GasSourceEnv:
         return jax.eval_shape(self.get_obs, state).shape
 
     def get_obs(self, state: EnvState) -> jax.Array:
-        return self._obs(state, self.config)
+        """The observation, float32 also when the model runs in float64 (grids above 15 cells a side):
+        it is a network's input, and float64 would only slow the network down."""
+        return self._obs(state, self.config).astype(jnp.float32)
 
     def _error(self, scen, post):
         if self._reward.error is None:

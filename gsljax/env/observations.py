@@ -109,7 +109,8 @@ def _window(channels, state) -> jax.Array:
     grid = jnp.concatenate([jnp.ones((nx, ny, 1), channels.dtype), channels], -1)
     padded = jnp.pad(grid, ((r, r), (r, r), (0, 0)))
     # Padded cell (x + r, y + r) is cell (x, y): the window from the agent's cell is centred on it.
-    return jax.lax.dynamic_slice(padded, (state.pos[0], state.pos[1], 0), (2 * r + 1, 2 * r + 1, grid.shape[-1]))
+    start = (state.pos[0], state.pos[1], jnp.zeros((), state.pos.dtype))  # one index dtype, also under x64
+    return jax.lax.dynamic_slice(padded, start, (2 * r + 1, 2 * r + 1, grid.shape[-1]))
 
 
 def _ego(state, config, *extra) -> jax.Array:

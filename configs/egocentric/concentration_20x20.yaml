@@ -1,0 +1,16 @@
+# The paper's Fig. 3: the Concentration agent (reward eq. 11, observation O) on a 20 x 20 grid (sources keep
+# the 2-cell border), against Greedy. The Table 1 settings (configs/egocentric/concentration.yaml: PPO on the
+# agent-centred window of O, here 21 x 21) with the grid changed; the CLI runs 20 x 20 in float64.
+#   python -m gsljax.train --config configs/egocentric/concentration_20x20.yaml --out runs/concentration_20x20
+env:
+  scenario:
+    shape: [20, 20]
+  reward: concentration
+  observation: egocentric
+algorithm: ppo
+lr: 3.0e-4
+normalize_advantages: true
+num_envs: 256
+num_steps: 20
+total_env_steps: 1536000
+updates_per_chunk: 20
