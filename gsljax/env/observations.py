@@ -95,10 +95,14 @@ def compact(state, config) -> jax.Array:
 
 def compact_model(state, config) -> jax.Array:
     """``(nx, ny, 6)``: :func:`compact` plus ``f̂ / conc_scale``, ``û / max_strength`` and ``h / max(h)``."""
+    return jnp.stack(_compact_base(state, config) + _model_fields(state, config), -1)
+
+
+def _model_fields(state, config) -> list[jax.Array]:
+    """The inverse model's ``f̂ / conc_scale``, ``û / max_strength`` and ``h / max(h)``, ``(nx, ny)`` each."""
     post = state.sbl.post
     h = post.f_var / jnp.maximum(jnp.max(post.f_var), 1e-12)
-    extra = [post.f_mean / config.conc_scale, post.u_mean / config.scenario.max_strength, h]
-    return jnp.stack(_compact_base(state, config) + extra, -1)
+    return [post.f_mean / config.conc_scale, post.u_mean / config.scenario.max_strength, h]
 
 
 def _window(channels, state) -> jax.Array:
@@ -145,15 +149,13 @@ def egocentric_model(state, config) -> jax.Array:
     centre cell, so a small network need not learn where it is (what :func:`compact_model` one-hot
     encodes), and leaving the grid is visible as the edge of the inside channel.
     """
-    full = compact_model(state, config)
-    return _window(full[..., jnp.array([0, 1, 3, 4, 5])], state)
+    return _ego(state, config, *_model_fields(state, config))
 
 
 def egocentric_ground_truth(state, config) -> jax.Array:
     """``(2r+1, 2r+1, 4)``: inside, ``O / conc_scale``, visited and the true ``f / conc_scale`` in the
     agent-centred window of :func:`egocentric_model` (the GT agent's information)."""
-    full = compact_ground_truth(state, config)
-    return _window(full[..., jnp.array([0, 1, 3])], state)
+    return _ego(state, config, state.scenario.f / config.conc_scale)
 
 
 def compact_ground_truth(state, config) -> jax.Array:
