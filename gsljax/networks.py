@@ -81,7 +81,71 @@ class ImageActorCritic(nn.Module):
         return _heads(x, self.num_actions)
 
 
-NETWORKS = {"grid": GridActorCritic, "image": ImageActorCritic}
+def image_cells(obs: jax.Array, p: int) -> jax.Array:
+    """``(..., nx·p + 2, ny·p + 2, c)`` images -> ``(..., nx, ny, p·p·c)``: each cell's pixels, frame dropped."""
+    h, w, c = obs.shape[-3:]
+    nx, ny = (h - 2) // p, (w - 2) // p
+    if (nx * p + 2, ny * p + 2) != (h, w):
+        raise ValueError(f"image of {h} x {w} pixels is not a grid of {p}-pixel cells inside a 1-pixel frame")
+    x = obs[..., 1:-1, 1:-1, :].reshape(obs.shape[:-3] + (nx, p, ny, p, c))
+    return jnp.swapaxes(x, -4, -3).reshape(obs.shape[:-3] + (nx, ny, p * p * c))
+
+
+def agent_cell(obs: jax.Array, p: int) -> jax.Array:
+    """``(..., 2)`` int32: the agent's cell, read from an image: the only cell with pixels at 0 in channel 0
+    (its line; unvisited cells are 16, visited ones 32 and up)."""
+    zeros = jnp.sum(image_cells(obs[..., :1], p) == 0, axis=-1)  # (..., nx, ny)
+    ny = zeros.shape[-1]
+    flat = jnp.argmax(zeros.reshape(zeros.shape[:-2] + (-1,)), axis=-1).astype(jnp.int32)
+    return jnp.stack([flat // ny, flat % ny], -1)
+
+
+def centred_window(fields: jax.Array, cell: jax.Array) -> jax.Array:
+    """``(..., nx, ny, k)`` fields and ``(..., 2)`` cells -> ``(..., 2r+1, 2r+1, k+1)``, ``r = max(nx, ny) // 2``:
+    an inside-the-grid channel and the fields in the window centred on the cell, 0 off the grid (the window
+    :mod:`gsljax.env.observations` builds for the ``egocentric`` observations)."""
+    nx, ny, k = fields.shape[-3:]
+    r = max(nx, ny) // 2
+    batch = fields.shape[:-3]
+    grid = jnp.concatenate([jnp.ones(fields.shape[:-1] + (1,), fields.dtype), fields], -1)
+    grid = jnp.pad(grid.reshape((-1, nx, ny, k + 1)), ((0, 0), (r, r), (r, r), (0, 0)))
+    zero = jnp.zeros((), jnp.int32)
+
+    def one(g, c):
+        return jax.lax.dynamic_slice(g, (c[0], c[1], zero), (2 * r + 1, 2 * r + 1, k + 1))
+
+    out = jax.vmap(one)(grid, cell.reshape((-1, 2)).astype(jnp.int32))
+    return out.reshape(batch + out.shape[1:])
+
+
+class CentredImageActorCritic(nn.Module):
+    """For the paper's images: per-cell features, re-centred on the agent, then an MLP.
+
+    Each cell's ``p × p`` pixels (all channels) go through one dense layer (``channels`` features, the
+    patch convolution of :class:`ImageActorCritic` aligned with the cells); the agent's cell is read from
+    the image itself (:func:`agent_cell`: its line of 0s) and the feature map is cut to the window centred on
+    it (:func:`centred_window`). The MLP then sees the world relative to the agent, as a convolution's
+    translation equivariance would let a CNN do, at the cost of the patch network: it need not learn every
+    agent position separately. The input is still only the image.
+    """
+
+    num_actions: int = 4
+    patch: int = 4
+    channels: int = 16
+    hidden: tuple[int, ...] = (256, 256)
+
+    @nn.compact
+    def __call__(self, obs: jax.Array) -> tuple[jax.Array, jax.Array]:
+        cell = agent_cell(obs, self.patch)
+        x = nn.relu(nn.Dense(self.channels, name="cell")(image_cells(obs / 255.0, self.patch)))
+        x = centred_window(x, cell)
+        x = x.reshape(x.shape[:-3] + (-1,))
+        for width in self.hidden:
+            x = nn.relu(nn.Dense(width)(x))
+        return _heads(x, self.num_actions)
+
+
+NETWORKS = {"grid": GridActorCritic, "image": ImageActorCritic, "image_centred": CentredImageActorCritic}
 
 
 def for_observation(observation: str, name: str = "auto", pixels_per_cell: int = 4) -> nn.Module:
@@ -93,7 +157,10 @@ def for_observation(observation: str, name: str = "auto", pixels_per_cell: int =
         name = "image" if observation.startswith("image") else "grid"
     if name not in NETWORKS:
         raise ValueError(f"network: unknown network {name!r}; choose 'auto' or one of {sorted(NETWORKS)}")
-    return ImageActorCritic(patch=pixels_per_cell) if name == "image" else GridActorCritic()
+    if name.startswith("image") != observation.startswith("image"):
+        kind = "an image" if name.startswith("image") else "a grid"
+        raise ValueError(f"network: {name!r} is {kind} network; observation {observation!r} needs the other kind")
+    return GridActorCritic() if name == "grid" else NETWORKS[name](patch=pixels_per_cell)
 
 
 def add_channel(obs: jax.Array, ndim: int) -> jax.Array:
@@ -101,4 +168,15 @@ def add_channel(obs: jax.Array, ndim: int) -> jax.Array:
     return obs[..., None] if ndim == 2 else obs
 
 
-__all__ = ["NETWORKS", "GridActorCritic", "ImageActorCritic", "PatchConv", "add_channel", "for_observation"]
+__all__ = [
+    "NETWORKS",
+    "CentredImageActorCritic",
+    "GridActorCritic",
+    "ImageActorCritic",
+    "PatchConv",
+    "add_channel",
+    "agent_cell",
+    "centred_window",
+    "for_observation",
+    "image_cells",
+]

@@ -52,7 +52,8 @@ class TrainConfig:
         lr, gamma, gae_lambda, ent_coef, vf_coef, max_grad_norm: loss and optimiser (Adam).
         ppo_epochs, ppo_minibatches, ppo_clip: PPO only.
         normalize_advantages: standardise advantages per update.
-        network: ``"auto"``, ``"grid"`` or ``"image"`` (:mod:`gsljax.networks`).
+        network: ``"auto"`` (``image`` for image observations, else ``grid``), ``"grid"``, ``"image"`` or
+            ``"image_centred"`` (the image network re-centred on the agent; :mod:`gsljax.networks`).
         eval_episodes: episodes of the running ``E_source`` shown after every chunk (0 disables).
         seed: training seed; with ``seeds > 1`` the seeds ``seed, seed + 1, …`` train side by side (vmapped).
         seeds: independent runs in one program (``jax.vmap`` over the whole update; no device sharding).
@@ -115,6 +116,11 @@ class TrainConfig:
             )
         if self.network not in ("auto", *networks.NETWORKS):
             raise ValueError(f"TrainConfig.network: choose 'auto' or one of {sorted(networks.NETWORKS)}")
+        if self.network != "auto" and self.network.startswith("image") != self.env.observation.startswith("image"):
+            raise ValueError(
+                f"TrainConfig.network: {self.network!r} does not take observation {self.env.observation!r} "
+                "(image networks take the image observations, 'grid' the others)"
+            )
 
     @property
     def steps_per_update(self) -> int:
