@@ -158,7 +158,7 @@ def test_resume_equals_an_uninterrupted_run(tmp_path):
         (["lr=-1"], "TrainConfig.lr"),
         (["algorithm=ppo", "num_envs=3", "num_steps=5", "ppo_minibatches=4"], "ppo_minibatches"),
         (["network=transformer"], "TrainConfig.network"),
-        (["network=image_centred"], "does not take observation 'egocentric_model'"),
+        (["network=image_centred"], "'image_centred' does not take observation"),
         (["network=grid", "env.observation=image"], "does not take observation 'image'"),
         (["novalue"], "key=value"),
     ],
