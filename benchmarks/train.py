@@ -17,19 +17,26 @@ from gsljax import train
 
 def main():
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("--observations", nargs="+", default=["compact", "compact_model", "image"])
+    ap.add_argument(
+        "--observations",
+        nargs="+",
+        default=["compact", "compact_model", "egocentric_model", "image", "image:image_centred"],
+        help="OBSERVATION[:NETWORK] (network default: auto)",
+    )
     ap.add_argument("--num-envs", type=int, nargs="+", default=[256, 1024])
     ap.add_argument("--algorithm", default="a2c")
     ap.add_argument("--updates", type=int, default=5)
     args = ap.parse_args()
     print("machine:", machine())
     base = numpy_rate("concentration")
-    for obs in args.observations:
+    for spec in args.observations:
+        obs, _, net = spec.partition(":")
         for n in args.num_envs:
             cfg = train.load_config(
                 None,
                 [
                     f"env.observation={obs}",
+                    f"network={net or 'auto'}",
                     f"num_envs={n}",
                     f"updates_per_chunk={args.updates}",
                     f"algorithm={args.algorithm}",
@@ -48,7 +55,7 @@ def main():
                 best = min(best, time.perf_counter() - t0)
             rate = cfg.steps_per_update * cfg.updates_per_chunk / best
             report(
-                f"train {args.algorithm} {obs}, {n} envs",
+                f"train {args.algorithm} {spec}, {n} envs",
                 rate,
                 base,
                 "steps/s",
