@@ -5,6 +5,7 @@
 env:
   reward: sources
   observation: image
+network: image_centred    # per-cell features re-centred on the agent (gsljax.networks; the paper names no network)
 algorithm: a2c
 num_envs: 256
 num_steps: 20
