@@ -248,7 +248,12 @@ np.save(sys.argv[3], np.concatenate([np.ravel(x) for x in jax.tree.leaves(runner
 """
 
 
+@pytest.mark.slow
 def test_two_simulated_devices_match_one(tmp_path):
+    """Sharding over two simulated CPU devices (``jax_num_cpu_devices``) gives the one-device parameters.
+
+    Slow (~50 s) and outside the default run: ``test_two_processes_match_one`` checks the same sharded update
+    over two global devices against one device, in the default run."""
     import subprocess
     import sys
 
