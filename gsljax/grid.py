@@ -198,3 +198,19 @@ def cell_mask(cell: jax.Array, shape: tuple[int, int]) -> jax.Array:
     x = jnp.arange(shape[0])[:, None]
     y = jnp.arange(shape[1])[None, :]
     return (x == cell[0]) & (y == cell[1])
+
+
+def centred_window(fields: jax.Array, cell: jax.Array) -> jax.Array:
+    """``(nx, ny, k)`` fields -> ``(2r+1, 2r+1, k+1)`` with ``r = max(nx, ny) // 2``: an inside-the-grid channel
+    (1 on the grid, 0 off it) and the fields in the window centred on ``cell``, 0 off the grid.
+
+    The agent-centred window of the ``egocentric`` observations and of the ``image_centred`` network.
+    """
+    nx, ny, _ = fields.shape
+    r = max(nx, ny) // 2
+    grid = jnp.concatenate([jnp.ones((nx, ny, 1), fields.dtype), fields], -1)
+    padded = jnp.pad(grid, ((r, r), (r, r), (0, 0)))
+    # Padded cell (x + r, y + r) is cell (x, y): the window from the agent's cell is centred on it.
+    cell = jnp.asarray(cell)
+    start = (cell[0], cell[1], jnp.zeros((), cell.dtype))  # one index dtype, also under x64
+    return jax.lax.dynamic_slice(padded, start, (2 * r + 1, 2 * r + 1, grid.shape[-1]))

@@ -6,8 +6,14 @@ import flax.linen as nn
 import jax
 import jax.numpy as jnp
 
+from gsljax.grid import centred_window
 
-def _heads(x, num_actions):
+
+def _mlp_heads(x, hidden, num_actions):
+    """Flattens ``(..., h, w, c)`` features, the MLP of ``hidden`` widths, then policy logits and a value."""
+    x = x.reshape(x.shape[:-3] + (-1,))
+    for width in hidden:
+        x = nn.relu(nn.Dense(width)(x))
     logits = nn.Dense(num_actions, kernel_init=nn.initializers.orthogonal(0.01))(x)
     value = nn.Dense(1, kernel_init=nn.initializers.orthogonal(1.0))(x)[..., 0]
     return logits, value
@@ -26,10 +32,7 @@ class GridActorCritic(nn.Module):
 
     @nn.compact
     def __call__(self, obs: jax.Array) -> tuple[jax.Array, jax.Array]:
-        x = obs.reshape(obs.shape[:-3] + (-1,))
-        for width in self.hidden:
-            x = nn.relu(nn.Dense(width)(x))
-        return _heads(x, self.num_actions)
+        return _mlp_heads(obs, self.hidden, self.num_actions)
 
 
 class PatchConv(nn.Module):
@@ -75,10 +78,7 @@ class ImageActorCritic(nn.Module):
     def __call__(self, obs: jax.Array) -> tuple[jax.Array, jax.Array]:
         x = obs / 255.0
         x = nn.relu(PatchConv(self.channels, self.patch, name="Conv_0")(x))
-        x = x.reshape(x.shape[:-3] + (-1,))
-        for width in self.hidden:
-            x = nn.relu(nn.Dense(width)(x))
-        return _heads(x, self.num_actions)
+        return _mlp_heads(x, self.hidden, self.num_actions)
 
 
 def image_cells(obs: jax.Array, p: int) -> jax.Array:
@@ -100,31 +100,13 @@ def agent_cell(obs: jax.Array, p: int) -> jax.Array:
     return jnp.stack([flat // ny, flat % ny], -1)
 
 
-def centred_window(fields: jax.Array, cell: jax.Array) -> jax.Array:
-    """``(..., nx, ny, k)`` fields and ``(..., 2)`` cells -> ``(..., 2r+1, 2r+1, k+1)``, ``r = max(nx, ny) // 2``:
-    an inside-the-grid channel and the fields in the window centred on the cell, 0 off the grid (the window
-    :mod:`gsljax.env.observations` builds for the ``egocentric`` observations)."""
-    nx, ny, k = fields.shape[-3:]
-    r = max(nx, ny) // 2
-    batch = fields.shape[:-3]
-    grid = jnp.concatenate([jnp.ones(fields.shape[:-1] + (1,), fields.dtype), fields], -1)
-    grid = jnp.pad(grid.reshape((-1, nx, ny, k + 1)), ((0, 0), (r, r), (r, r), (0, 0)))
-    zero = jnp.zeros((), jnp.int32)
-
-    def one(g, c):
-        return jax.lax.dynamic_slice(g, (c[0], c[1], zero), (2 * r + 1, 2 * r + 1, k + 1))
-
-    out = jax.vmap(one)(grid, cell.reshape((-1, 2)).astype(jnp.int32))
-    return out.reshape(batch + out.shape[1:])
-
-
 class CentredImageActorCritic(nn.Module):
     """For the paper's images: per-cell features, re-centred on the agent, then an MLP.
 
     Each cell's ``p × p`` pixels (all channels) go through one dense layer (``channels`` features, the
     patch convolution of :class:`ImageActorCritic` aligned with the cells); the agent's cell is read from
     the image itself (:func:`agent_cell`: its line of 0s) and the feature map is cut to the window centred on
-    it (:func:`centred_window`). The MLP then sees the world relative to the agent, as a convolution's
+    it (:func:`gsljax.grid.centred_window`). The MLP then sees the world relative to the agent, as a convolution's
     translation equivariance would let a CNN do, at the cost of the patch network: it need not learn every
     agent position separately. The input is still only the image.
     """
@@ -138,11 +120,10 @@ class CentredImageActorCritic(nn.Module):
     def __call__(self, obs: jax.Array) -> tuple[jax.Array, jax.Array]:
         cell = agent_cell(obs, self.patch)
         x = nn.relu(nn.Dense(self.channels, name="cell")(image_cells(obs / 255.0, self.patch)))
-        x = centred_window(x, cell)
-        x = x.reshape(x.shape[:-3] + (-1,))
-        for width in self.hidden:
-            x = nn.relu(nn.Dense(width)(x))
-        return _heads(x, self.num_actions)
+        batch = x.shape[:-3]
+        x = jax.vmap(centred_window)(x.reshape((-1,) + x.shape[-3:]), cell.reshape((-1, 2)))
+        x = x.reshape(batch + x.shape[1:])
+        return _mlp_heads(x, self.hidden, self.num_actions)
 
 
 NETWORKS = {"grid": GridActorCritic, "image": ImageActorCritic, "image_centred": CentredImageActorCritic}
@@ -176,7 +157,6 @@ __all__ = [
     "PatchConv",
     "add_channel",
     "agent_cell",
-    "centred_window",
     "for_observation",
     "image_cells",
 ]

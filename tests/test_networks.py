@@ -7,7 +7,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from gsljax import networks
+from gsljax import grid, networks
 from gsljax.env import OBSERVATIONS, EnvConfig, GasSourceEnv
 from gsljax.scenario import ScenarioConfig
 
@@ -71,7 +71,7 @@ def test_agent_cell_read_from_the_image(observation):
 def test_centred_window_is_the_egocentric_observation():
     env, obs, states = _walk_states("egocentric")
     compact = jax.vmap(lambda s: OBSERVATIONS["compact"](s, env.config))(states)  # O, visited, agent
-    np.testing.assert_array_equal(networks.centred_window(compact[..., :2], states.pos), obs)
+    np.testing.assert_array_equal(jax.vmap(grid.centred_window)(compact[..., :2], states.pos), obs)
 
 
 def test_centred_image_network_sees_only_the_window():

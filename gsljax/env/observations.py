@@ -22,7 +22,7 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
-from gsljax.grid import cell_mask
+from gsljax.grid import cell_mask, centred_window
 
 UNVISITED = -0.5  # eq. (8)
 _UNVISITED_PIXEL = 16.0
@@ -105,21 +105,10 @@ def _model_fields(state, config) -> list[jax.Array]:
     return [post.f_mean / config.conc_scale, post.u_mean / config.scenario.max_strength, h]
 
 
-def _window(channels, state) -> jax.Array:
-    """``(2r+1, 2r+1, k+1)``, ``r = max(nx, ny) // 2``: an inside-the-grid channel and ``channels``
-    ``(nx, ny, k)`` in the window centred on the agent, zeros off the grid."""
-    nx, ny = state.visited.shape
-    r = max(nx, ny) // 2
-    grid = jnp.concatenate([jnp.ones((nx, ny, 1), channels.dtype), channels], -1)
-    padded = jnp.pad(grid, ((r, r), (r, r), (0, 0)))
-    # Padded cell (x + r, y + r) is cell (x, y): the window from the agent's cell is centred on it.
-    start = (state.pos[0], state.pos[1], jnp.zeros((), state.pos.dtype))  # one index dtype, also under x64
-    return jax.lax.dynamic_slice(padded, start, (2 * r + 1, 2 * r + 1, grid.shape[-1]))
-
-
 def _ego(state, config, *extra) -> jax.Array:
-    """:func:`_window` of ``O / conc_scale``, visited and ``extra`` ``(nx, ny)`` fields."""
-    return _window(jnp.stack(_compact_base(state, config)[:2] + list(extra), -1), state)
+    """:func:`gsljax.grid.centred_window` on the agent of ``O / conc_scale``, visited and ``extra`` ``(nx, ny)``
+    fields."""
+    return centred_window(jnp.stack(_compact_base(state, config)[:2] + list(extra), -1), state.pos)
 
 
 def egocentric(state, config) -> jax.Array:
