@@ -35,6 +35,13 @@ class GridActorCritic(nn.Module):
         return _mlp_heads(obs, self.hidden, self.num_actions)
 
 
+def _blocks(x: jax.Array, p: int) -> jax.Array:
+    """``(..., h·p, w·p, c)`` -> ``(..., h, w, p·p·c)``: the non-overlapping ``p × p`` blocks, each flattened."""
+    oh, ow, c = x.shape[-3] // p, x.shape[-2] // p, x.shape[-1]
+    x = x.reshape(x.shape[:-3] + (oh, p, ow, p, c))
+    return jnp.swapaxes(x, -4, -3).reshape(x.shape[:-5] + (oh, ow, p * p * c))
+
+
 class PatchConv(nn.Module):
     """A convolution with kernel = stride = ``patch`` and ``"SAME"`` padding, as one matmul on patches.
 
@@ -54,8 +61,7 @@ class PatchConv(nn.Module):
         oh, ow = -(-h // p), -(-w // p)
         ph, pw = oh * p - h, ow * p - w  # "SAME": the smaller half of the padding before
         x = jnp.pad(x, [(0, 0)] * (x.ndim - 3) + [(ph // 2, ph - ph // 2), (pw // 2, pw - pw // 2), (0, 0)])
-        x = x.reshape(x.shape[:-3] + (oh, p, ow, p, c))
-        x = jnp.swapaxes(x, -4, -3).reshape(x.shape[:-5] + (oh, ow, p * p * c))
+        x = _blocks(x, p)
         kernel = self.param("kernel", nn.initializers.lecun_normal(), (p, p, c, self.features))
         bias = self.param("bias", nn.initializers.zeros, (self.features,))
         return x @ kernel.reshape(p * p * c, self.features) + bias
@@ -83,12 +89,11 @@ class ImageActorCritic(nn.Module):
 
 def image_cells(obs: jax.Array, p: int) -> jax.Array:
     """``(..., nx·p + 2, ny·p + 2, c)`` images -> ``(..., nx, ny, p·p·c)``: each cell's pixels, frame dropped."""
-    h, w, c = obs.shape[-3:]
+    h, w = obs.shape[-3:-1]
     nx, ny = (h - 2) // p, (w - 2) // p
     if (nx * p + 2, ny * p + 2) != (h, w):
         raise ValueError(f"image of {h} x {w} pixels is not a grid of {p}-pixel cells inside a 1-pixel frame")
-    x = obs[..., 1:-1, 1:-1, :].reshape(obs.shape[:-3] + (nx, p, ny, p, c))
-    return jnp.swapaxes(x, -4, -3).reshape(obs.shape[:-3] + (nx, ny, p * p * c))
+    return _blocks(obs[..., 1:-1, 1:-1, :], p)
 
 
 def agent_cell(obs: jax.Array, p: int) -> jax.Array:
@@ -134,14 +139,23 @@ def for_observation(observation: str, name: str = "auto", pixels_per_cell: int =
 
     The measurements matrix ``O`` ``(nx, ny)`` is given a channel axis by the trainer.
     """
-    if name == "auto":
-        name = "image" if observation.startswith("image") else "grid"
-    if name not in NETWORKS:
-        raise ValueError(f"network: unknown network {name!r}; choose 'auto' or one of {sorted(NETWORKS)}")
-    if name.startswith("image") != observation.startswith("image"):
-        kind = "an image" if name.startswith("image") else "a grid"
-        raise ValueError(f"network: {name!r} is {kind} network; observation {observation!r} needs the other kind")
+    name = resolve(observation, name)
     return GridActorCritic() if name == "grid" else NETWORKS[name](patch=pixels_per_cell)
+
+
+def resolve(observation: str, name: str = "auto") -> str:
+    """The network name for ``observation`` (``"auto"``: ``image`` for image observations, else ``grid``);
+    raises ``ValueError`` for an unknown network or one that does not take the observation."""
+    if name == "auto":
+        return "image" if observation.startswith("image") else "grid"
+    if name not in NETWORKS:
+        raise ValueError(f"unknown network {name!r}; choose 'auto' or one of {sorted(NETWORKS)}")
+    if name.startswith("image") != observation.startswith("image"):
+        raise ValueError(
+            f"{name!r} does not take observation {observation!r} "
+            "(image networks take the image observations, 'grid' the others)"
+        )
+    return name
 
 
 def add_channel(obs: jax.Array, ndim: int) -> jax.Array:
@@ -158,5 +172,6 @@ __all__ = [
     "add_channel",
     "agent_cell",
     "for_observation",
+    "resolve",
     "image_cells",
 ]

@@ -114,13 +114,10 @@ class TrainConfig:
             raise ValueError(
                 f"TrainConfig.ppo_minibatches: must divide num_envs * num_steps = {self.num_envs * self.num_steps}"
             )
-        if self.network not in ("auto", *networks.NETWORKS):
-            raise ValueError(f"TrainConfig.network: choose 'auto' or one of {sorted(networks.NETWORKS)}")
-        if self.network != "auto" and self.network.startswith("image") != self.env.observation.startswith("image"):
-            raise ValueError(
-                f"TrainConfig.network: {self.network!r} does not take observation {self.env.observation!r} "
-                "(image networks take the image observations, 'grid' the others)"
-            )
+        try:
+            networks.resolve(self.env.observation, self.network)
+        except ValueError as err:
+            raise ValueError(f"TrainConfig.network: {err}") from None
 
     @property
     def steps_per_update(self) -> int:
