@@ -3,7 +3,7 @@
 Two kinds of inputs: synthetic estimates (the truth blurred, shifted and noised) and the estimates episodes
 actually produce (SBL posteriors along random walks of 0-150 steps), where the estimate converges to the
 truth and a solver's absolute error starts to matter. Both solvers run the settings the library uses
-(``gsljax.metrics`` defaults): OTT Sinkhorn (MODEL.md's convention) and the exact dual.
+(``gsljax.metrics`` defaults): OTT Sinkhorn (the scores' convention, docs/model.md §6) and the exact dual.
 """
 
 import argparse

@@ -12,7 +12,7 @@ import jax
 from env import numpy_rate
 
 from _common import machine, report
-from gsljax import train
+from gsljax import actor_critic, train
 
 
 def main():
@@ -40,10 +40,12 @@ def main():
                     f"num_envs={n}",
                     f"updates_per_chunk={args.updates}",
                     f"algorithm={args.algorithm}",
+                    "lr=1e-4",
+                    "normalize_advantages=false",
                     "eval_episodes=0",
                 ],
             )
-            _, init, update_chunk = train.make_train(cfg)
+            init, update_chunk = actor_critic.make_chunks(cfg)
             runner = jax.block_until_ready(init(jax.random.PRNGKey(0)))
             t0 = time.perf_counter()
             runner, m = jax.block_until_ready(update_chunk(runner))

@@ -1,4 +1,4 @@
-# Core numerics: the scenario distribution (paper Sec. V-A) and the SBL inverse model (MODEL.md §5).
+# Core numerics: the scenario distribution (paper Sec. V-A) and the SBL inverse model (docs/model.md §5).
 # Loaded by `python -m gsljax --config configs/core.yaml`; these values equal the library defaults
 # (tests/test_configs.py keeps them in sync). Unknown keys are rejected.
 scenario:

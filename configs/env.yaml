@@ -21,12 +21,14 @@ env:
   # at the paper's ratios (README "Model choices").
   t_max: 200
   reward: concentration      # one of model_free, concentration, sources, uncertainty, ground_truth
-  observation: image         # one of measurements, image, image_sources, image_concentration,
-                             # image_ground_truth, compact, compact_model, compact_ground_truth
+  observation: egocentric_model  # the main job's; or measurements, image, image_sources, image_concentration,
+                             # image_ground_truth, compact, compact_model, compact_ground_truth, egocentric,
+                             # egocentric_sources, egocentric_concentration, egocentric_ground_truth
   pixels_per_cell: 4         # a 58 x 58 image on 14 x 14: room for the agent line and the zero frame
   conc_scale: 0.6            # ~99.9th percentile of cell concentrations (0.57 over 4096 default scenarios)
   # EMD of the sources reward (eq. 12): the exact dual (6 rungs of 2 Newton steps, p99 error 2 % vs POT on episode
   # estimates, ~30 us) rather than OTT Sinkhorn (~170 us, +0.1 cell entropic blur); benchmarks/emd.py.
-  emd_solver: dual           # dual or sinkhorn
-  emd_epsilon: null          # null: the solver's default (dual 1/64, sinkhorn 0.05 cells)
-  emd_iterations: null       # null: the solver's default (dual 6 rungs, sinkhorn 100)
+  emd:
+    solver: dual             # dual or sinkhorn
+    epsilon: null            # null: the solver's default (dual 1/32, sinkhorn 0.05 cells)
+    iterations: null         # null: the solver's default (dual 6 rungs, sinkhorn 100)

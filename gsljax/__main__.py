@@ -9,8 +9,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from gsljax import cache, inverse, metrics, scenario
 from gsljax import config as config_lib
-from gsljax import inverse, metrics, scenario
 
 
 def main(argv=None):
@@ -18,21 +18,22 @@ def main(argv=None):
     ap.add_argument("--scenarios", type=int, default=1000)
     ap.add_argument("--steps", type=int, default=100, help="measurements per scenario (random walk)")
     ap.add_argument("--seed", type=int, default=0)
-    ap.add_argument("--config", help="YAML with optional 'scenario:' and 'inverse:' sections")
+    ap.add_argument("--config", help="YAML with optional 'scenario:' and 'inverse:' sections (configs/core.yaml)")
+    ap.add_argument(
+        "--set", action="append", default=[], metavar="KEY=VALUE", help="override a key, e.g. inverse.tau_s=100"
+    )
     args = ap.parse_args(argv)
     if args.scenarios < 1 or args.steps < 1:
         ap.error("--scenarios and --steps must be >= 1")
-    sc_cfg, sbl_cfg = scenario.ScenarioConfig(), inverse.SBLConfig()
-    if args.config:
-        import yaml
-
-        with open(args.config) as fh:
-            data = yaml.safe_load(fh) or {}
-        unknown = set(data) - {"scenario", "inverse"}
-        if unknown:
-            ap.error(f"{args.config}: unknown section(s) {sorted(unknown)}; allowed: scenario, inverse")
-        sc_cfg = config_lib.from_dict(scenario.ScenarioConfig, data.get("scenario", {}), where="scenario")
-        sbl_cfg = config_lib.from_dict(inverse.SBLConfig, data.get("inverse", {}), where="inverse")
+    try:
+        cache.enable()
+        sections = {"scenario": scenario.ScenarioConfig, "inverse": inverse.SBLConfig}
+        cfgs = config_lib.load_sections(sections, args.config, args.set)
+    except ValueError as err:
+        ap.error(str(err))
+    sc_cfg, sbl_cfg = cfgs["scenario"], cfgs["inverse"]
+    if inverse.enable_float64_if_needed(sc_cfg.shape):
+        print(f"note: {sc_cfg.shape[0]}x{sc_cfg.shape[1]} needs the inverse model in float64; running in float64")
     k_s, k_w = jax.random.split(jax.random.PRNGKey(args.seed))
     scen = jax.vmap(scenario.sample, in_axes=(0, None))(jax.random.split(k_s, args.scenarios), sc_cfg)
     walks = jax.vmap(scenario.random_walk, in_axes=(0, 0, None, None))(

@@ -1,7 +1,8 @@
 """Scores policies the way the paper does (eqs. 17-18): one jitted, batched rollout over many episodes.
 
 ``python -m gsljax.evaluate --policy greedy random --episodes 1000 --out results.json`` (or
-``--checkpoint RUN_DIR`` for an agent trained by ``python -m gsljax.train``) runs every
+``--checkpoint RUN_DIR`` for an agent trained by ``python -m gsljax.train``; :func:`score_run` is the
+trainer's final evaluation) runs every
 episode at once (``vmap`` over episodes, ``lax.scan`` over time, a Python loop over chunks of steps for
 the progress bar), records ``e_source[t] = EMD(û[t], u)`` and ``e_con[t] = ‖f̂[t] - f‖₂`` for
 ``t = 0 … T_max`` (the last value repeated after the episode ends) and writes the scores, their standard
@@ -15,6 +16,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import functools
 import json
 import time
 from collections.abc import Callable
@@ -23,15 +25,14 @@ from pathlib import Path
 import jax
 import jax.numpy as jnp
 import numpy as np
-import yaml
 
+from gsljax import agent, cache, inverse, metrics, policies
 from gsljax import config as config_lib
-from gsljax import inverse, metrics, policies
+from gsljax.actor_critic import TrainConfig
 from gsljax.env import EnvConfig, EnvParams, GasSourceEnv
 
 EVAL_STREAM = 0x0E7A1  # fold_in tag of the evaluation episodes
 DEFAULT_SEED = 0
-CONFIG_SECTIONS = ("env",)
 
 
 def episode_keys(seed: int) -> jax.Array:
@@ -39,9 +40,14 @@ def episode_keys(seed: int) -> jax.Array:
     return jax.random.fold_in(jax.random.PRNGKey(seed), EVAL_STREAM)
 
 
-def _errors(state):
+def scoring_env(config: EnvConfig) -> GasSourceEnv:
+    """The environment scores are computed in: ``config`` with the cheapest reward (scores do not use it)."""
+    return GasSourceEnv(dataclasses.replace(config, reward="model_free"))
+
+
+def _errors(state, emd: metrics.EMDOptions):
     post, scen = state.sbl.post, state.scenario
-    e_src = metrics._emd(post.u_mean, scen.u, scen.source_cells.shape[-2], metrics.EPSILON, metrics.ITERATIONS)
+    e_src = metrics.emd_unchecked(post.u_mean, scen.u, scen.source_cells.shape[-2], emd)
     return e_src, metrics.l2_error(post.f_mean, scen.f)
 
 
@@ -55,14 +61,18 @@ def _frozen(alive, new, old):
     return jax.tree.map(lambda a, b: jnp.where(alive.reshape(alive.shape + (1,) * (a.ndim - 1)), a, b), new, old)
 
 
-def make_rollout(env: GasSourceEnv, policy: Callable, chunk: int):
+@functools.cache
+def make_rollout(env: GasSourceEnv, policy: Callable, chunk: int, emd: metrics.EMDOptions = metrics.SCORES):
     """Jitted ``start(keys, params)`` and ``advance(carry, t0, params, policy_params)``: ``chunk`` steps of
     every episode per call. ``policy(key, obs, state, policy_params)``; ``policy_params`` (e.g. network
-    weights) is traced, so new weights never recompile."""
+    weights) is traced, so new weights never recompile. ``emd``: how ``e_source`` is computed (the scores'
+    convention: OTT Sinkhorn). Memoised: equal environments (equal configs) with the same policy function
+    share one compiled rollout."""
+    errors = jax.vmap(functools.partial(_errors, emd=emd))
 
     def start(key, params):
         obs, state = jax.vmap(env.reset, in_axes=(0, None))(key, params)
-        e_src, e_con = jax.vmap(_errors)(state)
+        e_src, e_con = errors(state)
         n = e_src.shape[0]
         carry = {
             "key": jax.random.fold_in(key[0], 1),
@@ -85,7 +95,7 @@ def make_rollout(env: GasSourceEnv, policy: Callable, chunk: int):
             jax.random.split(k_env, n), carry["state"], actions, params
         )
         alive = carry["alive"] & ~done
-        e_src, e_con = jax.vmap(_errors)(state)
+        e_src, e_con = errors(state)
         last = _frozen(alive, _record(state, e_src, e_con), carry["last"])
         carry = {
             "key": carry["key"],
@@ -119,6 +129,7 @@ def rollout(
     progress: bool = True,
     policy_params=None,
     compiled=None,
+    emd: metrics.EMDOptions = metrics.SCORES,
 ) -> dict:
     """Runs ``episodes`` evaluation episodes of ``policy`` to ``T_max`` and returns NumPy arrays.
 
@@ -133,6 +144,7 @@ def rollout(
         progress: show a progress bar.
         policy_params: traced policy parameters (network weights).
         compiled: ``make_rollout(...)`` output to reuse (avoids recompiling between calls).
+        emd: the EMD of ``e_source`` (default: the scores' OTT Sinkhorn; ``EMDOptions("dual")`` the exact dual).
 
     Returns:
         dict with ``e_source``, ``e_con`` ``(episodes, T_max + 1)`` (held at the last value after the
@@ -146,9 +158,8 @@ def rollout(
     t_max = env.config.t_max
     chunk = max(1, min(chunk, t_max))
     if policy_params is None:
-        base = policy
-        policy = lambda k, o, s, pp: base(k, o, s)  # noqa: E731
-    start, advance = compiled if compiled is not None else make_rollout(env, policy, chunk)
+        policy = _ignore_params(policy)
+    start, advance = compiled if compiled is not None else make_rollout(env, policy, chunk, emd)
     keys = jax.random.split(episode_keys(seed), episodes)
     carry, first = start(keys, params)
     scen0 = jax.tree.map(lambda a: np.asarray(a[0]), carry["state"].scenario)
@@ -179,6 +190,12 @@ def rollout(
     }
 
 
+@functools.cache
+def _ignore_params(policy):
+    """``policy(key, obs, state)`` as ``policy(key, obs, state, params)`` (one wrapper per policy)."""
+    return lambda k, o, s, pp: policy(k, o, s)
+
+
 def _progress(total, enabled, desc):
     from tqdm.auto import tqdm
 
@@ -204,24 +221,60 @@ def summarise(name: str, roll: dict, t_max: int, seed: int, config: EnvConfig, *
     return result
 
 
-def load_env_config(path: str | None, grid: int | None = None) -> EnvConfig:
-    """The ``env:`` section of a YAML config (unknown sections and keys rejected), ``--grid`` applied."""
-    data = {}
-    if path:
-        with open(path) as fh:
-            raw = yaml.safe_load(fh) or {}
-        if not isinstance(raw, dict):
-            raise ValueError(f"{path}: expected a mapping with sections {list(CONFIG_SECTIONS)}")
-        unknown = set(raw) - set(CONFIG_SECTIONS)
-        if unknown:
-            raise ValueError(f"{path}: unknown section(s) {sorted(unknown)}; allowed: {list(CONFIG_SECTIONS)}")
-        data = raw.get("env") or {}
-    cfg = config_lib.from_dict(EnvConfig, data, where="env")
+def load_env_config(path: str | None = None, grid: int | None = None, overrides=()) -> EnvConfig:
+    """The ``env:`` section of a YAML config (unknown sections and keys rejected) with ``env.KEY=VALUE``
+    overrides, then ``--grid`` applied."""
+    cfg = config_lib.load_sections({"env": EnvConfig}, path, overrides)["env"]
     if grid is not None:
         if not (isinstance(grid, int) and grid >= 5):
             raise ValueError(f"--grid: must be an integer >= 5, got {grid!r}")
         cfg = dataclasses.replace(cfg, scenario=dataclasses.replace(cfg.scenario, shape=(grid, grid)))
     return cfg
+
+
+def score_run(
+    config: TrainConfig,
+    params,
+    out: Path,
+    episodes: int,
+    progress: bool = True,
+    deterministic: bool = True,
+    emd: metrics.EMDOptions = metrics.SCORES,
+) -> dict:
+    """A trained agent (every seed), Greedy and Random on the same held-out evaluation episodes ->
+    ``out/eval.json``, ``out/eval_per_step.png`` and ``out/learning_curve.png`` (the trainer's final
+    evaluation; ``params`` as :func:`gsljax.agent.load` returns them)."""
+    from gsljax import plots
+
+    env = scoring_env(config.env)
+    act = agent.policy(config, deterministic)
+    runs = {
+        name: (act, p)
+        for name, p in zip(agent.seed_names(config), agent.seed_params(params, config.seeds), strict=True)
+    }
+    runs["greedy"] = (policies.make("greedy", env.config), None)
+    runs["random"] = (policies.make("random", env.config), None)
+    results, summary = [], {}
+    for name, (pol, pp) in runs.items():
+        roll = rollout(env, pol, episodes, DEFAULT_SEED, progress=progress, policy_params=pp, emd=emd)
+        res = summarise(name, roll, config.env.t_max, DEFAULT_SEED, config.env)
+        results.append(res)
+        summary[name] = {k: res[k] for k in ("E_source", "E_con", "mean_episode_length", "left_grid_fraction")}
+        summary[name]["per_step"] = res["per_step"]
+    if config.seeds > 1:  # across seeds: mean of the per-seed scores, standard error over seeds
+        names = agent.seed_names(config)
+        summary["agent"] = {"seeds": names}
+        for key in ("E_source", "E_con"):
+            v = np.array([summary[n][key]["mean"] for n in names])
+            summary["agent"][key] = {"mean": float(v.mean()), "se": float(v.std(ddof=1) / np.sqrt(v.size))}
+    summary["episodes"] = episodes
+    summary["seed"] = DEFAULT_SEED
+    summary["agent_actions"] = "argmax" if deterministic else "sampled"
+    summary["emd"] = config_lib.to_dict(emd)
+    (out / "eval.json").write_text(json.dumps(summary, indent=1))
+    plots.per_step_errors(results, out / "eval_per_step.png")
+    plots.learning_curve(out / "metrics.csv", out / "learning_curve.png", reference=summary)
+    return summary
 
 
 def main(argv=None):
@@ -238,38 +291,47 @@ def main(argv=None):
     ap.add_argument("--seed", type=int, default=DEFAULT_SEED, help="evaluation seed (disjoint from training)")
     ap.add_argument("--out", default="results.json", help="JSON path; figures are written beside it")
     ap.add_argument("--config", help="YAML with an 'env:' section (see configs/env.yaml)")
+    ap.add_argument(
+        "--set", action="append", default=[], metavar="KEY=VALUE", help="override a config key, e.g. env.t_max=100"
+    )
     ap.add_argument("--grid", type=int, help="square grid size, e.g. 20 for the 20 x 20 variant (Fig. 3)")
     ap.add_argument("--greedy-length", type=float, default=1.0, help="Greedy's region length in cells")
+    ap.add_argument(
+        "--emd-solver",
+        choices=metrics.SOLVERS,
+        default=metrics.SCORES.solver,
+        help="EMD of e_source: sinkhorn (default, the scores' convention) or dual (exact dual, no entropic blur)",
+    )
     ap.add_argument("--no-figures", action="store_true")
     ap.add_argument("--quiet", action="store_true", help="no progress bar")
     args = ap.parse_args(argv)
+    cache.enable()
     if args.episodes < 1:
         ap.error("--episodes must be >= 1")
     names = args.policy if args.policy is not None else ([] if args.checkpoint else ["greedy", "random"])
+    emd = metrics.EMDOptions(args.emd_solver)
     try:
         pols = {}
         if args.checkpoint:
-            from gsljax import train
-
-            if args.config or args.grid:
-                raise ValueError("--checkpoint: the run's own config.yaml sets the environment; drop --config/--grid")
-            run_cfg = Path(args.checkpoint) / "config.yaml"
-            # The precision comes before the agent is restored (its environment is built to restore it).
-            if run_cfg.exists() and inverse.enable_float64_if_needed(train.load_config(str(run_cfg)).env.shape):
+            if args.config or args.grid or args.set:
+                raise ValueError(
+                    "--checkpoint: the run's own config.yaml sets the environment; drop --config/--grid/--set"
+                )
+            tcfg = agent.load_config(args.checkpoint)
+            # The precision comes first: the agent's network shapes are traced in it.
+            if inverse.enable_float64_if_needed(tcfg.env.shape):
                 print("note: the run's grid needs the inverse model in float64; running in float64")
-            tcfg, net_params = train.load_agent(args.checkpoint)
+            tcfg, net_params = agent.load(args.checkpoint)
             cfg = tcfg.env
         else:
-            cfg = load_env_config(args.config, args.grid)
+            cfg = load_env_config(args.config, args.grid, args.set)
         if inverse.enable_float64_if_needed(cfg.shape):
             print(f"note: {cfg.shape[0]}x{cfg.shape[1]} needs the inverse model in float64; running in float64")
-        # Scores do not depend on the reward; the cheapest one keeps the rollout fast.
-        env = GasSourceEnv(dataclasses.replace(cfg, reward="model_free"))
+        env = scoring_env(cfg)
         if args.checkpoint:
-            per_seed = train.seed_params(net_params, tcfg.seeds)
-            for i, p in enumerate(per_seed):
-                name = "agent" if len(per_seed) == 1 else f"agent_seed{tcfg.seed + i}"
-                pols[name] = (train.agent_policy(tcfg, env, deterministic=not args.sample_actions), p)
+            act = agent.policy(tcfg, deterministic=not args.sample_actions)
+            for name, p in zip(agent.seed_names(tcfg), agent.seed_params(net_params, tcfg.seeds), strict=True):
+                pols[name] = (act, p)
         options = {"greedy": {"length": args.greedy_length}}
         for name in names:
             pols[name] = (policies.make(name, env.config, **options.get(name, {})), None)
@@ -279,20 +341,22 @@ def main(argv=None):
     results, rolls = [], {}
     for name, (pol, pp) in pols.items():
         t0 = time.perf_counter()
-        roll = rollout(env, pol, args.episodes, args.seed, progress=not args.quiet, policy_params=pp)
+        roll = rollout(env, pol, args.episodes, args.seed, progress=not args.quiet, policy_params=pp, emd=emd)
         wall = time.perf_counter() - t0
         opts = (
             options.get(name, {})
             if pp is None
             else {"checkpoint": args.checkpoint, "actions": "sampled" if args.sample_actions else "argmax"}
         )
-        res = summarise(name, roll, cfg.t_max, args.seed, cfg, wall_time_s=wall, policy_options=opts)
+        res = summarise(
+            name, roll, cfg.t_max, args.seed, cfg, wall_time_s=wall, policy_options=opts, emd=config_lib.to_dict(emd)
+        )
         results.append(res)
         rolls[name] = roll
         print(
             f"{name:>8}: E_source {res['E_source']['mean']:8.2f} ± {res['E_source']['se']:.2f}   "
             f"E_con {res['E_con']['mean']:8.2f} ± {res['E_con']['se']:.2f}   "
-            f"({args.episodes} episodes, T_max {cfg.t_max}, {wall:.1f} s)"
+            f"({args.episodes} episodes, T_max {cfg.t_max}, EMD {emd.solver}, {wall:.1f} s)"
         )
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)

@@ -14,7 +14,7 @@ from gsljax.linalg import inverse_no_pivot
 
 
 def stencil(wind: jax.Array, shape: tuple[int, int], boundary: Boundary | None = None, xp=jnp) -> jax.Array:
-    """Coefficients of the discretised operator ``A`` row by row (MODEL.md §2).
+    """Coefficients of the discretised operator ``A`` row by row (docs/model.md §2).
 
     Row ``(x, y)`` of ``A f = u`` reads ``Σ_k coef[k, x, y] f[(x, y) + OFFSETS[k]]``. This is the
     finite-volume form of ``∇·(-∇f + v f) = u`` with central face fluxes
@@ -129,7 +129,8 @@ _CHUNK = 256
 
 
 @functools.partial(jax.jit, static_argnames=("boundary",))
-def _solve(u: jax.Array, wind: jax.Array, boundary: Boundary) -> jax.Array:
+def solve_unchecked(u: jax.Array, wind: jax.Array, boundary: Boundary) -> jax.Array:
+    """:func:`solve` without the checks, for traced callers (``boundary`` a :class:`Boundary`)."""
     batch = u.shape[:-2]
     n = math.prod(batch)
     if n <= _CHUNK:
@@ -178,7 +179,7 @@ def _block_thomas(u: jax.Array, wind: jax.Array, boundary: Boundary) -> jax.Arra
 
 
 def solve(u, wind, *, boundary="dirichlet") -> jax.Array:
-    """Concentration field ``f`` solving ``A f = u`` (eqs. 1-2, MODEL.md §2).
+    """Concentration field ``f`` solving ``A f = u`` (eqs. 1-2, docs/model.md §2).
 
     A jitted block-tridiagonal (banded) solve over x-lines, cost ``O(nx · ny³)``, batched over all
     leading dimensions. For ``|vx|, |vy| <= 2`` the operator is an M-matrix, so ``u >= 0`` gives ``f >= 0``.
@@ -207,4 +208,4 @@ def solve(u, wind, *, boundary="dirichlet") -> jax.Array:
     dtype = jnp.result_type(u.dtype, w.dtype)
     u = jnp.broadcast_to(u, batch + u.shape[-2:]).astype(dtype)
     w = jnp.broadcast_to(w, batch + (2,)).astype(dtype)
-    return _solve(u, w, b)
+    return solve_unchecked(u, w, b)

@@ -1,4 +1,4 @@
-"""Grid geometry, boundary conditions and input validation shared by every module (MODEL.md §1)."""
+"""Grid geometry, boundary conditions and input validation shared by every module (docs/model.md §1)."""
 
 from __future__ import annotations
 
@@ -14,7 +14,7 @@ import numpy as np
 OFFSETS: tuple[tuple[int, int], ...] = ((0, 0), (1, 0), (-1, 0), (0, 1), (0, -1))
 
 # Largest |wind component| for which central differences keep the operator an M-matrix
-# (off-diagonals -1 ± v/2 stay <= 0), so that u >= 0 gives f >= 0 (MODEL.md §2).
+# (off-diagonals -1 ± v/2 stay <= 0), so that u >= 0 gives f >= 0 (docs/model.md §2).
 MAX_WIND = 2.0
 
 _SIDES = ("x_lo", "x_hi", "y_lo", "y_hi")
@@ -183,7 +183,7 @@ def shift(field: jax.Array, dx: int, dy: int) -> jax.Array:
 
 
 def flat_index(cells: jax.Array, shape: tuple[int, int]) -> jax.Array:
-    """Flat cell index ``c = x * ny + y`` of ``(..., 2)`` integer cells (MODEL.md §1)."""
+    """Flat cell index ``c = x * ny + y`` of ``(..., 2)`` integer cells (docs/model.md §1)."""
     return cells[..., 0] * shape[1] + cells[..., 1]
 
 

@@ -2,15 +2,14 @@
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 
 import jax
 import jax.numpy as jnp
 import numpy as np
-from ott.geometry import epsilon_scheduler, geometry
-from ott.problems.linear import linear_problem
-from ott.solvers.linear import acceleration, sinkhorn
 
+from gsljax.config import convert_fields
 from gsljax.grid import check_field, is_concrete
 from gsljax.linalg import solve_spd_unrolled
 
@@ -41,6 +40,46 @@ SOLVERS = ("sinkhorn", "dual")
 _DEFAULTS = {"sinkhorn": (EPSILON, ITERATIONS), "dual": (DUAL_EPSILON, DUAL_ITERATIONS)}
 
 
+@dataclasses.dataclass(frozen=True)
+class EMDOptions:
+    """How an EMD is computed (docs/model.md §6): the solver and its settings, validated at construction.
+
+    Attributes:
+        solver: ``"sinkhorn"`` (OTT's entropic Sinkhorn with a rounded plan: an upper bound with ~0.1 cell
+            of entropic blur; the convention of the scores) or ``"dual"`` (damped Newton on the semi-dual of
+            a truth with few cells: a lower bound, exact at the maximiser, ~6x faster).
+        epsilon: entropic regularisation in cell units; ``None`` for the solver's default (Sinkhorn 0.05,
+            the dual's last rung 1/32).
+        iterations: Sinkhorn iterations, or the dual's ε rungs; ``None`` for the default (100; 6).
+
+    Example:
+        >>> EMDOptions("dual").resolved()
+        ('dual', 0.03125, 6)
+    """
+
+    solver: str = "sinkhorn"
+    epsilon: float | None = None
+    iterations: int | None = None
+
+    def __post_init__(self):
+        convert_fields(self)
+        if self.solver not in SOLVERS:
+            raise ValueError(f"EMDOptions.solver: unknown EMD solver {self.solver!r}; choose one of {list(SOLVERS)}")
+        if self.iterations is not None and self.iterations < 1:
+            raise ValueError(f"EMDOptions.iterations: must be an integer >= 1, got {self.iterations!r}")
+        if self.epsilon is not None and not (np.isfinite(self.epsilon) and self.epsilon > 0):
+            raise ValueError(f"EMDOptions.epsilon: must be a finite number > 0, got {self.epsilon!r}")
+
+    def resolved(self) -> tuple[str, float, int]:
+        """``(solver, epsilon, iterations)`` with the solver's defaults filled in."""
+        eps0, it0 = _DEFAULTS[self.solver]
+        eps = eps0 if self.epsilon is None else self.epsilon
+        return self.solver, float(eps), int(it0 if self.iterations is None else self.iterations)
+
+
+SCORES = EMDOptions()  # the scores' EMD (eqs. 17-18): OTT Sinkhorn at its defaults
+
+
 def _normalise(u: jax.Array) -> jax.Array:
     """Non-negative part of ``u`` as a probability vector over cells; uniform when it has no mass."""
     pos = jnp.maximum(u, 0.0)
@@ -50,6 +89,11 @@ def _normalise(u: jax.Array) -> jax.Array:
 
 
 def _sinkhorn_cost(x, a, y, b, epsilon, iterations):
+    # OTT is imported here, when a Sinkhorn EMD is first traced: `import gsljax` stays light.
+    from ott.geometry import epsilon_scheduler, geometry
+    from ott.problems.linear import linear_problem
+    from ott.solvers.linear import acceleration, sinkhorn
+
     # ε-scaling: start at EPS_INIT × ε and decay geometrically to ε, which converges in far fewer
     # iterations than running at the small target ε from the start.
     eps = epsilon_scheduler.Epsilon(target=epsilon, init=EPS_INIT, decay=EPS_DECAY)
@@ -136,6 +180,19 @@ def _dual_cost(w, cost, a, epsilon, iterations):
     return jnp.sum(w * g) + jnp.sum(a * hard)
 
 
+def emd_unchecked(u_est, u_true, support: int | None, options: EMDOptions = SCORES) -> jax.Array:
+    """:func:`emd` without the checks, for traced callers (the environment's reward, the evaluator).
+
+    Args:
+        u_est: ``(..., nx, ny)`` estimated sources.
+        u_true: ``(..., nx, ny)`` true sources, the same shape; at most ``support`` cells with mass.
+        support: the truth's most cells with mass (``None``: the general ``C x C`` Sinkhorn problem).
+        options: the solver (static).
+    """
+    solver, epsilon, iterations = options.resolved()
+    return _emd(u_est, u_true, support, epsilon, iterations, solver)
+
+
 @functools.partial(jax.jit, static_argnames=("support", "epsilon", "iterations", "solver"))
 def _emd(u_est, u_true, support, epsilon, iterations, solver="sinkhorn"):
     nx, ny = u_est.shape[-2:]
@@ -179,18 +236,19 @@ def emd(
     u_true,
     *,
     truth_support: int | None = TRUTH_SUPPORT,
-    solver: str = "sinkhorn",
+    options: EMDOptions | None = None,
+    solver: str | None = None,
     epsilon: float | None = None,
     iterations: int | None = None,
 ) -> jax.Array:
-    """Earth mover's distance between two source maps (paper Sec. II-B, MODEL.md §6).
+    """Earth mover's distance between two source maps (paper Sec. II-B, docs/model.md §6).
 
     The 1-Wasserstein distance, in cell units, between the non-negative parts of ``u_est`` and ``u_true``
     normalised to unit mass (a map with no positive mass counts as uniform over the grid). Both solvers
     run a fixed number of iterations, so they vmap as a scan:
 
-    - ``"sinkhorn"`` (MODEL.md's convention): OTT's entropic Sinkhorn and the cost of its rounded plan, an
-      upper bound that carries an entropic blur of ~0.1 cell at the default ε (README "Model choices").
+    - ``"sinkhorn"`` (the scores' convention, docs/model.md §6): OTT's entropic Sinkhorn and the cost of its
+      rounded plan, an upper bound that carries an entropic blur of ~0.1 cell at the default ε.
     - ``"dual"``: for a truth with at most ``truth_support`` cells, damped Newton on the k-variable
       semi-dual and its exact dual value (a lower bound, no blur): ~6× faster than Sinkhorn and ~10×
       closer to the exact EMD on the estimates episodes produce.
@@ -201,9 +259,10 @@ def emd(
         truth_support: the most cells with positive mass in ``u_true``; the transport problem is then
             ``truth_support × C`` instead of ``C × C``. ``None`` for the general ``C × C`` problem
             (``"sinkhorn"`` only).
-        solver: ``"sinkhorn"`` or ``"dual"``.
+        options: an :class:`EMDOptions`; or give its fields as the shorthands below (not both).
+        solver: ``"sinkhorn"`` (default) or ``"dual"``.
         epsilon: entropic regularisation in cell units (Sinkhorn: its ε, default 0.05; dual: the last
-            rung of its ε ladder, default 1/64). Smaller is closer to exact and needs more iterations.
+            rung of its ε ladder, default 1/32). Smaller is closer to exact and needs more iterations.
         iterations: Sinkhorn iterations (default 100), or the dual's ε rungs (default 6; two Newton-type
             steps each).
 
@@ -222,7 +281,14 @@ def emd(
     batch = jnp.broadcast_shapes(u_est.shape[:-2], u_true.shape[:-2])
     u_est = jnp.broadcast_to(u_est, batch + u_est.shape[-2:])
     u_true = jnp.broadcast_to(u_true, batch + u_est.shape[-2:]).astype(u_est.dtype)
-    epsilon, iterations = check_solver(solver, epsilon, iterations)
+    shorthand = {"solver": solver, "epsilon": epsilon, "iterations": iterations}
+    if options is None:
+        options = EMDOptions(**{k: v for k, v in shorthand.items() if v is not None})
+    elif not isinstance(options, EMDOptions):
+        raise ValueError(f"options: expected an EMDOptions, got {type(options).__name__}")
+    elif any(v is not None for v in shorthand.values()):
+        raise ValueError("emd: give the solver settings as options=EMDOptions(...) or as keywords, not both")
+    solver = options.solver
     c = u_est.shape[-1] * u_est.shape[-2]
     if truth_support is None and solver == "dual":
         raise ValueError("solver='dual' needs a truth_support (the truth's most cells with mass); use 'sinkhorn'")
@@ -242,21 +308,7 @@ def emd(
                     "u_true: a map with no positive mass (uniform over the grid) does not fit truth_support; "
                     "pass truth_support=None"
                 )
-    return _emd(u_est, u_true, truth_support, epsilon, iterations, solver)
-
-
-def check_solver(solver, epsilon=None, iterations=None) -> tuple[float, int]:
-    """Validates EMD solver settings and fills in the solver's defaults; returns ``(epsilon, iterations)``."""
-    if solver not in SOLVERS:
-        raise ValueError(f"solver: unknown EMD solver {solver!r}; choose one of {list(SOLVERS)}")
-    eps0, it0 = _DEFAULTS[solver]
-    epsilon = eps0 if epsilon is None else epsilon
-    iterations = it0 if iterations is None else iterations
-    if isinstance(iterations, bool) or not (isinstance(iterations, int | np.integer) and iterations >= 1):
-        raise ValueError(f"iterations: must be an integer >= 1, got {iterations!r}")
-    if isinstance(epsilon, bool) or not (isinstance(epsilon, int | float) and np.isfinite(epsilon) and epsilon > 0):
-        raise ValueError(f"epsilon: must be a finite number > 0, got {epsilon!r}")
-    return float(epsilon), int(iterations)
+    return emd_unchecked(u_est, u_true, truth_support, options)
 
 
 def standard_error(a) -> float:
@@ -271,7 +323,7 @@ def l1_error(f_est, f_true) -> jax.Array:
 
 
 def l2_error(f_est, f_true) -> jax.Array:
-    """``‖f_est - f_true‖₂`` over the grid, shape ``(...)`` (MODEL.md §7, ``e_con``)."""
+    """``‖f_est - f_true‖₂`` over the grid, shape ``(...)`` (docs/model.md §7, ``e_con``)."""
     return jnp.sqrt(jnp.sum((jnp.asarray(f_est) - jnp.asarray(f_true)) ** 2, axis=(-2, -1)))
 
 

@@ -106,7 +106,7 @@ def compare_runs(runs: dict[str, dict], path: str | Path) -> None:
     for ``--seeds`` runs) and the mean per-step ``e_source[t]``, with Greedy and Random of the first run.
 
     Args:
-        runs: label -> an ``eval.json`` summary of :func:`gsljax.train.final_evaluation` (the runs must
+        runs: label -> an ``eval.json`` summary of :func:`gsljax.evaluate.score_run` (the runs must
             share the evaluation episodes for the comparison to mean anything: same ``episodes``, ``seed``).
         path: output image path.
     """

@@ -7,6 +7,8 @@ for a batch), with actions as in :mod:`gsljax.env` (0 = +x, 1 = -x, 2 = +y, 3 = 
 
 from __future__ import annotations
 
+import functools
+
 import jax
 import jax.numpy as jnp
 
@@ -111,8 +113,9 @@ def make(name: str, config: EnvConfig, **options):
     Example:
         >>> import jax
         >>> from gsljax import policies
-        >>> from gsljax.env import GasSourceEnv
-        >>> env = GasSourceEnv()
+        >>> from gsljax.env import EnvConfig, GasSourceEnv
+        >>> from gsljax.scenario import ScenarioConfig
+        >>> env = GasSourceEnv(EnvConfig(ScenarioConfig(shape=(6, 5), border=1), observation="compact"))
         >>> obs, state = env.reset(jax.random.PRNGKey(0))
         >>> int(policies.make("greedy", env.config)(jax.random.PRNGKey(1), obs, state)) in range(4)
         True
@@ -121,4 +124,15 @@ def make(name: str, config: EnvConfig, **options):
         raise ValueError(f"policy: unknown policy {name!r}; choose one of {sorted(POLICIES)}")
     if not isinstance(config, EnvConfig):
         raise ValueError(f"config: expected an EnvConfig, got {type(config).__name__}")
-    return POLICIES[name](config, **options)
+    try:
+        return _make(name, config, tuple(sorted(options.items())))
+    except TypeError as err:  # an unhashable option: build it afresh
+        if "unhashable" not in str(err):
+            raise
+        return POLICIES[name](config, **options)
+
+
+@functools.cache
+def _make(name, config, options):
+    # One function object per (policy, config, options): jitted rollouts of it are compiled once.
+    return POLICIES[name](config, **dict(options))

@@ -10,12 +10,13 @@ import jax
 import jax.numpy as jnp
 
 from gsljax import forward
+from gsljax.config import convert_fields
 from gsljax.grid import MAX_WIND, MOVES, Boundary, check_shape
 
 
 @dataclasses.dataclass(frozen=True)
 class ScenarioConfig:
-    """Distribution of scenarios (MODEL.md §3; defaults are the paper's).
+    """Distribution of scenarios (docs/model.md §3; defaults are the paper's).
 
     Attributes:
         shape: grid ``(nx, ny)``.
@@ -36,6 +37,7 @@ class ScenarioConfig:
     boundary: object = "dirichlet"
 
     def __post_init__(self):
+        convert_fields(self)
         object.__setattr__(self, "shape", check_shape(self.shape))
         object.__setattr__(self, "boundary", Boundary.parse(self.boundary))
         nx, ny = self.shape
@@ -98,7 +100,8 @@ def sample_sources(key: jax.Array, config: ScenarioConfig):
 
 
 @functools.partial(jax.jit, static_argnames=("config",))
-def _sample(key, config):
+def sample_unchecked(key, config):
+    """:func:`sample` without the checks (traced callers: the environment's reset)."""
     k_src, k_wind, k_start = jax.random.split(key, 3)
     u, cells, n = sample_sources(k_src, config)
     wind = jax.random.uniform(k_wind, (2,), minval=-config.max_wind, maxval=config.max_wind)
@@ -109,7 +112,7 @@ def _sample(key, config):
             jax.random.randint(jax.random.fold_in(k_start, 1), (), 0, ny),
         ]
     ).astype(jnp.int32)
-    f = forward._solve(u, wind, config.boundary)
+    f = forward.solve_unchecked(u, wind, config.boundary)
     return Scenario(u=u, f=f, wind=wind, start=start, source_cells=cells, n_sources=n.astype(jnp.int32))
 
 
@@ -133,7 +136,7 @@ def sample(key: jax.Array, config: ScenarioConfig = ScenarioConfig()) -> Scenari
     """
     if not isinstance(config, ScenarioConfig):
         raise ValueError(f"config: expected a ScenarioConfig, got {type(config).__name__}")
-    return _sample(key, config)
+    return sample_unchecked(key, config)
 
 
 def random_walk(key: jax.Array, start: jax.Array, steps: int, shape: tuple[int, int]) -> jax.Array:

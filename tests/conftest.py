@@ -1,19 +1,96 @@
-"""Test-session setup: a per-session persistent XLA compilation cache.
+"""Test-session setup: a per-session persistent XLA compilation cache, and the tiny trained run tests share.
 
-Many tests build the same jitted programs (the same tiny environment, trainer or rollout) through fresh
-closures; each rebuild retraces but, with the cache, skips XLA's compile when the program is identical.
-The cache lives in a temporary directory of this session only, so no test sees a stale executable, and
-is removed when the session ends.
+Many tests build the same jitted programs (the same tiny environment, trainer or rollout). In one process
+equal configs share compiled code (``GasSourceEnv`` hashes by config; ``make_chunks``, ``make_rollout``,
+agent and baseline policies are memoised); the persistent cache lets a rebuilt program, and every subprocess
+a test starts (``subprocess_env``), skip XLA's compile when the program is identical. The cache lives in a
+temporary directory of this session only (shared by its worker processes), so no test sees a stale
+executable, and is removed at exit.
 """
 
 import atexit
+import os
 import shutil
 import tempfile
 
-import jax
+# Tests run tiny programs, so XLA's backend optimisations cost far more compile time than they save (a
+# trainer test: 45 s -> 31 s at level 0); results are the same programs' (the oracles' tolerances hold).
+TEST_XLA_FLAGS = "--xla_backend_optimization_level=0"
+os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + " " + TEST_XLA_FLAGS).strip()
 
-_CACHE = tempfile.mkdtemp(prefix="gsljax-xla-cache-")
-atexit.register(shutil.rmtree, _CACHE, ignore_errors=True)
+import jax  # noqa: E402
+import pytest  # noqa: E402
+
+# One cache for the session's processes: the first to load this file (pytest itself, or the controller of
+# `-n` workers, which inherit the variable) makes the directory and removes it at exit.
+_CACHE = os.environ.get("GSLJAX_TEST_XLA_CACHE")
+if not _CACHE:
+    _CACHE = tempfile.mkdtemp(prefix="gsljax-xla-cache-")
+    os.environ["GSLJAX_TEST_XLA_CACHE"] = _CACHE
+    atexit.register(shutil.rmtree, _CACHE, ignore_errors=True)
 jax.config.update("jax_compilation_cache_dir", _CACHE)
 jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.2)
 jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
+
+# The tiny training run of the trainer, evaluator and figure tests: 5 x 5, one source, 8-step episodes,
+# 32 environments x 8 steps x 4 updates = one 1024-step chunk. Every tiny run uses these settings (only
+# total_env_steps, seed and seeds vary), so they all share one compiled update chunk.
+TINY = [
+    "env.scenario.shape=[5, 5]",
+    "env.scenario.border=1",
+    "env.scenario.max_sources=1",
+    "env.t_max=8",
+    "env.reward=model_free",
+    "env.observation=compact",
+    "algorithm=ppo",
+    "ppo_minibatches=2",
+    "lr=3e-3",
+    "num_envs=32",
+    "num_steps=8",
+    "updates_per_chunk=4",
+    "eval_episodes=0",
+]
+
+
+def small_config():
+    """The 7 x 6 environment the environment, network and policy tests share (three sources at most, 50-step
+    episodes, the concentration reward, the compact grid with the model's maps)."""
+    from gsljax.env import EnvConfig
+    from gsljax.scenario import ScenarioConfig
+
+    return EnvConfig(
+        scenario=ScenarioConfig(shape=(7, 6), border=1, max_sources=3),
+        t_max=50,
+        reward="concentration",
+        observation="compact_model",
+    )
+
+
+@pytest.fixture(scope="session")
+def small_env():
+    from gsljax.env import GasSourceEnv
+
+    return GasSourceEnv(small_config())
+
+
+def subprocess_env() -> dict:
+    """The environment for a ``python`` subprocess of a test: this session's compilation cache, no other
+    JAX settings of the parent."""
+    env = {k: v for k, v in os.environ.items() if not k.startswith(("JAX_", "XLA_FLAGS", "GSLJAX_"))}
+    env["JAX_COMPILATION_CACHE_DIR"] = _CACHE
+    env["XLA_FLAGS"] = TEST_XLA_FLAGS
+    env["JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS"] = "0.2"
+    env["JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES"] = "0"
+    return env
+
+
+@pytest.fixture(scope="session")
+def tiny_run(tmp_path_factory):
+    """``(config, runner, out)``: a tiny run of three chunks trained once (``train.run``, a running
+    evaluation of 4 episodes), with its checkpoints and CSV in ``out``."""
+    from gsljax import train
+
+    cfg = train.load_config(None, TINY + ["total_env_steps=3072", "eval_episodes=4"])
+    out = tmp_path_factory.mktemp("tiny") / "run"
+    runner = train.run(cfg, out, progress=False)
+    return cfg, runner, out

@@ -1,12 +1,16 @@
-"""Dense float64 reference computations the tests compare against (never used by the library)."""
+"""Dense float64 reference computations the tests compare against (never used by the library), and a
+scripted walk."""
 
+import jax
 import numpy as np
 
 from gsljax import forward
+from gsljax.env import EnvConfig
+from gsljax.scenario import ScenarioConfig
 
 
 def dense_posterior(cells, values, wind, shape, gamma, tau_s, tau_m, *, boundary="dirichlet", mask=None):
-    """Gaussian posterior over z = [f; u] from the joint precision of MODEL.md §5a (O(C³))."""
+    """Gaussian posterior over z = [f; u] from the joint precision of docs/model.md §5a (O(C³))."""
     nx, ny = shape
     c = nx * ny
     a = forward.operator_dense(wind, shape, boundary=boundary)
@@ -61,3 +65,20 @@ def dense_incremental(cells, values, wind, shape, gamma0, tau_s, tau_m, prior_ev
             g = post["gamma"]
         posts.append(post)
     return posts
+
+
+# A 3 x 3 grid the snake covers in a few moves (termination by coverage; the eager environment check).
+SNAKE = EnvConfig(scenario=ScenarioConfig(shape=(3, 3), border=1, max_sources=1), t_max=100, reward="concentration")
+
+
+def snake(env, key, steps=None):
+    """Walk to (0, 0), then snake over the 3 x 3 grid: every cell visited, never leaving. Returns the moves
+    (the first ``steps`` of them) and ``[(obs, state, reward, done)]`` from the reset on."""
+    obs, state = env.reset(key)
+    x, y = np.asarray(state.pos)
+    moves = ([1] * x + [3] * y + [2, 2, 0, 3, 3, 0, 2, 2])[:steps]
+    out = [(obs, state, None, None)]
+    for a in moves:
+        obs, state, r, d, _ = env.step(jax.random.PRNGKey(a), state, a)
+        out.append((obs, state, r, d))
+    return moves, out

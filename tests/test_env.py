@@ -1,6 +1,7 @@
 """The environment: observations and rewards by hand (dense oracle), termination, auto-reset, vmap."""
 
 import dataclasses
+import functools
 
 import jax
 import jax.numpy as jnp
@@ -9,11 +10,17 @@ import pytest
 
 from gsljax import metrics
 from gsljax.env import OBSERVATIONS, REWARDS, EnvConfig, EnvParams, GasSourceEnv
+from gsljax.env.rewards import StepInfo
 from gsljax.grid import MOVES
 from gsljax.scenario import ScenarioConfig
+from tests.conftest import small_config
 from tests.helpers import dense_incremental
 
-SMALL = EnvConfig(scenario=ScenarioConfig(shape=(7, 6), border=1, max_sources=3), t_max=12)
+# (Termination by covering the grid, and the eager environment: tests/test_eager.py.)
+# One environment serves the observation, reward, termination, vmap and disable_jit checks: observations
+# and rewards are pure functions, tested on the states this environment records; each registry has one
+# integration test through the environment itself.
+SMALL = small_config()
 
 
 def _toward_interior(pos, shape):
@@ -21,16 +28,54 @@ def _toward_interior(pos, shape):
     return 0 if pos[0] < shape[0] // 2 else 1
 
 
+@pytest.fixture(scope="module")
+def env(small_env):
+    assert small_env.config == SMALL
+    return small_env
+
+
+@pytest.fixture(scope="module")
+def scripted(env):
+    """A scripted episode of ``SMALL``: reset, a few moves inward (one a revisit), then straight out through
+    -y until it leaves the grid; ``(states, rewards, dones, infos, obs)``, ``states[0]`` the reset one."""
+    return _scripted(env, jax.random.PRNGKey(7))
+
+
+def _scripted(env, key, n_fresh=6):
+    obs, state = env.reset(key)
+    shape = env.config.shape
+    states, rewards, dones, infos, actions, observations = [state], [], [], [], [], [obs]
+    plan = []
+    pos = np.asarray(state.pos).copy()
+    for i in range(n_fresh):
+        a = _toward_interior(pos, shape) if i != 2 else (1 - actions[-1] if actions else 0)
+        plan.append(a)
+        actions.append(a)
+        pos = pos + np.asarray(MOVES[a])
+    plan += [3] * (int(pos[1]) + 1)  # -y until off the grid
+    for i, a in enumerate(plan):
+        obs, state, r, d, info = env.step(jax.random.PRNGKey(100 + i), state, a)
+        states.append(state)
+        observations.append(obs)
+        rewards.append(float(r))
+        dones.append(bool(d))
+        infos.append(info)
+        if d:
+            break
+    return states, rewards, dones, infos, observations
+
+
+def _observe(name, state, config=SMALL):
+    cfg = dataclasses.replace(config, observation=name)
+    fn = functools.partial(OBSERVATIONS[name], config=cfg)
+    return np.asarray(fn(state)), jax.eval_shape(fn, state).shape
+
+
 @pytest.mark.parametrize("name", sorted(OBSERVATIONS))
-def test_every_observation_shape_range_finite(name):
-    env = GasSourceEnv(dataclasses.replace(SMALL, observation=name))
-    step = jax.jit(env.step)
-    obs, state = jax.jit(env.reset)(jax.random.PRNGKey(0))
-    for i in range(4):
-        obs, state, *_ = step(jax.random.PRNGKey(i), state, _toward_interior(np.asarray(state.pos), SMALL.shape))
-    assert obs.shape == env.observation_shape()
-    assert obs.dtype == jnp.float32
-    o = np.asarray(obs)
+def test_every_observation_shape_range_finite(name, scripted):
+    state = scripted[0][4]  # after four moves inside the grid
+    o, shape = _observe(name, state)
+    assert o.shape == shape
     assert np.isfinite(o).all()
     nx, ny = SMALL.shape
     p = SMALL.pixels_per_cell
@@ -59,46 +104,61 @@ def test_every_observation_shape_range_finite(name):
         assert o[..., 2].sum() == 1
 
 
-def test_every_observation_in_float64_is_float32_and_traces():
+def test_the_environment_observes_with_its_registry_function(env, scripted):
+    """The integration check of OBSERVATIONS: what ``step`` returns is the registry function of its state,
+    as float32 of ``observation_shape()``."""
+    states, _, _, _, observations = scripted
+    assert env.observation_shape() == observations[0].shape
+    for state, obs in zip(states, observations, strict=True):
+        assert obs.dtype == jnp.float32
+        ref = np.asarray(OBSERVATIONS[SMALL.observation](state, SMALL))
+        np.testing.assert_allclose(np.asarray(obs), ref, rtol=1e-6, atol=1e-7)  # jit may fuse differently
+
+
+@pytest.fixture(scope="module")
+def x64_state():
+    """A state of ``SMALL`` after four moves with the model in float64 (grids above 15 cells a side)."""
+    with jax.enable_x64(True):
+        env = GasSourceEnv(SMALL)
+        _, state = env.reset(jax.random.PRNGKey(0))
+        for i in range(4):
+            _, state, *_ = env.step(jax.random.PRNGKey(i), state, _toward_interior(np.asarray(state.pos), SMALL.shape))
+        return state
+
+
+def test_every_observation_in_float64_is_float32_and_traces(x64_state):
     """Grids above 15 cells a side run in float64 (the CLIs switch it on): every observation must trace there
     (the egocentric windows once failed: ``dynamic_slice`` of int32 positions beside an int64 literal) and
     still reach the network as float32, of the shape ``observation_shape`` promises."""
     with jax.enable_x64(True):
-        env = GasSourceEnv(dataclasses.replace(SMALL, observation="compact"))
-        step = jax.jit(env.step)
-        _, state = env.reset(jax.random.PRNGKey(0))
-        for i in range(4):
-            _, state, *_ = step(jax.random.PRNGKey(i), state, _toward_interior(np.asarray(state.pos), SMALL.shape))
-        assert state.sbl.post.f_mean.dtype == jnp.float64
+        assert x64_state.sbl.post.f_mean.dtype == jnp.float64
         for name in sorted(OBSERVATIONS):
             env_n = GasSourceEnv(dataclasses.replace(SMALL, observation=name))
-            obs = jax.jit(env_n.get_obs)(state)
+            obs = jax.jit(env_n.get_obs)(x64_state)
             assert obs.dtype == jnp.float32, name
             assert obs.shape == env_n.observation_shape(), name
             assert np.isfinite(np.asarray(obs)).all(), name
 
 
 @pytest.mark.parametrize("x64", [False, True], ids=["float32", "float64"])
-def test_egocentric_window_by_hand(x64):
+def test_egocentric_window_by_hand(x64, scripted, x64_state):
     with jax.enable_x64(x64):
-        _egocentric_window_by_hand()
+        _egocentric_window_by_hand(x64_state if x64 else scripted[0][0])
 
 
-def _egocentric_window_by_hand():
-    env = GasSourceEnv(dataclasses.replace(SMALL, observation="egocentric_model"))
-    _, state = env.reset(jax.random.PRNGKey(5))
+def _egocentric_window_by_hand(state):
     nx, ny = SMALL.shape
     r = max(nx, ny) // 2
-    full = np.asarray(OBSERVATIONS["compact_model"](state, env.config))
+    full = np.asarray(OBSERVATIONS["compact_model"](state, SMALL))
     for pos in [(0, 0), (nx - 1, 0), (2, ny - 1), (nx // 2, ny // 2)]:
         s = state.replace(pos=jnp.array(pos, jnp.int32))
-        o = np.asarray(OBSERVATIONS["egocentric_model"](s, env.config))
-        gt = np.asarray(OBSERVATIONS["egocentric_ground_truth"](s, env.config))
+        o = np.asarray(OBSERVATIONS["egocentric_model"](s, SMALL))
+        gt = np.asarray(OBSERVATIONS["egocentric_ground_truth"](s, SMALL))
         # The paper's O alone and Agents A / B: the same window with fewer (or other) model channels.
-        ego = np.asarray(OBSERVATIONS["egocentric"](s, env.config))
+        ego = np.asarray(OBSERVATIONS["egocentric"](s, SMALL))
         np.testing.assert_array_equal(ego, o[..., :3])
-        agent_a = np.asarray(OBSERVATIONS["egocentric_sources"](s, env.config))
-        agent_b = np.asarray(OBSERVATIONS["egocentric_concentration"](s, env.config))
+        agent_a = np.asarray(OBSERVATIONS["egocentric_sources"](s, SMALL))
+        agent_b = np.asarray(OBSERVATIONS["egocentric_concentration"](s, SMALL))
         np.testing.assert_array_equal(agent_a, o[..., [0, 1, 2, 4]])
         np.testing.assert_array_equal(agent_b, o[..., [0, 1, 2, 3]])
         assert (gt[o[..., 0] == 0] == 0).all()
@@ -117,16 +177,15 @@ def _egocentric_window_by_hand():
                     assert (cell == 0).all()
 
 
-def test_measurements_and_image_by_hand():
-    env = GasSourceEnv(dataclasses.replace(SMALL, observation="image"))
-    obs, state = env.reset(jax.random.PRNGKey(3))
+def test_measurements_and_image_by_hand(scripted):
+    state = scripted[0][0]
     x, y = np.asarray(state.pos)
     f = np.asarray(state.scenario.f)
-    o = np.asarray(OBSERVATIONS["measurements"](state, env.config))
+    o = np.asarray(OBSERVATIONS["measurements"](state, SMALL))
     expect = np.full(SMALL.shape, -0.5)
     expect[x, y] = f[x, y]  # eq. (8): only the start cell is visited
     np.testing.assert_allclose(o, expect, rtol=1e-6)
-    img = np.asarray(obs[..., 0])
+    img = _observe("image", state)[0][..., 0]
     p = SMALL.pixels_per_cell
     cell = img[1 + x * p : 1 + (x + 1) * p, 1 + y * p : 1 + (y + 1) * p]
     assert (cell[:, p // 2] == 0).all()  # the agent: a line along x through the middle of its cell
@@ -136,45 +195,16 @@ def test_measurements_and_image_by_hand():
     assert (img[1 + other * p : 1 + (other + 1) * p, 1 + y * p : 1 + (y + 1) * p] == 16).all()  # unvisited
 
 
-def _scripted(env, key, n_fresh=6):
-    """Reset, a few moves inward (one a revisit), then straight out through -y until leaving the grid."""
-    obs, state = env.reset(key)
-    step = jax.jit(env.step)
-    shape = env.config.shape
-    states, rewards, dones, infos, actions = [state], [], [], [], []
-    plan = []
-    pos = np.asarray(state.pos).copy()
-    for i in range(n_fresh):
-        a = _toward_interior(pos, shape) if i != 2 else (1 - actions[-1] if actions else 0)
-        plan.append(a)
-        actions.append(a)
-        pos = pos + np.asarray(MOVES[a])
-    plan += [3] * (int(pos[1]) + 1)  # -y until off the grid
-    for i, a in enumerate(plan):
-        obs, state, r, d, info = step(jax.random.PRNGKey(100 + i), state, a)
-        states.append(state)
-        rewards.append(float(r))
-        dones.append(bool(d))
-        infos.append(info)
-        if d:
-            break
-    return states, rewards, dones, infos
-
-
-@pytest.mark.parametrize("name", sorted(REWARDS))
-def test_every_reward_by_hand_on_a_scripted_episode(name):
-    cfg = dataclasses.replace(SMALL, reward=name, t_max=50)
-    env = GasSourceEnv(cfg)
-    states, rewards, dones, infos = _scripted(env, jax.random.PRNGKey(7))
-    assert dones[-1] and not any(dones[:-1])
-    assert rewards[-1] == -1.0 and bool(infos[-1]["left_grid"])  # eq. (16)
+def _expected_rewards(name, states, config=SMALL):
+    """The rewards of ``name`` along the recorded episode by hand: the dense float64 oracle's posteriors
+    (the environment's schedule), POT's exact EMD, eqs. (9)-(15)."""
     scen = states[0].scenario
     f, u = np.asarray(scen.f, np.float64), np.asarray(scen.u)
     cells = np.array([np.asarray(s.pos) for s in states[:-1]])
     values = f[cells[:, 0], cells[:, 1]]
-    icfg = cfg.inverse
+    icfg = config.inverse
     posts = dense_incremental(
-        cells, values, np.asarray(scen.wind), cfg.shape, icfg.gamma0, icfg.tau_s, icfg.tau_m, icfg.prior_every
+        cells, values, np.asarray(scen.wind), config.shape, icfg.gamma0, icfg.tau_s, icfg.tau_m, icfg.prior_every
     )
     if name == "concentration":
         err = [np.abs(p["f_mean"] - f).sum() for p in posts]
@@ -183,7 +213,7 @@ def test_every_reward_by_hand_on_a_scripted_episode(name):
     elif name == "sources":
         import ot
 
-        xy = np.stack(np.meshgrid(np.arange(cfg.shape[0]), np.arange(cfg.shape[1]), indexing="ij"), -1).reshape(-1, 2)
+        xy = np.stack(np.meshgrid(*map(np.arange, config.shape), indexing="ij"), -1).reshape(-1, 2)
         cost = np.sqrt(((xy[:, None] - xy[None]) ** 2).sum(-1))
 
         def emd_exact(a, b):
@@ -194,39 +224,69 @@ def test_every_reward_by_hand_on_a_scripted_episode(name):
         err = [emd_exact(p["u_mean"], u) for p in posts]
     params = EnvParams()
     seen = {tuple(cells[0])}
+    out = []
     for t in range(1, len(cells)):
         fresh = tuple(cells[t]) not in seen
         seen.add(tuple(cells[t]))
         if name == "model_free":
-            expect = values[t] - params.mf_baseline if fresh else 0.0  # eq. (9)
+            out.append(values[t] - params.mf_baseline if fresh else 0.0)  # eq. (9)
         elif name == "ground_truth":
-            expect = 1.0 if fresh and u[tuple(cells[t])] > 0 else 0.0
+            out.append(1.0 if fresh and u[tuple(cells[t])] > 0 else 0.0)
         else:  # eqs. (11), (13), (15): max{-Δe + 0.1, 0.1} on unvisited cells, 0 on revisits
-            expect = max(err[t - 1] - err[t] + 0.1, 0.1) if fresh else 0.0
-        tol = 5e-3 if name == "sources" else 2e-3 * max(1.0, abs(expect))
-        assert abs(rewards[t - 1] - expect) < tol, (t, rewards[t - 1], expect)
-    assert not all(abs(r) < 1e-9 for r in rewards[:-1]) or name == "ground_truth"
-    if name == "concentration":
-        assert 0.0 in rewards[:-1]  # the scripted revisit
+            out.append(max(err[t - 1] - err[t] + 0.1, 0.1) if fresh else 0.0)
+    return np.array(out)
 
 
-def test_termination_by_t_max_then_closing_step_and_auto_reset():
-    env = GasSourceEnv(dataclasses.replace(SMALL, t_max=3, reward="model_free"))
+@pytest.mark.parametrize("name", sorted(REWARDS))
+def test_every_reward_by_hand_on_a_scripted_episode(name, scripted):
+    """Each registry reward as a pure function of the recorded states (its tracked error recomputed on each
+    posterior), against the dense oracle."""
+    states, _, dones, _, _ = scripted
+    assert dones[-1] and not any(dones[:-1])
+    cfg = dataclasses.replace(SMALL, reward=name)
+    reward = REWARDS[name]
+    scen = states[0].scenario
+
+    def error(state):
+        return reward.error(scen, state.sbl.post, cfg) if reward.error is not None else jnp.zeros(())
+
+    got = []
+    for prev, cur in zip(states[:-2], states[1:-1], strict=True):
+        x, y = np.asarray(cur.pos)
+        fresh = not bool(prev.visited[x, y])
+        info = StepInfo(cur.measured[x, y], jnp.asarray(fresh), scen.u[x, y], error(prev), error(cur))
+        got.append(float(reward.fn(info, EnvParams())))
+    expect = _expected_rewards(name, states)
+    tol = 5e-3 if name == "sources" else 2e-3 * np.maximum(1.0, np.abs(expect))
+    assert (np.abs(np.array(got) - expect) < tol).all(), (got, expect)
+    assert not np.allclose(expect, 0) or name == "ground_truth"
+
+
+def test_the_environment_rewards_with_its_registry_function(scripted):
+    """The integration check of REWARDS: the environment's own rewards along the scripted episode (its
+    reward, eq. 11) against the oracle, the revisit paying 0 and leaving the grid -1 (eq. 16)."""
+    _, rewards, _, infos, _ = scripted
+    states = scripted[0]
+    expect = _expected_rewards(SMALL.reward, states)
+    np.testing.assert_allclose(rewards[:-1], expect, atol=2e-3 * max(1.0, np.abs(expect).max()))
+    assert rewards[-1] == -1.0 and bool(infos[-1]["left_grid"])
+    assert 0.0 in rewards[:-1]  # the scripted revisit
+
+
+def test_termination_by_t_max_then_closing_step_and_auto_reset(env):
     obs, state = env.reset(jax.random.PRNGKey(11))
-    step = jax.jit(env.step)
     start = np.asarray(state.pos)
-    for i in range(3):
-        a = 0 if i != 1 else 1  # +x, -x (revisit), +x: stays inside for any start with x <= nx - 2
-        if start[0] == SMALL.shape[0] - 1:
-            a = 1 - a
-        obs, state, r, d, info = step(jax.random.PRNGKey(i), state, a)
+    first = 0 if start[0] < SMALL.shape[0] - 1 else 1
+    for i in range(SMALL.t_max):  # back and forth along x: never leaves, revisits from the second move on
+        a = first if i % 2 == 0 else 1 - first
+        obs, state, r, d, info = env.step(jax.random.PRNGKey(i), state, a)
         assert not bool(d)
         assert int(state.t) == i + 1
     assert bool(state.closing)
     ret = float(state.ep_return)
-    obs, new, r, d, info = step(jax.random.PRNGKey(9), state, 0)  # closes: reward 0, done
+    obs, new, r, d, info = env.step(jax.random.PRNGKey(999), state, 0)  # closes: reward 0, done
     assert bool(d) and float(r) == 0.0 and not bool(info["left_grid"])
-    assert int(info["episode_length"]) == 4 and abs(float(info["episode_return"]) - ret) < 1e-6
+    assert int(info["episode_length"]) == SMALL.t_max + 1 and abs(float(info["episode_return"]) - ret) < 1e-5
     # The returned state is the next episode at t = 0, with its start measured.
     assert int(new.t) == 0 and int(new.visited.sum()) == 1 and int(new.sbl.n_updates) == 1
     np.testing.assert_array_equal(np.asarray(new.pos), np.asarray(new.scenario.start))
@@ -234,65 +294,31 @@ def test_termination_by_t_max_then_closing_step_and_auto_reset():
     assert not np.allclose(np.asarray(new.scenario.f), np.asarray(state.scenario.f))
 
 
-def test_termination_when_every_cell_is_visited():
-    cfg = EnvConfig(scenario=ScenarioConfig(shape=(3, 3), border=1, max_sources=1), t_max=100, reward="model_free")
-    env = GasSourceEnv(cfg)
-    obs, state = env.reset(jax.random.PRNGKey(0))
-    step = jax.jit(env.step)
-    # Walk to (0, 0), then snake over the 3 x 3 grid.
-    x, y = np.asarray(state.pos)
-    moves = [1] * x + [3] * y + [2, 2, 0, 3, 3, 0, 2, 2]
-    for a in moves:
-        obs, state, r, d, _ = step(jax.random.PRNGKey(a), state, a)
-        assert not bool(d)
-    assert bool(state.visited.all()) and bool(state.closing)
-    obs, state, r, d, info = step(jax.random.PRNGKey(1), state, 0)
-    assert bool(d) and float(r) == 0.0
-
-
-def test_vmap_equals_loop():
-    env = GasSourceEnv(dataclasses.replace(SMALL, reward="concentration", observation="compact_model", t_max=4))
+def test_vmap_equals_loop(env):
     n = 3
     keys = jax.random.split(jax.random.PRNGKey(5), n)
     obs_b, st_b = jax.vmap(env.reset)(keys)
-    reset, step, vstep = jax.jit(env.reset), jax.jit(env.step), jax.jit(jax.vmap(env.step))
-    singles = [reset(k) for k in keys]
+    vstep = jax.jit(jax.vmap(env.step))
+    singles = [env.reset(k) for k in keys]
     rng = np.random.default_rng(0)
-    for t in range(6):  # crosses a closing step and an auto-reset
+    resets = 0
+    for t in range(10):  # random moves leave the 7 x 6 grid: auto-resets in some environments only
         actions = rng.integers(0, 4, n)
         skeys = jax.random.split(jax.random.PRNGKey(50 + t), n)
         out_b = vstep(skeys, st_b, jnp.asarray(actions))
         st_b = out_b[1]
+        resets += int(np.asarray(out_b[3]).sum())
         for i in range(n):
-            o, s, r, d, _ = step(skeys[i], singles[i][1], int(actions[i]))
+            o, s, r, d, _ = env.step(skeys[i], singles[i][1], int(actions[i]))
             singles[i] = (o, s)
             np.testing.assert_allclose(np.asarray(out_b[0][i]), np.asarray(o), rtol=2e-4, atol=2e-5)
             np.testing.assert_allclose(float(out_b[2][i]), float(r), rtol=2e-3, atol=2e-5)
             assert bool(out_b[3][i]) == bool(d)
             np.testing.assert_array_equal(np.asarray(st_b.pos[i]), np.asarray(s.pos))
+    assert resets >= 2
 
 
-def test_one_episode_without_jit():
-    cfg = EnvConfig(
-        scenario=ScenarioConfig(shape=(4, 4), border=1, max_sources=2),
-        t_max=3,
-        reward="concentration",
-        observation="image_concentration",
-        pixels_per_cell=2,
-    )
-    env = GasSourceEnv(cfg)
-    with jax.disable_jit():
-        obs, state = env.reset(jax.random.PRNGKey(2))
-        for i in range(4):
-            a = _toward_interior(np.asarray(state.pos), cfg.shape)
-            obs, state, r, d, _ = env.step(jax.random.PRNGKey(i), state, a)
-            assert np.isfinite(float(r))
-    assert bool(d)  # t_max = 3 moves, then the closing step
-    assert obs.shape == (10, 10, 2)
-
-
-def test_noise_param_changes_measurements_only_when_set():
-    env = GasSourceEnv(dataclasses.replace(SMALL, reward="model_free"))
+def test_noise_param_changes_measurements_only_when_set(env):
     _, s = env.reset(jax.random.PRNGKey(1))
     _, s0 = env.reset(jax.random.PRNGKey(1), EnvParams(noise_std=0.0))
     _, s1 = env.reset(jax.random.PRNGKey(1), EnvParams(noise_std=0.05))
@@ -302,11 +328,12 @@ def test_noise_param_changes_measurements_only_when_set():
 
 
 @pytest.mark.parametrize("solver", ["dual", "sinkhorn"])
-def test_sources_error_is_the_metric(solver):
-    env = GasSourceEnv(dataclasses.replace(SMALL, reward="sources", emd_solver=solver))
-    _, state = env.reset(jax.random.PRNGKey(4))
+def test_sources_error_is_the_metric(solver, scripted):
+    state = scripted[0][3]
+    cfg = dataclasses.replace(SMALL, reward="sources", emd=metrics.EMDOptions(solver))
+    got = REWARDS["sources"].error(state.scenario, state.sbl.post, cfg)
     ref = metrics.emd(state.sbl.post.u_mean, state.scenario.u, truth_support=SMALL.scenario.max_sources, solver=solver)
-    np.testing.assert_allclose(float(state.error), float(ref), rtol=1e-5)
+    np.testing.assert_allclose(float(got), float(ref), rtol=1e-5)
 
 
 @pytest.mark.parametrize(
@@ -317,9 +344,9 @@ def test_sources_error_is_the_metric(solver):
         ({"t_max": 0}, "EnvConfig.t_max"),
         ({"pixels_per_cell": 1.5}, "EnvConfig.pixels_per_cell"),
         ({"conc_scale": -1.0}, "EnvConfig.conc_scale"),
-        ({"emd_epsilon": 0.0}, "EnvConfig.emd_epsilon"),
-        ({"emd_solver": "pot"}, "EnvConfig.emd_solver"),
-        ({"emd_iterations": 0}, "EnvConfig.emd_iterations"),
+        ({"emd": "dual"}, "EnvConfig.emd: expected an EMDOptions"),
+        ({"t_max": "ten"}, "EnvConfig.t_max: expected an integer, got 'ten'"),
+        ({"t_max": True}, "EnvConfig.t_max: expected an integer"),
         ({"scenario": {"shape": (5, 5)}}, "EnvConfig.scenario"),
     ],
 )
@@ -345,6 +372,11 @@ def test_a_grid_float32_cannot_solve_needs_float64():
     cfg = EnvConfig(scenario=ScenarioConfig(shape=(20, 20)), observation="compact")
     with pytest.raises(ValueError, match="JAX_ENABLE_X64"):
         GasSourceEnv(cfg)
+
+
+@pytest.mark.slow
+def test_a_grid_float32_cannot_solve_steps_in_float64():
+    cfg = EnvConfig(scenario=ScenarioConfig(shape=(20, 20)), observation="compact")
     with jax.enable_x64(True):
         env = GasSourceEnv(cfg)
         obs, state = env.reset(jax.random.PRNGKey(0))

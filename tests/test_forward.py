@@ -84,14 +84,6 @@ def test_batch_broadcast_and_vmap_equal_loop():
     np.testing.assert_allclose(shared[3], forward.solve(u[3], w[0]), atol=1e-6)
 
 
-def test_disable_jit_tiny_grid():
-    u = jnp.zeros((3, 4)).at[1, 2].set(1.0)
-    with jax.disable_jit():
-        f = forward.solve(u, jnp.array([0.5, 0.5]))
-    a = forward.operator_dense([0.5, 0.5], (3, 4))
-    np.testing.assert_allclose(np.asarray(f).ravel(), np.linalg.solve(a, np.asarray(u).ravel()), atol=1e-6)
-
-
 def _point_source_error(n, wind):
     """Max relative error against the free-space Green's function on the ring 3 <= r <= 6."""
     c = n // 2

@@ -1,11 +1,13 @@
-"""SBL inverse model against the dense joint oracle (MODEL.md §5a), incremental == one-shot, recovery."""
+"""SBL inverse model against the dense joint oracle (docs/model.md §5a), incremental == one-shot, recovery."""
+
+import functools
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from gsljax import forward, inverse
+from gsljax import forward, inverse, sbl
 from tests.helpers import dense_incremental, dense_posterior, dense_sbl, rel_err
 
 FIELDS = ("f_mean", "f_var", "u_mean", "u_var", "gamma")
@@ -19,20 +21,39 @@ def _log(rng, shape, t, revisits=True):
     return cells, rng.uniform(0, 1, t)
 
 
+@functools.partial(jax.jit, static_argnames="shape")
+def _gaussian_posterior(cells, vals, wind, gamma, tau_s, tau_m, shape):
+    """The banded Gaussian posterior (gsljax.sbl) for fixed γ with traced precisions: one compile per grid."""
+    coef = forward.stencil(wind, shape)
+    hit = jax.nn.one_hot(cells[:, 0] * shape[1] + cells[:, 1], shape[0] * shape[1])
+    counts, sums = hit.sum(0).reshape(shape), (hit * vals[:, None]).sum(0).reshape(shape)
+    return sbl.sbl_iteration(coef, counts, sums, gamma, tau_s, tau_m)
+
+
 @pytest.mark.parametrize("shape", [(5, 4), (1, 3), (2, 2), (3, 1), (6, 7)])
-@pytest.mark.parametrize("tau_s, tau_m", [(1.0, 10.0), (10.0, 100.0), (100.0, 1e4)])
-def test_gaussian_posterior_matches_dense_oracle(shape, tau_s, tau_m):
-    rng = np.random.default_rng(hash((shape, tau_s)) % 2**32)
-    cells, vals = _log(rng, shape, 9)
-    wind = rng.uniform(-1.5, 1.5, 2)
-    gamma = rng.uniform(0.01, 2.0, shape)
+def test_gaussian_posterior_matches_dense_oracle(shape):
+    for tau_s, tau_m in [(1.0, 10.0), (10.0, 100.0), (100.0, 1e4)]:
+        rng = np.random.default_rng(hash((shape, tau_s)) % 2**32)
+        cells, vals = _log(rng, shape, 9)
+        wind = rng.uniform(-1.5, 1.5, 2)
+        gamma = rng.uniform(0.01, 2.0, shape)
+        post = _gaussian_posterior(
+            jnp.asarray(cells),
+            jnp.asarray(vals, jnp.float32),
+            jnp.asarray(wind, jnp.float32),
+            jnp.asarray(gamma, jnp.float32),
+            tau_s,
+            tau_m,
+            shape,
+        )
+        ref = dense_posterior(cells, vals, wind, shape, gamma, tau_s, tau_m)
+        for k in FIELDS:
+            assert rel_err(getattr(post, k), ref[k]) < 2e-4, (tau_s, k)
+    # The public one-shot route, once: estimate with one iteration is the same posterior.
     cfg = inverse.SBLConfig(tau_s=tau_s, tau_m=tau_m, iterations=1)
-    post = inverse.estimate(
-        jnp.asarray(cells), jnp.asarray(vals), jnp.asarray(wind), shape, config=cfg, gamma=jnp.asarray(gamma)
-    )
-    ref = dense_posterior(cells, vals, wind, shape, gamma, tau_s, tau_m)
+    one = inverse.estimate(jnp.asarray(cells), jnp.asarray(vals), jnp.asarray(wind), shape, config=cfg, gamma=gamma)
     for k in FIELDS:
-        assert rel_err(getattr(post, k), ref[k]) < 2e-4, k
+        assert rel_err(getattr(one, k), ref[k]) < 2e-4, k
 
 
 @pytest.mark.parametrize("boundary", [{"x_lo": "neumann"}, {"y_lo": "wall", "y_hi": "wall"}])
@@ -83,10 +104,15 @@ def test_no_measurements_is_the_prior():
     assert float(jnp.abs(post.f_mean).max()) == 0.0
 
 
+# The incremental tests share one grid and config, so they share the compiled update (single and vmapped).
+INC_SHAPE = (5, 6)
+INC = inverse.SBLConfig(tau_s=30.0, tau_m=300.0, prior_every=3)
+
+
 def test_incremental_equals_one_shot():
     rng = np.random.default_rng(7)
-    shape = (6, 6)
-    cfg = inverse.SBLConfig(tau_s=30.0, tau_m=300.0, prior_every=3)
+    shape = INC_SHAPE
+    cfg = INC
     wind = jnp.array([0.8, -0.2])
     cells, vals = _log(rng, shape, 11)
     state = inverse.init(wind, shape, config=cfg)
@@ -111,7 +137,7 @@ def test_incremental_equals_one_shot():
 
 
 def test_invalid_update_leaves_state():
-    state = inverse.init(jnp.array([0.1, 0.2]), (4, 4))
+    state = inverse.init(jnp.array([0.1, 0.2]), INC_SHAPE, config=INC)
     new = inverse.update(state, jnp.array([1, 1]), 0.5, valid=False)
     np.testing.assert_array_equal(new.counts, state.counts)
     assert int(new.n_updates) == 0
@@ -154,34 +180,7 @@ def test_vmap_equals_loop_and_batching():
         for k in FIELDS:
             np.testing.assert_allclose(getattr(batched, k)[i], getattr(one, k), rtol=1e-4, atol=1e-6)
             np.testing.assert_allclose(getattr(vm, k)[i], getattr(one, k), rtol=1e-4, atol=1e-6)
-    # Incremental under vmap == loop.
-    states = jax.vmap(lambda w: inverse.init(w, shape))(jnp.asarray(winds))
-    upd = jax.jit(jax.vmap(inverse.update_unchecked))
-    for t in range(8):
-        states = upd(states, jnp.asarray(cells[:, t]), jnp.asarray(vals[:, t]))
-    for i in range(b):
-        s = inverse.init(jnp.asarray(winds[i]), shape)
-        for t in range(8):
-            s = inverse.update(s, jnp.asarray(cells[i, t]), vals[i, t])
-        np.testing.assert_allclose(states.post.f_var[i], s.post.f_var, rtol=1e-4, atol=1e-7)
-        np.testing.assert_allclose(states.gamma[i], s.gamma, rtol=1e-4, atol=1e-7)
-
-
-def test_disable_jit_tiny_grid():
-    rng = np.random.default_rng(2)
-    shape = (3, 3)
-    cells, vals = _log(rng, shape, 5)
-    wind = np.array([0.3, -0.4])
-    cfg = inverse.SBLConfig(tau_s=10.0, tau_m=100.0, gamma0=1.0, iterations=2, prior_every=2)
-    with jax.disable_jit():
-        post = inverse.estimate(jnp.asarray(cells), jnp.asarray(vals), jnp.asarray(wind), shape, config=cfg)
-        state = inverse.init(jnp.asarray(wind), shape, config=cfg)
-        for t in range(5):
-            state = inverse.update(state, jnp.asarray(cells[t]), vals[t])
-    ref = dense_sbl(cells, vals, wind, shape, 1.0, 10.0, 100.0, 2)
-    for k in FIELDS:
-        assert rel_err(getattr(post, k), ref[k]) < 1e-3, k
-    assert bool(jnp.isfinite(state.post.f_var).all())
+    # The incremental model under vmap == loop: test_vmapped_updates_with_mixed_phases_equal_loop.
 
 
 def test_float64_agrees_with_oracle_tightly():
@@ -237,9 +236,9 @@ def test_vmapped_updates_with_mixed_phases_equal_loop():
     # Scenarios skip measurements at random, so within the batch some are due for a refactorisation
     # and others take a rank-one update on the same call (the where_apply batching rule).
     rng = np.random.default_rng(8)
-    shape = (5, 6)
+    shape = INC_SHAPE
     b, steps = 7, 14
-    cfg = inverse.SBLConfig(tau_s=100.0, tau_m=1e3, prior_every=3)
+    cfg = INC
     winds = rng.uniform(-1, 1, (b, 2))
     cells = rng.integers(0, shape, (b, steps, 2))
     vals = rng.uniform(0, 1, (b, steps))

@@ -125,18 +125,6 @@ def test_emd_vmap_equals_loop():
         np.testing.assert_allclose(vm, loop, rtol=1e-5)
 
 
-def test_emd_dual_without_jit_on_a_tiny_grid():
-    est = RNG.uniform(-0.1, 1, (5, 4))
-    true = np.zeros((5, 4))
-    true[1, 1], true[3, 2] = 0.3, 0.9
-    coords = np.indices((5, 4)).reshape(2, -1).T.astype(float)
-    a = np.maximum(est, 0).ravel()
-    ref = ot.emd2(a / a.sum(), true.ravel() / true.sum(), ot.dist(coords, coords, metric="euclidean"))
-    with jax.disable_jit():
-        got = float(metrics.emd(jnp.asarray(est), jnp.asarray(true), solver="dual", iterations=8))
-    assert got == pytest.approx(ref, rel=1e-3, abs=1e-4)
-
-
 @pytest.mark.parametrize(
     "kwargs, match",
     [

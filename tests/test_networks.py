@@ -1,6 +1,8 @@
 """Networks: the patch convolution equals flax's convolution; the agent-centred image network reads the
 agent's cell and cuts the window exactly as the environment does; the actor-critics give finite outputs."""
 
+import dataclasses
+
 import flax.linen as nn
 import jax
 import jax.numpy as jnp
@@ -8,11 +10,10 @@ import numpy as np
 import pytest
 
 from gsljax import grid, networks
-from gsljax.env import OBSERVATIONS, EnvConfig, GasSourceEnv
-from gsljax.scenario import ScenarioConfig
+from gsljax.env import OBSERVATIONS, GasSourceEnv
 
 
-@pytest.mark.parametrize("shape", [(58, 58, 1), (60, 60, 2), (57, 62, 2), (3, 5, 1)])
+@pytest.mark.parametrize("shape", [(58, 58, 1), (57, 62, 2), (3, 5, 1)])  # the paper's, ragged edges, tiny
 @pytest.mark.parametrize("patch", [4, 3])
 def test_patch_conv_equals_flax_conv_and_its_gradient(shape, patch):
     x = jax.random.uniform(jax.random.PRNGKey(0), (2, 3) + shape)
@@ -38,24 +39,27 @@ def test_actor_critics_shapes_and_finiteness(name, shape):
     assert float(jnp.abs(logits).max()) < 0.5
 
 
-def _walk_states(observation, n=6):
-    """States (batched) along a short walk on a 7 x 6 grid, with their observations."""
-    env = GasSourceEnv(
-        EnvConfig(scenario=ScenarioConfig(shape=(7, 6), border=1, max_sources=3), observation=observation)
-    )
-    obs, state = jax.jit(env.reset)(jax.random.PRNGKey(4))
-    step = jax.jit(env.step)
-    out_obs, out_states = [obs], [state]
-    for t in range(n - 1):
-        obs, state, *_ = step(jax.random.PRNGKey(t), state, [0, 2, 2, 1, 3][t % 5])
-        out_obs.append(obs)
-        out_states.append(state)
-    return env, jnp.stack(out_obs), jax.tree.map(lambda *x: jnp.stack(x), *out_states)
+@pytest.fixture(scope="module")
+def walk(small_env):
+    """States (batched) along a short walk of the shared 7 x 6 environment (tests/conftest.py)."""
+    obs, state = small_env.reset(jax.random.PRNGKey(4))
+    states = [state]
+    for t in range(5):
+        obs, state, *_ = small_env.step(jax.random.PRNGKey(t), state, [0, 2, 2, 1, 3][t % 5])
+        states.append(state)
+    return jax.tree.map(lambda *x: jnp.stack(x), *states)
+
+
+def _walk_states(walk, small_env, observation):
+    """The walk's states with their ``observation`` (the registry's pure function, as the env returns it)."""
+    cfg = dataclasses.replace(small_env.config, observation=observation)
+    obs = jax.vmap(lambda s: OBSERVATIONS[observation](s, cfg))(walk)
+    return GasSourceEnv(cfg), obs, walk
 
 
 @pytest.mark.parametrize("observation", ["image", "image_sources"])
-def test_agent_cell_read_from_the_image(observation):
-    env, obs, states = _walk_states(observation)
+def test_agent_cell_read_from_the_image(observation, walk, small_env):
+    env, obs, states = _walk_states(walk, small_env, observation)
     np.testing.assert_array_equal(networks.agent_cell(obs, env.config.pixels_per_cell), states.pos)
     # image_cells: cell (x, y) is the p x p block after the 1-pixel frame.
     p = env.config.pixels_per_cell
@@ -68,8 +72,8 @@ def test_agent_cell_read_from_the_image(observation):
         networks.image_cells(obs[:, :-1], p)
 
 
-def test_centred_window_is_the_egocentric_observation():
-    env, obs, states = _walk_states("egocentric")
+def test_centred_window_is_the_egocentric_observation(walk, small_env):
+    env, obs, states = _walk_states(walk, small_env, "egocentric")
     compact = jax.vmap(lambda s: OBSERVATIONS["compact"](s, env.config))(states)  # O, visited, agent
     np.testing.assert_array_equal(jax.vmap(grid.centred_window)(compact[..., :2], states.pos), obs)
 

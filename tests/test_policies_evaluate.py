@@ -11,9 +11,9 @@ import pytest
 
 from gsljax import evaluate, metrics, policies
 from gsljax.env import EnvConfig, GasSourceEnv
-from gsljax.scenario import ScenarioConfig
+from tests.conftest import small_config, subprocess_env
 
-SMALL = EnvConfig(scenario=ScenarioConfig(shape=(8, 7), border=1, max_sources=3), t_max=10, reward="model_free")
+SMALL = small_config()  # 7 x 6, shared with the environment tests (tests/conftest.py)
 
 
 def _state_at(env, pos, key=0):
@@ -55,7 +55,7 @@ def test_greedy_moves_towards_the_uncertain_region_and_stays_inside():
     env = GasSourceEnv(SMALL)
     state = _state_at(env, (0, 3))
     post = state.sbl.post
-    for bump, expect in (((0, 6), 2), ((0, 0), 3), ((7, 3), 0)):
+    for bump, expect in (((0, 5), 2), ((0, 0), 3), ((6, 3), 0)):
         h = jnp.full(env.config.shape, 1e-4).at[bump].set(1.0)
         s = state.replace(sbl=state.sbl.replace(post=post.replace(f_var=h)))
         assert set(_actions(policies.make("greedy", env.config), s, 20).tolist()) == {expect}
@@ -65,7 +65,7 @@ def test_greedy_moves_towards_the_uncertain_region_and_stays_inside():
 
 
 def test_oracle_samples_every_source_in_the_manhattan_bound():
-    env = GasSourceEnv(dataclasses.replace(SMALL, t_max=60))
+    env = GasSourceEnv(SMALL)
     pol = jax.jit(policies.make("oracle", env.config))
     step = jax.jit(env.step)
     obs, state = env.reset(jax.random.PRNGKey(3))
@@ -94,7 +94,7 @@ def test_bad_policy_options():
 
 
 def test_rollout_bookkeeping_and_scores_by_hand():
-    env = GasSourceEnv(SMALL)
+    env = evaluate.scoring_env(SMALL)  # the reward the evaluator runs with (scores do not depend on it)
 
     def plus_x(key, obs, state):  # walks off the +x border: every episode ends early
         return jnp.int32(0)
@@ -128,6 +128,7 @@ def test_rollout_bookkeeping_and_scores_by_hand():
         np.testing.assert_allclose(np.sum(res["per_step"][err]), np.mean(hand), rtol=1e-5)
 
 
+@pytest.mark.slow
 def test_greedy_beats_random():
     cfg = dataclasses.replace(EnvConfig(), t_max=60, reward="model_free")
     env = GasSourceEnv(cfg)
@@ -138,6 +139,7 @@ def test_greedy_beats_random():
     assert scores["greedy"] < 0.8 * scores["random"]
 
 
+@pytest.mark.slow
 def test_cli_end_to_end(tmp_path, capsys):
     cfg = tmp_path / "small.yaml"
     cfg.write_text("env:\n  t_max: 8\n  scenario:\n    shape: [8, 8]\n    border: 1\n")
@@ -201,6 +203,7 @@ def test_cli_rejects_bad_configs(tmp_path, capsys, text, match):
     assert match in capsys.readouterr().err
 
 
+@pytest.mark.slow
 def test_cli_runs_a_grid_float32_cannot_solve_in_float64(tmp_path):
     """--grid 16 is beyond float32's reach: the CLI switches to float64 (in its own process) and scores."""
     import subprocess
@@ -211,7 +214,9 @@ def test_cli_runs_a_grid_float32_cannot_solve_in_float64(tmp_path):
     out = tmp_path / "g16.json"
     cmd = [sys.executable, "-m", "gsljax.evaluate", "--policy", "greedy", "--episodes", "2", "--grid", "16"]
     cmd += ["--config", str(cfg), "--out", str(out), "--no-figures", "--quiet"]
-    res = subprocess.run(cmd, capture_output=True, text=True, timeout=600, cwd=Path(__file__).parent.parent)
+    res = subprocess.run(
+        cmd, capture_output=True, text=True, timeout=600, cwd=Path(__file__).parent.parent, env=subprocess_env()
+    )
     assert res.returncode == 0, res.stderr[-2000:]
     assert "running in float64" in res.stdout
     r = json.loads(out.read_text())

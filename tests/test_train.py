@@ -3,7 +3,6 @@
 import csv
 import dataclasses
 import json
-import os
 from pathlib import Path
 
 import jax
@@ -11,20 +10,12 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from gsljax import evaluate, train
+from gsljax import actor_critic, agent, evaluate, train
+from gsljax.actor_critic import TrainConfig
+from tests.conftest import TINY, subprocess_env
 
 ROOT = Path(__file__).resolve().parents[1]
-TINY = [
-    "env.scenario.shape=[5, 5]",
-    "env.scenario.border=1",
-    "env.scenario.max_sources=1",
-    "env.t_max=8",
-    "env.reward=model_free",
-    "num_envs=32",
-    "num_steps=8",
-    "updates_per_chunk=4",
-    "eval_episodes=0",
-]
+LEGACY_RUN = ROOT / "tests" / "data" / "run_2026_12_15"  # written by the trainer of 2026-12-15
 
 
 def test_gae_against_direct_sums():
@@ -34,7 +25,7 @@ def test_gae_against_direct_sums():
     v = rng.normal(size=(t_len, n))
     d = rng.uniform(size=(t_len, n)) < 0.25
     last = rng.normal(size=n)
-    adv, targets = train.gae(jnp.asarray(r), jnp.asarray(v), jnp.asarray(d), jnp.asarray(last), gamma, lam)
+    adv, targets = actor_critic.gae(jnp.asarray(r), jnp.asarray(v), jnp.asarray(d), jnp.asarray(last), gamma, lam)
     v_next = np.concatenate([v[1:], last[None]], 0)
     delta = r + gamma * v_next * (1 - d) - v
     expect = np.zeros_like(r)
@@ -47,7 +38,7 @@ def test_gae_against_direct_sums():
     np.testing.assert_allclose(np.asarray(adv), expect, rtol=1e-5, atol=1e-6)
     np.testing.assert_allclose(np.asarray(targets), expect + v, rtol=1e-5, atol=1e-6)
     # λ = 1 (the paper's τ = 1): targets are the bootstrapped discounted returns.
-    _, g = train.gae(jnp.asarray(r), jnp.asarray(v), jnp.asarray(d), jnp.asarray(last), gamma, 1.0)
+    _, g = actor_critic.gae(jnp.asarray(r), jnp.asarray(v), jnp.asarray(d), jnp.asarray(last), gamma, 1.0)
     ret = last.copy()
     for t in reversed(range(t_len)):
         ret = r[t] + gamma * (1 - d[t]) * ret
@@ -56,7 +47,7 @@ def test_gae_against_direct_sums():
 
 def test_categorical_logp_and_entropy():
     logits = jnp.array([[0.0, 1.0, -2.0, 0.5], [3.0, 3.0, 3.0, 3.0]])
-    logp, ent = train.categorical(logits)
+    logp, ent = actor_critic.categorical(logits)
     p = np.exp(np.asarray(logits)) / np.exp(np.asarray(logits)).sum(-1, keepdims=True)
     np.testing.assert_allclose(np.asarray(logp), np.log(p), rtol=1e-5)
     np.testing.assert_allclose(np.asarray(ent), -(p * np.log(p)).sum(-1), rtol=1e-5)
@@ -65,16 +56,18 @@ def test_categorical_logp_and_entropy():
 
 @pytest.mark.parametrize("algorithm", ["a2c", "ppo"])
 def test_loss_by_hand(algorithm):
-    cfg = train.load_config(None, [f"algorithm={algorithm}", "ent_coef=0.02", "vf_coef=0.7", "ppo_clip=0.2"])
+    cfg = train.load_config(
+        None, [f"algorithm={algorithm}", "ent_coef=0.02", "vf_coef=0.7", "ppo_clip=0.2", "normalize_advantages=false"]
+    )
     logits = jnp.array([[0.0, 1.0, 0.0, 0.0], [2.0, 0.0, 0.0, 1.0], [0.0, 0.0, 0.0, 0.0]])
     values = jnp.array([0.5, -0.2, 1.0])
     apply_fn = lambda params, obs: (logits * params, values * params)  # noqa: E731
     action = jnp.array([1, 0, 3], jnp.int32)
     old_logp = jnp.array([-1.0, -0.1, -3.0])  # ratios e^{0.26}, e^{-0.21}, e^{1.61}: clipping matters
-    batch = train.Transition(jnp.zeros((3, 1)), action, None, None, None, old_logp, None, None)
+    batch = actor_critic.Transition(jnp.zeros((3, 1)), action, None, None, None, old_logp, None, None)
     adv = jnp.array([1.0, -2.0, 0.5])
     targets = jnp.array([1.0, 0.0, 0.0])
-    total, parts = train.actor_critic_loss(1.0, apply_fn, batch, adv, targets, cfg)
+    total, parts = actor_critic.actor_critic_loss(1.0, apply_fn, batch, adv, targets, cfg)
     lp = np.asarray(jax.nn.log_softmax(logits))
     logp = lp[np.arange(3), np.asarray(action)]
     ent = -(np.exp(lp) * lp).sum(-1).mean()
@@ -90,28 +83,29 @@ def test_loss_by_hand(algorithm):
     np.testing.assert_allclose(float(total), pg + 0.7 * vl - 0.02 * ent, rtol=1e-5)
 
 
-def test_short_run_improves_the_return_without_recompiling():
-    cfg = train.load_config(None, TINY + ["lr=3e-3", "total_env_steps=30000"])
-    _, init, update_chunk = train.make_train(cfg)
-    runner = init(jax.random.PRNGKey(0))
-    returns, lengths = [], []
-    for _ in range(cfg.num_chunks):
-        runner, m = update_chunk(runner)
-        returns.append(float(m["mean_return"]))
-        lengths.append(float(m["mean_length"]))
+def test_a_short_run_learns_without_recompiling(tiny_run):
+    """The shared tiny run (3 chunks of PPO): a uniform policy leaves the 5 x 5 grid within a few steps
+    (reward -1, short episodes); after two chunks the agent stays on it (measured -0.21 -> 0.91 mean return,
+    5.0 -> 8.5 steps). Every chunk of every run of this config in the session used one compiled program."""
+    cfg, _, out = tiny_run
+    rows = list(csv.DictReader(open(out / "metrics.csv")))
+    returns = [float(r["mean_return"]) for r in rows]
+    lengths = [float(r["mean_length"]) for r in rows]
+    assert len(rows) == cfg.num_chunks == 3
+    assert returns[-1] > returns[0] + 0.5, returns
+    assert lengths[-1] > lengths[0] + 1.0, lengths
+    _, update_chunk = actor_critic.make_chunks(cfg)
     assert update_chunk._cache_size() == 1  # one compile for every chunk
-    # A uniform policy leaves the 5 x 5 grid within a few steps (reward -1); learning stays on it.
-    assert np.mean(returns[-3:]) > np.mean(returns[:2]) + 0.2, returns
-    assert np.mean(lengths[-3:]) > np.mean(lengths[:2]), lengths
 
 
+@pytest.mark.slow
 def test_clis_switch_to_float64_where_float32_cannot_solve(tmp_path, monkeypatch, capsys):
     """Grids above ``FLOAT32_MAX_SIDE`` cells a side (20 x 20: the paper's Fig. 3) run in float64, which both
     CLIs switch on themselves; here a 5 x 5 grid stands in. In float64 the rollout's rewards once broke the
     GAE scan's float32 carry, the egocentric window failed to trace, and ``evaluate --checkpoint`` refused."""
-    from gsljax import inverse
+    from gsljax import sbl
 
-    monkeypatch.setattr(inverse, "FLOAT32_MAX_SIDE", 4)
+    monkeypatch.setattr(sbl, "FLOAT32_MAX_SIDE", 4)
     out = tmp_path / "run"
     sets = TINY + ["env.reward=concentration", "env.observation=egocentric", "total_env_steps=1024"]
     try:
@@ -124,7 +118,7 @@ def test_clis_switch_to_float64_where_float32_cannot_solve(tmp_path, monkeypatch
         res = evaluate.main(argv + ["--quiet"])
         assert "running in float64" in capsys.readouterr().out
         assert np.isfinite(res["E_source"]["mean"]) and res["config"]["scenario"]["shape"] == [5, 5]
-        _, params = train.load_agent(out)
+        _, params = agent.load(out)
         assert all(x.dtype == jnp.float32 and bool(jnp.all(jnp.isfinite(x))) for x in jax.tree.leaves(params))
     finally:
         jax.config.update("jax_enable_x64", False)
@@ -134,16 +128,16 @@ def _params(runner):
     return [np.asarray(x) for x in jax.tree.leaves(runner.train_state.params)]
 
 
-def test_resume_equals_an_uninterrupted_run(tmp_path):
-    cfg = train.load_config(None, TINY + ["total_env_steps=3000", "algorithm=ppo", "ppo_minibatches=2"])
+def test_resume_equals_an_uninterrupted_run(tiny_run, tmp_path):
+    cfg, full, _ = tiny_run
     assert cfg.num_chunks == 3
-    full = train.run(cfg, tmp_path / "full", progress=False)
     train.run(cfg, tmp_path / "cut", progress=False, stop_after=1)  # "killed" after one chunk
     resumed = train.run(cfg, tmp_path / "cut", resume=True, progress=False)
     for a, b in zip(_params(full), _params(resumed), strict=True):
         np.testing.assert_array_equal(a, b)
     rows = list(csv.DictReader(open(tmp_path / "cut" / "metrics.csv")))
     assert [int(r["chunk"]) for r in rows] == [0, 1, 2]
+    assert all(np.isfinite(float(r["eval_E_source"])) for r in rows)  # the running evaluation
 
 
 @pytest.mark.parametrize(
@@ -160,7 +154,7 @@ def test_resume_equals_an_uninterrupted_run(tmp_path):
         (["network=transformer"], "TrainConfig.network"),
         (["network=image_centred"], "'image_centred' does not take observation"),
         (["network=grid", "env.observation=image"], "does not take observation 'image'"),
-        (["novalue"], "key=value"),
+        (["novalue"], "expected KEY=VALUE"),
     ],
 )
 def test_bad_config_rejected(sets, match):
@@ -175,7 +169,7 @@ def test_shipped_agent_configs_load():
         cfg = train.load_config(str(p))
         assert cfg.total_env_steps > 0
     # The Table 1 agents of the README: the default run with another reward (and, for GT, observation).
-    default = train.load_config(None, base=train.DEFAULT_RUN)
+    default = TrainConfig()
     ego = sorted((ROOT / "configs" / "egocentric").glob("*.yaml"))
     # The paper's agents (Sec. IV-C, V-C): reward and observation, on the agent-centred window.
     paper = {
@@ -197,6 +191,7 @@ def test_shipped_agent_configs_load():
         assert dataclasses.replace(cfg, env=default.env, total_env_steps=default.total_env_steps) == default
 
 
+@pytest.mark.slow
 def test_cli_end_to_end(tmp_path, capsys):
     out = tmp_path / "run"
     sets = sum((["--set", s] for s in TINY + ["total_env_steps=1000", "eval_episodes=4"]), [])
@@ -222,6 +217,12 @@ def test_cli_end_to_end(tmp_path, capsys):
     with pytest.raises(SystemExit):  # a second run into the same directory would clobber the first
         train.main(sets + ["--out", str(out), "--quiet"])
     assert "already holds a run" in capsys.readouterr().err
+    # A run saved before the checkpoint split is scored the same way.
+    res = evaluate.main(
+        ["--checkpoint", str(LEGACY_RUN), "--episodes", "3", "--out", str(tmp_path / "l.json"), "--no-figures"]
+        + ["--quiet"]
+    )
+    assert res["policy"] == "agent" and np.isfinite(res["E_source"]["mean"])
     # Multi-process flags are checked before anything starts (jax.distributed.initialize is never reached).
     for args, msg in (
         (["--num-processes", "2"], "--num-processes: only with --distributed"),
@@ -238,7 +239,7 @@ jax.config.update("jax_num_cpu_devices", int(sys.argv[1]))
 import numpy as np
 from pathlib import Path
 from gsljax import train
-from tests.test_train import TINY
+from tests.conftest import TINY
 assert len(jax.devices()) == int(sys.argv[1])
 cfg = train.load_config(None, TINY + ["total_env_steps=2000", "algorithm=ppo", "ppo_minibatches=2"])
 runner = train.run(cfg, Path(sys.argv[2]), progress=False)
@@ -264,6 +265,7 @@ def test_two_simulated_devices_match_one(tmp_path):
             [sys.executable, "-c", _SHARD_SCRIPT, str(n), str(tmp_path / f"run{n}"), str(path)],
             check=True,
             cwd=ROOT,
+            env=subprocess_env(),
             capture_output=True,
             timeout=600,
         )
@@ -272,6 +274,7 @@ def test_two_simulated_devices_match_one(tmp_path):
     assert not np.allclose(out[1], 0)
 
 
+@pytest.mark.slow
 def test_two_processes_match_one(tmp_path):
     """``--distributed`` for real: two processes on this machine (one CPU device each, gloo collectives)
     train one run into one directory and end with the parameters of a single-process run."""
@@ -286,7 +289,7 @@ def test_two_processes_match_one(tmp_path):
     out = tmp_path / "two"
     cmd = [sys.executable, "-m", "gsljax.train", "--quiet", "--eval-episodes", "0", "--out", str(out)]
     cmd += sum((["--set", s] for s in sets), []) + ["--distributed", "--coordinator", f"localhost:{port}"]
-    env = {k: v for k, v in os.environ.items() if not k.startswith(("JAX_", "XLA_FLAGS"))}
+    env = subprocess_env()
     procs = [
         subprocess.Popen(
             cmd + ["--num-processes", "2", "--process-id", str(i)],
@@ -308,15 +311,16 @@ def test_two_processes_match_one(tmp_path):
         assert f"process {i} of 2: 2 devices in all, 1 here" in log, log[-3000:]
     # Process 0 alone wrote the CSV; both saved the checkpoint.
     rows = list(csv.DictReader(open(out / "metrics.csv")))
-    assert len(rows) == train.load_config(None, sets, base=train.DEFAULT_RUN).num_chunks
-    _, two = train.load_agent(out)
+    assert len(rows) == train.load_config(None, sets).num_chunks
+    _, two = agent.load(out)
 
-    one = train.run(train.load_config(None, sets, base=train.DEFAULT_RUN), tmp_path / "one", progress=False)
+    one = train.run(train.load_config(None, sets), tmp_path / "one", progress=False)
     flat = [np.concatenate([np.ravel(x) for x in jax.tree.leaves(p)]) for p in (one.train_state.params, two)]
     np.testing.assert_allclose(flat[1], flat[0], rtol=2e-4, atol=2e-5)
     assert not np.allclose(flat[0], 0)
 
 
+@pytest.mark.slow
 def test_vmapped_seeds_equal_separate_runs(tmp_path):
     sets = TINY + ["total_env_steps=1000", "seed=3"]
     both = train.run(train.load_config(None, sets + ["seeds=2"]), tmp_path / "both", progress=False)
@@ -326,10 +330,10 @@ def test_vmapped_seeds_equal_separate_runs(tmp_path):
             tmp_path / f"s{i}",
             progress=False,
         )
-        mine = train.seed_params(both.train_state.params, 2)[i]
+        mine = agent.seed_params(both.train_state.params, 2)[i]
         for a, b in zip(jax.tree.leaves(mine), jax.tree.leaves(one.train_state.params), strict=True):
             np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-4, atol=1e-6)
-    a0, a1 = (jax.tree.leaves(p)[0] for p in train.seed_params(both.train_state.params, 2))
+    a0, a1 = (jax.tree.leaves(p)[0] for p in agent.seed_params(both.train_state.params, 2))
     assert not np.allclose(a0, a1)
 
 
@@ -354,7 +358,7 @@ def _read_events(path: Path):
 def test_tensorboard_logs_the_csv_metrics(tmp_path):
     pytest.importorskip("tensorboardX")
     out = tmp_path / "run"
-    cfg = train.load_config(None, TINY + ["total_env_steps=1000", "updates_per_chunk=2", "eval_episodes=0"])
+    cfg = train.load_config(None, TINY + ["total_env_steps=2048"])
     train.run(cfg, out, progress=False, tensorboard=True)
     rows = list(csv.DictReader(open(out / "metrics.csv")))
     files = list((out / "tensorboard").glob("events.out.tfevents.*"))
@@ -366,3 +370,85 @@ def test_tensorboard_logs_the_csv_metrics(tmp_path):
         assert [s for s, _ in got] == [int(r["env_steps"]) for r in rows]
         np.testing.assert_allclose([v for _, v in got], [float(r[key]) for r in rows], rtol=1e-6)
     assert "train/eval_E_source" not in scalars  # NaN (no running evaluation) is not logged
+
+
+def test_a_run_saved_before_the_split_restores():
+    """``tests/data/run_2026_12_15`` was written by the trainer as it stood on 2026-12-15 (one orbax item, the
+    runner state; ``emd_solver`` keys in its config.yaml). Its parameters restore through ``agent.load``
+    without building the trainer, equal to the checkpoint's own arrays read back by orbax with no target."""
+    import orbax.checkpoint as ocp
+
+    cfg, params = agent.load(LEGACY_RUN)
+    assert cfg.env.reward == "sources" and cfg.env.emd.solver == "dual" and cfg.algorithm == "ppo"
+    raw = ocp.StandardCheckpointer().restore((LEGACY_RUN / "checkpoints" / "0" / "default").resolve())
+    ref = raw["train_state"]["params"]
+    got, want = jax.tree.leaves(params), jax.tree.leaves(ref)
+    assert len(got) == len(want) == 8  # two hidden layers, the policy and value heads
+    for a, b in zip(got, want, strict=True):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    # The evaluator scores it from the command line: test_cli_end_to_end (slow).
+
+
+def test_new_checkpoints_hold_the_params_as_their_own_item(tiny_run):
+    cfg, runner, out = tiny_run
+    step = out / "checkpoints" / str(cfg.num_chunks - 1)
+    assert {p.name for p in step.iterdir() if p.is_dir()} == {"runner", "params"}
+    _, params = agent.load(out)
+    for a, b in zip(jax.tree.leaves(params), jax.tree.leaves(runner.train_state.params), strict=True):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    # The restore needs only the network's shapes: the same tree as the trainer's, from eval_shape of init.
+    abstract = agent.abstract_params(cfg)
+    assert jax.tree.structure(abstract) == jax.tree.structure(runner.train_state.params)
+
+
+@pytest.mark.slow
+def test_make_train_in_one_jit_equals_the_chunked_path():
+    """``jax.jit(make_train(cfg))(key)`` (the PureJaxRL entry point) and the CLI's chunks scan the same update."""
+    cfg = train.load_config(None, TINY + ["total_env_steps=768", "algorithm=ppo", "ppo_minibatches=2"])
+    assert cfg.num_chunks == 1 and cfg.num_updates == 4
+    whole, m = jax.jit(actor_critic.make_train(cfg))(jax.random.PRNGKey(5))
+    init, update_chunk = actor_critic.make_chunks(cfg)
+    runner = init(jax.random.PRNGKey(5))
+    for _ in range(cfg.num_chunks):
+        runner, summary = update_chunk(runner)
+    assert int(whole.update) == int(runner.update) == cfg.num_updates
+    for a, b in zip(jax.tree.leaves(whole.train_state.params), jax.tree.leaves(runner.train_state.params), strict=True):
+        np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-5, atol=1e-7)
+    assert m["loss"].shape == (cfg.num_updates,)
+    np.testing.assert_allclose(float(actor_critic.reduce_metrics(m)["loss"]), float(summary["loss"]), rtol=1e-5)
+    assert not np.allclose(np.asarray(jax.tree.leaves(whole.train_state.params)[1]), 0)
+
+
+def test_the_evaluator_scores_a_saved_run_as_the_run_did(tiny_run, tmp_path, capsys):
+    """``python -m gsljax.evaluate --checkpoint`` on the saved run scores its agent exactly as the run's own
+    running evaluation scored the same parameters (same episodes: seed ``DEFAULT_SEED + 1``); the finished
+    run resumes to nothing; bad runs and flags are refused before anything compiles."""
+    import shutil
+
+    cfg, runner, src = tiny_run
+    out = tmp_path / "run"
+    shutil.copytree(src, out)
+    res = evaluate.main(
+        ["--checkpoint", str(out), "--episodes", str(cfg.eval_episodes), "--seed", str(evaluate.DEFAULT_SEED + 1)]
+        + ["--out", str(tmp_path / "a.json"), "--quiet"]
+    )
+    assert res["policy"] == "agent"
+    last = list(csv.DictReader(open(out / "metrics.csv")))[-1]
+    np.testing.assert_allclose(res["E_source"]["mean"], float(last["eval_E_source"]), rtol=1e-5)
+    assert (tmp_path / "a_episode_agent.png").stat().st_size > 1000
+    # Resuming a finished run does nothing more and succeeds (its saved config round-trips).
+    train.main(["--resume", str(out), "--quiet", "--eval-episodes", "0"])
+    assert len(list(csv.DictReader(open(out / "metrics.csv")))) == cfg.num_chunks
+    with pytest.raises(SystemExit):
+        train.main(["--resume", str(tmp_path / "nowhere"), "--quiet"])
+    assert "no config.yaml" in capsys.readouterr().err
+    with pytest.raises(SystemExit):  # a second run into the same directory would clobber the first
+        train.main(sum((["--set", s] for s in TINY), []) + ["--out", str(out), "--quiet"])
+    assert "already holds a run" in capsys.readouterr().err
+    for args, msg in (
+        (["--num-processes", "2"], "--num-processes: only with --distributed"),
+        (["--distributed", "--num-processes", "2", "--process-id", "2"], "--process-id must be in [0, 2)"),
+    ):
+        with pytest.raises(SystemExit):
+            train.main(args + ["--out", str(tmp_path / "x"), "--quiet"])
+        assert msg in capsys.readouterr().err

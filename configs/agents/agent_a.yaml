@@ -1,12 +1,20 @@
 # Observation Agent A: the Concentration Agent's reward, observation I1 stacked with the estimated sources u_hat.
 # Paper Sec. IV-C / V: A3C hyperparameters (lr 1e-4, discount 0.95, entropy 0.01, value 0.5, GAE tau 1,
-# 20 forward steps, max grad norm 50) are the TrainConfig defaults; run with
+# 20 forward steps, max grad norm 50) are set here (the TrainConfig defaults
+# are the main job's PPO settings); run with
 #   python -m gsljax.train --config configs/agents/agent_a.yaml --out runs/agent_a
 env:
   reward: concentration
   observation: image_sources
 network: image_centred    # per-cell features re-centred on the agent (gsljax.networks; the paper names no network)
 algorithm: a2c
+lr: 1.0e-4
+gamma: 0.95
+gae_lambda: 1.0
+ent_coef: 0.01
+vf_coef: 0.5
+max_grad_norm: 50.0
+normalize_advantages: false
 num_envs: 256
 num_steps: 20
 total_env_steps: 20000000

@@ -7,6 +7,13 @@ env:
   observation: image
 network: image_centred    # per-cell features re-centred on the agent (gsljax.networks; the paper names no network)
 algorithm: a2c
+lr: 1.0e-4
+gamma: 0.95
+gae_lambda: 1.0
+ent_coef: 0.01
+vf_coef: 0.5
+max_grad_norm: 50.0
+normalize_advantages: false
 num_envs: 256
 num_steps: 20
 total_env_steps: 20000000

@@ -27,6 +27,7 @@ import jax.numpy as jnp
 
 from gsljax import forward, inverse, metrics, scenario
 from gsljax.batching import where_apply
+from gsljax.config import convert_fields
 from gsljax.env.observations import OBSERVATIONS
 from gsljax.env.rewards import REWARDS, StepInfo
 from gsljax.grid import MOVES, cell_mask, check_positive
@@ -48,24 +49,27 @@ class EnvConfig:
         pixels_per_cell: image resolution ``p`` (image observations).
         conc_scale: concentration mapped to the top of the observation range (about the 99.9th percentile
             of cell concentrations under the default scenarios, 0.57).
-        emd_solver: EMD solver of the sources reward (eq. 12), ``"dual"`` (default: exact dual, ~25-30 µs a
-            step) or ``"sinkhorn"`` (OTT, MODEL.md's convention, ~170 µs and ~0.1 cell of entropic blur);
-            see :func:`gsljax.metrics.emd`.
-        emd_epsilon, emd_iterations: that solver's ε and iteration count; ``None`` for its defaults.
+        emd: the EMD of the sources reward (eq. 12), a :class:`gsljax.metrics.EMDOptions`; default the
+            exact dual (~25-30 µs a step; Sinkhorn, the scores' convention, ~170 µs with ~0.1 cell of blur).
+
+    The defaults are the main job's environment (``python -m gsljax.train``): the concentration reward
+    and the agent-centred window of the model's maps. (Runs saved with the retired keys ``emd_solver``,
+    ``emd_epsilon``, ``emd_iterations`` still load: they become ``emd.solver`` and so on.)
     """
+
+    RENAMED = {"emd_solver": "emd.solver", "emd_epsilon": "emd.epsilon", "emd_iterations": "emd.iterations"}
 
     scenario: scenario.ScenarioConfig = scenario.ScenarioConfig()
     inverse: inverse.SBLConfig = inverse.SBLConfig()
     t_max: int = 200
     reward: str = "concentration"
-    observation: str = "image"
+    observation: str = "egocentric_model"
     pixels_per_cell: int = 4
     conc_scale: float = 0.6
-    emd_solver: str = "dual"
-    emd_epsilon: float | None = None
-    emd_iterations: int | None = None
+    emd: metrics.EMDOptions = metrics.EMDOptions("dual")
 
     def __post_init__(self):
+        convert_fields(self)
         if not isinstance(self.scenario, scenario.ScenarioConfig):
             raise ValueError(f"EnvConfig.scenario: expected a ScenarioConfig, got {type(self.scenario).__name__}")
         if not isinstance(self.inverse, inverse.SBLConfig):
@@ -81,10 +85,8 @@ class EnvConfig:
                 f"EnvConfig.observation: unknown observation {self.observation!r}; choose one of {sorted(OBSERVATIONS)}"
             )
         check_positive("EnvConfig.conc_scale", self.conc_scale)
-        try:
-            metrics.check_solver(self.emd_solver, self.emd_epsilon, self.emd_iterations)
-        except ValueError as err:
-            raise ValueError(f"EnvConfig.emd_{err}") from None
+        if not isinstance(self.emd, metrics.EMDOptions):
+            raise ValueError(f"EnvConfig.emd: expected an EMDOptions, got {type(self.emd).__name__}")
 
     @property
     def shape(self) -> tuple[int, int]:
@@ -99,7 +101,7 @@ class EnvParams:
         mf_baseline: ``b < 0`` of the model-free reward (eq. 9).
         lower_bound: the lower bound 0.1 of eqs. (11), (13), (15).
         leave_penalty: reward for leaving the grid (eq. 16: -1).
-        noise_std: standard deviation of Gaussian measurement noise (MODEL.md §4; off by default).
+        noise_std: standard deviation of Gaussian measurement noise (docs/model.md §4; off by default).
     """
 
     mf_baseline: float = -0.1
@@ -141,11 +143,12 @@ class GasSourceEnv:
     Example:
         >>> import jax
         >>> from gsljax.env import GasSourceEnv, EnvConfig
-        >>> env = GasSourceEnv(EnvConfig(observation="compact"))
+        >>> from gsljax.scenario import ScenarioConfig
+        >>> env = GasSourceEnv(EnvConfig(ScenarioConfig(shape=(6, 5), border=1), observation="compact"))
         >>> obs, state = env.reset(jax.random.PRNGKey(0))
         >>> obs, state, reward, done, info = env.step(jax.random.PRNGKey(1), state, 0)
         >>> obs.shape
-        (14, 14, 3)
+        (6, 5, 3)
     """
 
     num_actions = NUM_ACTIONS
@@ -158,6 +161,14 @@ class GasSourceEnv:
         self.config = config
         self._reward = REWARDS[config.reward]
         self._obs = OBSERVATIONS[config.observation]
+
+    # Environments with equal configs are equal: their jitted methods (static ``self``) share one compiled
+    # program instead of compiling again for every instance.
+    def __eq__(self, other):
+        return type(other) is type(self) and other.config == self.config
+
+    def __hash__(self):
+        return hash((type(self), self.config))
 
     @property
     def default_params(self) -> EnvParams:
@@ -186,7 +197,7 @@ class GasSourceEnv:
         """A new scenario and the SBL state holding its start measurement (posterior not yet computed)."""
         k_scen, k_noise = jax.random.split(key)
         cfg = self.config
-        scen = scenario._sample(k_scen, cfg.scenario)
+        scen = scenario.sample_unchecked(k_scen, cfg.scenario)
         coef = forward.stencil(scen.wind, cfg.shape, cfg.scenario.boundary)
         gamma = jnp.full(cfg.shape, cfg.inverse.gamma0, scen.f.dtype)
         value = self._measure(k_noise, scen, scen.start, params)

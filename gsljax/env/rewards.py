@@ -73,8 +73,7 @@ def concentration_error(scen, post, config) -> jax.Array:
 
 def sources_error(scen, post, config) -> jax.Array:
     """``EMD(û[t], u)`` (eq. 12), with the environment's EMD solver settings."""
-    eps, iters = metrics.check_solver(config.emd_solver, config.emd_epsilon, config.emd_iterations)
-    return metrics._emd(post.u_mean, scen.u, config.scenario.max_sources, eps, iters, config.emd_solver)
+    return metrics.emd_unchecked(post.u_mean, scen.u, config.scenario.max_sources, config.emd)
 
 
 def uncertainty_error(scen, post, config) -> jax.Array:

@@ -1,0 +1,340 @@
+"""The actor-critic algorithm, PureJaxRL-style: A2C (the paper's A3C made synchronous) or PPO.
+
+``make_train(config)`` returns ``train(key)``: the whole run as ``lax.scan``s under one ``jax.jit``
+(collect ``num_steps`` steps of ``num_envs`` environments -> GAE -> update). ``jax.vmap(train)(keys)``
+trains several seeds. The CLI (:mod:`gsljax.train`) runs the very same ``update`` in chunks
+(:func:`make_chunks`) for progress, logs and checkpoints; the two paths are tested equal.
+
+Example (``jax.eval_shape`` traces the whole run without computing it; ``jax.jit(train)(key)`` runs it):
+    >>> import jax
+    >>> from gsljax import actor_critic, config
+    >>> cfg = config.load(actor_critic.TrainConfig, overrides=["env.scenario.shape=[5, 5]",
+    ...     "env.scenario.border=1", "env.scenario.max_sources=1", "env.t_max=4", "num_envs=4",
+    ...     "num_steps=4", "ppo_minibatches=2", "updates_per_chunk=2", "total_env_steps=32"])
+    >>> train = actor_critic.make_train(cfg)
+    >>> runner, metrics = jax.eval_shape(train, jax.random.PRNGKey(0))
+    >>> cfg.num_updates, metrics["loss"].shape, runner.obs.shape
+    (2, (2,), (4, 5, 5, 6))
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import math
+from typing import NamedTuple
+
+import flax.struct
+import jax
+import jax.numpy as jnp
+import optax
+from flax.training.train_state import TrainState
+
+from gsljax import networks
+from gsljax.config import convert_fields
+from gsljax.env import EnvConfig, GasSourceEnv
+from gsljax.grid import check_positive
+
+TRAIN_STREAM = 0x7A1  # fold_in tag of training randomness (evaluation uses gsljax.evaluate.EVAL_STREAM)
+
+
+@dataclasses.dataclass(frozen=True)
+class TrainConfig:
+    """Static training configuration (``configs/*.yaml``; unknown keys rejected, values converted).
+
+    ``TrainConfig()`` is the main job, what ``python -m gsljax.train`` runs (``configs/default.yaml``):
+    PPO on the agent-centred window of the model's maps with the concentration reward, 5.12 M env steps,
+    the best agent we trained in ~15 minutes on 2 CPU cores (README "Training agents"). The other loss
+    settings are the paper's A3C ones (Sec. V: discount 0.95, entropy 0.01, value 0.5, GAE τ = 1,
+    20 forward steps, max gradient norm 50); its lr 1e-4 A2C recipe is in ``configs/agents/``.
+
+    Attributes:
+        env: the environment (:class:`gsljax.env.EnvConfig`).
+        algorithm: ``"ppo"`` (clipped, epochs × minibatches) or ``"a2c"`` (one gradient step per rollout).
+        num_envs: environments stepped in parallel.
+        num_steps: steps per rollout (the paper's forward steps).
+        total_env_steps: training budget; rounded up to whole chunks.
+        updates_per_chunk: updates per jitted call of the CLI (one progress tick, one checkpoint).
+        lr, gamma, gae_lambda, ent_coef, vf_coef, max_grad_norm: loss and optimiser (Adam).
+        ppo_epochs, ppo_minibatches, ppo_clip: PPO only.
+        normalize_advantages: standardise advantages per update.
+        network: ``"auto"`` (``image`` for image observations, else ``grid``), ``"grid"``, ``"image"`` or
+            ``"image_centred"`` (the image network re-centred on the agent; :mod:`gsljax.networks`).
+        eval_episodes: episodes of the running ``E_source`` shown after every chunk (0 disables).
+        seed: training seed; with ``seeds > 1`` the seeds ``seed, seed + 1, …`` train side by side (vmapped).
+        seeds: independent runs in one program (``jax.vmap`` over the whole update; no device sharding).
+    """
+
+    env: EnvConfig = EnvConfig()
+    algorithm: str = "ppo"
+    num_envs: int = 256
+    num_steps: int = 20
+    total_env_steps: int = 5_120_000
+    updates_per_chunk: int = 20
+    lr: float = 3e-4
+    gamma: float = 0.95
+    gae_lambda: float = 1.0
+    ent_coef: float = 0.01
+    vf_coef: float = 0.5
+    max_grad_norm: float = 50.0
+    ppo_epochs: int = 4
+    ppo_minibatches: int = 4
+    ppo_clip: float = 0.2
+    normalize_advantages: bool = True
+    network: str = "auto"
+    eval_episodes: int = 64
+    seed: int = 0
+    seeds: int = 1
+
+    def __post_init__(self):
+        convert_fields(self)
+        if not isinstance(self.env, EnvConfig):
+            raise ValueError(f"TrainConfig.env: expected an EnvConfig, got {type(self.env).__name__}")
+        if self.algorithm not in ("a2c", "ppo"):
+            raise ValueError(f"TrainConfig.algorithm: must be 'a2c' or 'ppo', got {self.algorithm!r}")
+        for name in ("num_envs", "num_steps", "total_env_steps", "updates_per_chunk", "ppo_epochs", "seeds"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"TrainConfig.{name}: must be an integer >= 1, got {getattr(self, name)!r}")
+        if self.ppo_minibatches < 1:
+            raise ValueError(f"TrainConfig.ppo_minibatches: must be an integer >= 1, got {self.ppo_minibatches!r}")
+        for name in ("eval_episodes", "seed"):
+            if getattr(self, name) < 0:
+                raise ValueError(f"TrainConfig.{name}: must be an integer >= 0, got {getattr(self, name)!r}")
+        for name in ("lr", "max_grad_norm", "ppo_clip"):
+            check_positive(f"TrainConfig.{name}", getattr(self, name))
+        for name in ("gamma", "gae_lambda"):
+            if not 0.0 <= getattr(self, name) <= 1.0:
+                raise ValueError(f"TrainConfig.{name}: must be in [0, 1], got {getattr(self, name)!r}")
+        for name in ("ent_coef", "vf_coef"):
+            if not getattr(self, name) >= 0.0:
+                raise ValueError(f"TrainConfig.{name}: must be >= 0, got {getattr(self, name)!r}")
+        if self.algorithm == "ppo" and (self.num_envs * self.num_steps) % self.ppo_minibatches:
+            raise ValueError(
+                f"TrainConfig.ppo_minibatches: must divide num_envs * num_steps = {self.num_envs * self.num_steps}"
+            )
+        try:
+            networks.resolve(self.env.observation, self.network)
+        except ValueError as err:
+            raise ValueError(f"TrainConfig.network: {err}") from None
+
+    @property
+    def steps_per_update(self) -> int:
+        return self.num_envs * self.num_steps
+
+    @property
+    def num_chunks(self) -> int:
+        return max(1, math.ceil(self.total_env_steps / (self.steps_per_update * self.updates_per_chunk)))
+
+    @property
+    def num_updates(self) -> int:
+        """Updates of the whole run: ``num_chunks × updates_per_chunk``."""
+        return self.num_chunks * self.updates_per_chunk
+
+
+class Transition(NamedTuple):
+    """One collected step of every environment (leading axes ``(num_steps, num_envs)``)."""
+
+    obs: jax.Array  # (T, N, *obs_shape) float32
+    action: jax.Array  # (T, N) int32
+    reward: jax.Array  # (T, N) float32
+    done: jax.Array  # (T, N) bool
+    value: jax.Array  # (T, N) float32
+    log_prob: jax.Array  # (T, N) float32, of the action under the rollout's policy
+    ep_return: jax.Array  # (T, N) return of the episode that ended at this step (where done)
+    ep_length: jax.Array  # (T, N) int32
+
+
+@flax.struct.dataclass
+class RunnerState:
+    """Everything a run carries between updates; checkpointed whole, so a resumed run is bit-identical."""
+
+    train_state: TrainState
+    env_state: object  # EnvState batched over (num_envs,)
+    obs: jax.Array  # (num_envs, *obs_shape)
+    key: jax.Array
+    update: jax.Array  # () int32, updates done
+
+
+def gae(rewards, values, dones, last_value, gamma: float, lam: float):
+    """Generalised advantage estimation over axis 0 (time).
+
+    ``δ_t = r_t + γ V_{t+1} (1 - d_t) - V_t``, ``A_t = δ_t + γ λ (1 - d_t) A_{t+1}``; a ``done`` at ``t``
+    means the next observation starts a new episode, so nothing is bootstrapped across it.
+
+    Returns:
+        ``(advantages, targets)`` with ``targets = advantages + values``.
+    """
+
+    def body(carry, xs):
+        next_adv, next_value = carry
+        r, v, d = xs
+        keep = 1.0 - d.astype(v.dtype)
+        delta = r + gamma * next_value * keep - v
+        adv = delta + gamma * lam * keep * next_adv
+        return (adv, v), adv
+
+    _, adv = jax.lax.scan(body, (jnp.zeros_like(last_value), last_value), (rewards, values, dones), reverse=True)
+    return adv, adv + values
+
+
+def categorical(logits):
+    """Log-probabilities and entropy of a categorical policy."""
+    logp = jax.nn.log_softmax(logits)
+    return logp, -jnp.sum(jnp.exp(logp) * logp, axis=-1)
+
+
+def actor_critic_loss(params, apply_fn, batch: Transition, adv, targets, config: TrainConfig):
+    """Total loss and its parts: policy gradient (A2C) or clipped surrogate (PPO), value, entropy."""
+    logits, value = apply_fn(params, batch.obs)
+    logp_all, entropy = categorical(logits)
+    logp = jnp.take_along_axis(logp_all, batch.action[..., None], -1)[..., 0]
+    if config.normalize_advantages:
+        adv = (adv - adv.mean()) / (adv.std() + 1e-8)
+    if config.algorithm == "ppo":
+        ratio = jnp.exp(logp - batch.log_prob)
+        clipped = jnp.clip(ratio, 1.0 - config.ppo_clip, 1.0 + config.ppo_clip)
+        pg = -jnp.mean(jnp.minimum(ratio * adv, clipped * adv))
+    else:
+        pg = -jnp.mean(logp * adv)
+    value_loss = 0.5 * jnp.mean((value - targets) ** 2)
+    ent = jnp.mean(entropy)
+    total = pg + config.vf_coef * value_loss - config.ent_coef * ent
+    return total, {"pg_loss": pg, "value_loss": value_loss, "entropy": ent}
+
+
+@functools.cache
+def network(config: TrainConfig) -> tuple:
+    """``(module, obs_ndim)``: the actor-critic of ``config`` and its observation's rank (2: no channel axis)."""
+    obs_ndim = len(GasSourceEnv(config.env).observation_shape())
+    return networks.for_observation(config.env.observation, config.network, config.env.pixels_per_cell), obs_ndim
+
+
+def make_update(config: TrainConfig):
+    """``(init, update)``: ``init(key) -> RunnerState`` and one ``update(runner, _) -> (runner, metrics)``
+    (collect, GAE, gradient steps), both pure and unjitted; :func:`make_train` and :func:`make_chunks`
+    scan the same ``update``."""
+    if not isinstance(config, TrainConfig):
+        raise ValueError(f"config: expected a TrainConfig, got {type(config).__name__}")
+    env = GasSourceEnv(config.env)
+    env_params = env.default_params
+    net, obs_ndim = network(config)
+    n_env, n_steps = config.num_envs, config.num_steps
+
+    def apply_fn(params, obs):
+        return net.apply(params, networks.add_channel(obs, obs_ndim))
+
+    def init(key):
+        k_net, k_env, k_run = jax.random.split(jax.random.fold_in(key, TRAIN_STREAM), 3)
+        obs, env_state = jax.vmap(env.reset, in_axes=(0, None))(jax.random.split(k_env, n_env), env_params)
+        params = net.init(k_net, networks.add_channel(obs[:1], obs_ndim))
+        tx = optax.chain(optax.clip_by_global_norm(config.max_grad_norm), optax.adam(config.lr))
+        ts = TrainState.create(apply_fn=net.apply, params=params, tx=tx)
+        return RunnerState(ts, env_state, obs, k_run, jnp.zeros((), jnp.int32))
+
+    def update(runner: RunnerState, _):
+        ts = runner.train_state
+
+        # COLLECT TRAJECTORIES
+        def env_step(carry, _):
+            env_state, obs, key = carry
+            key, k_act, k_env = jax.random.split(key, 3)
+            logits, value = apply_fn(ts.params, obs)
+            action = jax.random.categorical(k_act, logits).astype(jnp.int32)
+            logp = jnp.take_along_axis(jax.nn.log_softmax(logits), action[:, None], -1)[:, 0]
+            obs2, env_state, reward, done, info = jax.vmap(env.step, in_axes=(0, 0, 0, None))(
+                jax.random.split(k_env, n_env), env_state, action, env_params
+            )
+            # The learner is float32 also where the model runs in float64 (grids above 15 cells a side).
+            f32 = functools.partial(jnp.asarray, dtype=jnp.float32)
+            tr = Transition(
+                obs, action, f32(reward), done, value, logp, f32(info["episode_return"]), info["episode_length"]
+            )
+            return (env_state, obs2, key), tr
+
+        (env_state, obs, key), traj = jax.lax.scan(env_step, (runner.env_state, runner.obs, runner.key), None, n_steps)
+
+        # ADVANTAGES
+        _, last_value = apply_fn(ts.params, obs)
+        adv, targets = gae(traj.reward, traj.value, traj.done, last_value, config.gamma, config.gae_lambda)
+
+        # UPDATE NETWORK
+        grad_fn = jax.value_and_grad(actor_critic_loss, has_aux=True)
+        flat = jax.tree.map(lambda x: x.reshape((n_steps * n_env,) + x.shape[2:]), (traj, adv, targets))
+        if config.algorithm == "a2c":
+            (loss, parts), grads = grad_fn(ts.params, apply_fn, *flat, config)
+            ts = ts.apply_gradients(grads=grads)
+        else:
+
+            def epoch(ts, k):
+                perm = jax.random.permutation(k, n_steps * n_env)
+                mb = jax.tree.map(lambda x: x[perm].reshape((config.ppo_minibatches, -1) + x.shape[1:]), flat)
+
+                def minibatch(ts, b):
+                    (loss, parts), grads = grad_fn(ts.params, apply_fn, *b, config)
+                    return ts.apply_gradients(grads=grads), (loss, parts)
+
+                return jax.lax.scan(minibatch, ts, mb)
+
+            key, k_ep = jax.random.split(key)
+            ts, (loss, parts) = jax.lax.scan(epoch, ts, jax.random.split(k_ep, config.ppo_epochs))
+            loss, parts = jnp.mean(loss), jax.tree.map(jnp.mean, parts)
+
+        done = traj.done.astype(jnp.float32)
+        metrics = {
+            "loss": loss,
+            **parts,
+            "mean_reward": traj.reward.mean(),
+            "episodes": done.sum(),
+            "return_sum": (traj.ep_return * done).sum(),
+            "length_sum": (traj.ep_length * done).sum(),
+        }
+        return RunnerState(ts, env_state, obs, key, runner.update + 1), metrics
+
+    return init, update
+
+
+def make_train(config: TrainConfig):
+    """``train(key) -> (RunnerState, metrics)``: the whole budget, ``config.num_updates`` updates, as one
+    pure function (``jax.jit`` it; ``jax.vmap`` it over keys for several seeds). ``metrics`` holds one
+    entry per update (see :func:`reduce_metrics` for the chunk summaries the CLI logs)."""
+    init, update = make_update(config)
+
+    def train(key):
+        runner = init(key)
+        return jax.lax.scan(update, runner, None, config.num_updates)
+
+    return train
+
+
+def make_chunks(config: TrainConfig):
+    """Jitted ``(init, update_chunk)`` for the CLI: ``update_chunk(runner) -> (runner, summary)`` runs
+    ``updates_per_chunk`` updates of :func:`make_train`'s scan; ``num_chunks`` calls are the whole run.
+    Memoised: runs in one process whose configs differ only in the budget, the seeds or the running
+    evaluation (which the update does not read; the key is ``init``'s argument) share the compiled chunk."""
+    if not isinstance(config, TrainConfig):
+        raise ValueError(f"config: expected a TrainConfig, got {type(config).__name__}")
+    return _make_chunks(dataclasses.replace(config, total_env_steps=1, eval_episodes=0, seed=0, seeds=1))
+
+
+@functools.cache
+def _make_chunks(config: TrainConfig):
+    init, update = make_update(config)
+
+    @jax.jit
+    def update_chunk(runner: RunnerState):
+        runner, m = jax.lax.scan(update, runner, None, config.updates_per_chunk)
+        return runner, reduce_metrics(m)
+
+    # init is jitted too: its outputs then carry exactly the types update_chunk returns (no recompile).
+    return jax.jit(init), update_chunk
+
+
+def reduce_metrics(m: dict) -> dict:
+    """Per-update metrics (leading axis: updates) -> one summary: means, episodes summed, mean episode
+    return and length over the episodes that ended."""
+    n = jnp.maximum(m["episodes"].sum(), 1.0)
+    out = {k: m[k].mean() for k in ("loss", "pg_loss", "value_loss", "entropy", "mean_reward")}
+    out["episodes"] = m["episodes"].sum()
+    out["mean_return"] = m["return_sum"].sum() / n
+    out["mean_length"] = m["length_sum"].sum() / n
+    return out

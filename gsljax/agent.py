@@ -1,0 +1,106 @@
+"""A trained agent: its network as a policy, and its parameters restored from a run directory.
+
+Restoring reads ``RUN/config.yaml`` and the ``params`` item of the latest checkpoint; the parameters'
+shapes come from ``jax.eval_shape`` of the network's ``init``, so neither the trainer nor an environment
+batch is built.
+
+Example:
+    >>> from gsljax import agent, evaluate                            # doctest: +SKIP
+    >>> config, params = agent.load("runs/default")                   # doctest: +SKIP
+    >>> env = evaluate.scoring_env(config.env)                        # doctest: +SKIP
+    >>> roll = evaluate.rollout(env, agent.policy(config), 100, policy_params=params)  # doctest: +SKIP
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+
+from gsljax import config as config_lib
+from gsljax import networks
+from gsljax.actor_critic import TrainConfig, network
+from gsljax.checkpoints import Checkpoints
+from gsljax.env import GasSourceEnv
+
+
+def policy(config: TrainConfig, deterministic: bool = True):
+    """``policy(key, obs, state, params) -> action`` of the trained network (for :mod:`gsljax.evaluate`).
+
+    ``deterministic`` (default, as A3C's usual test loop) takes the most probable action; ``False`` samples.
+    Measured on a PPO agent (1000 episodes): argmax 38.1 ± 0.6 ``E_source`` and 7 % of episodes leaving the
+    grid, sampling 40.4 ± 0.8 and 25 %. One function object per ``(config, deterministic)``, so a jitted
+    rollout of it compiles once; the parameters are its traced argument.
+    """
+    # The network depends on the observation, not on the reward or the training settings: runs that differ
+    # only there share one policy function (and so one compiled rollout).
+    env = dataclasses.replace(config.env, reward="model_free")
+    return _policy(TrainConfig(env=env, network=config.network), bool(deterministic))
+
+
+@functools.cache
+def _policy(config: TrainConfig, deterministic: bool):
+    net, obs_ndim = network(config)
+
+    def act(key, obs, state, params):
+        del state
+        logits, _ = net.apply(params, networks.add_channel(obs, obs_ndim))
+        if deterministic:
+            return jnp.argmax(logits).astype(jnp.int32)
+        return jax.random.categorical(key, logits).astype(jnp.int32)
+
+    return act
+
+
+def abstract_params(config: TrainConfig):
+    """The parameter tree of ``config``'s network as ``ShapeDtypeStruct``s (stacked over seeds when
+    ``config.seeds > 1``), from ``jax.eval_shape`` of its ``init``: nothing is computed or allocated."""
+    net, obs_ndim = network(config)
+    obs = jax.ShapeDtypeStruct((1,) + GasSourceEnv(config.env).observation_shape(), jnp.float32)
+    key = jax.ShapeDtypeStruct((2,), jnp.uint32)
+    one = jax.eval_shape(lambda k, o: net.init(k, networks.add_channel(o, obs_ndim)), key, obs)
+    if config.seeds == 1:
+        return one
+    return jax.tree.map(lambda x: jax.ShapeDtypeStruct((config.seeds,) + x.shape, x.dtype), one)
+
+
+def seed_params(params, seeds: int) -> list:
+    """The per-seed parameter trees of a (possibly seed-stacked) parameter tree."""
+    if seeds == 1:
+        return [params]
+    return [jax.tree.map(lambda x, i=i: x[i], params) for i in range(seeds)]
+
+
+def seed_names(config: TrainConfig) -> list[str]:
+    """``["agent"]`` for one seed, else ``["agent_seed<seed>", ...]`` (the names in ``eval.json``)."""
+    if config.seeds == 1:
+        return ["agent"]
+    return [f"agent_seed{config.seed + i}" for i in range(config.seeds)]
+
+
+def host_params(params):
+    """The parameters as NumPy arrays on this host (replicated over devices and processes when sharded), so
+    evaluation runs locally, whatever devices or processes trained them."""
+    return jax.device_get(params)
+
+
+def load_config(run_dir: str | Path) -> TrainConfig:
+    """The :class:`TrainConfig` saved in a run directory (``RUN/config.yaml``)."""
+    path = Path(run_dir) / "config.yaml"
+    if not path.exists():
+        raise ValueError(f"checkpoint: {run_dir} has no config.yaml (expected a `python -m gsljax.train --out` dir)")
+    return config_lib.load(TrainConfig, path)
+
+
+def load(run_dir: str | Path) -> tuple[TrainConfig, object]:
+    """``(config, params)`` of a training run directory: its ``config.yaml`` and the parameters of its
+    latest checkpoint (seed-stacked when the run trained several seeds; see :func:`seed_params`)."""
+    cfg = load_config(run_dir)
+    ckpt = Checkpoints(Path(run_dir) / "checkpoints")
+    last = ckpt.latest()
+    if last is None:
+        raise ValueError(f"checkpoint: no checkpoint in {Path(run_dir) / 'checkpoints'}")
+    return cfg, ckpt.restore_params(last, abstract_params(cfg))

@@ -1,0 +1,307 @@
+"""The incremental SBL model: one measurement at a time, fixed shapes, branch-free (docs/model.md §5d).
+
+``init`` -> ``update`` (or, inside jitted code, ``record_unchecked`` then ``recompute_unchecked``) ->
+``posterior``. Between two γ refreshes each measurement is a Sherman-Morrison update of the last
+factorisation; after a refresh the next posterior is a full factorisation (:mod:`gsljax.sbl`).
+"""
+
+from __future__ import annotations
+
+import functools
+
+import flax.struct
+import jax
+import jax.numpy as jnp
+
+from gsljax.batching import where_apply
+from gsljax.forward import apply_stencil, stencil
+from gsljax.grid import (
+    Boundary,
+    check_cells,
+    check_finite,
+    check_shape,
+    check_wind,
+    flat_index,
+)
+from gsljax.sbl import (
+    Posterior,
+    SBLConfig,
+    check_gamma,
+    check_precision,
+    factor_posterior,
+    sigma_column,
+    source_marginals,
+)
+
+# Most rank-one updates kept before refactorising (bounds the chain's memory when prior_every is large).
+_MAX_CHAIN = 8
+
+
+@flax.struct.dataclass
+class SBLState:
+    """State of the incremental inverse model (one scenario, or a batch along leading dims).
+
+    Between two γ refreshes ``Q`` changes by ``τm e_c e_cᵀ`` per measurement, so :func:`update` does
+    not refactorise: it keeps the block LDLᵀ factors of the last factorised ``Q`` (the *base*) and the
+    Sherman-Morrison corrections made since, ``Σ_f = Q_base⁻¹ - Σ_k s_k s_kᵀ``. A full factorisation
+    happens only when the base is stale (after a γ refresh, or for a state from
+    :func:`empty_unchecked`).
+
+    Attributes:
+        coef: ``(..., 5, nx, ny)`` operator stencil (the known wind and boundary).
+        counts: ``(..., nx, ny)`` measurements per cell (``N``).
+        sums: ``(..., nx, ny)`` sum of measured values per cell (``b``).
+        gamma: ``(..., nx, ny)`` prior variances the next Gaussian posterior uses.
+        n_updates: ``(...)`` int32 measurements added so far.
+        post: the latest :class:`Posterior` (its ``gamma`` equals ``gamma`` above).
+        asa: ``(..., nx, ny)`` ``diag(A Σ_f Aᵀ)`` of the latest posterior (for ``Var(u)``).
+        p_inv, l: ``(..., nx, ny, ny)`` and ``(..., nx, 2ny, ny)`` block LDLᵀ factors of the base ``Q``.
+        chain: ``(..., m, nx, ny)`` Sherman-Morrison vectors ``s_k`` since the base (zeros after), with
+            ``m = min(prior_every, 8)``; a full chain forces a refactorisation.
+        chain_len: ``(...)`` int32 vectors used in ``chain``.
+        stale: ``(...)`` bool, the next posterior needs a full factorisation.
+        pending_cell, pending_value, pending: the measurement recorded by :func:`record_unchecked`
+            and not yet folded into ``post``.
+        tau_s, tau_m, prior_every: static hyperparameters copied from the :class:`SBLConfig`.
+    """
+
+    coef: jax.Array
+    counts: jax.Array
+    sums: jax.Array
+    gamma: jax.Array
+    n_updates: jax.Array
+    post: Posterior
+    asa: jax.Array
+    p_inv: jax.Array
+    l: jax.Array
+    chain: jax.Array
+    chain_len: jax.Array
+    stale: jax.Array
+    pending_cell: jax.Array
+    pending_value: jax.Array
+    pending: jax.Array
+    tau_s: float = flax.struct.field(pytree_node=False, default=SBLConfig.tau_s)
+    tau_m: float = flax.struct.field(pytree_node=False, default=SBLConfig.tau_m)
+    prior_every: int = flax.struct.field(pytree_node=False, default=SBLConfig.prior_every)
+
+
+def _blank(coef, gamma, config: SBLConfig, stale: bool) -> SBLState:
+    """A state with no measurements; factors, ``post`` and ``asa`` zero (to be filled by the caller)."""
+    nx, ny = gamma.shape[-2:]
+    batch = gamma.shape[:-2]
+    zeros = jnp.zeros_like(gamma)
+    return SBLState(
+        coef=coef,
+        counts=zeros,
+        sums=zeros,
+        gamma=gamma,
+        n_updates=jnp.zeros(batch, jnp.int32),
+        post=Posterior(zeros, zeros, zeros, zeros, gamma),
+        asa=zeros,
+        p_inv=jnp.zeros(batch + (nx, ny, ny), gamma.dtype),
+        l=jnp.zeros(batch + (nx, 2 * ny, ny), gamma.dtype),
+        chain=jnp.zeros(batch + (min(config.prior_every, _MAX_CHAIN), nx, ny), gamma.dtype),
+        chain_len=jnp.zeros(batch, jnp.int32),
+        stale=jnp.full(batch, stale),
+        pending_cell=jnp.zeros(batch + (2,), jnp.int32),
+        pending_value=jnp.zeros(batch, gamma.dtype),
+        pending=jnp.zeros(batch, bool),
+        tau_s=config.tau_s,
+        tau_m=config.tau_m,
+        prior_every=config.prior_every,
+    )
+
+
+def _refactor(state: SBLState) -> SBLState:
+    """The posterior by a full factorisation of the current ``Q``, which becomes the new base."""
+    f_mean, f_var, u_mean, u_var, asa, p_inv, l = factor_posterior(
+        state.coef, state.counts, state.sums, state.gamma, state.tau_s, state.tau_m
+    )
+    return state.replace(
+        post=Posterior(f_mean, f_var, u_mean, u_var, state.gamma),
+        asa=asa,
+        p_inv=p_inv,
+        l=l,
+        chain=jnp.zeros_like(state.chain),
+        chain_len=jnp.zeros_like(state.chain_len),
+    )
+
+
+def _sherman_morrison(state: SBLState) -> SBLState:
+    """Folds the pending measurement into the posterior as a rank-one update of ``Q`` (one scenario).
+
+    With ``w = Σ_f e_c`` (from the base factors and the chain), ``β = τm / (1 + τm w_c)``:
+    ``μ += β (o - μ_c) w``, ``Var(f) -= β w²``, ``diag(A Σ_f Aᵀ) -= β (A w)²``; ``s = √β w`` joins the chain.
+    """
+    nx, ny = state.counts.shape[-2:]
+    cx, cy = state.pending_cell[0], state.pending_cell[1]
+    e = jax.nn.one_hot(cx * ny + cy, nx * ny, dtype=state.gamma.dtype).reshape(nx, ny)
+    w = sigma_column(state.p_inv, state.l, e)
+    w = w - jnp.einsum("k,kxy->xy", state.chain[:, cx, cy], state.chain)
+    beta = state.tau_m / (1.0 + state.tau_m * w[cx, cy])
+    post = state.post
+    f_mean = post.f_mean + beta * (state.pending_value - post.f_mean[cx, cy]) * w
+    aw = apply_stencil(state.coef, w)
+    asa = state.asa - beta * aw**2
+    u_mean, u_var = source_marginals(state.coef, f_mean, asa, state.gamma, state.tau_s)
+    slot = jnp.minimum(state.chain_len, state.chain.shape[0] - 1)
+    # Nothing pending: the same state (the factors are passed through untouched either way).
+    on = state.pending
+    keep = lambda new, old: jnp.where(on, new, old)  # noqa: E731
+    return state.replace(
+        post=Posterior(
+            keep(f_mean, post.f_mean),
+            keep(post.f_var - beta * w**2, post.f_var),
+            keep(u_mean, post.u_mean),
+            keep(u_var, post.u_var),
+            state.gamma,
+        ),
+        asa=keep(asa, state.asa),
+        chain=state.chain.at[slot].set(keep(jnp.sqrt(beta) * w, state.chain[slot])),
+        chain_len=state.chain_len + on.astype(jnp.int32),
+    )
+
+
+def _fold(state: SBLState) -> SBLState:
+    """The posterior after the pending measurement, by refactorisation or rank-one update (one scenario)."""
+    full = state.pending & (state.stale | (state.chain_len >= state.chain.shape[0]))
+    inc = _sherman_morrison(state)
+    return where_apply(full, _refactor, (state,), inc, chunk=1 / 16)
+
+
+@functools.partial(jax.jit, static_argnames=("shape", "boundary", "config"))
+def _init(wind, gamma, shape, boundary, config):
+    coef = stencil(wind, shape, boundary)
+    # The prior's Q = Aᵀ D⁻¹ A is the worst-conditioned base (no measurement pins any cell); the first
+    # update refactorises with its measurement in, as after a γ refresh.
+    return _refactor(_blank(coef, gamma, config, stale=True))
+
+
+def init(wind, shape, *, config: SBLConfig = SBLConfig(), gamma=None, boundary="dirichlet") -> SBLState:
+    """Starts the incremental inverse model with no measurements (the prior, ``γ = gamma0``).
+
+    Args:
+        wind: ``(..., 2)`` wind known to the model.
+        shape: grid ``(nx, ny)``.
+        config: :class:`SBLConfig` (its τs, τm and ``prior_every`` travel in the state).
+        gamma: optional ``(..., nx, ny)`` initial prior variances.
+        boundary: as in :func:`gsljax.forward.solve`.
+
+    Returns:
+        :class:`SBLState` with batch shape ``wind.shape[:-1]``.
+
+    Example:
+        >>> import jax.numpy as jnp
+        >>> from gsljax import inverse
+        >>> state = inverse.init(jnp.array([0.3, 0.0]), (5, 5))
+        >>> state = inverse.update(state, jnp.array([2, 2]), 0.4)
+        >>> inverse.posterior(state).f_mean.shape
+        (5, 5)
+    """
+    if not isinstance(config, SBLConfig):
+        raise ValueError(f"config: expected an SBLConfig, got {type(config).__name__}")
+    shape = check_shape(shape)
+    b = Boundary.parse(boundary)
+    w = check_wind(wind, b)
+    check_precision(shape, w.dtype)
+    g = check_gamma(gamma, shape, w.dtype, w.shape[:-1])
+    if g is None:
+        g = jnp.full(w.shape[:-1] + shape, config.gamma0, w.dtype)
+    return _init(w, g, shape, b, config)
+
+
+def record_unchecked(state: SBLState, cell: jax.Array, value: jax.Array, valid=True) -> SBLState:
+    """Adds one measurement to ``N`` and ``b`` without recomputing the posterior (``post`` goes stale).
+
+    Pair each call with one :func:`recompute_unchecked` (a second record before it makes the next
+    posterior a full refactorisation); the environment uses the split to choose, per scenario, between
+    a continuing and a freshly reset state before paying for one posterior.
+    """
+    shape = state.counts.shape[-2:]
+    valid = jnp.asarray(valid)
+    onehot = jax.nn.one_hot(flat_index(cell, shape), shape[0] * shape[1], dtype=bool)
+    hit = onehot.reshape(onehot.shape[:-1] + shape) & valid[..., None, None]
+    value = jnp.asarray(value, state.sums.dtype)
+    counts = state.counts + hit
+    sums = state.sums + jnp.where(hit, value[..., None, None], 0.0)
+    n = state.n_updates + valid.astype(jnp.int32)
+    cell = jnp.broadcast_to(jnp.asarray(cell, jnp.int32), state.pending_cell.shape)
+    return state.replace(
+        counts=counts,
+        sums=sums,
+        n_updates=n,
+        stale=state.stale | (state.pending & valid),
+        pending_cell=jnp.where(valid[..., None], cell, state.pending_cell),
+        pending_value=jnp.where(valid, value, state.pending_value),
+        pending=state.pending | valid,
+    )
+
+
+def recompute_unchecked(state: SBLState) -> SBLState:
+    """Folds the recorded measurement into the Gaussian posterior; then ``γ <- E[u²]`` where due.
+
+    A scenario with nothing recorded is returned unchanged. ``γ`` is refreshed on every
+    ``prior_every``-th measurement (paper Sec. V-B: once every 5 steps), after its posterior, which
+    makes the next posterior a full refactorisation. Per scenario exactly one of the two posterior
+    routes runs under ``vmap`` (see :mod:`gsljax.batching`).
+    """
+    if state.n_updates.ndim:
+        return jax.vmap(recompute_unchecked)(state)
+    # Without a pending measurement _fold returns the state as it was (no tree-wide select over the
+    # factors, which would copy them on every step).
+    new = _fold(state)
+    due = state.pending & (state.n_updates % state.prior_every == 0)
+    gamma = jnp.where(due, new.post.u_mean**2 + new.post.u_var, state.gamma)
+    return new.replace(
+        gamma=gamma,
+        post=new.post.replace(gamma=gamma),
+        stale=jnp.where(state.pending, due, state.stale),
+        pending=jnp.zeros_like(state.pending),
+    )
+
+
+def update_unchecked(state: SBLState, cell: jax.Array, value: jax.Array, valid=True) -> SBLState:
+    """:func:`update` without input validation, for use inside jitted code (the environment)."""
+    return recompute_unchecked(record_unchecked(state, cell, value, valid))
+
+
+def empty_unchecked(coef: jax.Array, gamma: jax.Array, config: SBLConfig) -> SBLState:
+    """An :class:`SBLState` with no measurements for stencil ``coef`` ``(..., 5, nx, ny)``.
+
+    Its ``post`` is all zeros (not yet computed): record measurements, then :func:`recompute_unchecked`
+    (a full factorisation).
+    """
+    return _blank(coef, gamma, config, stale=True)
+
+
+_update_jit = jax.jit(update_unchecked)
+
+
+def update(state: SBLState, cell, value, valid=True) -> SBLState:
+    """Adds one measurement and recomputes the Gaussian posterior with the current ``γ``.
+
+    On every ``prior_every``-th measurement the prior variances are refreshed, ``γ <- E[u²]``, after the
+    posterior is computed (so the returned posterior used the old ``γ`` and the next one uses the new).
+    Fixed shapes and branch-free: vmappable and usable inside ``jax.jit``/``lax.scan``. Between γ
+    refreshes the posterior is a Sherman-Morrison update of the last factorisation (exact, about a tenth
+    of a refactorisation's cost); under ``vmap`` only the scenarios due for a refactorisation pay for one.
+
+    Args:
+        state: an :class:`SBLState` from :func:`init` or :func:`update`.
+        cell: ``(..., 2)`` integer cell ``(x, y)`` of the measurement.
+        value: ``(...)`` measured concentration.
+        valid: ``(...)`` booleans; ``False`` leaves that scenario's state unchanged.
+
+    Returns:
+        The new :class:`SBLState`.
+    """
+    shape = state.counts.shape[-2:]
+    cell = check_cells("cell", cell, shape)
+    value = jnp.asarray(value)
+    check_finite("value", value)
+    return _update_jit(state, cell, value, valid)
+
+
+def posterior(state: SBLState) -> Posterior:
+    """The latest Gaussian posterior of an :class:`SBLState` (``f̂``, ``h``, ``û``, ``Var(u)``, ``γ``)."""
+    return state.post

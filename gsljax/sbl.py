@@ -1,0 +1,320 @@
+"""The Gaussian posterior of the SBL model for fixed prior variances γ, by banded linear algebra (eqs. 4-7).
+
+The model (docs/model.md §5): ``p(f | u) ∝ exp(-τs/2 ‖A f - u‖²)``, ``p(o | f) ∝ exp(-τm/2 Σ_t (f[c_t] - o_t)²)``,
+``u_c ~ N(0, γ_c)``. The banded form (docs/model.md §5b): with ``D = diag(γ + 1/τs)``,
+``Q = Aᵀ D⁻¹ A + τm N`` is block pentadiagonal over x-lines. A block LDLᵀ sweep over the lines and the
+Takahashi selected-inversion sweep back give the mean and every entry of ``Σ_f = Q⁻¹`` within two lines of
+the diagonal, which is all that ``Var(f)`` and ``Var(u)`` need. Cost ``O(nx · ny³)`` per posterior,
+independent of the number of measurements. :mod:`gsljax.inverse` (one-shot) and :mod:`gsljax.incremental`
+(one measurement at a time) are built on it.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+
+import flax.struct
+import jax
+import jax.numpy as jnp
+
+from gsljax.config import convert_fields
+from gsljax.forward import apply_stencil
+from gsljax.grid import (
+    OFFSETS,
+    check_field,
+    check_positive,
+    is_concrete,
+    shift,
+)
+from gsljax.linalg import inverse_no_pivot
+
+# Offsets δ = (dx, dy) with Q[j, j+δ] possibly non-zero and δ "upper" (dx > 0, or dx = 0 and dy >= 0).
+# AᵀA couples cells up to two steps apart; the lower half follows by symmetry.
+_UPPER = ((0, 0), (0, 1), (0, 2), (1, -1), (1, 0), (1, 1), (2, 0))
+
+
+@dataclasses.dataclass(frozen=True)
+class SBLConfig:
+    """Hyperparameters of the SBL inverse model (static, never traced).
+
+    Attributes:
+        tau_s: precision of the PDE residual ``A f - u`` (eq. 4). Larger trusts the model more.
+        tau_m: precision of a measurement (eq. 5), ``1 / noise variance``.
+        gamma0: initial prior variance of every ``u_c`` (eq. 6).
+        iterations: full SBL iterations ``K`` run by :func:`estimate` (each: Gaussian posterior, then γ).
+        prior_every: :func:`update` refreshes ``γ`` on every ``prior_every``-th measurement (paper: 5).
+
+    The defaults were chosen by recovery error on held-out simulated episodes; see README "Model choices"
+    and ``benchmarks/RESULTS.md``.
+    """
+
+    tau_s: float = 1000.0
+    tau_m: float = 1.0e4
+    gamma0: float = 0.1
+    iterations: int = 30
+    prior_every: int = 5
+
+    def __post_init__(self):
+        convert_fields(self)
+        check_positive("SBLConfig.tau_s", self.tau_s)
+        check_positive("SBLConfig.tau_m", self.tau_m)
+        check_positive("SBLConfig.gamma0", self.gamma0)
+        for name in ("iterations", "prior_every"):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, int) or v < 1:
+                raise ValueError(f"SBLConfig.{name}: must be an integer >= 1, got {v!r}")
+
+
+@flax.struct.dataclass
+class Posterior:
+    """Marginals of the Gaussian posterior, each ``(..., nx, ny)``.
+
+    Attributes:
+        f_mean: ``E[f]``, the concentration map ``f̂``.
+        f_var: ``Var(f)``, the uncertainty map ``h`` (eq. 7 text).
+        u_mean: ``E[u]``, the source map ``û``.
+        u_var: ``Var(u)``.
+        gamma: the prior variances after this posterior's γ update (use them to warm-start).
+    """
+
+    f_mean: jax.Array
+    f_var: jax.Array
+    u_mean: jax.Array
+    u_var: jax.Array
+    gamma: jax.Array
+
+
+def _diag(vals: jax.Array, k: int) -> jax.Array:
+    """``M[..., y, y + k] = vals[..., y]`` as a dense ``(..., ny, ny)`` matrix."""
+    ny = vals.shape[-1]
+    return vals[..., :, None] * jnp.eye(ny, k=k, dtype=vals.dtype)
+
+
+def _take_diag(m: jax.Array, k: int) -> jax.Array:
+    """``out[..., y] = m[..., y, y + k]`` (0 where ``y + k`` is outside)."""
+    d = jnp.diagonal(m, offset=k, axis1=-2, axis2=-1)
+    missing = m.shape[-1] - d.shape[-1]
+    pad = [(0, 0)] * (d.ndim - 1) + [(0, missing) if k >= 0 else (missing, 0)]
+    return jnp.pad(d, pad)
+
+
+def _precision_bands(coef: jax.Array, weight: jax.Array) -> dict:
+    """``Q[j, j+δ]`` of ``Aᵀ diag(weight) A`` for every upper offset δ, each ``(..., nx, ny)``."""
+    out = {}
+    for delta in _UPPER:
+        acc = jnp.zeros_like(weight)
+        for k1, o1 in enumerate(OFFSETS):
+            o2 = (o1[0] + delta[0], o1[1] + delta[1])
+            if o2 in OFFSETS:
+                k2 = OFFSETS.index(o2)
+                # Row r = j - o1 holds A[r, j] = coef[k1, r] and A[r, j + δ] = coef[k2, r].
+                acc = acc + shift(coef[..., k1, :, :] * weight * coef[..., k2, :, :], -o1[0], -o1[1])
+        out[delta] = acc
+    return out
+
+
+def _sigma_full(bands: dict, delta: tuple[int, int]) -> jax.Array:
+    """``Σ[j, j+δ]`` over cells ``j`` for any δ within the 13-point stencil, from the upper bands."""
+    if delta in bands:
+        return bands[delta]
+    neg = (-delta[0], -delta[1])
+    return shift(bands[neg], delta[0], delta[1])
+
+
+def factor_posterior(coef, counts, sums, gamma, tau_s: float, tau_m: float):
+    """Gaussian posterior marginals for fixed ``γ`` (docs/model.md §5b); all inputs ``(..., nx, ny)``.
+
+    Returns ``f_mean, f_var, u_mean, u_var`` and what the incremental update reuses: ``asa =
+    diag(A Σ_f Aᵀ)`` and the block LDLᵀ factors of ``Q`` (``p_inv`` ``(..., nx, ny, ny)``, the inverse
+    pivot blocks; ``l`` ``(..., nx, 2ny, ny)``, the multipliers of lines ``i+1`` and ``i+2``).
+    """
+    nx, ny = counts.shape[-2:]
+    d = gamma + 1.0 / tau_s
+    q = _precision_bands(coef, 1.0 / d)
+    q00 = q[(0, 0)] + tau_m * counts
+
+    # Line blocks: diagonal Q[i,i], first off-diagonal Q[i,i+1], second off-diagonal Q[i,i+2].
+    upper = _diag(q[(0, 1)], 1) + _diag(q[(0, 2)], 2)
+    qd = _diag(q00, 0) + upper + jnp.swapaxes(upper, -1, -2)
+    q1 = _diag(q[(1, 0)], 0) + _diag(q[(1, 1)], 1) + _diag(q[(1, -1)], -1)
+    q2d = q[(2, 0)]
+    rhs = tau_m * sums
+
+    # Lines first, padded with two decoupled identity lines so every step sees lines i, i+1, i+2.
+    qd = jnp.moveaxis(qd, -3, 0)
+    q1 = jnp.moveaxis(q1, -3, 0)
+    q2d = jnp.moveaxis(q2d, -2, 0)
+    rhs = jnp.moveaxis(rhs, -2, 0)
+    eye = jnp.broadcast_to(jnp.eye(ny, dtype=qd.dtype), qd.shape[1:])
+    zm = jnp.zeros_like(eye)
+    zv = jnp.zeros_like(rhs[0])
+    qd_p = jnp.concatenate([qd, eye[None], eye[None]], 0)
+    q1_p = jnp.concatenate([q1, zm[None], zm[None]], 0)
+    rhs_p = jnp.concatenate([rhs, zv[None], zv[None]], 0)
+
+    def block2(a11, a12, a22):
+        top = jnp.concatenate([a11, a12], -1)
+        bot = jnp.concatenate([jnp.swapaxes(a12, -1, -2), a22], -1)
+        return jnp.concatenate([top, bot], -2)
+
+    w0 = block2(qd_p[0], q1_p[0], qd_p[1])
+    r0 = jnp.concatenate([rhs_p[0], rhs_p[1]], -1)
+
+    # FORWARD SWEEP: block LDLᵀ, eliminating one x-line per step. Line i couples to line i+2 only
+    # through the diagonal Q[i, i+2], so that part of the rank-ny update is elementwise.
+    def eliminate(carry, xs):
+        w, r = carry
+        q2_i, q1_next, qd_next2, rhs_next2 = xs
+        p_inv = inverse_no_pivot(w[..., :ny, :ny])
+        r1 = w[..., ny:, :ny]  # Schur block of line i+1 against line i
+        l1 = r1 @ p_inv
+        l2 = q2_i[..., :, None] * p_inv  # diag(Q[i+2, i]) P⁻¹
+        u11 = l1 @ jnp.swapaxes(r1, -1, -2)
+        u12 = l1 * q2_i[..., None, :]
+        u22 = l2 * q2_i[..., None, :]
+        w_new = block2(w[..., ny:, ny:] - u11, q1_next - u12, qd_next2 - u22)
+        z = r[..., :ny]
+        r_new = jnp.concatenate(
+            [
+                r[..., ny:] - jnp.einsum("...ij,...j->...i", l1, z),
+                rhs_next2 - q2_i * (p_inv @ z[..., None])[..., 0],
+            ],
+            -1,
+        )
+        return (w_new, r_new), (p_inv, jnp.concatenate([l1, l2], -2), z)
+
+    _, (p_inv, l, z) = jax.lax.scan(eliminate, (w0, r0), (q2d, q1_p[1 : nx + 1], qd_p[2:], rhs_p[2:]))
+
+    # BACKWARD SWEEP: back substitution for the mean and Takahashi recursion for the band of Σ.
+    def select(carry, xs):
+        x_next, s = carry
+        p_inv_i, l_i, z_i = xs
+        x_i = jnp.einsum("...ij,...j->...i", p_inv_i, z_i) - jnp.einsum("...ji,...j->...i", l_i, x_next)
+        sl = s @ l_i
+        s_ii = p_inv_i + jnp.swapaxes(l_i, -1, -2) @ sl
+        s_next_i = -sl[..., :ny, :]  # Σ[line i+1, line i]
+        s_next2_i = -sl[..., ny:, :]  # Σ[line i+2, line i]
+        s_new = block2(s_ii, jnp.swapaxes(s_next_i, -1, -2), s[..., :ny, :ny])
+        x_new = jnp.concatenate([x_i, x_next[..., :ny]], -1)
+        s_nt = jnp.swapaxes(s_next_i, -1, -2)
+        band = jnp.stack(
+            [
+                _take_diag(s_ii, 0),
+                _take_diag(s_ii, 1),
+                _take_diag(s_ii, 2),
+                _take_diag(s_nt, -1),
+                _take_diag(s_nt, 0),
+                _take_diag(s_nt, 1),
+                _take_diag(s_next2_i, 0),
+            ],
+            0,
+        )
+        return (x_new, s_new), (x_i, band)
+
+    s0 = block2(eye, zm, eye)
+    x0 = jnp.zeros_like(r0)
+    _, (mean, band) = jax.lax.scan(select, (x0, s0), (p_inv, l, z), reverse=True)
+    f_mean = jnp.moveaxis(mean, 0, -2)
+    band = jnp.moveaxis(band, 0, -2)  # (7, ..., nx, ny) with the line axis put back
+    sig = {delta: band[k] for k, delta in enumerate(_UPPER)}
+
+    # Var(u) needs diag(A Σ Aᵀ)_r = Σ_{o1,o2} A[r, r+o1] A[r, r+o2] Σ[r+o1, r+o2].
+    asa = jnp.zeros_like(f_mean)
+    for k1, o1 in enumerate(OFFSETS):
+        for k2, o2 in enumerate(OFFSETS):
+            s12 = _sigma_full(sig, (o2[0] - o1[0], o2[1] - o1[1]))
+            asa = asa + coef[..., k1, :, :] * coef[..., k2, :, :] * shift(s12, o1[0], o1[1])
+
+    u_mean, u_var = source_marginals(coef, f_mean, asa, gamma, tau_s)
+    return f_mean, sig[(0, 0)], u_mean, u_var, asa, jnp.moveaxis(p_inv, 0, -3), jnp.moveaxis(l, 0, -3)
+
+
+def source_marginals(coef, f_mean, asa, gamma, tau_s):
+    """``E[u] = Γ D⁻¹ A μ_f`` and ``Var(u) = γ/(1 + τs γ) + (γ/d)² diag(A Σ_f Aᵀ)`` (docs/model.md §5b).
+
+    ``A Σ_f Aᵀ = (D⁻¹ + A⁻ᵀ M A⁻¹)⁻¹`` lies between 0 and ``D`` (Loewner order), so its diagonal is
+    clipped to ``[0, d]``: float32 round-off in the stencil quadratic form must not make ``Var(u)``
+    negative (then ``γ = E[u²]`` would turn negative and the next factorisation indefinite).
+    """
+    d = gamma + 1.0 / tau_s
+    ratio = gamma / d
+    asa = jnp.clip(asa, 0.0, d)
+    return ratio * apply_stencil(coef, f_mean), gamma / (1.0 + tau_s * gamma) + ratio**2 * asa
+
+
+def gaussian_posterior(coef, counts, sums, gamma, tau_s: float, tau_m: float):
+    """``f_mean, f_var, u_mean, u_var`` of the Gaussian posterior for fixed ``γ`` (see :func:`factor_posterior`)."""
+    return factor_posterior(coef, counts, sums, gamma, tau_s, tau_m)[:4]
+
+
+def sigma_column(p_inv, l, e):
+    """``Q⁻¹ e`` from the block LDLᵀ factors of :func:`factor_posterior`; ``e`` ``(..., nx, ny)``.
+
+    Two sweeps of small matrix-vector products over the lines, about ``10 · nx · ny²`` flops. Unrolled
+    over the lines (``nx`` is static): a ``scan`` would transpose the factors to line-major order under
+    ``vmap`` on every call (measured 18 µs vs 11 µs per scenario at batch 1024 on 14 × 14).
+    """
+    nx, ny = e.shape[-2:]
+    zero = jnp.zeros_like(e[..., 0, :])
+    rhs = [e[..., i, :] for i in range(nx)] + [zero, zero]
+    mv = functools.partial(jnp.einsum, "...ij,...j->...i")
+    # Forward: z_i is line i of L⁻¹ e; r carries the partially eliminated lines i+1, i+2.
+    r = jnp.concatenate([rhs[0], rhs[1]], -1)
+    zs = []
+    for i in range(nx):
+        z = r[..., :ny]
+        zs.append(z)
+        r = jnp.concatenate([r[..., ny:], rhs[i + 2]], -1) - mv(l[..., i, :, :], z)
+    # Backward: x_i = P_i⁻¹ z_i - L_iᵀ [x_{i+1}; x_{i+2}].
+    x_next = jnp.zeros_like(r)
+    xs = [None] * nx
+    for i in reversed(range(nx)):
+        xs[i] = mv(p_inv[..., i, :, :], zs[i]) - mv(jnp.swapaxes(l[..., i, :, :], -1, -2), x_next)
+        x_next = jnp.concatenate([xs[i], x_next[..., :ny]], -1)
+    return jnp.stack(xs, -2)
+
+
+def sbl_iteration(coef, counts, sums, gamma, tau_s, tau_m):
+    """One SBL iteration: the Gaussian posterior for ``gamma``, then ``γ <- E[u²]``."""
+    f_mean, f_var, u_mean, u_var = gaussian_posterior(coef, counts, sums, gamma, tau_s, tau_m)
+    return Posterior(f_mean, f_var, u_mean, u_var, u_mean**2 + u_var)
+
+
+# Largest grid side the float32 posterior is accurate on. The banded form factorises Q = Aᵀ D⁻¹ A + M,
+# whose condition number grows like side⁴ · max(d)/min(d); measured against float64 on one-shot estimates
+# from random walks (30 SBL iterations): worst-case-of-90 % relative error of f_mean 1e-4 at 14 × 14, 8e-3 at
+# 16 × 16, 0.12 at 18 × 18, NaN posteriors at 20 × 20 (README "Model choices").
+FLOAT32_MAX_SIDE = 15
+
+
+def check_precision(shape: tuple[int, int], dtype) -> None:
+    """Raises ``ValueError`` when ``dtype`` is too coarse for an accurate posterior on ``shape``."""
+    if jnp.dtype(dtype) != jnp.float64 and max(shape) > FLOAT32_MAX_SIDE:
+        raise ValueError(
+            f"shape {tuple(shape)}: the {jnp.dtype(dtype).name} inverse model is ill-conditioned beyond "
+            f"{FLOAT32_MAX_SIDE} cells a side (its posterior goes wrong, then NaN, at 18-20); run in float64: "
+            "set JAX_ENABLE_X64=1 in the environment (or jax.config.update('jax_enable_x64', True) before "
+            "creating arrays) and pass float64 inputs"
+        )
+
+
+def enable_float64_if_needed(shape: tuple[int, int]) -> bool:
+    """For command-line entry points: turns on float64 (``jax_enable_x64``) when float32 cannot solve ``shape``.
+
+    Call before creating arrays; returns whether it switched. Library code instead raises (see
+    :func:`check_precision`), leaving the choice to the caller.
+    """
+    if max(shape) > FLOAT32_MAX_SIDE and not jax.config.read("jax_enable_x64"):
+        jax.config.update("jax_enable_x64", True)
+        return True
+    return False
+
+
+def check_gamma(gamma, shape, dtype, batch):
+    if gamma is None:
+        return None
+    g = check_field("gamma", gamma, shape)
+    if is_concrete(g) and bool(jnp.any(g <= 0)):
+        raise ValueError("gamma: prior variances must be > 0 everywhere")
+    return jnp.broadcast_to(g.astype(dtype), batch + shape)

@@ -1,0 +1,44 @@
+"""The examples in the public docstrings run as doctests, and every code citation of docs/model.md resolves."""
+
+import doctest
+import importlib
+import pkgutil
+import re
+from pathlib import Path
+
+import pytest
+
+import gsljax
+
+ROOT = Path(__file__).resolve().parents[1]
+MODULES = sorted(m.name for m in pkgutil.walk_packages(gsljax.__path__, "gsljax."))
+
+
+@pytest.mark.parametrize("name", MODULES)
+def test_docstring_examples(name):
+    module = importlib.import_module(name)
+    finder = doctest.DocTestFinder(exclude_empty=True)
+    runner = doctest.DocTestRunner(optionflags=doctest.ELLIPSIS | doctest.NORMALIZE_WHITESPACE)
+    for test in finder.find(module, name):
+        runner.run(test)
+    res = runner.summarize(verbose=False)
+    assert res.failed == 0, f"{res.failed} of {res.attempted} doctest examples failed in {name}"
+
+
+def test_every_model_doc_citation_points_at_a_section():
+    """Code, configs and docs cite ``docs/model.md §N``; each section they cite exists, and nothing cites the
+    retired ``MODEL.md`` outside the repository."""
+    text = (ROOT / "docs" / "model.md").read_text()
+    sections = set(re.findall(r"^## (\d+)\.", text, re.M)) | set(re.findall(r"\*\*(\d+[a-e])\.", text))
+    files = [p for d in ("gsljax", "configs", "tests", "benchmarks", "docs") for p in (ROOT / d).rglob("*.*")]
+    files = [
+        p for p in files + [ROOT / "README.md"] if p.suffix in (".py", ".yaml", ".md") and p.name != "test_docs.py"
+    ]
+    cited = 0
+    for path in files:
+        body = path.read_text()
+        assert "MODEL.md" not in body, f"{path} cites MODEL.md, which is not in the repository"
+        for sec in re.findall(r"docs/model\.md §(\d+[a-e]?)", body):
+            assert sec in sections, f"{path}: docs/model.md §{sec} does not exist"
+            cited += 1
+    assert cited >= 10
