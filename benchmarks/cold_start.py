@@ -22,6 +22,10 @@ COMMANDS = {
     "python -m gsljax.evaluate --policy greedy --episodes 100": [
         sys.executable, "-m", "gsljax.evaluate", "--policy", "greedy", "--episodes", "100", "--quiet", "--no-figures",
     ],
+    "python -m gsljax.evaluate --policy greedy --episodes 100 --emd-solver dual": [
+        sys.executable, "-m", "gsljax.evaluate", "--policy", "greedy", "--episodes", "100", "--quiet", "--no-figures",
+        "--emd-solver", "dual",
+    ],
 }  # fmt: skip
 
 

@@ -15,9 +15,9 @@ from pathlib import Path
 
 ENV_VAR = "GSLJAX_CACHE_DIR"
 _OFF = ("", "0", "off", "none", "false", "no")
-# Programs that compile faster than this are not worth a disk entry (XLA's default is 1 s; most of ours
-# take 0.3-30 s on 2 CPU cores).
-MIN_COMPILE_SECS = 0.3
+# Every program is cached (XLA's default skips those compiling in under 1 s; ours take 0.05-30 s here, and
+# a second `gsljax.evaluate` run measured 16.6 s with a 0.3 s threshold, 15.4 s with none).
+MIN_COMPILE_SECS = 0.0
 
 
 def default_dir() -> Path:
