@@ -42,3 +42,14 @@ def test_every_model_doc_citation_points_at_a_section():
             assert sec in sections, f"{path}: docs/model.md §{sec} does not exist"
             cited += 1
     assert cited >= 10
+
+
+@pytest.mark.slow
+def test_readme_examples_run(capsys):
+    """The README's Python blocks run as written (on the paper's 14 x 14 grid, so in the slow tier)."""
+    blocks = re.findall(r"```python\n(.*?)```", (ROOT / "README.md").read_text(), re.S)
+    assert len(blocks) >= 2
+    for code in blocks:
+        exec(compile(code, "README.md", "exec"), {})
+    out = capsys.readouterr().out.split()
+    assert len(out) >= 2 and all(float(v) == float(v) for v in out[:2])  # the first block's two numbers, not NaN
