@@ -192,7 +192,10 @@ def test_shipped_agent_configs_load():
 
 
 @pytest.mark.slow
-def test_cli_end_to_end(tmp_path, capsys):
+def test_cli_end_to_end(tmp_path):
+    """``python -m gsljax.train`` end to end: training, then the final evaluation (``evaluate.score_run``:
+    agent, Greedy, Random, ``eval.json`` and figures), which ``gsljax.evaluate --checkpoint`` reproduces;
+    and a run saved before the checkpoint split is scored the same way."""
     out = tmp_path / "run"
     sets = sum((["--set", s] for s in TINY + ["total_env_steps=1000", "eval_episodes=4"]), [])
     train.main(sets + ["--out", str(out), "--quiet", "--eval-episodes", "6"])
@@ -209,28 +212,13 @@ def test_cli_end_to_end(tmp_path, capsys):
     )
     assert res["policy"] == "agent"
     np.testing.assert_allclose(res["E_source"]["mean"], summary["agent"]["E_source"]["mean"], rtol=1e-5)
-    # The saved config round-trips: resuming a finished run does nothing more and succeeds.
-    train.main(["--resume", str(out), "--quiet", "--eval-episodes", "0"])
-    with pytest.raises(SystemExit):
-        train.main(["--resume", str(tmp_path / "nowhere"), "--quiet"])
-    assert "no config.yaml" in capsys.readouterr().err
-    with pytest.raises(SystemExit):  # a second run into the same directory would clobber the first
-        train.main(sets + ["--out", str(out), "--quiet"])
-    assert "already holds a run" in capsys.readouterr().err
+    # (Resuming a finished run, refused runs and flags: test_the_evaluator_scores_a_saved_run_as_the_run_did.)
     # A run saved before the checkpoint split is scored the same way.
     res = evaluate.main(
         ["--checkpoint", str(LEGACY_RUN), "--episodes", "3", "--out", str(tmp_path / "l.json"), "--no-figures"]
         + ["--quiet"]
     )
     assert res["policy"] == "agent" and np.isfinite(res["E_source"]["mean"])
-    # Multi-process flags are checked before anything starts (jax.distributed.initialize is never reached).
-    for args, msg in (
-        (["--num-processes", "2"], "--num-processes: only with --distributed"),
-        (["--distributed", "--num-processes", "2", "--process-id", "2"], "--process-id must be in [0, 2)"),
-    ):
-        with pytest.raises(SystemExit):
-            train.main(args + ["--out", str(tmp_path / "x"), "--quiet"])
-        assert msg in capsys.readouterr().err
 
 
 _SHARD_SCRIPT = """
