@@ -95,12 +95,17 @@ def load_config(run_dir: str | Path) -> TrainConfig:
     return config_lib.load(TrainConfig, path)
 
 
-def load(run_dir: str | Path) -> tuple[TrainConfig, object]:
-    """``(config, params)`` of a training run directory: its ``config.yaml`` and the parameters of its
-    latest checkpoint (seed-stacked when the run trained several seeds; see :func:`seed_params`)."""
-    cfg = load_config(run_dir)
+def load_params(run_dir: str | Path, config: TrainConfig):
+    """The parameters of the latest checkpoint of the run in ``run_dir`` trained with ``config`` (its
+    :func:`load_config`), seed-stacked when the run trained several seeds (see :func:`seed_params`)."""
     ckpt = Checkpoints(Path(run_dir) / "checkpoints")
     last = ckpt.latest()
     if last is None:
         raise ValueError(f"checkpoint: no checkpoint in {Path(run_dir) / 'checkpoints'}")
-    return cfg, ckpt.restore_params(last, abstract_params(cfg))
+    return ckpt.restore_params(last, abstract_params(config))
+
+
+def load(run_dir: str | Path) -> tuple[TrainConfig, object]:
+    """``(config, params)`` of a training run directory: its ``config.yaml`` and :func:`load_params`."""
+    cfg = load_config(run_dir)
+    return cfg, load_params(run_dir, cfg)

@@ -13,7 +13,6 @@ configs); :func:`load_sections` builds several from the sections of one file (``
 
 from __future__ import annotations
 
-import copy
 import dataclasses
 import functools
 import math
@@ -204,11 +203,12 @@ def to_dict(instance) -> dict:
     return conv(instance)
 
 
-def read(path: str | Path | None = None, overrides: Sequence[str] = (), base: Mapping | None = None) -> dict:
-    """The plain data of a YAML mapping (or of ``base`` when there is no file) with ``KEY=VALUE``
-    overrides applied. Dotted keys reach nested sections (``env.reward=sources``); a value is read as
-    YAML (``[20, 20]`` a list, ``ppo`` a string; numbers are converted by the dataclass)."""
-    data = copy.deepcopy(dict(base)) if base and not path else {}
+def read(path: str | Path | None = None, overrides: Sequence[str] = ()) -> dict:
+    """The plain data of a YAML mapping (empty without a file) with ``KEY=VALUE`` overrides applied.
+
+    Dotted keys reach nested sections (``env.reward=sources``); a value is read as YAML (``[20, 20]`` a
+    list, ``ppo`` a string; numbers are converted by the dataclass)."""
+    data = {}
     if path:
         try:
             with open(path) as fh:
@@ -237,13 +237,13 @@ def read(path: str | Path | None = None, overrides: Sequence[str] = (), base: Ma
     return data
 
 
-def load(cls, path: str | Path | None = None, overrides: Sequence[str] = (), base: Mapping | None = None):
+def load(cls, path: str | Path | None = None, overrides: Sequence[str] = ()):
     """``cls`` from a YAML file whose top-level keys are its fields, plus ``KEY=VALUE`` overrides.
 
-    Without ``path`` the fields start from ``base`` or the class defaults. Unknown keys and values that do
+    Without ``path`` the fields start from the class defaults. Unknown keys and values that do
     not convert raise ``ValueError`` naming the file or section and the field.
     """
-    data = read(path, overrides, base)
+    data = read(path, overrides)
     return from_dict(cls, data, where=str(path) if path else "config")
 
 

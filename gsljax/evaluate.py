@@ -128,7 +128,6 @@ def rollout(
     chunk: int = 20,
     progress: bool = True,
     policy_params=None,
-    compiled=None,
     emd: metrics.EMDOptions = metrics.SCORES,
 ) -> dict:
     """Runs ``episodes`` evaluation episodes of ``policy`` to ``T_max`` and returns NumPy arrays.
@@ -143,7 +142,6 @@ def rollout(
         chunk: steps per jitted call (the progress bar ticks once per call).
         progress: show a progress bar.
         policy_params: traced policy parameters (network weights).
-        compiled: ``make_rollout(...)`` output to reuse (avoids recompiling between calls).
         emd: the EMD of ``e_source`` (default: the scores' OTT Sinkhorn; ``EMDOptions("dual")`` the exact dual).
 
     Returns:
@@ -159,7 +157,7 @@ def rollout(
     chunk = max(1, min(chunk, t_max))
     if policy_params is None:
         policy = _ignore_params(policy)
-    start, advance = compiled if compiled is not None else make_rollout(env, policy, chunk, emd)
+    start, advance = make_rollout(env, policy, chunk, emd)  # memoised: compiled once per (env, policy)
     keys = jax.random.split(episode_keys(seed), episodes)
     carry, first = start(keys, params)
     scen0 = jax.tree.map(lambda a: np.asarray(a[0]), carry["state"].scenario)
@@ -318,17 +316,15 @@ def main(argv=None):
                     "--checkpoint: the run's own config.yaml sets the environment; drop --config/--grid/--set"
                 )
             tcfg = agent.load_config(args.checkpoint)
-            # The precision comes first: the agent's network shapes are traced in it.
-            if inverse.enable_float64_if_needed(tcfg.env.shape):
-                print("note: the run's grid needs the inverse model in float64; running in float64")
-            tcfg, net_params = agent.load(args.checkpoint)
             cfg = tcfg.env
         else:
             cfg = load_env_config(args.config, args.grid, args.set)
+        # The precision comes first: the environment and the agent's network shapes are traced in it.
         if inverse.enable_float64_if_needed(cfg.shape):
             print(f"note: {cfg.shape[0]}x{cfg.shape[1]} needs the inverse model in float64; running in float64")
         env = scoring_env(cfg)
         if args.checkpoint:
+            net_params = agent.load_params(args.checkpoint, tcfg)
             act = agent.policy(tcfg, deterministic=not args.sample_actions)
             for name, p in zip(agent.seed_names(tcfg), agent.seed_params(net_params, tcfg.seeds), strict=True):
                 pols[name] = (act, p)

@@ -10,7 +10,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from gsljax.config import convert_fields
-from gsljax.grid import check_field, is_concrete
+from gsljax.grid import check_field, check_positive, is_concrete
 from gsljax.linalg import solve_spd_unrolled
 
 # Sinkhorn settings, chosen against POT's exact solver (benchmarks/emd.py, README "Model choices"):
@@ -67,8 +67,8 @@ class EMDOptions:
             raise ValueError(f"EMDOptions.solver: unknown EMD solver {self.solver!r}; choose one of {list(SOLVERS)}")
         if self.iterations is not None and self.iterations < 1:
             raise ValueError(f"EMDOptions.iterations: must be an integer >= 1, got {self.iterations!r}")
-        if self.epsilon is not None and not (np.isfinite(self.epsilon) and self.epsilon > 0):
-            raise ValueError(f"EMDOptions.epsilon: must be a finite number > 0, got {self.epsilon!r}")
+        if self.epsilon is not None:
+            check_positive("EMDOptions.epsilon", self.epsilon)
 
     def resolved(self) -> tuple[str, float, int]:
         """``(solver, epsilon, iterations)`` with the solver's defaults filled in."""

@@ -62,7 +62,7 @@ class SBLConfig:
         check_positive("SBLConfig.gamma0", self.gamma0)
         for name in ("iterations", "prior_every"):
             v = getattr(self, name)
-            if isinstance(v, bool) or not isinstance(v, int) or v < 1:
+            if v < 1:  # an int: convert_fields refused anything else
                 raise ValueError(f"SBLConfig.{name}: must be an integer >= 1, got {v!r}")
 
 

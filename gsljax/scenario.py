@@ -43,7 +43,7 @@ class ScenarioConfig:
         nx, ny = self.shape
         for name in ("min_sources", "max_sources", "border"):
             v = getattr(self, name)
-            if isinstance(v, bool) or not isinstance(v, int) or v < 0:
+            if v < 0:  # an int: convert_fields refused anything else
                 raise ValueError(f"ScenarioConfig.{name}: must be an integer >= 0, got {v!r}")
         if not 1 <= self.min_sources <= self.max_sources:
             raise ValueError(

@@ -25,10 +25,10 @@ from gsljax.actor_critic import RunnerState, TrainConfig, make_chunks
 from gsljax.checkpoints import Checkpoints
 
 
-def load_config(path: str | None = None, overrides=(), base: dict | None = None) -> TrainConfig:
+def load_config(path: str | None = None, overrides=()) -> TrainConfig:
     """A :class:`TrainConfig` from YAML (top-level keys are its fields) plus ``KEY=VALUE`` overrides
     (dotted keys reach nested sections, e.g. ``env.reward=sources``); see :func:`gsljax.config.load`."""
-    return config_lib.load(TrainConfig, path, overrides, base)
+    return config_lib.load(TrainConfig, path, overrides)
 
 
 CSV_FIELDS = [
@@ -108,9 +108,7 @@ def run(
                 rows = [r for r in csv.DictReader(fh) if int(r["chunk"]) <= last]
 
     env = evaluate.scoring_env(config.env)
-    eval_run = None
-    if config.eval_episodes and primary:
-        eval_run = evaluate.make_rollout(env, agent.policy(config), min(20, config.env.t_max))
+    evaluating = bool(config.eval_episodes) and primary
 
     bar = tqdm(total=config.num_chunks, initial=start, desc="train", unit="chunk", disable=not (progress and primary))
     episodes = sum(int(r["episodes"]) for r in rows)
@@ -122,17 +120,16 @@ def run(
         wall = time.perf_counter() - t0
         steps = config.steps_per_update * config.updates_per_chunk
         e_src = float("nan")
-        if eval_run is not None:
+        if evaluating:
             scores = []
             for params in agent.seed_params(agent.host_params(runner.train_state.params), config.seeds):
                 roll = evaluate.rollout(
                     env,
-                    None,
+                    agent.policy(config),
                     config.eval_episodes,
                     seed=evaluate.DEFAULT_SEED + 1,
                     progress=False,
                     policy_params=params,
-                    compiled=eval_run,
                 )
                 scores.append(evaluate.summarise("agent", roll, config.env.t_max, 0, config.env)["E_source"]["mean"])
             e_src = float(np.mean(scores))

@@ -76,7 +76,7 @@ class EnvConfig:
             raise ValueError(f"EnvConfig.inverse: expected an SBLConfig, got {type(self.inverse).__name__}")
         for name in ("t_max", "pixels_per_cell"):
             v = getattr(self, name)
-            if isinstance(v, bool) or not isinstance(v, int) or v < 1:
+            if v < 1:  # an int: convert_fields refused anything else
                 raise ValueError(f"EnvConfig.{name}: must be an integer >= 1, got {v!r}")
         if self.reward not in REWARDS:
             raise ValueError(f"EnvConfig.reward: unknown reward {self.reward!r}; choose one of {sorted(REWARDS)}")
@@ -137,6 +137,12 @@ class EnvState:
     ep_return: jax.Array
 
 
+@functools.cache
+def _observation_shape(env: GasSourceEnv) -> tuple[int, ...]:
+    _, state = jax.eval_shape(env.reset, jax.random.PRNGKey(0))
+    return jax.eval_shape(env.get_obs, state).shape
+
+
 class GasSourceEnv:
     """Gas source localization on an ``nx × ny`` grid, gymnax-style: stateless, pure, jittable, vmappable.
 
@@ -175,9 +181,8 @@ class GasSourceEnv:
         return EnvParams()
 
     def observation_shape(self) -> tuple[int, ...]:
-        """Shape of one observation."""
-        _, state = jax.eval_shape(self.reset, jax.random.PRNGKey(0))
-        return jax.eval_shape(self.get_obs, state).shape
+        """Shape of one observation (traced once per config: environments with equal configs share it)."""
+        return _observation_shape(self)
 
     def get_obs(self, state: EnvState) -> jax.Array:
         """The observation, float32 also when the model runs in float64 (grids above 15 cells a side):
