@@ -98,11 +98,14 @@ def load_config(run_dir: str | Path) -> TrainConfig:
 def load_params(run_dir: str | Path, config: TrainConfig):
     """The parameters of the latest checkpoint of the run in ``run_dir`` trained with ``config`` (its
     :func:`load_config`), seed-stacked when the run trained several seeds (see :func:`seed_params`)."""
+    if not (Path(run_dir) / "checkpoints").is_dir():
+        raise ValueError(f"checkpoint: no checkpoint in {Path(run_dir) / 'checkpoints'}")
     ckpt = Checkpoints(Path(run_dir) / "checkpoints")
-    last = ckpt.latest()
+    # The newest readable checkpoint (an unreadable newer one is skipped with a warning).
+    last, params = ckpt.restore_intact(abstract_params(config), "params")
     if last is None:
         raise ValueError(f"checkpoint: no checkpoint in {Path(run_dir) / 'checkpoints'}")
-    return ckpt.restore_params(last, abstract_params(config))
+    return params
 
 
 def load(run_dir: str | Path) -> tuple[TrainConfig, object]:

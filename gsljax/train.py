@@ -11,6 +11,8 @@ from __future__ import annotations
 
 import argparse
 import csv
+import io
+import os
 import time
 from pathlib import Path
 
@@ -22,7 +24,7 @@ import yaml
 from gsljax import agent, cache, devices, evaluate, inverse
 from gsljax import config as config_lib
 from gsljax.actor_critic import RunnerState, TrainConfig, make_chunks
-from gsljax.checkpoints import Checkpoints
+from gsljax.checkpoints import Checkpoints, crash_point
 
 
 def load_config(path: str | None = None, overrides=()) -> TrainConfig:
@@ -58,6 +60,21 @@ def _tensorboard_writer(out: Path):
     return SummaryWriter(str(out / "tensorboard"))
 
 
+def _write_atomic(path: Path, text: str) -> None:
+    """Writes ``path`` so that a kill leaves either the old file or the new one, never a part."""
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_text(text)
+    os.replace(tmp, path)
+
+
+def _write_csv(path: Path, rows: list[dict]) -> None:
+    buf = io.StringIO()
+    w = csv.DictWriter(buf, CSV_FIELDS)
+    w.writeheader()
+    w.writerows(rows)
+    _write_atomic(path, buf.getvalue())
+
+
 def run(
     config: TrainConfig,
     out: Path,
@@ -80,11 +97,12 @@ def run(
     primary = jax.process_index() == 0
     writer = _tensorboard_writer(out) if tensorboard and primary else None
 
-    if not resume and (out / "checkpoints").is_dir() and any((out / "checkpoints").iterdir()):
+    ckpt = Checkpoints(out / "checkpoints") if (out / "checkpoints").is_dir() else None
+    if not resume and ckpt is not None and ckpt.latest() is not None:
         raise ValueError(f"--out: {out} already holds a run; continue it with --resume {out} or pick another --out")
+    if not resume and (out / "config.yaml").exists():
+        print(f"note: {out} holds a run stopped before its first checkpoint; starting it afresh")
     out.mkdir(parents=True, exist_ok=True)
-    if primary:
-        (out / "config.yaml").write_text(yaml.safe_dump(config_lib.to_dict(config), sort_keys=False))
     init, update_chunk = make_chunks(config)
     ckpt = Checkpoints(out / "checkpoints")
     keys = jnp.stack([jax.random.PRNGKey(config.seed + i) for i in range(config.seeds)])
@@ -97,15 +115,19 @@ def run(
     rows = []
     csv_path = out / "metrics.csv"
     if resume:
-        last = ckpt.latest()
+        # The newest checkpoint that reads (a corrupted one is skipped with a warning); none at all: the run
+        # was stopped during its first chunk and starts again from the beginning.
+        last, restored = ckpt.restore_intact(runner)
         if last is None:
-            raise ValueError(f"--resume: no checkpoint in {out / 'checkpoints'}")
-        runner = ckpt.restore(last, runner)
-        runner = devices.shard(runner, config.num_envs) if config.seeds == 1 else runner
-        start = last + 1
-        if csv_path.exists():
-            with open(csv_path) as fh:
-                rows = [r for r in csv.DictReader(fh) if int(r["chunk"]) <= last]
+            print(f"note: {out} has no checkpoint yet (stopped during its first chunk); starting from chunk 0")
+        else:
+            runner = devices.shard(restored, config.num_envs) if config.seeds == 1 else restored
+            start = last + 1
+            if csv_path.exists():
+                with open(csv_path) as fh:  # rows of chunks after the checkpoint are redone
+                    rows = [r for r in csv.DictReader(fh) if int(r["chunk"]) <= last]
+    if primary:  # only now: a resume that failed above leaves the run's config as it was
+        _write_atomic(out / "config.yaml", yaml.safe_dump(config_lib.to_dict(config), sort_keys=False))
 
     env = evaluate.scoring_env(config.env)
     evaluating = bool(config.eval_episodes) and primary
@@ -133,7 +155,6 @@ def run(
                 )
                 scores.append(evaluate.summarise("agent", roll, config.env.t_max, 0, config.env)["E_source"]["mean"])
             e_src = float(np.mean(scores))
-        ckpt.save(chunk, runner)
         row = {
             "chunk": chunk,
             "update": int(np.max(runner.update)),
@@ -148,16 +169,18 @@ def run(
             "eval_E_source": e_src,
         }
         rows.append(row)
+        # The chunk's CSV row first, then its checkpoint: a kill between the two redoes the chunk on
+        # --resume, which drops the rows after the checkpoint it restores (no row lost, none twice).
+        if primary:
+            _write_csv(csv_path, rows)
+        crash_point(f"after_csv:{chunk}")
+        ckpt.save(chunk, runner)
+        crash_point(f"after_checkpoint:{chunk}")
         if writer is not None:
             for k, v in row.items():
                 if k not in ("chunk", "env_steps") and np.isfinite(v):
                     writer.add_scalar(f"train/{k}", v, row["env_steps"])
             writer.flush()
-        if primary:
-            with open(csv_path, "w", newline="") as fh:
-                w = csv.DictWriter(fh, CSV_FIELDS)
-                w.writeheader()
-                w.writerows(rows)
         episodes += row["episodes"]
         bar.set_postfix(
             episodes=episodes,
@@ -232,6 +255,8 @@ def main(argv=None):
         devices.initialize(*settings)
     if args.eval_episodes < 0:
         ap.error("--eval-episodes must be >= 0")
+    if args.seeds is not None and args.seeds < 1:
+        ap.error(f"--seeds: must be >= 1, got {args.seeds}")
     try:
         cache.enable()
     except ValueError as err:
@@ -244,7 +269,9 @@ def main(argv=None):
             cfg = load_config(str(out / "config.yaml"), args.set)
         else:
             out = Path(args.out)
-            cfg = load_config(args.config, args.set + ([f"seeds={args.seeds}"] if args.seeds else []))
+            cfg = load_config(args.config, args.set + ([f"seeds={args.seeds}"] if args.seeds is not None else []))
+        if jax.process_index() == 0:  # before anything compiles
+            config_lib.check_output_dir(out, "--resume" if args.resume else "--out")
     except ValueError as err:
         ap.error(str(err))
     if inverse.enable_float64_if_needed(cfg.env.shape):
