@@ -36,7 +36,10 @@ def episode_estimates(n, b, rng):
     cells = np.concatenate([np.asarray(scen.start)[:, None], cells[:, :-1]], 1)
     values = np.take_along_axis(np.asarray(scen.f).reshape(b, -1), cells[..., 0] * n + cells[..., 1], 1)
     mask = np.arange(t_len)[None] <= rng.integers(0, t_len, b)[:, None]
-    post = inverse.estimate(jnp.asarray(cells), jnp.asarray(values), scen.wind, (n, n), mask=jnp.asarray(mask))
+    # scale=1.0: the environment's unit (its strongest source), so these are the estimates episodes produce.
+    post = inverse.estimate(
+        jnp.asarray(cells), jnp.asarray(values), scen.wind, (n, n), mask=jnp.asarray(mask), scale=1.0
+    )
     return np.asarray(post.u_mean), np.asarray(scen.u)
 
 

@@ -25,7 +25,7 @@ env:
                              # image_ground_truth, compact, compact_model, compact_ground_truth, egocentric,
                              # egocentric_sources, egocentric_concentration, egocentric_ground_truth
   pixels_per_cell: 4         # a 58 x 58 image on 14 x 14: room for the agent line and the zero frame
-  conc_scale: 0.6            # ~99.9th percentile of cell concentrations (0.57 over 4096 default scenarios)
+  conc_scale: 0.6            # in units of max_strength: ~99.9th percentile of cell concentrations (0.57, 4096 default scenarios)
   # EMD of the sources reward (eq. 12): the exact dual (6 rungs of 2 Newton steps, p99 error 2 % vs POT on episode
   # estimates, ~30 us) rather than OTT Sinkhorn (~170 us, +0.1 cell entropic blur); benchmarks/emd.py.
   emd:

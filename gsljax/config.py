@@ -216,7 +216,10 @@ def read(path: str | Path | None = None, overrides: Sequence[str] = ()) -> dict:
         except OSError as err:
             raise ValueError(f"{path}: cannot read the config ({err.strerror})") from None
         except yaml.YAMLError as err:
-            raise ValueError(f"{path}: not valid YAML ({err})") from None
+            mark = getattr(err, "problem_mark", None)
+            where = f" at line {mark.line + 1}, column {mark.column + 1}" if mark is not None else ""
+            what = getattr(err, "problem", None) or " ".join(str(err).split())
+            raise ValueError(f"{path}: not valid YAML{where}: {what}") from None
         data = {} if data is None else data
         if not isinstance(data, dict):
             raise ValueError(f"{path}: expected a mapping of config keys, got {type(data).__name__}")
@@ -260,3 +263,18 @@ def load_sections(sections: Mapping[str, type], path: str | Path | None = None, 
         where = path or "--set"
         raise ValueError(f"{where}: unknown section(s) {sorted(unknown)}; allowed: {list(sections)}")
     return {name: from_dict(cls, data.get(name) or {}, where=name) for name, cls in sections.items()}
+
+
+def check_output_dir(path: str | Path, flag: str) -> Path:
+    """Creates the directory ``path`` (with its parents) and checks that files can be written in it, before
+    any work is done; a ``ValueError`` naming ``flag`` otherwise."""
+    import tempfile
+
+    path = Path(path)
+    try:
+        path.mkdir(parents=True, exist_ok=True)
+        with tempfile.NamedTemporaryFile(dir=path, prefix=".gsljax-write-test-"):
+            pass
+    except OSError as err:
+        raise ValueError(f"{flag}: cannot write to {path} ({err.strerror or err})") from None
+    return path

@@ -18,6 +18,7 @@ import argparse
 import dataclasses
 import functools
 import json
+import sys
 import time
 from collections.abc import Callable
 from pathlib import Path
@@ -57,6 +58,13 @@ def _record(state, e_src, e_con):
     return {"e_source": e_src, "e_con": e_con, "pos": state.pos, "u_mean": post.u_mean, "f_var": post.f_var}
 
 
+def _broken(state):
+    """``True`` where the model's posterior holds NaN or inf (counted by the scores, never averaged in)."""
+    post = state.sbl.post
+    fields = (post.f_mean, post.f_var, post.u_mean, post.u_var)
+    return ~functools.reduce(jnp.logical_and, [jnp.all(jnp.isfinite(a), axis=(-2, -1)) for a in fields])
+
+
 def _frozen(alive, new, old):
     return jax.tree.map(lambda a, b: jnp.where(alive.reshape(alive.shape + (1,) * (a.ndim - 1)), a, b), new, old)
 
@@ -81,6 +89,7 @@ def make_rollout(env: GasSourceEnv, policy: Callable, chunk: int, emd: metrics.E
             "alive": jnp.ones(n, bool),
             "t_end": jnp.zeros(n, jnp.int32),
             "left": jnp.zeros(n, bool),
+            "broken": _broken(state),
             "last": _record(state, e_src, e_con),
         }
         return carry, {"e_source": e_src, "e_con": e_con, "pos": state.pos}
@@ -104,6 +113,7 @@ def make_rollout(env: GasSourceEnv, policy: Callable, chunk: int, emd: metrics.E
             "alive": alive,
             "t_end": jnp.where(alive, t, carry["t_end"]),
             "left": carry["left"] | (carry["alive"] & info["left_grid"]),
+            "broken": carry["broken"] | (alive & _broken(state)),
             "last": last,
         }
         return carry, {k: last[k] for k in ("e_source", "e_con", "pos")}
@@ -147,6 +157,7 @@ def rollout(
     Returns:
         dict with ``e_source``, ``e_con`` ``(episodes, T_max + 1)`` (held at the last value after the
         episode ends), ``t_end`` ``(episodes,)`` (``t'`` of eqs. 17-18), ``left_grid`` ``(episodes,)``,
+        ``nonfinite`` ``(episodes,)`` (the model's posterior held NaN or inf at some step of the episode),
         ``pos`` ``(episodes, T_max + 1, 2)``, and ``example``: episode 0's true ``u``, final ``u_mean``,
         ``f_var``, ``t_end`` and path.
     """
@@ -178,6 +189,7 @@ def rollout(
         "pos": ys["pos"],
         "t_end": np.asarray(carry["t_end"]),
         "left_grid": np.asarray(carry["left"]),
+        "nonfinite": np.asarray(carry["broken"]),
         "example": {
             "u_true": scen0.u,
             "u_mean": np.asarray(carry["last"]["u_mean"][0]),
@@ -201,16 +213,27 @@ def _progress(total, enabled, desc):
 
 
 def summarise(name: str, roll: dict, t_max: int, seed: int, config: EnvConfig, **extra) -> dict:
-    """Episode scores (eqs. 17-18) with standard errors and the mean normalised per-step curves."""
+    """Episode scores (eqs. 17-18) with standard errors and the mean normalised per-step curves.
+
+    Episodes whose model state went non-finite are counted (``nonfinite_episodes``), never averaged in:
+    then each score's ``mean`` is NaN and ``finite_mean``/``finite_se`` summarise the other episodes."""
     t_end = jnp.asarray(roll["t_end"])
+    broken = np.asarray(roll.get("nonfinite", np.zeros(roll["t_end"].shape, bool)))
     result = {"policy": name, "episodes": int(roll["t_end"].size), "seed": seed}
+    result["nonfinite_episodes"] = int(broken.sum())
     per_step = {}
     for key, err in (("E_source", "e_source"), ("E_con", "e_con")):
-        e = jnp.asarray(roll[err])
-        scores = np.asarray(metrics.episode_score(e, t_end, t_max))
+        e = np.asarray(roll[err])
+        bad = broken | ~np.all(np.isfinite(e), axis=-1)
+        scores = np.asarray(metrics.episode_score(jnp.asarray(np.where(bad[:, None], 1.0, e)), t_end, t_max))
+        scores = np.where(bad, np.nan, scores)
+        ok = scores[~bad]
         result[key] = {"mean": float(scores.mean()), "se": metrics.standard_error(scores)}
+        if bad.any():
+            result[key].update(finite_mean=float(ok.mean()) if ok.size else float("nan"),
+                               finite_se=metrics.standard_error(ok))  # fmt: skip
         # Per-step curve: e[t] / e[0] with the last error held after t', so the curve sums to E.
-        per_step[err] = (roll[err] / roll[err][:, :1]).mean(0).tolist()
+        per_step[err] = (e[~bad] / e[~bad][:, :1]).mean(0).tolist()
     result["per_step"] = per_step
     result["mean_episode_length"] = float(roll["t_end"].mean())
     result["left_grid_fraction"] = float(roll["left_grid"].mean())
@@ -257,7 +280,8 @@ def score_run(
         roll = rollout(env, pol, episodes, DEFAULT_SEED, progress=progress, policy_params=pp, emd=emd)
         res = summarise(name, roll, config.env.t_max, DEFAULT_SEED, config.env)
         results.append(res)
-        summary[name] = {k: res[k] for k in ("E_source", "E_con", "mean_episode_length", "left_grid_fraction")}
+        keys = ("E_source", "E_con", "mean_episode_length", "left_grid_fraction", "nonfinite_episodes")
+        summary[name] = {k: res[k] for k in keys}
         summary[name]["per_step"] = res["per_step"]
     if config.seeds > 1:  # across seeds: mean of the per-seed scores, standard error over seeds
         names = agent.seed_names(config)
@@ -303,12 +327,15 @@ def main(argv=None):
     ap.add_argument("--no-figures", action="store_true")
     ap.add_argument("--quiet", action="store_true", help="no progress bar")
     args = ap.parse_args(argv)
-    cache.enable()
     if args.episodes < 1:
         ap.error("--episodes must be >= 1")
     names = args.policy if args.policy is not None else ([] if args.checkpoint else ["greedy", "random"])
     emd = metrics.EMDOptions(args.emd_solver)
     try:
+        cache.enable()
+        if Path(args.out).is_dir():
+            raise ValueError(f"--out: {args.out} is a directory; give the JSON file's path")
+        config_lib.check_output_dir(Path(args.out).parent, "--out")  # before the rollouts, not after
         pols = {}
         if args.checkpoint:
             if args.config or args.grid or args.set:
@@ -354,6 +381,13 @@ def main(argv=None):
             f"E_con {res['E_con']['mean']:8.2f} ± {res['E_con']['se']:.2f}   "
             f"({args.episodes} episodes, T_max {cfg.t_max}, EMD {emd.solver}, {wall:.1f} s)"
         )
+        if res["nonfinite_episodes"]:
+            print(
+                f"warning: {name}: {res['nonfinite_episodes']} of {args.episodes} episodes had a non-finite model "
+                f"state (scores NaN; the finite episodes alone: E_source {res['E_source']['finite_mean']:.2f}, "
+                f"E_con {res['E_con']['finite_mean']:.2f})",
+                file=sys.stderr,
+            )
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
     payload = results[0] if len(results) == 1 else {"runs": results}

@@ -204,7 +204,13 @@ def solve(u, wind, *, boundary="dirichlet") -> jax.Array:
     b = Boundary.parse(boundary)
     u = check_field("u", u)
     w = check_wind(wind, b)
-    batch = jnp.broadcast_shapes(u.shape[:-2], w.shape[:-1])
+    try:
+        batch = jnp.broadcast_shapes(u.shape[:-2], w.shape[:-1])
+    except ValueError:
+        raise ValueError(
+            f"u and wind: batch shapes {u.shape[:-2]} (u {u.shape}) and {w.shape[:-1]} (wind {w.shape}) "
+            "do not broadcast"
+        ) from None
     dtype = jnp.result_type(u.dtype, w.dtype)
     u = jnp.broadcast_to(u, batch + u.shape[-2:]).astype(dtype)
     w = jnp.broadcast_to(w, batch + (2,)).astype(dtype)

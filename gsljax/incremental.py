@@ -27,8 +27,12 @@ from gsljax.sbl import (
     Posterior,
     SBLConfig,
     check_gamma,
+    check_measurement_scale,
     check_precision,
+    check_scale,
     factor_posterior,
+    in_units,
+    precision_diag,
     sigma_column,
     source_marginals,
 )
@@ -47,22 +51,29 @@ class SBLState:
     happens only when the base is stale (after a γ refresh, or for a state from
     :func:`empty_unchecked`).
 
+    The model runs on the measurements divided by ``scale`` (docs/model.md §5f): ``norm``, ``gamma``,
+    ``asa``, the factors and the chain are in those normalised units; :attr:`post` is the posterior in
+    the measurements' units.
+
     Attributes:
         coef: ``(..., 5, nx, ny)`` operator stencil (the known wind and boundary).
         counts: ``(..., nx, ny)`` measurements per cell (``N``).
-        sums: ``(..., nx, ny)`` sum of measured values per cell (``b``).
-        gamma: ``(..., nx, ny)`` prior variances the next Gaussian posterior uses.
+        sums: ``(..., nx, ny)`` sum of measured values per cell (``b``, in the measurements' units).
+        gamma: ``(..., nx, ny)`` prior variances the next Gaussian posterior uses, in units of ``scale²``.
         n_updates: ``(...)`` int32 measurements added so far.
-        post: the latest :class:`Posterior` (its ``gamma`` equals ``gamma`` above).
-        asa: ``(..., nx, ny)`` ``diag(A Σ_f Aᵀ)`` of the latest posterior (for ``Var(u)``).
+        norm: the latest :class:`Posterior` of the normalised model (its ``gamma`` equals ``gamma``).
+        scale: ``(...)`` the measurement unit: fixed, or (``auto_scale``) the largest ``|o|`` so far, 0
+            before the first non-zero measurement (then the unit is 1).
+        asa: ``(..., nx, ny)`` ``diag(A Σ_f Aᵀ)`` of the latest normalised posterior (for ``Var(u)``).
         p_inv, l: ``(..., nx, ny, ny)`` and ``(..., nx, 2ny, ny)`` block LDLᵀ factors of the base ``Q``.
         chain: ``(..., m, nx, ny)`` Sherman-Morrison vectors ``s_k`` since the base (zeros after), with
             ``m = min(prior_every, 8)``; a full chain forces a refactorisation.
         chain_len: ``(...)`` int32 vectors used in ``chain``.
         stale: ``(...)`` bool, the next posterior needs a full factorisation.
         pending_cell, pending_value, pending: the measurement recorded by :func:`record_unchecked`
-            and not yet folded into ``post``.
+            and not yet folded into the posterior.
         tau_s, tau_m, prior_every: static hyperparameters copied from the :class:`SBLConfig`.
+        auto_scale: static; ``scale`` follows the data (``True``) or is fixed.
     """
 
     coef: jax.Array
@@ -70,7 +81,8 @@ class SBLState:
     sums: jax.Array
     gamma: jax.Array
     n_updates: jax.Array
-    post: Posterior
+    norm: Posterior
+    scale: jax.Array
     asa: jax.Array
     p_inv: jax.Array
     l: jax.Array
@@ -83,20 +95,34 @@ class SBLState:
     tau_s: float = flax.struct.field(pytree_node=False, default=SBLConfig.tau_s)
     tau_m: float = flax.struct.field(pytree_node=False, default=SBLConfig.tau_m)
     prior_every: int = flax.struct.field(pytree_node=False, default=SBLConfig.prior_every)
+    auto_scale: bool = flax.struct.field(pytree_node=False, default=True)
+
+    @property
+    def unit(self) -> jax.Array:
+        """``(...)`` the unit the normalised model measures in (``scale``, or 1 before any non-zero value)."""
+        return jnp.where(self.scale > 0, self.scale, 1.0).astype(self.gamma.dtype)
+
+    @property
+    def post(self) -> Posterior:
+        """The latest Gaussian posterior in the measurements' units (``f̂``, ``h``, ``û``, ``Var(u)``, ``γ``)."""
+        return in_units(self.norm, self.unit)
 
 
-def _blank(coef, gamma, config: SBLConfig, stale: bool) -> SBLState:
-    """A state with no measurements; factors, ``post`` and ``asa`` zero (to be filled by the caller)."""
+def _blank(coef, gamma, config: SBLConfig, stale: bool, scale=None) -> SBLState:
+    """A state with no measurements; factors, ``norm`` and ``asa`` zero (to be filled by the caller).
+    ``scale``: a fixed unit (scalar or ``(...)``), or ``None`` to follow the data."""
     nx, ny = gamma.shape[-2:]
     batch = gamma.shape[:-2]
     zeros = jnp.zeros_like(gamma)
+    fixed = jnp.zeros(batch, gamma.dtype) if scale is None else jnp.broadcast_to(jnp.asarray(scale, gamma.dtype), batch)
     return SBLState(
         coef=coef,
         counts=zeros,
         sums=zeros,
         gamma=gamma,
         n_updates=jnp.zeros(batch, jnp.int32),
-        post=Posterior(zeros, zeros, zeros, zeros, gamma),
+        norm=Posterior(zeros, zeros, zeros, zeros, gamma),
+        scale=fixed,
         asa=zeros,
         p_inv=jnp.zeros(batch + (nx, ny, ny), gamma.dtype),
         l=jnp.zeros(batch + (nx, 2 * ny, ny), gamma.dtype),
@@ -109,16 +135,18 @@ def _blank(coef, gamma, config: SBLConfig, stale: bool) -> SBLState:
         tau_s=config.tau_s,
         tau_m=config.tau_m,
         prior_every=config.prior_every,
+        auto_scale=scale is None,
     )
 
 
 def _refactor(state: SBLState) -> SBLState:
     """The posterior by a full factorisation of the current ``Q``, which becomes the new base."""
+    sums = state.sums / state.unit[..., None, None]
     f_mean, f_var, u_mean, u_var, asa, p_inv, l = factor_posterior(
-        state.coef, state.counts, state.sums, state.gamma, state.tau_s, state.tau_m
+        state.coef, state.counts, sums, state.gamma, state.tau_s, state.tau_m
     )
     return state.replace(
-        post=Posterior(f_mean, f_var, u_mean, u_var, state.gamma),
+        norm=Posterior(f_mean, f_var, u_mean, u_var, state.gamma),
         asa=asa,
         p_inv=p_inv,
         l=l,
@@ -132,26 +160,33 @@ def _sherman_morrison(state: SBLState) -> SBLState:
 
     With ``w = Σ_f e_c`` (from the base factors and the chain), ``β = τm / (1 + τm w_c)``:
     ``μ += β (o - μ_c) w``, ``Var(f) -= β w²``, ``diag(A Σ_f Aᵀ) -= β (A w)²``; ``s = √β w`` joins the chain.
+    All in the normalised units; ``Var(f)`` and ``w_c`` are kept above their exact floor ``1/Q_cc``.
     """
     nx, ny = state.counts.shape[-2:]
     cx, cy = state.pending_cell[0], state.pending_cell[1]
     e = jax.nn.one_hot(cx * ny + cy, nx * ny, dtype=state.gamma.dtype).reshape(nx, ny)
     w = sigma_column(state.p_inv, state.l, e)
     w = w - jnp.einsum("k,kxy->xy", state.chain[:, cx, cy], state.chain)
-    beta = state.tau_m / (1.0 + state.tau_m * w[cx, cy])
-    post = state.post
-    f_mean = post.f_mean + beta * (state.pending_value - post.f_mean[cx, cy]) * w
+    q_diag = precision_diag(state.coef, state.counts, state.gamma, state.tau_s, state.tau_m)  # with this measurement
+    # Before this measurement Q_cc was smaller by τm; w_c = Var(f_c) is at least its inverse (round-off
+    # must not drive 1 + τm w_c to zero or below).
+    w_c = jnp.maximum(w[cx, cy], 1.0 / (q_diag[cx, cy] - state.tau_m))
+    beta = state.tau_m / (1.0 + state.tau_m * w_c)
+    post = state.norm
+    value = state.pending_value / state.unit
+    f_mean = post.f_mean + beta * (value - post.f_mean[cx, cy]) * w
     aw = apply_stencil(state.coef, w)
     asa = state.asa - beta * aw**2
     u_mean, u_var = source_marginals(state.coef, f_mean, asa, state.gamma, state.tau_s)
+    f_var = jnp.maximum(post.f_var - beta * w**2, 1.0 / q_diag)
     slot = jnp.minimum(state.chain_len, state.chain.shape[0] - 1)
     # Nothing pending: the same state (the factors are passed through untouched either way).
     on = state.pending
     keep = lambda new, old: jnp.where(on, new, old)  # noqa: E731
     return state.replace(
-        post=Posterior(
+        norm=Posterior(
             keep(f_mean, post.f_mean),
-            keep(post.f_var - beta * w**2, post.f_var),
+            keep(f_var, post.f_var),
             keep(u_mean, post.u_mean),
             keep(u_var, post.u_var),
             state.gamma,
@@ -170,21 +205,26 @@ def _fold(state: SBLState) -> SBLState:
 
 
 @functools.partial(jax.jit, static_argnames=("shape", "boundary", "config"))
-def _init(wind, gamma, shape, boundary, config):
+def _init(wind, gamma, scale, shape, boundary, config):
     coef = stencil(wind, shape, boundary)
     # The prior's Q = Aᵀ D⁻¹ A is the worst-conditioned base (no measurement pins any cell); the first
     # update refactorises with its measurement in, as after a γ refresh.
-    return _refactor(_blank(coef, gamma, config, stale=True))
+    return _refactor(_blank(coef, gamma, config, stale=True, scale=scale))
 
 
-def init(wind, shape, *, config: SBLConfig = SBLConfig(), gamma=None, boundary="dirichlet") -> SBLState:
+def init(wind, shape, *, config: SBLConfig = SBLConfig(), gamma=None, scale=None, boundary="dirichlet") -> SBLState:
     """Starts the incremental inverse model with no measurements (the prior, ``γ = gamma0``).
 
     Args:
         wind: ``(..., 2)`` wind known to the model.
         shape: grid ``(nx, ny)``.
-        config: :class:`SBLConfig` (its τs, τm and ``prior_every`` travel in the state).
-        gamma: optional ``(..., nx, ny)`` initial prior variances.
+        config: :class:`SBLConfig` (its τs, τm and ``prior_every`` travel in the state); its
+            hyperparameters are in units of ``scale`` (docs/model.md §5f).
+        gamma: optional ``(..., nx, ny)`` initial prior variances in the measurements' units (needs a
+            fixed ``scale``).
+        scale: the measurement unit: ``None`` (default) follows the data — the largest ``|o|`` so far,
+            which makes the model free of the measurements' unit —, or a fixed ``> 0`` value (scalar or
+            ``(...)``); the environment uses its scenarios' strongest source.
         boundary: as in :func:`gsljax.forward.solve`.
 
     Returns:
@@ -204,10 +244,19 @@ def init(wind, shape, *, config: SBLConfig = SBLConfig(), gamma=None, boundary="
     b = Boundary.parse(boundary)
     w = check_wind(wind, b)
     check_precision(shape, w.dtype)
-    g = check_gamma(gamma, shape, w.dtype, w.shape[:-1])
+    batch = w.shape[:-1]
+    s = check_scale(scale, batch, w.dtype)
+    g = check_gamma(gamma, shape, w.dtype, batch)
     if g is None:
-        g = jnp.full(w.shape[:-1] + shape, config.gamma0, w.dtype)
-    return _init(w, g, shape, b, config)
+        g = jnp.full(batch + shape, config.gamma0, w.dtype)
+    elif s is None:
+        raise ValueError(
+            "gamma: prior variances in the measurements' units need a fixed scale= (the data's own "
+            "scale is not known before the first measurement)"
+        )
+    else:
+        g = g / s[..., None, None] ** 2
+    return _init(w, g, s, shape, b, config)
 
 
 def record_unchecked(state: SBLState, cell: jax.Array, value: jax.Array, valid=True) -> SBLState:
@@ -215,7 +264,9 @@ def record_unchecked(state: SBLState, cell: jax.Array, value: jax.Array, valid=T
 
     Pair each call with one :func:`recompute_unchecked` (a second record before it makes the next
     posterior a full refactorisation); the environment uses the split to choose, per scenario, between
-    a continuing and a freshly reset state before paying for one posterior.
+    a continuing and a freshly reset state before paying for one posterior. With ``auto_scale`` a value
+    larger than any before raises ``scale`` to ``|o|``: the normalised means are divided by the growth
+    (the variances, ``γ`` and the factors are unit-free and stay; docs/model.md §5f).
     """
     shape = state.counts.shape[-2:]
     valid = jnp.asarray(valid)
@@ -226,6 +277,14 @@ def record_unchecked(state: SBLState, cell: jax.Array, value: jax.Array, valid=T
     sums = state.sums + jnp.where(hit, value[..., None, None], 0.0)
     n = state.n_updates + valid.astype(jnp.int32)
     cell = jnp.broadcast_to(jnp.asarray(cell, jnp.int32), state.pending_cell.shape)
+    if state.auto_scale:
+        scale = jnp.where(valid, jnp.maximum(state.scale, jnp.abs(value)), state.scale)
+        old = state.unit
+        state = state.replace(scale=scale)
+        shrink = (old / state.unit)[..., None, None]
+        state = state.replace(
+            norm=state.norm.replace(f_mean=state.norm.f_mean * shrink, u_mean=state.norm.u_mean * shrink)
+        )
     return state.replace(
         counts=counts,
         sums=sums,
@@ -251,10 +310,10 @@ def recompute_unchecked(state: SBLState) -> SBLState:
     # factors, which would copy them on every step).
     new = _fold(state)
     due = state.pending & (state.n_updates % state.prior_every == 0)
-    gamma = jnp.where(due, new.post.u_mean**2 + new.post.u_var, state.gamma)
+    gamma = jnp.where(due, new.norm.u_mean**2 + new.norm.u_var, state.gamma)
     return new.replace(
         gamma=gamma,
-        post=new.post.replace(gamma=gamma),
+        norm=new.norm.replace(gamma=gamma),
         stale=jnp.where(state.pending, due, state.stale),
         pending=jnp.zeros_like(state.pending),
     )
@@ -265,13 +324,14 @@ def update_unchecked(state: SBLState, cell: jax.Array, value: jax.Array, valid=T
     return recompute_unchecked(record_unchecked(state, cell, value, valid))
 
 
-def empty_unchecked(coef: jax.Array, gamma: jax.Array, config: SBLConfig) -> SBLState:
+def empty_unchecked(coef: jax.Array, gamma: jax.Array, config: SBLConfig, scale=None) -> SBLState:
     """An :class:`SBLState` with no measurements for stencil ``coef`` ``(..., 5, nx, ny)``.
 
+    ``gamma`` is in units of ``scale²`` (a fixed unit, or ``None`` to follow the data; see :func:`init`).
     Its ``post`` is all zeros (not yet computed): record measurements, then :func:`recompute_unchecked`
     (a full factorisation).
     """
-    return _blank(coef, gamma, config, stale=True)
+    return _blank(coef, gamma, config, stale=True, scale=scale)
 
 
 _update_jit = jax.jit(update_unchecked)
@@ -299,6 +359,10 @@ def update(state: SBLState, cell, value, valid=True) -> SBLState:
     cell = check_cells("cell", cell, shape)
     value = jnp.asarray(value)
     check_finite("value", value)
+    magnitude = jnp.abs(value) * jnp.asarray(valid)
+    if state.auto_scale:
+        magnitude = jnp.maximum(magnitude, state.scale)  # the unit the state would measure in
+    check_measurement_scale("value", magnitude, state.gamma.dtype)
     return _update_jit(state, cell, value, valid)
 
 

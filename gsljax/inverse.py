@@ -37,8 +37,12 @@ from gsljax.sbl import (
     Posterior,
     SBLConfig,
     check_gamma,
+    check_measurement_scale,
     check_precision,
+    check_scale,
+    data_scale,
     enable_float64_if_needed,
+    in_units,
     sbl_iteration,
 )
 
@@ -48,6 +52,7 @@ __all__ = [
     "SBLConfig",
     "SBLState",
     "check_precision",
+    "data_scale",
     "empty_unchecked",
     "enable_float64_if_needed",
     "estimate",
@@ -61,8 +66,17 @@ __all__ = [
 
 
 @functools.partial(jax.jit, static_argnames=("shape", "boundary", "config"))
-def _estimate(cells, values, mask, wind, gamma, shape, boundary, config):
+def _estimate(cells, values, mask, wind, gamma, scale, shape, boundary, config):
+    """``gamma``: in the measurements' units, or ``None`` for ``gamma0`` (in units of ``scale²``);
+    ``scale``: the unit, or ``None`` for the data's own (:func:`gsljax.sbl.data_scale`)."""
     nx, ny = shape
+    if scale is None:
+        scale = data_scale(values, mask)
+    values = values / scale[..., None]
+    if gamma is None:
+        gamma = jnp.full(values.shape[:-1] + shape, config.gamma0, values.dtype)
+    else:
+        gamma = gamma / scale[..., None, None] ** 2
     coef = stencil(wind, shape, boundary)
     flat = flat_index(cells, shape)
     onehot = jax.nn.one_hot(flat, nx * ny, dtype=values.dtype) * mask[..., None]
@@ -74,7 +88,7 @@ def _estimate(cells, values, mask, wind, gamma, shape, boundary, config):
         return post.gamma, post
 
     _, posts = jax.lax.scan(body, gamma, None, length=config.iterations)
-    return jax.tree.map(lambda a: a[-1], posts)
+    return in_units(jax.tree.map(lambda a: a[-1], posts), scale)
 
 
 def _check_measurements(cells, values, mask, shape):
@@ -106,12 +120,15 @@ def estimate(
     mask=None,
     config: SBLConfig = SBLConfig(),
     gamma=None,
+    scale=None,
     boundary="dirichlet",
 ) -> Posterior:
     """Source and concentration maps with uncertainty from a log of measurements (one-shot SBL).
 
     Runs ``config.iterations`` full iterations from ``γ = gamma0`` (or ``gamma``) with all measurements at
     once and returns the last Gaussian posterior and the updated ``γ``. Batched over leading dimensions.
+    The model runs on the measurements divided by ``scale`` (docs/model.md §5f): by default the largest
+    ``|o|`` of the log, so that measuring in other units (``c·o``) gives ``c·f̂``, ``c·û`` and ``c²·Var``.
 
     Args:
         cells: ``(..., T, 2)`` integer cells ``(x, y)`` where measurement ``t`` was taken; revisits allowed.
@@ -119,8 +136,12 @@ def estimate(
         wind: ``(..., 2)`` wind ``(vx, vy)`` known to the model, ``|v| <= 2``.
         shape: grid ``(nx, ny)``.
         mask: optional ``(..., T)`` booleans; ``False`` slots are ignored (their values may be anything).
-        config: :class:`SBLConfig`.
-        gamma: optional ``(..., nx, ny)`` initial prior variances (warm start), ``> 0``.
+        config: :class:`SBLConfig`; τs, τm and ``gamma0`` are in units of ``scale``.
+        gamma: optional ``(..., nx, ny)`` initial prior variances in the measurements' units (warm start,
+            e.g. a previous posterior's ``gamma``), ``> 0``.
+        scale: the measurement unit: ``None`` for the data's own (the largest ``|o|``, 1 for a log of
+            zeros), or a fixed finite ``> 0`` value, scalar or ``(...)`` (``1.0``: the hyperparameters are in
+            the measurements' units, as in the paper).
         boundary: ``"dirichlet"`` or a mapping of sides to ``"neumann"``, as in :func:`gsljax.forward.solve`.
 
     Returns:
@@ -142,7 +163,13 @@ def estimate(
     b = Boundary.parse(boundary)
     cells, values, mask = _check_measurements(cells, values, mask, shape)
     w = check_wind(wind, b)
-    batch = jnp.broadcast_shapes(cells.shape[:-2], w.shape[:-1])
+    try:
+        batch = jnp.broadcast_shapes(cells.shape[:-2], w.shape[:-1])
+    except ValueError:
+        raise ValueError(
+            f"cells and wind: batch shapes {cells.shape[:-2]} (cells {cells.shape}) and {w.shape[:-1]} "
+            f"(wind {w.shape}) do not broadcast"
+        ) from None
     dtype = jnp.result_type(values.dtype, w.dtype)
     t = cells.shape[-2]
     cells = jnp.broadcast_to(cells, batch + (t, 2))
@@ -150,7 +177,6 @@ def estimate(
     mask = jnp.broadcast_to(mask, batch + (t,))
     w = jnp.broadcast_to(w, batch + (2,)).astype(dtype)
     check_precision(shape, dtype)
+    check_measurement_scale("values", jnp.max(jnp.abs(values), axis=-1, initial=0.0), dtype)
     g = check_gamma(gamma, shape, dtype, batch)
-    if g is None:
-        g = jnp.full(batch + shape, config.gamma0, dtype)
-    return _estimate(cells, values, mask, w, g, shape, b, config)
+    return _estimate(cells, values, mask, w, g, check_scale(scale, batch, dtype), shape, b, config)

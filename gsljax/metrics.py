@@ -223,12 +223,14 @@ def _emd(u_est, u_true, support, epsilon, iterations, solver="sinkhorn"):
             return _dual_cost(w, dist[idx], a, epsilon, iterations)
 
     batch = est.shape[:-1]
+    # NaN never hides: _normalise would read a non-finite map as "no mass" (uniform) and score it finite.
+    broken = ~jnp.all(jnp.isfinite(u_est), axis=(-2, -1)) | ~jnp.all(jnp.isfinite(u_true), axis=(-2, -1))
     if not batch:
         # One pair (e.g. under the caller's vmap): no inner vmap over a batch of one, whose extra unit
         # axis made the dual solver ~3x slower under an outer vmap.
-        return one(est, true)
+        return jnp.where(broken, jnp.nan, one(est, true))
     flat = jax.vmap(one)(est.reshape(-1, nx * ny), true.reshape(-1, nx * ny))
-    return flat.reshape(batch)
+    return jnp.where(broken, jnp.nan, flat.reshape(batch))
 
 
 def emd(
@@ -244,8 +246,9 @@ def emd(
     """Earth mover's distance between two source maps (paper Sec. II-B, docs/model.md §6).
 
     The 1-Wasserstein distance, in cell units, between the non-negative parts of ``u_est`` and ``u_true``
-    normalised to unit mass (a map with no positive mass counts as uniform over the grid). Both solvers
-    run a fixed number of iterations, so they vmap as a scan:
+    normalised to unit mass (a map with no positive mass counts as uniform over the grid; a map holding
+    NaN or inf gives NaN, also inside ``jit``). Both solvers run a fixed number of iterations, so they vmap
+    as a scan:
 
     - ``"sinkhorn"`` (the scores' convention, docs/model.md §6): OTT's entropic Sinkhorn and the cost of its
       rounded plan, an upper bound that carries an entropic blur of ~0.1 cell at the default ε.
@@ -278,7 +281,13 @@ def emd(
     """
     u_est = check_field("u_est", u_est)
     u_true = check_field("u_true", u_true, u_est.shape[-2:])
-    batch = jnp.broadcast_shapes(u_est.shape[:-2], u_true.shape[:-2])
+    try:
+        batch = jnp.broadcast_shapes(u_est.shape[:-2], u_true.shape[:-2])
+    except ValueError:
+        raise ValueError(
+            f"u_est and u_true: batch shapes {u_est.shape[:-2]} (u_est {u_est.shape}) and {u_true.shape[:-2]} "
+            f"(u_true {u_true.shape}) do not broadcast"
+        ) from None
     u_est = jnp.broadcast_to(u_est, batch + u_est.shape[-2:])
     u_true = jnp.broadcast_to(u_true, batch + u_est.shape[-2:]).astype(u_est.dtype)
     shorthand = {"solver": solver, "epsilon": epsilon, "iterations": iterations}
@@ -338,6 +347,9 @@ def episode_score(errors, t_end, t_max: int) -> jax.Array:
         t_end: ``(...)`` integer last valid step ``t'`` (``0 <= t' <= t_max``, ``t' < L``).
         t_max: ``T_max``.
 
+    Concrete inputs are checked: errors must be finite (a non-finite model state must not be averaged
+    into a score) and ``e[0] > 0``, ``t_end`` integers in range.
+
     Returns:
         ``(...)`` scores.
 
@@ -349,14 +361,29 @@ def episode_score(errors, t_end, t_max: int) -> jax.Array:
     if not jnp.issubdtype(e.dtype, jnp.floating):
         e = e.astype(jnp.result_type(float))
     t_end = jnp.asarray(t_end)
-    if not (isinstance(t_max, int | np.integer) and t_max >= 0):
+    if not (isinstance(t_max, int | np.integer) and not isinstance(t_max, bool) and t_max >= 0):
         raise ValueError(f"t_max: must be an integer >= 0, got {t_max!r}")
     if e.ndim < 1:
         raise ValueError(f"errors: expected shape (..., L), got {e.shape}")
+    if not jnp.issubdtype(t_end.dtype, jnp.integer):
+        raise ValueError(f"t_end: must be integers (the last valid step), got {t_end.dtype}")
+    try:
+        jnp.broadcast_shapes(t_end.shape, e.shape[:-1])
+    except ValueError:
+        raise ValueError(
+            f"t_end: shape {t_end.shape} does not match errors {e.shape} (expected {e.shape[:-1]})"
+        ) from None
     if is_concrete(t_end) and is_concrete(e):
         te = np.asarray(t_end)
         if te.size and (te.min() < 0 or te.max() > t_max or te.max() >= e.shape[-1]):
             raise ValueError(f"t_end: must be in [0, min(t_max, L - 1)] = [0, {min(t_max, e.shape[-1] - 1)}]")
+        used = np.arange(e.shape[-1]) <= te[..., None]
+        broken = np.any(used & ~np.isfinite(np.asarray(e)), axis=-1)
+        if broken.any():
+            raise ValueError(
+                f"errors: {int(broken.sum())} episode(s) hold NaN or inf up to t_end (a broken model state); "
+                "a score would hide it"
+            )
         if e.size and np.any(np.asarray(e[..., 0]) <= 0):
             raise ValueError("errors: the first error e[0] must be > 0 to normalise the score")
     steps = jnp.arange(e.shape[-1])

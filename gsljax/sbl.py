@@ -17,6 +17,7 @@ import functools
 import flax.struct
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from gsljax.config import convert_fields
 from gsljax.forward import apply_stencil
@@ -39,9 +40,12 @@ class SBLConfig:
     """Hyperparameters of the SBL inverse model (static, never traced).
 
     Attributes:
-        tau_s: precision of the PDE residual ``A f - u`` (eq. 4). Larger trusts the model more.
-        tau_m: precision of a measurement (eq. 5), ``1 / noise variance``.
-        gamma0: initial prior variance of every ``u_c`` (eq. 6).
+        tau_s: precision of the PDE residual ``A f - u`` (eq. 4). Larger trusts the model more. In ``[1e-2, 1e7]``.
+        tau_m: precision of a measurement (eq. 5), ``1 / noise variance``. In ``[10, 1e8]``.
+        gamma0: initial prior variance of every ``u_c`` (eq. 6). In ``[1e-6, 1e3]``.
+
+    All three are in units of the measurement scale (docs/model.md §5f): the default ``tau_m`` is a noise
+    of 1 % of the largest reading.
         iterations: full SBL iterations ``K`` run by :func:`estimate` (each: Gaussian posterior, then γ).
         prior_every: :func:`update` refreshes ``γ`` on every ``prior_every``-th measurement (paper: 5).
 
@@ -55,11 +59,22 @@ class SBLConfig:
     iterations: int = 30
     prior_every: int = 5
 
+    # What float32 solves (measured against float64 on 64 random walks of 100 steps, every other setting at
+    # its default; benchmarks/RESULTS.md "Hyperparameter ranges"): no non-finite value anywhere, errors of
+    # the order of the defaults'. tau_m below 10 (noise above 30 % of the largest reading) or above 1e8
+    # loses float32 accuracy (incremental f̂ off by 10-60 %; 22 % at 1e9).
+    RANGES = {"tau_s": (1e-2, 1e7), "tau_m": (1e1, 1e8), "gamma0": (1e-6, 1e3)}
+
     def __post_init__(self):
         convert_fields(self)
-        check_positive("SBLConfig.tau_s", self.tau_s)
-        check_positive("SBLConfig.tau_m", self.tau_m)
-        check_positive("SBLConfig.gamma0", self.gamma0)
+        for name, (lo, hi) in self.RANGES.items():
+            v = getattr(self, name)
+            check_positive(f"SBLConfig.{name}", v)
+            if not lo <= v <= hi:
+                raise ValueError(
+                    f"SBLConfig.{name}: must be in [{lo:g}, {hi:g}] (in units of the measurement scale, "
+                    f"docs/model.md §5f; outside it the float32 model loses accuracy), got {v!r}"
+                )
         for name in ("iterations", "prior_every"):
             v = getattr(self, name)
             if v < 1:  # an int: convert_fields refused anything else
@@ -227,7 +242,19 @@ def factor_posterior(coef, counts, sums, gamma, tau_s: float, tau_m: float):
             asa = asa + coef[..., k1, :, :] * coef[..., k2, :, :] * shift(s12, o1[0], o1[1])
 
     u_mean, u_var = source_marginals(coef, f_mean, asa, gamma, tau_s)
-    return f_mean, sig[(0, 0)], u_mean, u_var, asa, jnp.moveaxis(p_inv, 0, -3), jnp.moveaxis(l, 0, -3)
+    # Σ_cc >= 1/Q_cc for any SPD Q (the variance given every other cell): an exact floor that float32
+    # round-off in the selected inversion must not cross (it did, by -8e-5, at the defaults).
+    f_var = jnp.maximum(sig[(0, 0)], 1.0 / q00)
+    return f_mean, f_var, u_mean, u_var, asa, jnp.moveaxis(p_inv, 0, -3), jnp.moveaxis(l, 0, -3)
+
+
+def precision_diag(coef, counts, gamma, tau_s: float, tau_m: float) -> jax.Array:
+    """``Q_cc = (Aᵀ D⁻¹ A)_cc + τm N_c``, each ``(..., nx, ny)``: ``1/Q_cc`` is an exact lower bound on ``Var(f_c)``."""
+    w = 1.0 / (gamma + 1.0 / tau_s)
+    out = tau_m * counts
+    for k, o in enumerate(OFFSETS):
+        out = out + shift(coef[..., k, :, :] ** 2 * w, -o[0], -o[1])
+    return out
 
 
 def source_marginals(coef, f_mean, asa, gamma, tau_s):
@@ -275,6 +302,24 @@ def sigma_column(p_inv, l, e):
     return jnp.stack(xs, -2)
 
 
+def in_units(post: Posterior, scale) -> Posterior:
+    """A posterior of the normalised model (measurements divided by ``scale``) in the measurements' units:
+    means times ``scale``, variances and ``γ`` times ``scale²`` (docs/model.md §5f). ``scale`` ``(...)``."""
+    s = jnp.asarray(scale)[..., None, None]
+    return Posterior(post.f_mean * s, post.f_var * s**2, post.u_mean * s, post.u_var * s**2, post.gamma * s**2)
+
+
+def data_scale(values, mask=None) -> jax.Array:
+    """The measurement scale of a log: the largest ``|o|`` over the (unmasked) measurements, over the last
+    axis; 1 where there is none or all are zero (docs/model.md §5f). Positively homogeneous:
+    ``data_scale(c·o) = c·data_scale(o)`` for ``c > 0``."""
+    a = jnp.abs(values)
+    if mask is not None:
+        a = jnp.where(mask, a, 0.0)
+    m = jnp.max(a, axis=-1, initial=0.0)
+    return jnp.where(m > 0, m, 1.0)
+
+
 def sbl_iteration(coef, counts, sums, gamma, tau_s, tau_m):
     """One SBL iteration: the Gaussian posterior for ``gamma``, then ``γ <- E[u²]``."""
     f_mean, f_var, u_mean, u_var = gaussian_posterior(coef, counts, sums, gamma, tau_s, tau_m)
@@ -317,4 +362,50 @@ def check_gamma(gamma, shape, dtype, batch):
     g = check_field("gamma", gamma, shape)
     if is_concrete(g) and bool(jnp.any(g <= 0)):
         raise ValueError("gamma: prior variances must be > 0 everywhere")
-    return jnp.broadcast_to(g.astype(dtype), batch + shape)
+    try:
+        return jnp.broadcast_to(g.astype(dtype), batch + shape)
+    except ValueError:
+        raise ValueError(f"gamma: shape {g.shape} does not broadcast to the batch {batch + tuple(shape)}") from None
+
+
+def scale_range(dtype) -> tuple[float, float]:
+    """The measurement units ``dtype`` can carry: ``(tiny^0.4, max^0.4)`` of its range, about
+    ``(5e-16, 1.5e15)`` in float32. Variances are the normalised model's times ``scale²``; the bounds leave
+    them a factor ``max^0.2`` (5e7 in float32) of headroom each way."""
+    fi = jnp.finfo(dtype)
+    return float(fi.tiny) ** 0.4, float(fi.max) ** 0.4
+
+
+def check_measurement_scale(name: str, magnitude, dtype) -> None:
+    """Raises ``ValueError`` when a concrete measurement scale (largest ``|o|``, 0 for none) is one
+    ``dtype`` cannot carry: its variances would overflow or underflow."""
+    if not is_concrete(magnitude):
+        return
+    m = np.asarray(magnitude, np.float64)
+    lo, hi = scale_range(dtype)
+    bad = (m > hi) | ((m > 0) & (m < lo))
+    if m.size and bad.any():
+        worst = float(m[bad].flat[0])
+        raise ValueError(
+            f"{name}: measurements of magnitude {worst:.3g} are outside what {jnp.dtype(dtype).name} can carry "
+            f"({lo:.1e} to {hi:.1e}; their variances, ~value², would {'overflow' if worst > hi else 'underflow'}): "
+            "express them in another unit, or run in float64 (JAX_ENABLE_X64=1)"
+        )
+
+
+def check_scale(scale, batch: tuple[int, ...], dtype):
+    """``None`` (the data's own scale) or a finite ``> 0`` unit broadcast to ``batch``, within
+    :func:`scale_range`."""
+    if scale is None:
+        return None
+    s = jnp.asarray(scale)
+    if not (jnp.issubdtype(s.dtype, jnp.floating) or jnp.issubdtype(s.dtype, jnp.integer)):
+        raise ValueError(f"scale: expected a number or an array of numbers, got {s.dtype}")
+    try:
+        s = jnp.broadcast_to(s.astype(dtype), batch)
+    except ValueError:
+        raise ValueError(f"scale: shape {s.shape} does not broadcast to the batch shape {batch}") from None
+    if is_concrete(s) and not bool(jnp.all(jnp.isfinite(s) & (s > 0))):
+        raise ValueError("scale: the measurement unit must be finite and > 0")
+    check_measurement_scale("scale", s, dtype)
+    return s

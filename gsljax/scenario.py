@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+import math
 
 import flax.struct
 import jax
@@ -12,6 +13,10 @@ import jax.numpy as jnp
 from gsljax import forward
 from gsljax.config import convert_fields
 from gsljax.grid import MAX_WIND, MOVES, Boundary, check_shape
+
+# The largest source strength a scenario may have: the environment's model measures in units of it, and
+# float32 carries units up to ~2.6e15 (gsljax.sbl.scale_range) with the concentrations a few times larger.
+MAX_STRENGTH = 1e12
 
 
 @dataclasses.dataclass(frozen=True)
@@ -54,6 +59,11 @@ class ScenarioConfig:
             raise ValueError(
                 f"ScenarioConfig: a border of {self.border} on a {nx}x{ny} grid leaves {max(free, 0)} cells "
                 f"for {self.max_sources} distinct sources"
+            )
+        if not (math.isfinite(self.max_strength) and self.max_strength <= MAX_STRENGTH):
+            raise ValueError(
+                f"ScenarioConfig.max_strength: must be finite and <= {MAX_STRENGTH:g} (the environment's model "
+                f"measures in units of it), got {self.max_strength!r}"
             )
         if not 0 < self.min_strength <= self.max_strength:
             raise ValueError(

@@ -39,11 +39,24 @@ def dense_posterior(cells, values, wind, shape, gamma, tau_s, tau_m, *, boundary
     }
 
 
-def dense_sbl(cells, values, wind, shape, gamma0, tau_s, tau_m, iterations, **kw):
-    """``iterations`` SBL iterations with the dense oracle; returns the last posterior dict."""
-    g = np.broadcast_to(np.asarray(gamma0, np.float64), shape)
+def data_scale(values, mask=None):
+    """The measurement unit of docs/model.md §5f, by hand: the largest |o| used, 1 if none is non-zero."""
+    a = np.abs(np.asarray(values, np.float64))
+    if mask is not None:
+        a = a[np.asarray(mask)]
+    m = a.max() if a.size else 0.0
+    return m if m > 0 else 1.0
+
+
+def dense_sbl(cells, values, wind, shape, gamma0, tau_s, tau_m, iterations, *, scale=1.0, **kw):
+    """``iterations`` SBL iterations with the dense oracle; returns the last posterior dict.
+
+    ``scale``: the unit the hyperparameters are in (``"auto"``: :func:`data_scale`). A model normalised
+    by ``s`` is the model in the measurements' units with ``τs/s²``, ``τm/s²`` and ``γ0·s²``."""
+    s = data_scale(values, kw.get("mask")) if scale == "auto" else float(scale)
+    g = np.broadcast_to(np.asarray(gamma0, np.float64), shape) * s**2
     for _ in range(iterations):
-        post = dense_posterior(cells, values, wind, shape, g, tau_s, tau_m, **kw)
+        post = dense_posterior(cells, values, wind, shape, g, tau_s / s**2, tau_m / s**2, **kw)
         g = post["gamma"]
     return post
 
@@ -54,15 +67,23 @@ def rel_err(a, b):
     return np.abs(a - b).max() / max(np.abs(b).max(), 1e-12)
 
 
-def dense_incremental(cells, values, wind, shape, gamma0, tau_s, tau_m, prior_every):
+def dense_incremental(
+    cells, values, wind, shape, gamma0, tau_s, tau_m, prior_every, *, scale=1.0, boundary="dirichlet"
+):
     """The environment's inverse-model schedule with the dense oracle: after each measurement the
-    Gaussian posterior for the current γ, then γ <- E[u²] on every ``prior_every``-th measurement."""
-    g = np.full(shape, float(gamma0))
+    Gaussian posterior for the current γ, then γ <- E[u²] on every ``prior_every``-th measurement.
+
+    ``scale="auto"``: the unit is the largest |o| so far (docs/model.md §5f) and γ is held in units of
+    it: the posterior after measurement t is that of ``τs/s_t²``, ``τm/s_t²``, ``γ'·s_t²``."""
+    g = np.full(shape, float(gamma0))  # in units of the scale²
     posts = []
     for t in range(len(cells)):
-        post = dense_posterior(cells[: t + 1], values[: t + 1], wind, shape, g, tau_s, tau_m)
+        s = data_scale(values[: t + 1]) if scale == "auto" else float(scale)
+        post = dense_posterior(
+            cells[: t + 1], values[: t + 1], wind, shape, g * s**2, tau_s / s**2, tau_m / s**2, boundary=boundary
+        )
         if (t + 1) % prior_every == 0:
-            g = post["gamma"]
+            g = post["gamma"] / s**2
         posts.append(post)
     return posts
 

@@ -62,10 +62,10 @@ def test_inverse_without_jit_tiny_grid():
         for t in range(4):
             state = inverse.update(state, jnp.asarray(cells[t]), vals[t])
             eager.append(state.post)
-    ref = dense_sbl(cells, vals, wind, shape, 1.0, 10.0, 100.0, 2)
+    ref = dense_sbl(cells, vals, wind, shape, 1.0, 10.0, 100.0, 2, scale="auto")  # the data's own unit
     for k in FIELDS:
         assert rel_err(getattr(post, k), ref[k]) < 1e-3, k
-    refs = dense_incremental(cells, vals, wind, shape, 1.0, 10.0, 100.0, 2)
+    refs = dense_incremental(cells, vals, wind, shape, 1.0, 10.0, 100.0, 2, scale="auto")
     state = inverse.init(jnp.asarray(wind), shape, config=cfg)
     for t in range(4):
         state = inverse.update(state, jnp.asarray(cells[t]), vals[t])

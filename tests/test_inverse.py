@@ -51,7 +51,9 @@ def test_gaussian_posterior_matches_dense_oracle(shape):
             assert rel_err(getattr(post, k), ref[k]) < 2e-4, (tau_s, k)
     # The public one-shot route, once: estimate with one iteration is the same posterior.
     cfg = inverse.SBLConfig(tau_s=tau_s, tau_m=tau_m, iterations=1)
-    one = inverse.estimate(jnp.asarray(cells), jnp.asarray(vals), jnp.asarray(wind), shape, config=cfg, gamma=gamma)
+    one = inverse.estimate(
+        jnp.asarray(cells), jnp.asarray(vals), jnp.asarray(wind), shape, config=cfg, gamma=gamma, scale=1.0
+    )
     for k in FIELDS:
         assert rel_err(getattr(one, k), ref[k]) < 2e-4, k
 
@@ -74,7 +76,8 @@ def test_oracle_with_walls_and_mask(boundary):
         config=cfg,
         boundary=boundary,
     )
-    ref = dense_sbl(cells, vals, wind, shape, 0.5, 10.0, 50.0, 4, boundary=boundary, mask=mask)
+    # The default unit: the largest |o| of the unmasked measurements (docs/model.md §5f).
+    ref = dense_sbl(cells, vals, wind, shape, 0.5, 10.0, 50.0, 4, boundary=boundary, mask=mask, scale="auto")
     for k in FIELDS:
         assert rel_err(getattr(post, k), ref[k]) < 1e-3, k
 
@@ -86,8 +89,8 @@ def test_iterations_match_dense_sbl(iterations):
     cells, vals = _log(rng, shape, 15)
     wind = np.array([-0.7, 0.3])
     cfg = inverse.SBLConfig(tau_s=20.0, tau_m=200.0, gamma0=1.0, iterations=iterations)
-    post = inverse.estimate(jnp.asarray(cells), jnp.asarray(vals), jnp.asarray(wind), shape, config=cfg)
-    ref = dense_sbl(cells, vals, wind, shape, 1.0, 20.0, 200.0, iterations)
+    post = inverse.estimate(jnp.asarray(cells), jnp.asarray(vals * 30.0), jnp.asarray(wind), shape, config=cfg)
+    ref = dense_sbl(cells, vals * 30.0, wind, shape, 1.0, 20.0, 200.0, iterations, scale="auto")
     for k in FIELDS:
         assert rel_err(getattr(post, k), ref[k]) < 2e-3, k
 
@@ -115,7 +118,7 @@ def test_incremental_equals_one_shot():
     cfg = INC
     wind = jnp.array([0.8, -0.2])
     cells, vals = _log(rng, shape, 11)
-    state = inverse.init(wind, shape, config=cfg)
+    state = inverse.init(wind, shape, config=cfg, scale=1.0)
     gamma_used = np.asarray(state.gamma)
     for t in range(11):
         state = inverse.update(state, jnp.asarray(cells[t]), vals[t])
@@ -131,7 +134,7 @@ def test_incremental_equals_one_shot():
     # And the one-shot estimate from the same γ reproduces the incremental posterior.
     one_cfg = inverse.SBLConfig(tau_s=30.0, tau_m=300.0, iterations=1)
     one = inverse.estimate(
-        jnp.asarray(cells), jnp.asarray(vals), wind, shape, config=one_cfg, gamma=jnp.asarray(gamma_used)
+        jnp.asarray(cells), jnp.asarray(vals), wind, shape, config=one_cfg, gamma=jnp.asarray(gamma_used), scale=1.0
     )
     np.testing.assert_allclose(one.f_mean, inverse.posterior(state).f_mean, rtol=1e-4, atol=1e-6)
 
@@ -197,6 +200,7 @@ def test_float64_agrees_with_oracle_tightly():
             shape,
             config=inverse.SBLConfig(tau_s=100.0, tau_m=1e4, iterations=1),
             gamma=jnp.asarray(gamma, jnp.float64),
+            scale=1.0,
         )
         assert post.f_mean.dtype == jnp.float64
     ref = dense_posterior(cells, vals, wind, shape, gamma, 100.0, 1e4)
@@ -221,7 +225,7 @@ def test_rank_one_updates_match_dense_schedule_default_config():
     f = np.asarray(forward.solve(jnp.asarray(u), jnp.asarray(wind)))
     vals = f[cells[:, 0], cells[:, 1]]
     refs = dense_incremental(cells, vals, wind, shape, cfg.gamma0, cfg.tau_s, cfg.tau_m, cfg.prior_every)
-    state = inverse.init(jnp.asarray(wind), shape, config=cfg)
+    state = inverse.init(jnp.asarray(wind), shape, config=cfg, scale=1.0)  # the paper's units
     chain = []
     for t in range(40):
         state = inverse.update(state, jnp.asarray(cells[t]), vals[t])
@@ -280,6 +284,26 @@ def test_float32_refuses_grids_it_cannot_solve_and_float64_solves_them():
             jnp.asarray(cells), jnp.asarray(vals, jnp.float64), jnp.asarray(wind, jnp.float64), shape, config=cfg
         )
         assert post.f_mean.dtype == jnp.float64
-    ref = dense_sbl(cells, vals, wind, shape, cfg.gamma0, cfg.tau_s, cfg.tau_m, cfg.iterations)
+    ref = dense_sbl(cells, vals, wind, shape, cfg.gamma0, cfg.tau_s, cfg.tau_m, cfg.iterations, scale="auto")
     for k in FIELDS:
         assert rel_err(getattr(post, k), ref[k]) < 1e-6, (k, rel_err(getattr(post, k), ref[k]))
+
+
+def test_incremental_with_the_data_scale_matches_dense_schedule():
+    # The default unit follows the data: the largest |o| so far. Values that grow by orders of
+    # magnitude along the walk (far from a source, then at it) raise the unit many times, between and
+    # at γ refreshes; each posterior must be the dense oracle's for that step's unit (tests/helpers.py).
+    rng = np.random.default_rng(21)
+    shape = INC_SHAPE
+    cfg = INC
+    wind = np.array([0.5, -0.3])
+    cells, _ = _log(rng, shape, 12)
+    vals = np.geomspace(1e-3, 40.0, 12) * rng.uniform(0.5, 1.0, 12)
+    vals[[2, 7]] = 0.0, vals[5] / 2  # a zero and a value below the running maximum
+    refs = dense_incremental(cells, vals, wind, shape, cfg.gamma0, cfg.tau_s, cfg.tau_m, cfg.prior_every, scale="auto")
+    state = inverse.init(jnp.asarray(wind), shape, config=cfg)
+    for t in range(12):
+        state = inverse.update(state, jnp.asarray(cells[t]), vals[t])
+        np.testing.assert_allclose(float(state.scale), np.abs(vals[: t + 1]).max(), rtol=1e-6)
+        for k in ("f_mean", "f_var", "u_mean", "u_var"):
+            assert rel_err(getattr(state.post, k), refs[t][k]) < 1e-3, (t, k)

@@ -83,7 +83,8 @@ def test_emd_on_inverse_model_estimates_dual_beats_sinkhorn():
     moves = np.array([[1, 0], [-1, 0], [0, 1], [0, -1]])
     cells = np.clip(np.asarray(scen.start)[:, None] + np.cumsum(moves[steps], 1), 0, 13)
     values = np.take_along_axis(np.asarray(scen.f).reshape(24, -1), cells[..., 0] * 14 + cells[..., 1], 1)
-    post = inverse.estimate(jnp.asarray(cells), jnp.asarray(values), scen.wind, SHAPE)
+    # In the environment's unit (its strongest source, 1): the estimates its episodes produce.
+    post = inverse.estimate(jnp.asarray(cells), jnp.asarray(values), scen.wind, SHAPE, scale=1.0)
     est, true = np.asarray(post.u_mean), np.asarray(scen.u)
     ref = np.array([_exact(e, t) for e, t in zip(est, true, strict=True)])
     dual = np.asarray(metrics.emd(post.u_mean, scen.u, solver="dual"))

@@ -57,9 +57,9 @@ def test_greedy_moves_towards_the_uncertain_region_and_stays_inside():
     post = state.sbl.post
     for bump, expect in (((0, 5), 2), ((0, 0), 3), ((6, 3), 0)):
         h = jnp.full(env.config.shape, 1e-4).at[bump].set(1.0)
-        s = state.replace(sbl=state.sbl.replace(post=post.replace(f_var=h)))
+        s = state.replace(sbl=state.sbl.replace(norm=post.replace(f_var=h)))  # unit scale: norm == post
         assert set(_actions(policies.make("greedy", env.config), s, 20).tolist()) == {expect}
-    flat = state.replace(sbl=state.sbl.replace(post=post.replace(f_var=jnp.ones(env.config.shape))))
+    flat = state.replace(sbl=state.sbl.replace(norm=post.replace(f_var=jnp.ones(env.config.shape))))
     acts = set(_actions(policies.make("greedy", env.config, length=0.3), flat).tolist())
     assert 1 not in acts  # -x would leave the grid
 

@@ -24,6 +24,7 @@ import functools
 import flax.struct
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from gsljax import forward, inverse, metrics, scenario
 from gsljax.batching import where_apply
@@ -47,8 +48,9 @@ class EnvConfig:
         reward: a name in :data:`gsljax.env.rewards.REWARDS`.
         observation: a name in :data:`gsljax.env.observations.OBSERVATIONS`.
         pixels_per_cell: image resolution ``p`` (image observations).
-        conc_scale: concentration mapped to the top of the observation range (about the 99.9th percentile
-            of cell concentrations under the default scenarios, 0.57).
+        conc_scale: concentration mapped to the top of the observation range, in units of the scenarios'
+            ``max_strength`` (about the 99.9th percentile of cell concentrations under the default
+            scenarios, 0.57), so that scaling the strengths scales nothing the agent sees.
         emd: the EMD of the sources reward (eq. 12), a :class:`gsljax.metrics.EMDOptions`; default the
             exact dual (~25-30 µs a step; Sinkhorn, the scores' convention, ~170 µs with ~0.1 cell of blur).
 
@@ -109,6 +111,44 @@ class EnvParams:
     leave_penalty: float = -1.0
     noise_std: float = 0.0
 
+    def check(self) -> EnvParams:
+        """Raises ``ValueError`` naming the field for a concrete value the task cannot use (NaN/inf,
+        ``noise_std < 0``, ``lower_bound <= 0``); traced values (inside ``jit``/``vmap``) pass unchecked."""
+        for name in ("mf_baseline", "lower_bound", "leave_penalty", "noise_std"):
+            v = getattr(self, name)
+            if isinstance(v, jax.core.Tracer):
+                continue
+            a = np.asarray(v)
+            if not (np.issubdtype(a.dtype, np.floating) or np.issubdtype(a.dtype, np.integer)) or a.dtype == bool:
+                raise ValueError(f"EnvParams.{name}: expected a number, got {v!r}")
+            if not np.all(np.isfinite(a)):
+                raise ValueError(f"EnvParams.{name}: must be finite, got {v!r}")
+            if name == "noise_std" and np.any(a < 0):
+                raise ValueError(f"EnvParams.noise_std: must be >= 0, got {v!r}")
+            if name == "lower_bound" and np.any(a <= 0):
+                raise ValueError(f"EnvParams.lower_bound: must be > 0 (it divides the error reduction), got {v!r}")
+        return self
+
+
+def check_action(action) -> jax.Array:
+    """A concrete action must be an integer in ``{0, 1, 2, 3}`` (``ValueError`` otherwise); a traced one is
+    passed on (the step clamps it into range and flags it in ``info["invalid_action"]``)."""
+    if isinstance(action, jax.core.Tracer):
+        return action.astype(jnp.int32) if jnp.issubdtype(action.dtype, jnp.integer) else action
+    try:
+        n = np.asarray(action)
+    except (TypeError, ValueError):
+        n = np.asarray(None)
+    if n.dtype == object or n.dtype.kind in "USV":
+        raise ValueError(f"action: expected an integer move in {{0, 1, 2, 3}}, got {action!r}")
+    a = jnp.asarray(n)
+    if n.dtype == bool or not np.issubdtype(n.dtype, np.integer):
+        if not (np.issubdtype(n.dtype, np.floating) and np.all(n == np.round(n))):
+            raise ValueError(f"action: expected an integer move in {{0, 1, 2, 3}}, got {action!r}")
+    if n.size and (n.min() < 0 or n.max() >= NUM_ACTIONS):
+        raise ValueError(f"action: expected a move in {{0: +x, 1: -x, 2: +y, 3: -y}}, got {action!r}")
+    return a.astype(jnp.int32)
+
 
 @flax.struct.dataclass
 class EnvState:
@@ -135,6 +175,12 @@ class EnvState:
     t: jax.Array
     closing: jax.Array
     ep_return: jax.Array
+
+
+def _check_params(params) -> EnvParams:
+    if not isinstance(params, EnvParams):
+        raise ValueError(f"params: expected an EnvParams, got {type(params).__name__}")
+    return params.check()
 
 
 @functools.cache
@@ -206,7 +252,10 @@ class GasSourceEnv:
         coef = forward.stencil(scen.wind, cfg.shape, cfg.scenario.boundary)
         gamma = jnp.full(cfg.shape, cfg.inverse.gamma0, scen.f.dtype)
         value = self._measure(k_noise, scen, scen.start, params)
-        sbl = inverse.record_unchecked(inverse.empty_unchecked(coef, gamma, cfg.inverse), scen.start, value)
+        # The model measures in units of the strongest possible source (docs/model.md §5f): the paper's
+        # setting at the default strengths (max 1), and the same episodes, scaled, at any other.
+        empty = inverse.empty_unchecked(coef, gamma, cfg.inverse, scale=cfg.scenario.max_strength)
+        sbl = inverse.record_unchecked(empty, scen.start, value)
         return scen, value, sbl
 
     def reset(self, key: jax.Array, params: EnvParams | None = None):
@@ -219,7 +268,7 @@ class GasSourceEnv:
         Returns:
             ``(obs, state)``.
         """
-        params = self.default_params if params is None else params
+        params = self.default_params if params is None else _check_params(params)
         return self._reset(key, params)
 
     @functools.partial(jax.jit, static_argnums=0)
@@ -247,22 +296,26 @@ class GasSourceEnv:
         Args:
             key: a ``jax.random`` key.
             state: the :class:`EnvState` (one environment; ``jax.vmap`` for a batch).
-            action: int in ``{0: +x, 1: -x, 2: +y, 3: -y}``.
-            params: :class:`EnvParams` (``default_params`` if ``None``).
+            action: int in ``{0: +x, 1: -x, 2: +y, 3: -y}``. A concrete action outside it, or not an
+                integer, is a ``ValueError``; a traced one (under ``jit``/``vmap``) is clamped into range
+                and flagged in ``info["invalid_action"]``.
+            params: :class:`EnvParams` (``default_params`` if ``None``), checked when concrete.
 
         Returns:
             ``(obs, state, reward, done, info)``; when ``done`` the observation and state are the next
             episode's first. ``info`` holds ``episode_return`` and ``episode_length`` (of the episode
-            that just ended; meaningful where ``done``), ``left_grid`` and ``t``.
+            that just ended; meaningful where ``done``), ``left_grid``, ``t`` and ``invalid_action``.
         """
-        params = self.default_params if params is None else params
-        return self._step(key, state, jnp.asarray(action, jnp.int32), params)
+        params = self.default_params if params is None else _check_params(params)
+        return self._step(key, state, check_action(action), params)
 
     @functools.partial(jax.jit, static_argnums=0)
     def _step(self, key, state, action, params):
         cfg = self.config
         shape = jnp.array(cfg.shape)
         k_meas, k_reset = jax.random.split(key)
+        invalid = (action < 0) | (action >= NUM_ACTIONS) | (action != jnp.round(action))
+        action = jnp.clip(jnp.round(action), 0, NUM_ACTIONS - 1).astype(jnp.int32)
         target = state.pos + jnp.asarray(MOVES)[action]
         left = jnp.any((target < 0) | (target >= shape)) & ~state.closing
         done = left | state.closing
@@ -308,5 +361,6 @@ class GasSourceEnv:
             "episode_length": state.t + 1,
             "left_grid": left,
             "t": state.t,
+            "invalid_action": invalid,
         }
         return self.get_obs(new_state), new_state, reward, done, out

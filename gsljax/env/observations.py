@@ -51,8 +51,13 @@ def _to_image(cells, pos, p):
 
 
 def _image_measurements(state, config):
-    o = jnp.where(state.visited, _pixels(state.measured, config.conc_scale), _UNVISITED_PIXEL)
+    o = jnp.where(state.visited, _pixels(state.measured, _conc(config)), _UNVISITED_PIXEL)
     return _to_image(o, state.pos, config.pixels_per_cell)
+
+
+def _conc(config) -> float:
+    """The concentration at the top of the observation range: ``conc_scale`` in units of ``max_strength``."""
+    return config.conc_scale * config.scenario.max_strength
 
 
 def _image_of(field, scale, state, config):
@@ -72,18 +77,18 @@ def image_sources(state, config) -> jax.Array:
 
 def image_concentration(state, config) -> jax.Array:
     """Agent B (Sec. V-C), ``(H, W, 2)``: ``I1`` and ``I2``, the estimated concentration ``f̂``."""
-    f_img = _image_of(state.sbl.post.f_mean, config.conc_scale, state, config)
+    f_img = _image_of(state.sbl.post.f_mean, _conc(config), state, config)
     return jnp.stack([_image_measurements(state, config), f_img], -1)
 
 
 def image_ground_truth(state, config) -> jax.Array:
     """GT agent, ``(H, W, 2)``: ``I1`` (position, what was sampled) and the true concentration ``f``."""
-    f_img = _image_of(state.scenario.f, config.conc_scale, state, config)
+    f_img = _image_of(state.scenario.f, _conc(config), state, config)
     return jnp.stack([_image_measurements(state, config), f_img], -1)
 
 
 def _compact_base(state, config):
-    o = jnp.where(state.visited, state.measured / config.conc_scale, UNVISITED)
+    o = jnp.where(state.visited, state.measured / _conc(config), UNVISITED)
     agent = cell_mask(state.pos, state.visited.shape)
     return [o, state.visited.astype(o.dtype), agent.astype(o.dtype)]
 
@@ -102,7 +107,7 @@ def _model_fields(state, config) -> list[jax.Array]:
     """The inverse model's ``f̂ / conc_scale``, ``û / max_strength`` and ``h / max(h)``, ``(nx, ny)`` each."""
     post = state.sbl.post
     h = post.f_var / jnp.maximum(jnp.max(post.f_var), 1e-12)
-    return [post.f_mean / config.conc_scale, post.u_mean / config.scenario.max_strength, h]
+    return [post.f_mean / _conc(config), post.u_mean / config.scenario.max_strength, h]
 
 
 def _ego(state, config, *extra) -> jax.Array:
@@ -127,7 +132,7 @@ def egocentric_sources(state, config) -> jax.Array:
 
 def egocentric_concentration(state, config) -> jax.Array:
     """``(2r+1, 2r+1, 4)``: :func:`egocentric` plus ``f̂ / conc_scale`` (Agent B's ``I1`` + ``I2``)."""
-    return _ego(state, config, state.sbl.post.f_mean / config.conc_scale)
+    return _ego(state, config, state.sbl.post.f_mean / _conc(config))
 
 
 def egocentric_model(state, config) -> jax.Array:
@@ -144,12 +149,12 @@ def egocentric_model(state, config) -> jax.Array:
 def egocentric_ground_truth(state, config) -> jax.Array:
     """``(2r+1, 2r+1, 4)``: inside, ``O / conc_scale``, visited and the true ``f / conc_scale`` in the
     agent-centred window of :func:`egocentric_model` (the GT agent's information)."""
-    return _ego(state, config, state.scenario.f / config.conc_scale)
+    return _ego(state, config, state.scenario.f / _conc(config))
 
 
 def compact_ground_truth(state, config) -> jax.Array:
     """``(nx, ny, 4)``: :func:`compact` plus the true ``f / conc_scale`` (GT agent)."""
-    return jnp.stack(_compact_base(state, config) + [state.scenario.f / config.conc_scale], -1)
+    return jnp.stack(_compact_base(state, config) + [state.scenario.f / _conc(config)], -1)
 
 
 OBSERVATIONS = {
