@@ -19,6 +19,27 @@ from gsljax.grid import MAX_WIND, MOVES, Boundary, check_shape
 MAX_STRENGTH = 1e12
 
 
+# The most a uniform unit source may be amplified, max_c (A⁻¹ 1)_c, for any wind the scenarios draw. All
+# Dirichlet sides: 16 on 14 x 14 at any wind; two walls: 336 at wind 2. Three walls trap the gas against
+# the wind (1e5 at wind 0.5, 6e8 at wind 1 on 14 x 14): the forward solve itself goes wrong in float32
+# there, and the inverse model turns non-finite in float32 and float64 alike (benchmarks/RESULTS.md).
+MAX_AMPLIFICATION = 1e3
+
+
+@functools.lru_cache(maxsize=64)
+def amplification(shape: tuple[int, int], boundary: Boundary, max_wind: float) -> float:
+    """``max_c (A⁻¹ 1)_c`` over winds on an 11 x 11 grid of ``[-max_wind, max_wind]²`` (float64, dense):
+    how far the steady state amplifies a uniform source; 16 or so with no walls."""
+    import numpy as np
+
+    best = 0.0
+    for wx in np.linspace(-max_wind, max_wind, 11):
+        for wy in np.linspace(-max_wind, max_wind, 11):
+            a = forward.operator_dense(np.array([wx, wy]), shape, boundary=boundary)
+            best = max(best, float(np.linalg.solve(a, np.ones(a.shape[0])).max()))
+    return best
+
+
 @dataclasses.dataclass(frozen=True)
 class ScenarioConfig:
     """Distribution of scenarios (docs/model.md §3; defaults are the paper's).
@@ -71,6 +92,16 @@ class ScenarioConfig:
             )
         if not 0 <= self.max_wind <= MAX_WIND:
             raise ValueError(f"ScenarioConfig.max_wind: must be in [0, {MAX_WIND}], got {self.max_wind}")
+        b = self.boundary
+        if b.x_lo + b.x_hi + b.y_lo + b.y_hi >= 3:  # fewer walls stay far below the limit (see above)
+            k = amplification(self.shape, b, float(self.max_wind))
+            if k > MAX_AMPLIFICATION:
+                walls = ", ".join(n for n in ("x_lo", "x_hi", "y_lo", "y_hi") if getattr(b, n))
+                raise ValueError(
+                    f"ScenarioConfig.boundary: zero-flux walls on {walls} with winds up to {self.max_wind:g} trap "
+                    f"the gas (the steady state reaches {k:.2g} x a uniform source, more than the "
+                    f"{MAX_AMPLIFICATION:g} the model can resolve); open a side or lower max_wind"
+                )
 
 
 @flax.struct.dataclass

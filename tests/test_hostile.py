@@ -263,6 +263,8 @@ def test_scores_count_non_finite_episodes_and_never_average_them_in():
         (lambda: inverse.SBLConfig(tau_m=1e9), r"tau_m: must be in \[10, 1e\+08\]"),
         (lambda: inverse.SBLConfig(tau_m=1.0), r"tau_m: must be in"),
         (lambda: inverse.SBLConfig(gamma0=1e-7), r"gamma0: must be in \[1e-06, 1000\]"),
+        # Was: accepted; the true f reached 4.5e6 at wind 1 and 27 of 256 one-shot estimates were non-finite.
+        (lambda: scenario.ScenarioConfig(boundary={"x_lo": "wall", "y_lo": "wall", "y_hi": "wall"}), "trap the gas"),
     ],
 )
 def test_configs_refuse_what_the_model_cannot_solve(make, msg):
