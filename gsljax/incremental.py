@@ -33,6 +33,7 @@ from gsljax.sbl import (
     factor_posterior,
     in_units,
     precision_diag,
+    scale_range,
     sigma_column,
     source_marginals,
 )
@@ -278,7 +279,9 @@ def record_unchecked(state: SBLState, cell: jax.Array, value: jax.Array, valid=T
     n = state.n_updates + valid.astype(jnp.int32)
     cell = jnp.broadcast_to(jnp.asarray(cell, jnp.int32), state.pending_cell.shape)
     if state.auto_scale:
-        scale = jnp.where(valid, jnp.maximum(state.scale, jnp.abs(value)), state.scale)
+        # A value too small to be a unit (below scale_range's, ~7e-16 in float32) does not set one.
+        big = valid & (jnp.abs(value) >= scale_range(state.gamma.dtype)[0])
+        scale = jnp.where(big, jnp.maximum(state.scale, jnp.abs(value)), state.scale)
         old = state.unit
         state = state.replace(scale=scale)
         shrink = (old / state.unit)[..., None, None]
@@ -359,10 +362,8 @@ def update(state: SBLState, cell, value, valid=True) -> SBLState:
     cell = check_cells("cell", cell, shape)
     value = jnp.asarray(value)
     check_finite("value", value)
-    magnitude = jnp.abs(value) * jnp.asarray(valid)
-    if state.auto_scale:
-        magnitude = jnp.maximum(magnitude, state.scale)  # the unit the state would measure in
-    check_measurement_scale("value", magnitude, state.gamma.dtype)
+    # Too large a value is refused; a tiny one is not (it sets no unit; a reading of ~0 is legitimate).
+    check_measurement_scale("value", jnp.abs(value) * jnp.asarray(valid), state.gamma.dtype, lower=False)
     return _update_jit(state, cell, value, valid)
 
 

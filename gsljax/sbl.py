@@ -311,11 +311,13 @@ def in_units(post: Posterior, scale) -> Posterior:
 
 def data_scale(values, mask=None) -> jax.Array:
     """The measurement scale of a log: the largest ``|o|`` over the (unmasked) measurements, over the last
-    axis; 1 where there is none or all are zero (docs/model.md §5f). Positively homogeneous:
+    axis; 1 where there is none or all are zero (docs/model.md §5f); values below the dtype's smallest unit
+    (:func:`scale_range`, ~7e-16 in float32) count as zero. Positively homogeneous within that range:
     ``data_scale(c·o) = c·data_scale(o)`` for ``c > 0``."""
     a = jnp.abs(values)
     if mask is not None:
         a = jnp.where(mask, a, 0.0)
+    a = jnp.where(a >= scale_range(a.dtype)[0], a, 0.0)  # values too small to be a unit count as zero
     m = jnp.max(a, axis=-1, initial=0.0)
     return jnp.where(m > 0, m, 1.0)
 
@@ -376,14 +378,14 @@ def scale_range(dtype) -> tuple[float, float]:
     return float(fi.tiny) ** 0.4, float(fi.max) ** 0.4
 
 
-def check_measurement_scale(name: str, magnitude, dtype) -> None:
+def check_measurement_scale(name: str, magnitude, dtype, lower: bool = True) -> None:
     """Raises ``ValueError`` when a concrete measurement scale (largest ``|o|``, 0 for none) is one
-    ``dtype`` cannot carry: its variances would overflow or underflow."""
+    ``dtype`` cannot carry: its variances would overflow or (``lower``) underflow."""
     if not is_concrete(magnitude):
         return
     m = np.asarray(magnitude, np.float64)
     lo, hi = scale_range(dtype)
-    bad = (m > hi) | ((m > 0) & (m < lo))
+    bad = (m > hi) | ((m > 0) & (m < lo) & lower)
     if m.size and bad.any():
         worst = float(m[bad].flat[0])
         raise ValueError(

@@ -135,15 +135,32 @@ def test_variances_are_never_negative_and_respect_their_floor():
 
 @pytest.mark.parametrize("value", [1e20, 1e-20, 3e15])
 def test_measurements_the_dtype_cannot_carry_are_refused(value):
-    # Was: values >= ~1e20 gave all-NaN posteriors. Their variances (~value²) overflow float32.
+    # Was: values >= ~1e20 gave all-NaN posteriors. Their variances (~value²) overflow float32; a log whose
+    # largest value is below ~7e-16 would make a unit whose variances underflow.
     with pytest.raises(ValueError, match="outside what float32 can carry"):
         inverse.estimate(jnp.array([[1, 1]]), jnp.array([value]), jnp.zeros(2), SHAPE)
-    with pytest.raises(ValueError, match="outside what float32 can carry"):
-        inverse.update(inverse.init(jnp.zeros(2), SHAPE), jnp.array([1, 1]), value)
     with pytest.raises(ValueError, match="scale"):
         inverse.init(jnp.zeros(2), SHAPE, scale=value)
+    if value > 1:
+        with pytest.raises(ValueError, match="outside what float32 can carry"):
+            inverse.update(inverse.init(jnp.zeros(2), SHAPE), jnp.array([1, 1]), value)
     lo, hi = sbl.scale_range(jnp.float32)
     assert lo < 1e-15 and hi > 1e15  # the documented range covers 1e-6 .. 1e6 with room
+
+
+def test_a_reading_of_almost_nothing_sets_no_unit():
+    # Was (found by the soak of the data's unit): a first reading of 2e-20 far upwind became the unit, and
+    # the variances (unit² = 4e-40) underflowed to 0. Such a value is kept, but does not set the unit.
+    state = inverse.init(jnp.array([0.2, -1.9]), SHAPE)
+    state = inverse.update(state, jnp.array([0, 6]), 2e-20)
+    assert float(state.scale) == 0.0 and float(state.post.f_var.min()) > 0
+    for t, v in enumerate((0.3, 0.7, 0.5)):
+        state = inverse.update(state, jnp.array([3, t]), v)
+    assert float(state.scale) == pytest.approx(0.7) and float(state.post.f_var.min()) > 0
+    cells = jnp.array([[0, 6], [3, 0], [3, 1], [3, 2]])
+    one = inverse.estimate(cells, jnp.array([2e-20, 0.3, 0.7, 0.5]), jnp.array([0.2, -1.9]), SHAPE)
+    ref = inverse.estimate(cells, jnp.array([2e-20, 0.3, 0.7, 0.5]), jnp.array([0.2, -1.9]), SHAPE, scale=0.7)
+    np.testing.assert_array_equal(one.f_var, ref.f_var)
 
 
 def test_a_bad_scale_is_refused():
@@ -303,3 +320,32 @@ def test_the_environment_is_equivariant_to_the_strength_unit():
     np.testing.assert_allclose(obs1, obs0, rtol=1e-4, atol=1e-5)
     for k in FIELDS:
         assert rel_err(getattr(p1, k) / (1e3 if k.endswith("mean") else 1e6), getattr(p0, k)) < 1e-4, k
+
+
+# --- The command lines: one-line errors (exit code 2) before any work ---------------------------------
+
+
+def test_cli_user_mistakes_are_one_line_errors(tmp_path, capsys):
+    from gsljax import evaluate, train
+
+    bad_yaml = tmp_path / "bad.yaml"
+    bad_yaml.write_text("lr: [1, 2\n")
+    blocked = tmp_path / "file"
+    blocked.write_text("")  # a file where a directory is needed
+    cases = [
+        (train.main, ["--seeds", "0"], "--seeds: must be >= 1"),  # was: silently one seed
+        (train.main, ["--config", str(bad_yaml)], "not valid YAML at line 2"),
+        (train.main, ["--config", str(tmp_path / "none.yaml")], "cannot read the config"),
+        (train.main, ["--set", "lr="], "TrainConfig.lr: expected a number"),
+        (train.main, ["--out", str(blocked / "run")], "--out: cannot write to"),
+        # Was: a traceback, and only after the whole rollout.
+        (evaluate.main, ["--policy", "random", "--out", str(blocked / "r.json")], "--out: cannot write to"),
+        (evaluate.main, ["--policy", "random", "--out", str(tmp_path)], "is a directory"),
+        (evaluate.main, ["--checkpoint", str(tmp_path)], "no config.yaml"),
+    ]
+    for main, args, msg in cases:
+        with pytest.raises(SystemExit) as exit_info:
+            main(args + ["--quiet"])
+        err = capsys.readouterr().err
+        assert exit_info.value.code == 2 and msg in err, (args, err)
+        assert "Traceback" not in err and len(err.strip().splitlines()[-1]) < 400
