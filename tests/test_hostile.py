@@ -157,10 +157,9 @@ def test_a_reading_of_almost_nothing_sets_no_unit():
     for t, v in enumerate((0.3, 0.7, 0.5)):
         state = inverse.update(state, jnp.array([3, t]), v)
     assert float(state.scale) == pytest.approx(0.7) and float(state.post.f_var.min()) > 0
-    cells = jnp.array([[0, 6], [3, 0], [3, 1], [3, 2]])
-    one = inverse.estimate(cells, jnp.array([2e-20, 0.3, 0.7, 0.5]), jnp.array([0.2, -1.9]), SHAPE)
-    ref = inverse.estimate(cells, jnp.array([2e-20, 0.3, 0.7, 0.5]), jnp.array([0.2, -1.9]), SHAPE, scale=0.7)
-    np.testing.assert_array_equal(one.f_var, ref.f_var)
+    # The one-shot unit likewise: the largest value that can be a unit.
+    assert float(sbl.data_scale(jnp.array([2e-20, 0.3, 0.7, 0.5]))) == pytest.approx(0.7)
+    assert float(sbl.data_scale(jnp.array([2e-20, 0.0]))) == 1.0
 
 
 def test_a_bad_scale_is_refused():
@@ -349,3 +348,21 @@ def test_cli_user_mistakes_are_one_line_errors(tmp_path, capsys):
         err = capsys.readouterr().err
         assert exit_info.value.code == 2 and msg in err, (args, err)
         assert "Traceback" not in err and len(err.strip().splitlines()[-1]) < 400
+
+
+def test_batch_mismatches_name_the_arguments():
+    # Was: "Incompatible shapes for broadcasting" naming no argument.
+    from gsljax import metrics
+
+    cases = [
+        (lambda: forward.solve(jnp.zeros((3, 5, 5)), jnp.zeros((4, 2))), r"u and wind: batch shapes \(3,\)"),
+        (lambda: metrics.emd(jnp.ones((3, 5, 5)), jnp.ones((4, 5, 5))), r"u_est and u_true: batch shapes"),
+        (lambda: inverse.estimate(jnp.zeros((3, 2, 2), int), jnp.zeros((3, 2)), jnp.zeros((4, 2)), (5, 5)),
+         r"cells and wind: batch shapes"),
+        (lambda: inverse.estimate(jnp.zeros((3, 2, 2), int), jnp.zeros((3, 2)), jnp.zeros((3, 2)), (5, 5),
+                                  gamma=jnp.ones((4, 5, 5))), r"gamma: shape \(4, 5, 5\) does not broadcast"),
+        (lambda: inverse.init(jnp.zeros((3, 2)), (5, 5), scale=jnp.ones(4)), r"scale: shape \(4,\) does not broadcast"),
+    ]  # fmt: skip
+    for make, msg in cases:
+        with pytest.raises(ValueError, match=msg):
+            make()
