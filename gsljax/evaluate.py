@@ -218,7 +218,7 @@ def summarise(name: str, roll: dict, t_max: int, seed: int, config: EnvConfig, *
     Episodes whose model state went non-finite are counted (``nonfinite_episodes``), never averaged in:
     then each score's ``mean`` is NaN and ``finite_mean``/``finite_se`` summarise the other episodes."""
     t_end = jnp.asarray(roll["t_end"])
-    broken = np.asarray(roll.get("nonfinite", np.zeros(roll["t_end"].shape, bool)))
+    broken = np.asarray(roll["nonfinite"])
     result = {"policy": name, "episodes": int(roll["t_end"].size), "seed": seed}
     result["nonfinite_episodes"] = int(broken.sum())
     per_step = {}

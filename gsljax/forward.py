@@ -9,7 +9,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from gsljax.grid import OFFSETS, Boundary, check_field, check_wind, shift
+from gsljax.grid import OFFSETS, Boundary, broadcast_batch, check_field, check_wind, shift
 from gsljax.linalg import inverse_no_pivot
 
 
@@ -204,13 +204,7 @@ def solve(u, wind, *, boundary="dirichlet") -> jax.Array:
     b = Boundary.parse(boundary)
     u = check_field("u", u)
     w = check_wind(wind, b)
-    try:
-        batch = jnp.broadcast_shapes(u.shape[:-2], w.shape[:-1])
-    except ValueError:
-        raise ValueError(
-            f"u and wind: batch shapes {u.shape[:-2]} (u {u.shape}) and {w.shape[:-1]} (wind {w.shape}) "
-            "do not broadcast"
-        ) from None
+    batch = broadcast_batch(("u", u.shape, 2), ("wind", w.shape, 1))
     dtype = jnp.result_type(u.dtype, w.dtype)
     u = jnp.broadcast_to(u, batch + u.shape[-2:]).astype(dtype)
     w = jnp.broadcast_to(w, batch + (2,)).astype(dtype)

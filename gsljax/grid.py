@@ -93,6 +93,19 @@ def is_concrete(x) -> bool:
     return not isinstance(x, jax.core.Tracer)
 
 
+def broadcast_batch(first: tuple[str, tuple, int], second: tuple[str, tuple, int]) -> tuple[int, ...]:
+    """The broadcast batch shape of two arrays, each given as ``(name, shape, trailing)`` with ``trailing``
+    core dimensions after the batch; a ``ValueError`` naming both arguments when they do not broadcast."""
+    (na, sa, ka), (nb, sb, kb) = first, second
+    ba, bb = tuple(sa[: len(sa) - ka]), tuple(sb[: len(sb) - kb])
+    try:
+        return jnp.broadcast_shapes(ba, bb)
+    except ValueError:
+        raise ValueError(
+            f"{na} and {nb}: batch shapes {ba} ({na} {tuple(sa)}) and {bb} ({nb} {tuple(sb)}) do not broadcast"
+        ) from None
+
+
 def check_finite(name: str, x) -> None:
     """Raises ``ValueError`` if a concrete array holds NaN or inf (tracers are left alone)."""
     if is_concrete(x):

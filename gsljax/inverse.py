@@ -16,6 +16,7 @@ import jax.numpy as jnp
 from gsljax.forward import stencil
 from gsljax.grid import (
     Boundary,
+    broadcast_batch,
     check_cells,
     check_finite,
     check_shape,
@@ -163,13 +164,7 @@ def estimate(
     b = Boundary.parse(boundary)
     cells, values, mask = _check_measurements(cells, values, mask, shape)
     w = check_wind(wind, b)
-    try:
-        batch = jnp.broadcast_shapes(cells.shape[:-2], w.shape[:-1])
-    except ValueError:
-        raise ValueError(
-            f"cells and wind: batch shapes {cells.shape[:-2]} (cells {cells.shape}) and {w.shape[:-1]} "
-            f"(wind {w.shape}) do not broadcast"
-        ) from None
+    batch = broadcast_batch(("cells", cells.shape, 2), ("wind", w.shape, 1))
     dtype = jnp.result_type(values.dtype, w.dtype)
     t = cells.shape[-2]
     cells = jnp.broadcast_to(cells, batch + (t, 2))

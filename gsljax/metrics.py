@@ -10,7 +10,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from gsljax.config import convert_fields
-from gsljax.grid import check_field, check_positive, is_concrete
+from gsljax.grid import broadcast_batch, check_field, check_positive, is_concrete
 from gsljax.linalg import solve_spd_unrolled
 
 # Sinkhorn settings, chosen against POT's exact solver (benchmarks/emd.py, README "Model choices"):
@@ -281,13 +281,7 @@ def emd(
     """
     u_est = check_field("u_est", u_est)
     u_true = check_field("u_true", u_true, u_est.shape[-2:])
-    try:
-        batch = jnp.broadcast_shapes(u_est.shape[:-2], u_true.shape[:-2])
-    except ValueError:
-        raise ValueError(
-            f"u_est and u_true: batch shapes {u_est.shape[:-2]} (u_est {u_est.shape}) and {u_true.shape[:-2]} "
-            f"(u_true {u_true.shape}) do not broadcast"
-        ) from None
+    batch = broadcast_batch(("u_est", u_est.shape, 2), ("u_true", u_true.shape, 2))
     u_est = jnp.broadcast_to(u_est, batch + u_est.shape[-2:])
     u_true = jnp.broadcast_to(u_true, batch + u_est.shape[-2:]).astype(u_est.dtype)
     shorthand = {"solver": solver, "epsilon": epsilon, "iterations": iterations}

@@ -97,14 +97,13 @@ def run(
     primary = jax.process_index() == 0
     writer = _tensorboard_writer(out) if tensorboard and primary else None
 
-    ckpt = Checkpoints(out / "checkpoints") if (out / "checkpoints").is_dir() else None
-    if not resume and ckpt is not None and ckpt.latest() is not None:
+    out.mkdir(parents=True, exist_ok=True)
+    ckpt = Checkpoints(out / "checkpoints")
+    if not resume and ckpt.latest() is not None:
         raise ValueError(f"--out: {out} already holds a run; continue it with --resume {out} or pick another --out")
     if not resume and (out / "config.yaml").exists():
         print(f"note: {out} holds a run stopped before its first checkpoint; starting it afresh")
-    out.mkdir(parents=True, exist_ok=True)
     init, update_chunk = make_chunks(config)
-    ckpt = Checkpoints(out / "checkpoints")
     keys = jnp.stack([jax.random.PRNGKey(config.seed + i) for i in range(config.seeds)])
     if config.seeds > 1:  # seeds side by side: the same update, vmapped
         init, update_chunk = jax.jit(jax.vmap(init)), jax.jit(jax.vmap(update_chunk))

@@ -31,7 +31,7 @@ from gsljax.batching import where_apply
 from gsljax.config import convert_fields
 from gsljax.env.observations import OBSERVATIONS
 from gsljax.env.rewards import REWARDS, StepInfo
-from gsljax.grid import MOVES, cell_mask, check_positive
+from gsljax.grid import MOVES, cell_mask, check_positive, is_concrete
 
 # Actions (the paper's four moves): 0 = +x, 1 = -x, 2 = +y, 3 = -y (gsljax.grid.MOVES).
 NUM_ACTIONS = 4
@@ -116,7 +116,7 @@ class EnvParams:
         ``noise_std < 0``, ``lower_bound <= 0``); traced values (inside ``jit``/``vmap``) pass unchecked."""
         for name in ("mf_baseline", "lower_bound", "leave_penalty", "noise_std"):
             v = getattr(self, name)
-            if isinstance(v, jax.core.Tracer):
+            if not is_concrete(v):
                 continue
             a = np.asarray(v)
             if not (np.issubdtype(a.dtype, np.floating) or np.issubdtype(a.dtype, np.integer)) or a.dtype == bool:
@@ -133,7 +133,7 @@ class EnvParams:
 def check_action(action) -> jax.Array:
     """A concrete action must be an integer in ``{0, 1, 2, 3}`` (``ValueError`` otherwise); a traced one is
     passed on (the step clamps it into range and flags it in ``info["invalid_action"]``)."""
-    if isinstance(action, jax.core.Tracer):
+    if not is_concrete(action):
         return action.astype(jnp.int32) if jnp.issubdtype(action.dtype, jnp.integer) else action
     try:
         n = np.asarray(action)
