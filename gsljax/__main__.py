@@ -3,14 +3,28 @@
 from __future__ import annotations
 
 import argparse
+import functools
 import time
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
-from gsljax import cache, inverse, metrics, scenario
+from gsljax import cache, devices, inverse, metrics, scenario
 from gsljax import config as config_lib
+
+
+def _demo(keys_s, keys_w, *, sc_cfg, sbl_cfg, steps):
+    """One program: scenarios, random walks, their measurements, the one-shot estimate and its scores."""
+    n = keys_s.shape[0]
+    scen = jax.vmap(scenario.sample, in_axes=(0, None))(keys_s, sc_cfg)
+    walks = jax.vmap(scenario.random_walk, in_axes=(0, 0, None, None))(keys_w, scen.start, steps, sc_cfg.shape)
+    values = scen.f[jnp.arange(n)[:, None], walks[..., 0], walks[..., 1]]
+    post = inverse.estimate(walks, values, scen.wind, sc_cfg.shape, config=sbl_cfg)
+    emd = metrics.emd(post.u_mean, scen.u)
+    rel = metrics.l2_error(post.f_mean, scen.f) / metrics.l2_error(jnp.zeros_like(scen.f), scen.f)
+    prior = metrics.emd(jnp.zeros_like(scen.u), scen.u)  # no information: uniform estimate
+    return emd, rel, prior
 
 
 def main(argv=None):
@@ -34,23 +48,19 @@ def main(argv=None):
     sc_cfg, sbl_cfg = cfgs["scenario"], cfgs["inverse"]
     if inverse.enable_float64_if_needed(sc_cfg.shape):
         print(f"note: {sc_cfg.shape[0]}x{sc_cfg.shape[1]} needs the inverse model in float64; running in float64")
+    devices.use_cpu_cores()  # before anything touches a device
+    fn = functools.partial(_demo, sc_cfg=sc_cfg, sbl_cfg=sbl_cfg, steps=args.steps)
+    run = cache.program("demo", fn, static=(sc_cfg, sbl_cfg, args.steps))
     k_s, k_w = jax.random.split(jax.random.PRNGKey(args.seed))
-    scen = jax.vmap(scenario.sample, in_axes=(0, None))(jax.random.split(k_s, args.scenarios), sc_cfg)
-    walks = jax.vmap(scenario.random_walk, in_axes=(0, 0, None, None))(
-        jax.random.split(k_w, args.scenarios), scen.start, args.steps, sc_cfg.shape
-    )
-    values = scen.f[jnp.arange(args.scenarios)[:, None], walks[..., 0], walks[..., 1]]
+    keys = devices.shard_batch((jax.random.split(k_s, args.scenarios), jax.random.split(k_w, args.scenarios)))
     t0 = time.perf_counter()
-    post = jax.block_until_ready(inverse.estimate(walks, values, scen.wind, sc_cfg.shape, config=sbl_cfg))
+    emd, rel, prior = (np.asarray(a) for a in run(*keys))
     dt = time.perf_counter() - t0
-    emd = np.asarray(metrics.emd(post.u_mean, scen.u))
-    rel = np.asarray(metrics.l2_error(post.f_mean, scen.f) / metrics.l2_error(jnp.zeros_like(scen.f), scen.f))
-    prior = np.asarray(metrics.emd(jnp.zeros_like(scen.u), scen.u))  # no information: uniform estimate
     se = metrics.standard_error
     print(
         f"{args.scenarios} scenarios on {sc_cfg.shape[0]}x{sc_cfg.shape[1]}, {args.steps} random-walk measurements each"
     )
-    print(f"  SBL estimate ({sbl_cfg.iterations} iterations, incl. compile): {dt:.2f} s")
+    print(f"  scenarios, SBL estimate ({sbl_cfg.iterations} iterations) and scores, incl. compile: {dt:.2f} s")
     print(f"  EMD(u_hat, u)        {emd.mean():.3f} ± {se(emd):.3f} cells   (uniform guess: {prior.mean():.3f})")
     print(f"  ||f_hat - f|| / ||f|| {rel.mean():.3f} ± {se(rel):.3f}")
 

@@ -52,6 +52,7 @@ def _policy(config: TrainConfig, deterministic: bool):
             return jnp.argmax(logits).astype(jnp.int32)
         return jax.random.categorical(key, logits).astype(jnp.int32)
 
+    act.program_key = repr(("agent", config, deterministic))  # all it computes (gsljax.cache may store it)
     return act
 
 

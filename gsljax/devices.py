@@ -1,4 +1,4 @@
-"""Device placement for training: the environment batch split over every device, and several processes.
+"""Device placement: a batch split over every device (training, evaluation, the demo), and several processes.
 
 One process with several devices, or several processes (``python -m gsljax.train --distributed``, one per
 host), run the same SPMD update: the environment batch is sharded along its leading axis, parameters and
@@ -10,6 +10,7 @@ from __future__ import annotations
 import os
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 
 
@@ -64,3 +65,72 @@ def initialize(coordinator: str | None, num_processes: int | None, process_id: i
     if "JAX_CPU_COLLECTIVES_IMPLEMENTATION" not in os.environ:
         jax.config.update("jax_cpu_collectives_implementation", "gloo")
     jax.distributed.initialize(coordinator, num_processes, process_id)
+
+
+CPU_DEVICES_VAR = "GSLJAX_CPU_DEVICES"
+
+
+def use_cpu_cores() -> int | None:
+    """Lets JAX see one CPU device per core (``jax_num_cpu_devices``), so that :func:`shard_batch` can run a
+    batch on every core (XLA runs one CPU program on about one core). For the CLIs, before anything touches
+    a device; ``$GSLJAX_CPU_DEVICES`` sets the number (``1``: as JAX's default). Left as it is when the user
+    already chose (``JAX_NUM_CPU_DEVICES`` or ``--xla_force_host_platform_device_count``) or JAX has already
+    started. Returns the number set, or ``None``.
+
+    Raises:
+        ValueError: ``$GSLJAX_CPU_DEVICES`` is not an integer >= 1.
+    """
+    value = os.environ.get(CPU_DEVICES_VAR)
+    if value not in (None, ""):
+        try:
+            count = int(value)
+        except ValueError:
+            count = 0
+        if count < 1:
+            raise ValueError(f"${CPU_DEVICES_VAR}: must be an integer >= 1, got {value!r}")
+    elif "JAX_NUM_CPU_DEVICES" in os.environ or "force_host_platform_device_count" in os.environ.get("XLA_FLAGS", ""):
+        return None
+    else:
+        count = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
+    try:
+        jax.config.update("jax_num_cpu_devices", count)
+    except RuntimeError:  # JAX already runs (e.g. a CLI's main() called from a script): keep its devices
+        return None
+    return count
+
+
+def _mesh(n: int):
+    """A 1-D mesh of the most local devices that split a batch of ``n`` evenly (``None``: one device)."""
+    local = jax.local_devices()
+    count = max(d for d in range(1, len(local) + 1) if n % d == 0)
+    if count == 1 or jax.process_count() > 1:
+        return None
+    from jax.sharding import Mesh
+
+    return Mesh(np.array(local[:count]), ("batch",))
+
+
+def shard_batch(tree, size: int | None = None):
+    """``tree`` placed over this process's devices: leaves whose leading axis is the batch (``size``, default
+    the first leaf's) split along it over the most devices that divide it evenly, the others replicated.
+    One device (or a batch no device count divides): returned unchanged. Results do not depend on it;
+    putting a tree already placed so is free."""
+    leaves = jax.tree.leaves(tree)
+    n = leaves[0].shape[0] if size is None and leaves else size
+    mesh = _mesh(n) if leaves else None
+    if mesh is None:
+        return tree
+    from jax.sharding import NamedSharding, PartitionSpec
+
+    batch, repl = NamedSharding(mesh, PartitionSpec("batch")), NamedSharding(mesh, PartitionSpec())
+    return jax.tree.map(lambda x: jax.device_put(x, batch if jnp.ndim(x) and x.shape[0] == n else repl), tree)
+
+
+def replicate(tree, size: int):
+    """``tree`` replicated over the devices :func:`shard_batch` splits a batch of ``size`` over."""
+    mesh = _mesh(size)
+    if mesh is None:
+        return tree
+    from jax.sharding import NamedSharding, PartitionSpec
+
+    return jax.device_put(tree, NamedSharding(mesh, PartitionSpec()))

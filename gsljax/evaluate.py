@@ -27,7 +27,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from gsljax import agent, cache, inverse, metrics, policies
+from gsljax import agent, cache, devices, inverse, metrics, policies
 from gsljax import config as config_lib
 from gsljax.actor_critic import TrainConfig
 from gsljax.env import EnvConfig, EnvParams, GasSourceEnv
@@ -69,13 +69,8 @@ def _frozen(alive, new, old):
     return jax.tree.map(lambda a, b: jnp.where(alive.reshape(alive.shape + (1,) * (a.ndim - 1)), a, b), new, old)
 
 
-@functools.cache
-def make_rollout(env: GasSourceEnv, policy: Callable, chunk: int, emd: metrics.EMDOptions = metrics.SCORES):
-    """Jitted ``start(keys, params)`` and ``advance(carry, t0, params, policy_params)``: ``chunk`` steps of
-    every episode per call. ``policy(key, obs, state, policy_params)``; ``policy_params`` (e.g. network
-    weights) is traced, so new weights never recompile. ``emd``: how ``e_source`` is computed (the scores'
-    convention: OTT Sinkhorn). Memoised: equal environments (equal configs) with the same policy function
-    share one compiled rollout."""
+def _rollout_steps(env: GasSourceEnv, policy: Callable, emd: metrics.EMDOptions):
+    """``start(keys, params) -> (carry, first)`` and ``one(carry, t, params, policy_params)``, untraced."""
     errors = jax.vmap(functools.partial(_errors, emd=emd))
 
     def start(key, params):
@@ -118,14 +113,57 @@ def make_rollout(env: GasSourceEnv, policy: Callable, chunk: int, emd: metrics.E
         }
         return carry, {k: last[k] for k in ("e_source", "e_con", "pos")}
 
-    start = jax.jit(start)
+    return start, one
 
-    @jax.jit
-    def advance(carry, t0, params, policy_params):
-        steps = jnp.asarray(t0, jnp.int32) + jnp.arange(chunk, dtype=jnp.int32)
-        return jax.lax.scan(lambda c, t: one(c, t, params, policy_params), carry, steps)
 
-    return start, advance
+_FIRST = ("e_source", "e_con", "pos")
+
+
+def _outcome(carry):  # what rollout() reads from the final carry
+    return carry["t_end"], carry["left"], carry["broken"], carry["last"]["u_mean"][0], carry["last"]["f_var"][0]
+
+
+@functools.cache
+def make_rollout(env: GasSourceEnv, policy: Callable, chunk: int, emd: metrics.EMDOptions, params_tree):
+    """``start(keys, params_leaves) -> (carry_leaves, first, u_true0)`` and ``advance(carry_leaves, t0,
+    params_leaves, policy_params) -> (carry_leaves, ys, outcome)``: ``chunk`` steps of every episode of
+    ``policy(key, obs, state, policy_params)`` per call, ``e_source`` by ``emd``. Memoised: equal
+    environments with the same policy share one compiled rollout; new weights never recompile. Flat lists
+    of arrays in and out, so :func:`gsljax.cache.program` can store the programs when ``policy`` has a
+    ``program_key`` (all gsljax-built policies do): a later process runs them without tracing."""
+    start, one = _rollout_steps(env, policy, emd)
+    carry_tree = {}
+
+    def start_flat(keys, params_leaves):
+        carry, first = start(keys, params_tree.unflatten(params_leaves))
+        leaves, carry_tree["tree"] = jax.tree.flatten(carry)
+        return leaves, tuple(first[k] for k in _FIRST), carry["state"].scenario.u[0]
+
+    def advance_flat(leaves, t0, params_leaves, pp_leaves, pp_tree):
+        if "tree" not in carry_tree:  # the start program came from the store: trace it for the carry's tree
+            n = leaves[0].shape[0] if leaves[0].ndim else leaves[1].shape[0]
+            jax.eval_shape(start_flat, jax.ShapeDtypeStruct((n, 2), jnp.uint32), params_leaves)
+        carry = carry_tree["tree"].unflatten(leaves)
+        params, pp = params_tree.unflatten(params_leaves), pp_tree.unflatten(pp_leaves)
+        steps = t0 + jnp.arange(chunk, dtype=jnp.int32)
+        carry, ys = jax.lax.scan(lambda c, t: one(c, t, params, pp), carry, steps)
+        return jax.tree.leaves(carry), tuple(ys[k] for k in _FIRST), _outcome(carry)
+
+    key = getattr(policy, "program_key", None)
+    static = None if key is None else (env.config, key, chunk, emd, str(params_tree))
+    start_p = cache.program("rollout_start", start_flat, static=static)
+    advance_programs = {}
+
+    def advance(leaves, t0, params_leaves, pp):
+        pp_leaves, pp_tree = jax.tree.flatten(pp)
+        prog = advance_programs.get(pp_tree)
+        if prog is None:
+            fn = functools.partial(advance_flat, pp_tree=pp_tree)
+            st = None if static is None else (*static, str(pp_tree))
+            prog = advance_programs[pp_tree] = cache.program("rollout_advance", fn, static=st)
+        return prog(leaves, jnp.asarray(t0, jnp.int32), params_leaves, pp_leaves)
+
+    return start_p, advance
 
 
 def rollout(
@@ -168,42 +206,46 @@ def rollout(
     chunk = max(1, min(chunk, t_max))
     if policy_params is None:
         policy = _ignore_params(policy)
-    start, advance = make_rollout(env, policy, chunk, emd)  # memoised: compiled once per (env, policy)
-    keys = jax.random.split(episode_keys(seed), episodes)
-    carry, first = start(keys, params)
-    scen0 = jax.tree.map(lambda a: np.asarray(a[0]), carry["state"].scenario)
-    out = [jax.tree.map(lambda a: np.asarray(a)[None], first)]
+    params_leaves, params_tree = jax.tree.flatten(devices.replicate(params, episodes))
+    start, advance = make_rollout(env, policy, chunk, emd, params_tree)  # memoised per (env, policy)
+    keys = devices.shard_batch(jax.random.split(episode_keys(seed), episodes))  # every core; same results
+    carry, first, u0 = start(keys, params_leaves)
+    carry = devices.shard_batch(carry, episodes)  # placed as advance returns it: one program for every call
+    pp = devices.replicate(policy_params, episodes)
+    out = [{k: np.asarray(v)[None] for k, v in zip(_FIRST, first, strict=True)}]
     bar = _progress(t_max, progress, f"{episodes} episodes")
     t = 1
     while t <= t_max:
-        carry, ys = advance(carry, t, params, policy_params)
+        carry, ys, outcome = advance(carry, t, params_leaves, pp)
         n = min(chunk, t_max - t + 1)
-        out.append({k: np.asarray(v)[:n] for k, v in ys.items()})
+        out.append({k: np.asarray(v)[:n] for k, v in zip(_FIRST, ys, strict=True)})
         t += chunk
         bar.update(n)
     bar.close()
     ys = {k: np.concatenate([o[k] for o in out], 0).swapaxes(0, 1) for k in out[0]}
+    t_end, left, broken, u_mean0, f_var0 = (np.asarray(a) for a in outcome)
+    example = {"u_true": np.asarray(u0), "u_mean": u_mean0, "f_var": f_var0, "t_end": int(t_end[0])}
     return {
         "e_source": ys["e_source"],
         "e_con": ys["e_con"],
         "pos": ys["pos"],
-        "t_end": np.asarray(carry["t_end"]),
-        "left_grid": np.asarray(carry["left"]),
-        "nonfinite": np.asarray(carry["broken"]),
-        "example": {
-            "u_true": scen0.u,
-            "u_mean": np.asarray(carry["last"]["u_mean"][0]),
-            "f_var": np.asarray(carry["last"]["f_var"][0]),
-            "t_end": int(carry["t_end"][0]),
-            "pos": ys["pos"][0],
-        },
+        "t_end": t_end,
+        "left_grid": left,
+        "nonfinite": broken,
+        "example": {**example, "pos": ys["pos"][0]},
     }
 
 
 @functools.cache
 def _ignore_params(policy):
     """``policy(key, obs, state)`` as ``policy(key, obs, state, params)`` (one wrapper per policy)."""
-    return lambda k, o, s, pp: policy(k, o, s)
+
+    def wrapped(k, o, s, pp):
+        return policy(k, o, s)
+
+    if getattr(policy, "program_key", None) is not None:
+        wrapped.program_key = policy.program_key
+    return wrapped
 
 
 def _progress(total, enabled, desc):
@@ -333,6 +375,7 @@ def main(argv=None):
     emd = metrics.EMDOptions(args.emd_solver)
     try:
         cache.enable()
+        devices.use_cpu_cores()  # before anything touches a device
         if Path(args.out).is_dir():
             raise ValueError(f"--out: {args.out} is a directory; give the JSON file's path")
         config_lib.check_output_dir(Path(args.out).parent, "--out")  # before the rollouts, not after

@@ -105,6 +105,7 @@ def oracle_policy(config: EnvConfig):
 
 
 POLICIES = {"random": random_policy, "greedy": greedy_policy, "oracle": oracle_policy}
+_BUILT_IN = dict(POLICIES)  # a policy registered by a user is never stored (its code is not gsljax's)
 
 
 def make(name: str, config: EnvConfig, **options):
@@ -134,5 +135,9 @@ def make(name: str, config: EnvConfig, **options):
 
 @functools.cache
 def _make(name, config, options):
-    # One function object per (policy, config, options): jitted rollouts of it are compiled once.
-    return POLICIES[name](config, **dict(options))
+    # One function object per (policy, config, options): jitted rollouts of it are compiled once. Its
+    # program_key says all it computes, so gsljax.cache may store programs built on it.
+    fn = POLICIES[name](config, **dict(options))
+    if POLICIES[name] is _BUILT_IN.get(name):
+        fn.program_key = repr((name, config, options))
+    return fn

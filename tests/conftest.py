@@ -94,3 +94,12 @@ def tiny_run(tmp_path_factory):
     out = tmp_path_factory.mktemp("tiny") / "run"
     runner = train.run(cfg, out, progress=False)
     return cfg, runner, out
+
+
+@pytest.fixture(autouse=True)
+def _no_program_store_across_tests():
+    """A CLI's ``main()`` run in this process turns on gsljax.cache's program store; it stays within that test."""
+    yield
+    from gsljax import cache
+
+    cache.disable_programs()
