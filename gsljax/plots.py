@@ -68,6 +68,30 @@ def example_episode(example: dict, path: str | Path, title: str = "") -> None:
     plt.close(fig)
 
 
+def replay_map(est, log, area, path: str | Path) -> None:
+    """A replayed log in metres: ``E[f]`` with the measured points, ``sd(f)``, and the source map ``E[q]``
+    with the candidate sources (``est`` from :func:`gsljax.replay.estimate`)."""
+    plt = _plt()
+    fig, axes = plt.subplots(1, 3, figsize=(13, 4), constrained_layout=True)
+    extent = (0.0, area.width, 0.0, area.height)
+    panels = (
+        (est.f_mean, "concentration E[f] (sensor unit) and readings", "viridis"),
+        (np.sqrt(np.maximum(est.f_var, 0.0)), "its standard deviation", "magma"),
+        (est.u_mean, "emission rate E[q] per cell (unit·m²/s)", "inferno"),
+    )
+    for ax, (field, title, cmap) in zip(axes, panels, strict=True):
+        im = ax.imshow(np.asarray(field).T, origin="lower", extent=extent, cmap=cmap)
+        fig.colorbar(im, ax=ax, shrink=0.85)
+        ax.set_title(title, fontsize=10)
+        ax.set_xlabel("x (m)")
+        ax.set_ylabel("y (m)")
+    axes[0].plot(log.x, log.y, ".", color="w", ms=2, alpha=0.6)
+    for s in est.sources:
+        axes[2].plot(s["x"], s["y"], "c+", ms=12, mew=2)
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
 def learning_curve(metrics_csv: str | Path, path: str | Path, reference: dict | None = None) -> None:
     """Training curves from ``metrics.csv``: mean episode return and the running ``E_source`` per env step.
 

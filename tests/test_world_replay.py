@@ -1,0 +1,152 @@
+"""World units (gsljax.world) and the replay of a measurement log (gsljax.replay)."""
+
+import json
+
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from gsljax import forward, inverse, replay
+from gsljax.world import Area
+from tests.helpers import dense_sbl, rel_err
+
+AREA = Area(45.0, 30.0, (9, 6))  # 5 m square cells on a non-square grid
+
+
+def test_units_against_a_hand_computed_case():
+    assert AREA.cell_size == 5.0 and AREA.shape == (9, 6)
+    pts = [[0.0, 0.0], [4.999, 5.0], [45.0, 30.0], [22.5, 17.2], [44.99, 0.01]]
+    assert AREA.cell_of(pts).tolist() == [[0, 0], [0, 1], [8, 5], [4, 3], [8, 0]]
+    xs, ys = AREA.centres()
+    np.testing.assert_allclose(xs, 2.5 + 5 * np.arange(9))
+    np.testing.assert_allclose(ys, 2.5 + 5 * np.arange(6))
+    assert AREA.centre((4, 3)) == (22.5, 17.5)
+    # v = w h / K: 1 m/s on 5 m cells with K = 10 m^2/s is 0.5 cells per model time unit.
+    np.testing.assert_allclose(AREA.model_wind([1.0, -0.5], 10.0), [0.5, -0.25])
+    np.testing.assert_allclose(AREA.rate(2.0, 10.0), 20.0)  # q = u K
+    np.testing.assert_allclose(AREA.model_strength(20.0, 10.0), 2.0)
+
+
+def test_the_model_in_cells_is_the_physical_equation_in_metres():
+    """-K ∇²f + w·∇f = s on an h-spaced grid, written out in metres, equals the cell model's A f = u with
+    v = w h / K and u = s h² / K (docs/model.md §9)."""
+    k, h, w = 3.0, AREA.cell_size, np.array([0.4, -0.2])
+    rng = np.random.default_rng(0)
+    f = rng.uniform(size=AREA.shape)
+    fp = np.pad(f, 1)  # Dirichlet: zero outside
+    lap = (fp[2:, 1:-1] + fp[:-2, 1:-1] + fp[1:-1, 2:] + fp[1:-1, :-2] - 4 * f) / h**2
+    grad = np.stack([(fp[2:, 1:-1] - fp[:-2, 1:-1]) / (2 * h), (fp[1:-1, 2:] - fp[1:-1, :-2]) / (2 * h)])
+    s = -k * lap + w[0] * grad[0] + w[1] * grad[1]
+    v = AREA.model_wind(w, k)
+    coef = np.asarray(forward.stencil(jnp.asarray(v), AREA.shape, xp=np), np.float64)
+    u = forward.apply_stencil(jnp.asarray(coef), jnp.asarray(f))
+    np.testing.assert_allclose(np.asarray(u), s * h**2 / k, rtol=1e-5, atol=1e-6)
+
+
+def test_bad_areas_points_and_winds_are_refused_clearly():
+    with pytest.raises(ValueError, match="cells must be square.*grid \\(9, 6\\)"):
+        Area(45.0, 31.0, (9, 6))
+    with pytest.raises(ValueError, match="area width"):
+        Area(-1.0, 30.0, (9, 6))
+    with pytest.raises(ValueError, match=r"point \(46, 3\) m lies outside the area \[0, 45\] x \[0, 30\]"):
+        AREA.cell_of([[1.0, 1.0], [46.0, 3.0]])
+    with pytest.raises(ValueError, match="must be finite"):
+        AREA.cell_of([np.nan, 1.0])
+    with pytest.raises(ValueError, match="above the model's limit 2; use cells of at most 2 m"):
+        AREA.model_wind([5.0, 0.0], 5.0)  # 5 m/s on 5 m cells with K = 5: v = 5
+    with pytest.raises(ValueError, match="diffusivity"):
+        AREA.model_wind([0.1, 0.0], 0.0)
+
+
+def _write(path, rows, header="t,x,y,value"):
+    path.write_text(header + "\n" + "\n".join(rows) + "\n")
+    return path
+
+
+@pytest.mark.parametrize(
+    "row, match",
+    [
+        ("3,1.0,2.0", "line 3: 3 fields where the header has 4"),
+        ("3,1.0,abc,0.2", "line 3: y = 'abc' is not a number"),
+        ("3,1.0,2.0,nan", "line 3: value = nan is not finite"),
+        ("3,1.0,2.0,inf", "line 3: value = inf is not finite"),
+        ("3,50.0,2.0,0.1", r"line 3: point \(50, 2\) m lies outside the area"),
+    ],
+)
+def test_bad_rows_are_refused_with_their_line_or_skipped(tmp_path, row, match):
+    log = _write(tmp_path / "log.csv", ["1,1.0,1.0,0.5", row, "", "4,2.0,2.0,0.25"])
+    with pytest.raises(ValueError, match=match):
+        replay.read_log(log, AREA)
+    got = replay.read_log(log, AREA, skip_bad=True)
+    assert got.value.tolist() == [0.5, 0.25] and got.lines.tolist() == [2, 5]
+    assert len(got.skipped) == 1 and got.skipped[0][0] == 3
+
+
+def test_headers_and_empty_logs(tmp_path):
+    with pytest.raises(ValueError, match=r"lacks \['value'\]"):
+        replay.read_log(_write(tmp_path / "a.csv", ["1,1,1,1"], header="t,x,y,conc"), AREA)
+    with pytest.raises(ValueError, match="empty log"):
+        replay.read_log(_write(tmp_path / "b.csv", [], header=""), AREA)
+    with pytest.raises(ValueError, match="no valid reading"):
+        replay.read_log(_write(tmp_path / "c.csv", []), AREA)
+    with pytest.raises(ValueError, match="cannot read"):
+        replay.read_log(tmp_path / "missing.csv", AREA)
+    # Columns in any order, extra columns ignored.
+    got = replay.read_log(_write(tmp_path / "d.csv", ["0.2,9,1.5,2.5,0"], header="value,wind,x,y,t"), AREA)
+    assert (got.x[0], got.y[0], got.value[0], got.t[0]) == (1.5, 2.5, 0.2, 0.0)
+
+
+SMALL = ["--set", "inverse.tau_s=20", "--set", "inverse.tau_m=200", "--set", "inverse.gamma0=1",
+         "--set", "inverse.iterations=6"]  # fmt: skip
+
+
+def test_replay_of_a_known_scenario_matches_the_dense_reference_and_estimate(tmp_path):
+    """A log of a known scenario (off-centre points, revisits, a non-square grid) replayed by the CLI gives
+    the float64 dense reference model of the same measurements, and `inverse.estimate` of them."""
+    k, wind = 4.0, np.array([0.3, 0.2])  # m^2/s, m/s
+    v = AREA.model_wind(wind, k)
+    u = np.zeros(AREA.shape)
+    u[3, 2], u[6, 4] = 1.0, 0.6
+    f = np.asarray(forward.solve(jnp.asarray(u), jnp.asarray(v)), np.float64)
+    rng = np.random.default_rng(1)
+    pts = rng.uniform([0, 0], [45, 30], size=(70, 2))
+    pts = np.concatenate([pts, pts[:15] + rng.uniform(-0.3, 0.3, (15, 2)).clip(0)])  # revisits
+    pts = np.clip(pts, 0, [45, 30])
+    cells = AREA.cell_of(pts)
+    values = f[cells[:, 0], cells[:, 1]] * 7.0  # a sensor unit 7x the model's
+    rows = [f"{0.5 * i},{float(p[0])!r},{float(p[1])!r},{float(values[i])!r}" for i, p in enumerate(pts)]
+    log = _write(tmp_path / "log.csv", rows)
+    out = tmp_path / "out"
+    replay.main([str(log), "--area", "45", "30", "--grid", "9", "6", "--wind", *map(str, wind),
+                 "--diffusivity", str(k), "--out", str(out), *SMALL])  # fmt: skip
+    got = np.load(out / "estimate.npz")
+    ref = dense_sbl(cells, values, v, AREA.shape, 1.0, 20.0, 200.0, 6, scale="auto")
+    assert rel_err(got["f_mean"], ref["f_mean"]) < 2e-3 and rel_err(got["f_var"], ref["f_var"]) < 2e-3
+    assert rel_err(got["u_mean"], k * ref["u_mean"]) < 2e-3 and rel_err(got["u_var"], k**2 * ref["u_var"]) < 2e-3
+    cfg = inverse.SBLConfig(tau_s=20.0, tau_m=200.0, gamma0=1.0, iterations=6)
+    post = inverse.estimate(jnp.asarray(cells), jnp.asarray(values), jnp.asarray(v), AREA.shape, config=cfg)
+    np.testing.assert_allclose(got["f_mean"], post.f_mean, rtol=1e-6)
+    np.testing.assert_allclose(got["u_mean"], k * np.asarray(post.u_mean), rtol=1e-6)
+    np.testing.assert_allclose(got["x"], AREA.centres()[0])
+    summary = json.loads((out / "sources.json").read_text())
+    assert summary["readings"] == 85 and summary["skipped"] == [] and summary["grid"] == [9, 6]
+    best = summary["sources"][0]
+    assert best["cell"] == [3, 2] and (best["x"], best["y"]) == (17.5, 12.5) and best["relative"] == 1.0
+    assert all(s["rate"] > 0 and s["rate_sd"] >= 0 for s in summary["sources"])
+    assert (out / "map.png").stat().st_size > 5000
+
+
+def test_replay_cli_refuses_bad_input_with_one_line(tmp_path, capsys):
+    log = _write(tmp_path / "log.csv", ["1,1.0,1.0,0.5", "2,1.0,99.0,0.5"])
+    base = [str(log), "--area", "45", "30", "--grid", "9", "6", "--wind", "0.1", "0", "--diffusivity", "2"]
+    for extra, match in (
+        (["--out", str(tmp_path / "o")], "line 3: point (1, 99) m lies outside"),
+        (["--out", str(tmp_path / "o"), "--grid", "9", "7"], "cells must be square"),
+        (["--out", str(tmp_path / "o"), "--wind", "3", "0"], "above the model's limit"),
+        (["--out", str(tmp_path / "o"), "--set", "inverse.tau_x=1"], "tau_x"),
+    ):
+        with pytest.raises(SystemExit):
+            replay.main(base + extra)
+        assert match in capsys.readouterr().err
+    summary = replay.main(base + ["--out", str(tmp_path / "o"), "--skip-bad", "--no-figure"] + SMALL)
+    assert summary["readings"] == 1 and summary["skipped"][0]["line"] == 3
