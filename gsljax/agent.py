@@ -52,6 +52,12 @@ def _policy(config: TrainConfig, deterministic: bool):
             return jnp.argmax(logits).astype(jnp.int32)
         return jax.random.categorical(key, logits).astype(jnp.int32)
 
+    def scores(key, obs, state, params):  # the logits: gsljax.mission masks them to the allowed moves
+        del key, state
+        return net.apply(params, networks.add_channel(obs, obs_ndim))[0]
+
+    act.scores = scores
+    act.deterministic = deterministic
     act.program_key = repr(("agent", config, deterministic))  # all it computes (gsljax.cache may store it)
     return act
 

@@ -2,7 +2,10 @@
 
 A policy is a pure function ``policy(key, obs, state) -> action`` of one environment (``jax.vmap`` it
 for a batch), with actions as in :mod:`gsljax.env` (0 = +x, 1 = -x, 2 = +y, 3 = -y). Build one with
-:func:`make` (a name in :data:`POLICIES` and its options).
+:func:`make` (a name in :data:`POLICIES` and its options). Random and Greedy also carry
+``policy.scores(key, obs, state) -> (4,)``, their preference for each move (the action is the best allowed
+one, ties broken at random: :func:`pick`), so that a caller can mask moves (:mod:`gsljax.mission`: blocked
+cells).
 """
 
 from __future__ import annotations
@@ -23,7 +26,7 @@ def _neighbours(pos, shape):
     return jnp.clip(target, 0, jnp.array(shape) - 1), inside
 
 
-def _pick(key, allowed, score=None):
+def pick(key, allowed, score=None):
     """Argmax of ``score`` over allowed actions, ties broken uniformly at random."""
     noise = jax.random.uniform(key, (4,))
     score = jnp.zeros(4) if score is None else score
@@ -50,8 +53,14 @@ def random_policy(config: EnvConfig, fallback: str = "any"):
         unvisited = inside & ~state.visited[cells[:, 0], cells[:, 1]]
         otherwise = jnp.ones(4, bool) if fallback == "any" else inside
         allowed = jnp.where(jnp.any(unvisited), unvisited, otherwise)
-        return _pick(key, allowed)
+        return pick(key, allowed)
 
+    def scores(key, obs, state):
+        # 1 for an unvisited in-grid neighbour, else 0: the best allowed move is a random unvisited one.
+        cells, inside = _neighbours(state.pos, config.shape)
+        return (inside & ~state.visited[cells[:, 0], cells[:, 1]]).astype(jnp.float32)
+
+    policy.scores = scores
     return policy
 
 
@@ -73,12 +82,17 @@ def greedy_policy(config: EnvConfig, length: float = 1.0):
     kx = jnp.exp(-((jnp.arange(nx)[:, None] - jnp.arange(nx)[None, :]) ** 2) / (2.0 * length**2))
     ky = jnp.exp(-((jnp.arange(ny)[:, None] - jnp.arange(ny)[None, :]) ** 2) / (2.0 * length**2))
 
-    def policy(key, obs, state):
-        del obs
-        cells, inside = _neighbours(state.pos, config.shape)
+    def scores(key, obs, state):
+        del key, obs
+        cells, _ = _neighbours(state.pos, config.shape)
         region = kx @ state.sbl.post.f_var @ ky  # separable Gaussian window, region[n] for every cell n
-        return _pick(key, inside, region[cells[:, 0], cells[:, 1]])
+        return region[cells[:, 0], cells[:, 1]]
 
+    def policy(key, obs, state):
+        _, inside = _neighbours(state.pos, config.shape)
+        return pick(key, inside, scores(key, obs, state))
+
+    policy.scores = scores
     return policy
 
 

@@ -30,7 +30,7 @@ from pathlib import Path
 
 import numpy as np
 
-from gsljax.world import Area
+from gsljax.world import Area, Estimate
 
 COLUMNS = ("t", "x", "y", "value")
 
@@ -114,53 +114,6 @@ def read_log(path, area: Area, skip_bad: bool = False) -> Log:
     return Log(a[:, 0], a[:, 1], a[:, 2], a[:, 3], np.asarray(lines), tuple(skipped))
 
 
-@dataclasses.dataclass(frozen=True)
-class Estimate:
-    """The model's maps in world units, each ``(NX, NY)`` indexed ``[x, y]``: ``f_mean``, ``f_var`` (sensor
-    unit, its square), ``u_mean``, ``u_var`` (emission rate per cell, sensor unit · m²/s, its square);
-    ``x``, ``y``: cell centres (m); ``sources``: candidate sources (:func:`candidates`)."""
-
-    f_mean: np.ndarray
-    f_var: np.ndarray
-    u_mean: np.ndarray
-    u_var: np.ndarray
-    x: np.ndarray
-    y: np.ndarray
-    sources: list
-
-
-def candidates(area: Area, u_mean, u_var, min_relative: float = 0.1) -> list[dict]:
-    """Candidate sources: cells whose mean emission rate is positive, at least ``min_relative`` of the
-    largest and not below any of their 8 neighbours; strongest first. Each: ``x``, ``y`` (the cell's centre,
-    m), ``cell``, ``rate`` and ``rate_sd`` (sensor unit · m²/s) and ``relative`` (to the largest)."""
-    if not 0.0 <= min_relative <= 1.0:
-        raise ValueError(f"min_relative: must be in [0, 1], got {min_relative!r}")
-    u = np.asarray(u_mean, np.float64)
-    top = u.max()
-    if not top > 0:
-        return []
-    padded = np.pad(u, 1, constant_values=-np.inf)
-    nx, ny = u.shape
-    neigh = np.stack(
-        [padded[1 + dx : 1 + dx + nx, 1 + dy : 1 + dy + ny] for dx in (-1, 0, 1) for dy in (-1, 0, 1) if dx or dy]
-    )
-    peak = (u >= neigh.max(0)) & (u >= min_relative * top) & (u > 0)
-    out = []
-    for i, j in zip(*np.nonzero(peak), strict=True):
-        cx, cy = area.centre((i, j))
-        out.append(
-            {
-                "x": cx,
-                "y": cy,
-                "cell": [int(i), int(j)],
-                "rate": float(u[i, j]),
-                "rate_sd": float(np.sqrt(max(float(u_var[i, j]), 0.0))),
-                "relative": float(u[i, j] / top),
-            }
-        )
-    return sorted(out, key=lambda s: -s["rate"])
-
-
 def estimate(log: Log, area: Area, wind, diffusivity: float, config=None, min_relative: float = 0.1) -> Estimate:
     """The one-shot SBL estimate of ``log``'s readings (:func:`gsljax.inverse.estimate`) in world units."""
     import jax.numpy as jnp
@@ -176,7 +129,7 @@ def estimate(log: Log, area: Area, wind, diffusivity: float, config=None, min_re
     f_mean, f_var = np.asarray(post.f_mean, np.float64), np.asarray(post.f_var, np.float64)
     u_mean, u_var = area.rate(np.asarray(post.u_mean, np.float64), k), np.asarray(post.u_var, np.float64) * k**2
     xs, ys = area.centres()
-    return Estimate(f_mean, f_var, u_mean, u_var, xs, ys, candidates(area, u_mean, u_var, min_relative))
+    return Estimate(f_mean, f_var, u_mean, u_var, xs, ys, area.candidates(u_mean, u_var, min_relative))
 
 
 def main(argv=None):

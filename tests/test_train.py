@@ -440,3 +440,29 @@ def test_the_evaluator_scores_a_saved_run_as_the_run_did(tiny_run, tmp_path, cap
         with pytest.raises(SystemExit):
             train.main(args + ["--out", str(tmp_path / "x"), "--quiet"])
         assert msg in capsys.readouterr().err
+
+
+def test_a_trained_run_drives_a_mission_with_its_logits_masked(tiny_run):
+    """gsljax.mission with a run directory: the waypoint is the allowed move of largest logit (the network
+    applied to the mission's observation); blocking it gives the next best; bad pairings are refused."""
+    from gsljax.env import GasSourceEnv
+    from gsljax.grid import MOVES
+    from gsljax.mission import Mission
+
+    cfg, _, out = tiny_run
+    m = Mission(area=(5, 5), grid=(5, 5), wind=(0.2, 0.0), diffusivity=1.0, policy=str(out), max_rate=1.0)
+    for x, y, v in ((2.5, 2.5, 0.05), (2.2, 2.9, 0.07)):
+        m.observe(x, y, v)
+    params = agent.load_params(out, cfg)
+    env = GasSourceEnv(m._core.env_config)
+    logits = np.asarray(agent.policy(cfg).scores(None, env.get_obs(m.state), m.state, params))
+    order = [int(a) for a in np.argsort(-logits)]  # from (2, 2) every move stays on the 5 x 5 grid
+    pos = np.array(m.cell)
+    for a in order[:3]:
+        target = pos + MOVES[a]
+        assert m.next_waypoint() == m.area.centre(target)
+        m.mark_unreachable(*m.area.centre(target))
+    with pytest.raises(ValueError, match="max_rate"):
+        Mission(area=(5, 5), grid=(5, 5), wind=(0.0, 0.0), diffusivity=1.0, policy=str(out))
+    with pytest.raises(ValueError, match="trained on a 5 x 5 grid"):
+        Mission(area=(6, 6), grid=(6, 6), wind=(0.0, 0.0), diffusivity=1.0, policy=str(out), max_rate=1.0)

@@ -1,0 +1,147 @@
+"""The world-frame mission API (gsljax.mission) with the baseline policies."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from gsljax import policies
+from gsljax.env import GasSourceEnv
+from gsljax.mission import Mission
+from gsljax.world import Area
+from tests.conftest import small_config
+
+H, K = 2.5, 1.5  # metres per cell, m^2/s
+CFG = small_config()  # 7 x 6, shares the environment programs of the other tests
+AREA = (7 * H, 6 * H)
+
+
+def _mission(wind_model=(0.0, 0.0), policy="greedy", **kw):
+    wind = tuple(np.asarray(wind_model) * K / H)  # m/s for the model's wind
+    kw.setdefault("config", CFG.inverse)
+    return Mission(area=AREA, grid=CFG.shape, wind=wind, diffusivity=K, policy=policy, **kw)
+
+
+def _inside(cell):
+    return bool((np.asarray(cell) >= 0).all() and (np.asarray(cell) < CFG.shape).all())
+
+
+def test_same_numbers_as_the_environment_and_greedys_choice():
+    """Readings of an environment episode, given to a mission at points inside the same cells (off-centre),
+    give the environment's posterior (f in the sensor's unit; the rate q = u K), and the mission's waypoint
+    is the centre of the cell Greedy picks in the environment."""
+    env = GasSourceEnv(CFG)
+    _, state = env.reset(jax.random.PRNGKey(3))
+    wind = np.asarray(state.scenario.wind)
+    m = _mission(wind, max_rate=K * CFG.scenario.max_strength, start=(0.1, 0.1))
+    rng = np.random.default_rng(0)
+    greedy = policies.make("greedy", CFG)
+    for t, wish in enumerate([0, 2, 2, 1, 3, 0, 0, 2, 2, 2, 1, 1]):
+        if t:  # the wished move, or the next one that stays on the grid
+            action = next(a for a in np.roll(np.arange(4), -wish) if _inside(state.pos + policies.MOVES[a]))
+            _, state, _, done, _ = env.step(jax.random.PRNGKey(t), state, int(action))
+            assert not bool(done)
+        cell = np.asarray(state.pos)
+        x, y = (cell + rng.uniform(0.05, 0.95, 2)) * H
+        m.observe(x, y, float(state.measured[cell[0], cell[1]]))
+        assert m.cell == tuple(cell.tolist())
+        est, post = m.estimate(), state.sbl.post
+        for ours, theirs, unit in ((est.f_mean, post.f_mean, 1), (est.f_var, post.f_var, 1),
+                                   (est.u_mean, post.u_mean, K), (est.u_var, post.u_var, K**2)):  # fmt: skip
+            np.testing.assert_allclose(ours, np.asarray(theirs) * unit, rtol=2e-5, atol=1e-9)
+        want = np.asarray(state.pos) + policies.MOVES[int(greedy(jax.random.PRNGKey(0), None, state))]
+        assert m.next_waypoint() == Area(*AREA, CFG.shape).centre(want)
+
+
+def test_moves_are_masked_to_free_cells_in_the_area():
+    # From the corner (0, 0) only +x and +y stay in the area; with +x blocked, Random must go +y.
+    m = _mission(policy="random", blocked=[(1.2 * H, 0.5 * H)], seed=1)
+    m.observe(0.3, 0.3, 0.0)
+    assert {m.next_waypoint() for _ in range(25)} == {(0.5 * H, 1.5 * H)}
+    m.mark_unreachable(0.5 * H, 1.5 * H)
+    with pytest.raises(RuntimeError, match="every neighbour is off the area, blocked or unreachable"):
+        m.next_waypoint()
+    # Random never picks a blocked cell from the middle either.
+    m = _mission(policy="random", blocked=[(3.5 * H, 2.5 * H), (2.5 * H, 3.5 * H)], seed=2)
+    m.observe(2.5 * H, 2.5 * H, 0.1)
+    picks = {m.next_waypoint() for _ in range(40)}
+    assert picks == {(1.5 * H, 2.5 * H), (2.5 * H, 1.5 * H)}
+
+
+def test_greedy_takes_its_best_allowed_move():
+    """Block Greedy's favourite neighbour: it takes the best of the rest, by an independent computation of
+    its windowed uncertainty sum_c h_c exp(-|c - n|^2 / 2)."""
+    m = _mission((0.4, -0.3), start=(3.5 * H, 2.5 * H))
+    for x, y, v in ((3.5, 2.5, 0.2), (3.2, 2.1, 0.25), (2.5, 2.5, 0.1)):
+        m.observe(x * H, y * H, v)
+    h = np.asarray(m.state.sbl.post.f_var, np.float64)
+    cx, cy = np.meshgrid(np.arange(7), np.arange(6), indexing="ij")
+    pos = np.array(m.cell)
+    scores = {}
+    for d in policies.MOVES:
+        n = pos + d
+        if (0 <= n).all() and (n < (7, 6)).all():
+            scores[tuple(n)] = float((h * np.exp(-((cx - n[0]) ** 2 + (cy - n[1]) ** 2) / 2)).sum())
+    order = sorted(scores, key=scores.get, reverse=True)
+    area = Area(*AREA, CFG.shape)
+    assert m.next_waypoint() == area.centre(order[0])
+    m.mark_unreachable(*area.centre(order[0]))
+    assert m.next_waypoint() == area.centre(order[1])
+
+
+def test_bad_input_is_refused_clearly(tmp_path):
+    m = _mission()
+    with pytest.raises(ValueError, match="the robot's cell is unknown"):
+        m.next_waypoint()
+    with pytest.raises(ValueError, match=r"point \(18, 1\) m lies outside the area \[0, 17.5\] x \[0, 15\]"):
+        m.observe(18.0, 1.0, 0.1)
+    with pytest.raises(ValueError, match="must be finite"):
+        m.observe(1.0, 1.0, float("nan"))
+    with pytest.raises(ValueError, match="expected a number"):
+        m.observe(1.0, 1.0, "high")
+    assert m.readings == 0
+    with pytest.raises(ValueError, match="'oracle' knows the true sources"):
+        _mission(policy="oracle")
+    with pytest.raises(ValueError, match="neither a policy"):
+        _mission(policy=str(tmp_path / "no-such-run"))
+    with pytest.raises(ValueError, match="lies in a blocked cell"):
+        _mission(blocked=[(1.0, 1.0)], start=(1.2, 1.3))
+    with pytest.raises(ValueError, match="cells must be square"):
+        Mission(area=(10, 10), grid=(7, 6), wind=(0, 0), diffusivity=1.0)
+    with pytest.raises(ValueError, match="above the model's limit"):
+        _mission((3.0, 0.0))
+    with pytest.raises(ValueError, match="max_rate"):
+        _mission(max_rate=-1.0)
+
+
+def test_sampling_while_driving_and_the_data_unit():
+    """Readings between waypoints move the robot with them; without max_rate the model is in the data's own
+    unit: scaling every reading by c scales f by c and q by c."""
+    a, b = _mission((0.5, 0.2)), _mission((0.5, 0.2))
+    rng = np.random.default_rng(4)
+    pts = rng.uniform(0, 1, (9, 2)) * AREA
+    vals = rng.uniform(0.01, 0.3, 9)
+    for (x, y), v in zip(pts, vals, strict=True):
+        a.observe(x, y, v)
+        b.observe(x, y, 1e3 * v)
+    assert a.cell == tuple(Area(*AREA, CFG.shape).cell_of(pts[-1]).tolist()) and a.readings == 9
+    ea, eb = a.estimate(), b.estimate()
+    np.testing.assert_allclose(eb.f_mean, 1e3 * ea.f_mean, rtol=1e-4, atol=1e-6)
+    np.testing.assert_allclose(eb.u_mean, 1e3 * ea.u_mean, rtol=1e-4, atol=1e-6)
+    assert [s["cell"] for s in ea.sources] == [s["cell"] for s in eb.sources]
+    assert jnp.all(jnp.isfinite(jnp.asarray(ea.f_var))) and (ea.f_var > 0).all()
+
+
+def test_a_registered_policy_without_scores_is_masked_too(monkeypatch):
+    """A user's policy that only acts (always +x): taken where allowed, else a random allowed move."""
+    from gsljax import policies as pol
+
+    def always_plus_x(config):
+        return lambda key, obs, state: jnp.int32(0)
+
+    monkeypatch.setitem(pol.POLICIES, "plus_x", always_plus_x)
+    m = _mission(policy="plus_x", start=(2.5 * H, 2.5 * H))
+    m.observe(2.5 * H, 2.5 * H, 0.1)
+    assert m.next_waypoint() == (3.5 * H, 2.5 * H)
+    m.mark_unreachable(3.5 * H, 2.5 * H)
+    assert {m.next_waypoint() for _ in range(30)} == {(1.5 * H, 2.5 * H), (2.5 * H, 3.5 * H), (2.5 * H, 1.5 * H)}
