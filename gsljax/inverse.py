@@ -84,12 +84,13 @@ def _estimate(cells, values, mask, wind, gamma, scale, shape, boundary, config):
     counts = jnp.sum(onehot, axis=-2).reshape(onehot.shape[:-2] + shape)
     sums = jnp.einsum("...tc,...t->...c", onehot, values).reshape(counts.shape)
 
-    def body(g, _):
-        post = sbl_iteration(coef, counts, sums, g, config.tau_s, config.tau_m)
-        return post.gamma, post
+    def body(post, _):
+        return sbl_iteration(coef, counts, sums, post.gamma, config.tau_s, config.tau_m), None
 
-    _, posts = jax.lax.scan(body, gamma, None, length=config.iterations)
-    return in_units(jax.tree.map(lambda a: a[-1], posts), scale)
+    # The posterior rides in the carry: only the last one is kept (not a stack of all K).
+    zero = jnp.zeros_like(gamma)
+    post, _ = jax.lax.scan(body, Posterior(zero, zero, zero, zero, gamma), None, length=config.iterations)
+    return in_units(post, scale)
 
 
 def _check_measurements(cells, values, mask, shape):
