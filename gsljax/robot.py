@@ -360,6 +360,10 @@ def main(argv=None):
 
     policy = args.checkpoint or args.policy or "greedy"
     try:
+        import scipy.sparse.csgraph  # noqa: F401
+    except ImportError:
+        ap.error("the path planner needs SciPy: pip install 'gsljax[robot]'")
+    try:
         cache.enable()
         if args.missions < 1 or not args.duration > 0:
             raise ValueError("--missions must be >= 1 and --duration > 0")
