@@ -70,12 +70,13 @@ def initialize(coordinator: str | None, num_processes: int | None, process_id: i
 CPU_DEVICES_VAR = "GSLJAX_CPU_DEVICES"
 
 
-def use_cpu_cores() -> int | None:
+def use_cpu_cores(batch: int | None = None) -> int | None:
     """Lets JAX see one CPU device per core (``jax_num_cpu_devices``), so that :func:`shard_batch` can run a
     batch on every core (XLA runs one CPU program on about one core). For the CLIs, before anything touches
     a device; ``$GSLJAX_CPU_DEVICES`` sets the number (``1``: as JAX's default). Left as it is when the user
     already chose (``JAX_NUM_CPU_DEVICES`` or ``--xla_force_host_platform_device_count``) or JAX has already
-    started. Returns the number set, or ``None``.
+    started. ``batch``: a batch that must split evenly (the trainer's ``num_envs``): the most devices up to
+    the core count that divide it. Returns the number set, or ``None``.
 
     Raises:
         ValueError: ``$GSLJAX_CPU_DEVICES`` is not an integer >= 1.
@@ -92,6 +93,8 @@ def use_cpu_cores() -> int | None:
         return None
     else:
         count = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
+    if batch is not None:
+        count = max(d for d in range(1, count + 1) if batch % d == 0)
     try:
         jax.config.update("jax_num_cpu_devices", count)
     except RuntimeError:  # JAX already runs (e.g. a CLI's main() called from a script): keep its devices

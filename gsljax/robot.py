@@ -386,7 +386,8 @@ def main(argv=None):
     if args.missions > 1:
         e120 = np.array([r["emd_at_120s"] for r in results])
         efin = np.array([r["emd_final"] for r in results])
-        se = lambda a: float(a.std(ddof=1) / np.sqrt(a.size))  # noqa: E731
+        from gsljax.metrics import standard_error as se
+
         summary = {
             "policy": policy,
             "missions": args.missions,

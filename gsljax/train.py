@@ -269,6 +269,8 @@ def main(argv=None):
         else:
             out = Path(args.out)
             cfg = load_config(args.config, args.set + ([f"seeds={args.seeds}"] if args.seeds is not None else []))
+        if not args.distributed:  # one CPU device per core, before anything touches a device
+            devices.use_cpu_cores(batch=cfg.num_envs)
         if jax.process_index() == 0:  # before anything compiles
             config_lib.check_output_dir(out, "--resume" if args.resume else "--out")
     except ValueError as err:
