@@ -1,9 +1,11 @@
-"""Shared timing helpers for the benchmark scripts (compile excluded, block_until_ready, best of N)."""
+"""Shared helpers for the benchmark scripts: timing (compile excluded, block_until_ready, best of N) and
+the NumPy baselines' dense posterior."""
 
 import platform
 import time
 
 import jax
+import numpy as np
 
 
 def machine() -> str:
@@ -43,3 +45,16 @@ def report(name: str, items_per_s: float, baseline_per_s: float, unit: str = "it
         f"{name:<44} {items_per_s:>12.1f} {unit}   baseline {baseline_per_s:>10.1f} {unit}   "
         f"ratio {items_per_s / baseline_per_s:>7.1f}x {extra}"
     )
+
+
+def dense_posterior(a, gamma, counts, sums, tau_s: float, tau_m: float):
+    """The SBL model's Gaussian posterior in plain NumPy (the dense joint form, docs/model.md §5): ``A``
+    ``(C, C)``, flat ``gamma``, ``counts``, ``sums`` ``(C,)`` -> ``(Σ_f, μ_f, E[u], Var(u))``. The benchmarks'
+    baselines (one environment or mission at a time) share it."""
+    d = gamma + 1.0 / tau_s
+    sig = np.linalg.inv(a.T @ (a / d[:, None]) + tau_m * np.diag(counts))
+    mu = sig @ (tau_m * sums)
+    ratio = gamma / d
+    u_mean = ratio * (a @ mu)
+    u_var = gamma / (1 + tau_s * gamma) + ratio**2 * np.einsum("ij,jk,ik->i", a, sig, a)
+    return sig, mu, u_mean, u_var

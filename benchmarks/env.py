@@ -13,7 +13,7 @@ from pathlib import Path
 import jax
 import numpy as np
 
-from _common import machine, report, time_jax
+from _common import dense_posterior, machine, report, time_jax
 from gsljax.env import REWARDS, EnvConfig, GasSourceEnv
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
@@ -83,13 +83,7 @@ class NumpyEnv:
         self.counts[c] += 1
         self.sums[c] += self.f[c]
         self.n += 1
-        d = self.gamma + 1.0 / inv.tau_s
-        q = self.a.T @ (self.a / d[:, None]) + inv.tau_m * np.diag(self.counts)
-        sig = np.linalg.inv(q)
-        mu = sig @ (inv.tau_m * self.sums)
-        ratio = self.gamma / d
-        u_mean = ratio * (self.a @ mu)
-        u_var = self.gamma / (1 + inv.tau_s * self.gamma) + ratio**2 * np.einsum("ij,jk,ik->i", self.a, sig, self.a)
+        sig, mu, u_mean, u_var = dense_posterior(self.a, self.gamma, self.counts, self.sums, inv.tau_s, inv.tau_m)
         if self.n % inv.prior_every == 0:
             self.gamma = u_mean**2 + u_var
         if self.reward == "sources":

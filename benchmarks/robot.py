@@ -14,7 +14,7 @@ from pathlib import Path
 
 import numpy as np
 
-from _common import machine
+from _common import dense_posterior, machine
 from gsljax import cache, forward, inverse, replay, robot
 from gsljax.mission import Mission
 from gsljax.world import Area
@@ -54,12 +54,7 @@ class NumpyMission:
         self.n += 1
         s2 = self.scale**2
         tau_s, tau_m = self.cfg.tau_s / s2, self.cfg.tau_m / s2
-        d = self.gamma + 1.0 / tau_s
-        sig = np.linalg.inv(self.a.T @ (self.a / d[:, None]) + tau_m * np.diag(self.counts))
-        mu = sig @ (tau_m * self.sums)
-        ratio = self.gamma / d
-        u_mean = ratio * (self.a @ mu)
-        u_var = self.gamma / (1 + tau_s * self.gamma) + ratio**2 * np.einsum("ij,jk,ik->i", self.a, sig, self.a)
+        sig, _, u_mean, u_var = dense_posterior(self.a, self.gamma, self.counts, self.sums, tau_s, tau_m)
         if self.n % self.cfg.prior_every == 0:
             self.gamma = u_mean**2 + u_var
         self.f_var, self.u_mean = np.diag(sig).reshape(nx, ny), u_mean.reshape(nx, ny)

@@ -45,19 +45,17 @@ def policy(config: TrainConfig, deterministic: bool = True):
 def _policy(config: TrainConfig, deterministic: bool):
     net, obs_ndim = network(config)
 
-    def act(key, obs, state, params):
-        del state
-        logits, _ = net.apply(params, networks.add_channel(obs, obs_ndim))
-        if deterministic:
-            return jnp.argmax(logits).astype(jnp.int32)
-        return jax.random.categorical(key, logits).astype(jnp.int32)
-
     def scores(key, obs, state, params):  # the logits: gsljax.mission masks them to the allowed moves
         del key, state
         return net.apply(params, networks.add_channel(obs, obs_ndim))[0]
 
+    def act(key, obs, state, params):
+        logits = scores(key, obs, state, params)
+        if deterministic:
+            return jnp.argmax(logits).astype(jnp.int32)
+        return jax.random.categorical(key, logits).astype(jnp.int32)
+
     act.scores = scores
-    act.deterministic = deterministic
     act.program_key = repr(("agent", config, deterministic))  # all it computes (gsljax.cache may store it)
     return act
 

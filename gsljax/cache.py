@@ -91,12 +91,12 @@ def program(name: str, fn: Callable, static=None) -> Callable:
     jitted = jax.jit(fn)
     if static is None:
         return jitted
-    return _Stored(name, fn, jitted, repr(static))
+    return _Stored(name, jitted, repr(static))
 
 
 class _Stored:
-    def __init__(self, name, fn, jitted, static):
-        self.name, self.fn, self.jitted, self.static = name, fn, jitted, static
+    def __init__(self, name, jitted, static):
+        self.name, self.jitted, self.static = name, jitted, static
         self.calls = {}
 
     def __call__(self, *args):

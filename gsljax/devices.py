@@ -94,7 +94,7 @@ def use_cpu_cores(batch: int | None = None) -> int | None:
     else:
         count = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
     if batch is not None:
-        count = max(d for d in range(1, count + 1) if batch % d == 0)
+        count = _largest_divisor(batch, count)
     try:
         jax.config.update("jax_num_cpu_devices", count)
     except RuntimeError:  # JAX already runs (e.g. a CLI's main() called from a script): keep its devices
@@ -102,10 +102,15 @@ def use_cpu_cores(batch: int | None = None) -> int | None:
     return count
 
 
+def _largest_divisor(n: int, limit: int) -> int:
+    """The largest ``d <= limit`` that divides ``n`` (every ``d`` divides 0)."""
+    return max(d for d in range(1, limit + 1) if n % d == 0)
+
+
 def _mesh(n: int):
     """A 1-D mesh of the most local devices that split a batch of ``n`` evenly (``None``: one device)."""
     local = jax.local_devices()
-    count = max(d for d in range(1, len(local) + 1) if n % d == 0)
+    count = _largest_divisor(n, len(local))
     if count == 1 or jax.process_count() > 1:
         return None
     from jax.sharding import Mesh

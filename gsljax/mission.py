@@ -47,17 +47,13 @@ class _Core:
     def __init__(self, env_config: EnvConfig, policy, kind: str, sample: bool):
         self.env_config, self.policy, self.kind, self.sample = env_config, policy, kind, sample
         self.env = GasSourceEnv(env_config)
+        self._key = (env_config, policy, kind, sample)
 
     def __hash__(self):
-        return hash((self.env_config, self.policy, self.kind, self.sample))
+        return hash(self._key)
 
     def __eq__(self, other):
-        return isinstance(other, _Core) and (self.env_config, self.policy, self.kind, self.sample) == (
-            other.env_config,
-            other.policy,
-            other.kind,
-            other.sample,
-        )
+        return isinstance(other, _Core) and self._key == other._key
 
     @functools.partial(jax.jit, static_argnums=0)
     def observe(self, state: EnvState, cell, value):
@@ -80,11 +76,8 @@ class _Core:
             scores = self.policy.scores(k_score, obs, state, params)
         else:
             scores = self.policy.scores(k_score, obs, state)
-        shape = jnp.array(self.env_config.shape)
-        target = state.pos[None, :] + jnp.asarray(MOVES)
-        inside = jnp.all((target >= 0) & (target < shape), axis=-1)
-        t = jnp.clip(target, 0, shape - 1)
-        allowed = inside & free[t[:, 0], t[:, 1]]
+        cells, inside = policies.neighbours(state.pos, self.env_config.shape)
+        allowed = inside & free[cells[:, 0], cells[:, 1]]
         if self.sample:
             action = jax.random.categorical(k_pick, jnp.where(allowed, scores, -jnp.inf)).astype(jnp.int32)
         else:
@@ -316,8 +309,7 @@ class Mission:
         (emission rate per cell, unit·m²/s), all ``(NX, NY)``, cell centres ``x``, ``y`` and the candidate
         sources in metres (:meth:`gsljax.world.Area.candidates`). All zeros before the first reading."""
         post = self._state.sbl.post
-        k = self.diffusivity
         f_mean, f_var = np.asarray(post.f_mean, np.float64), np.asarray(post.f_var, np.float64)
-        u_mean, u_var = np.asarray(post.u_mean, np.float64) * k, np.asarray(post.u_var, np.float64) * k**2
+        u_mean, u_var = self.rates(), np.asarray(post.u_var, np.float64) * self.diffusivity**2
         xs, ys = self.area.centres()
         return Estimate(f_mean, f_var, u_mean, u_var, xs, ys, self.area.candidates(u_mean, u_var, min_relative))

@@ -19,7 +19,7 @@ from gsljax.env.core import EnvConfig
 from gsljax.grid import MOVES
 
 
-def _neighbours(pos, shape):
+def neighbours(pos, shape):
     """``(4, 2)`` neighbour cells (clipped into the grid) and ``(4,)`` whether each is inside."""
     target = pos[None, :] + MOVES
     inside = jnp.all((target >= 0) & (target < jnp.array(shape)), axis=-1)
@@ -47,18 +47,19 @@ def random_policy(config: EnvConfig, fallback: str = "any"):
     if fallback not in ("any", "inside"):
         raise ValueError(f"fallback: must be 'any' or 'inside', got {fallback!r}")
 
+    def _unvisited(state):
+        cells, inside = neighbours(state.pos, config.shape)
+        return inside, inside & ~state.visited[cells[:, 0], cells[:, 1]]
+
     def policy(key, obs, state):
-        del obs
-        cells, inside = _neighbours(state.pos, config.shape)
-        unvisited = inside & ~state.visited[cells[:, 0], cells[:, 1]]
+        inside, unvisited = _unvisited(state)
         otherwise = jnp.ones(4, bool) if fallback == "any" else inside
         allowed = jnp.where(jnp.any(unvisited), unvisited, otherwise)
         return pick(key, allowed)
 
     def scores(key, obs, state):
         # 1 for an unvisited in-grid neighbour, else 0: the best allowed move is a random unvisited one.
-        cells, inside = _neighbours(state.pos, config.shape)
-        return (inside & ~state.visited[cells[:, 0], cells[:, 1]]).astype(jnp.float32)
+        return _unvisited(state)[1].astype(jnp.float32)
 
     policy.scores = scores
     return policy
@@ -84,12 +85,12 @@ def greedy_policy(config: EnvConfig, length: float = 1.0):
 
     def scores(key, obs, state):
         del key, obs
-        cells, _ = _neighbours(state.pos, config.shape)
+        cells, _ = neighbours(state.pos, config.shape)
         region = kx @ state.sbl.post.f_var @ ky  # separable Gaussian window, region[n] for every cell n
         return region[cells[:, 0], cells[:, 1]]
 
     def policy(key, obs, state):
-        _, inside = _neighbours(state.pos, config.shape)
+        _, inside = neighbours(state.pos, config.shape)
         return pick(key, inside, scores(key, obs, state))
 
     policy.scores = scores

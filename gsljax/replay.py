@@ -153,7 +153,7 @@ def main(argv=None):
         cache.enable()
         sbl_cfg = config_lib.load_sections({"inverse": inverse.SBLConfig}, args.config, args.set)["inverse"]
         area = Area(args.area[0], args.area[1], tuple(args.grid))
-        area.model_wind(args.wind, args.diffusivity)  # refuse a wind the grid cannot carry before reading
+        wind_cells = area.model_wind(args.wind, args.diffusivity)  # refuse a wind the grid cannot carry first
         if not 0.0 <= args.min_relative <= 1.0:
             raise ValueError(f"--min-relative: must be in [0, 1], got {args.min_relative}")
         out = config_lib.check_output_dir(args.out, "--out")
@@ -175,7 +175,7 @@ def main(argv=None):
         "cell_size_m": area.cell_size,
         "wind_mps": list(args.wind),
         "diffusivity_m2ps": args.diffusivity,
-        "model_wind_cells": area.model_wind(args.wind, args.diffusivity).tolist(),
+        "model_wind_cells": wind_cells.tolist(),
         "units": {"f": "sensor unit", "rate": "sensor unit * m^2/s (emission rate of a cell, u*K)", "x, y": "m"},
         "inverse": dataclasses.asdict(sbl_cfg),
         "min_relative": args.min_relative,

@@ -32,6 +32,7 @@ from pathlib import Path
 import numpy as np
 
 from gsljax.config import convert_fields
+from gsljax.grid import check_positive
 from gsljax.world import Area
 
 
@@ -72,9 +73,7 @@ class RobotConfig:
         convert_fields(self)
         for name in ("size_m", "robot_radius_m", "max_speed_mps", "max_turn_rate", "dt_s", "arrive_m",
                      "lookahead_m", "resolution_m", "diffusivity", "waypoint_timeout_s"):  # fmt: skip
-            v = getattr(self, name)
-            if not (math.isfinite(v) and v > 0):
-                raise ValueError(f"RobotConfig.{name}: must be a finite number > 0, got {v!r}")
+            check_positive(f"RobotConfig.{name}", getattr(self, name))
         for name in ("margin_m", "noise"):
             v = getattr(self, name)
             if not (math.isfinite(v) and v >= 0):
