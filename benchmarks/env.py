@@ -29,7 +29,7 @@ def gsljax_rate(reward, batch, steps, observation):
         def body(s, k):
             k_a, k_s = jax.random.split(k)
             actions = jax.random.randint(k_a, (batch,), 0, 4)
-            obs, s, r, d, _ = jax.vmap(env.step)(jax.random.split(k_s, batch), s, actions)
+            obs, s, r, *_ = jax.vmap(env.step)(jax.random.split(k_s, batch), s, actions)
             return s, r.sum() + obs.sum()
 
         return jax.lax.scan(body, state, jax.random.split(key, steps))

@@ -72,10 +72,10 @@ def soak(name, env_kw, params_kw, batch, steps, t_max, seed):
             obs, state, n_bad, episodes = carry
             ka, ks = jax.random.split(k)
             act = policy(jax.random.split(ka, batch), obs, state)
-            obs, state, r, done, _ = jax.vmap(env.step, in_axes=(0, 0, 0, None))(
+            obs, state, r, term, trunc, _ = jax.vmap(env.step, in_axes=(0, 0, 0, None))(
                 jax.random.split(ks, batch), state, act, params
             )
-            return (obs, state, n_bad + jnp.sum(bad(state, obs, r)), episodes + jnp.sum(done)), None
+            return (obs, state, n_bad + jnp.sum(bad(state, obs, r)), episodes + jnp.sum(term | trunc)), None
 
         init = (obs, state, jnp.sum(bad(state, obs, jnp.zeros(batch))), jnp.zeros((), jnp.int32))
         (_, _, n_bad, episodes), _ = jax.lax.scan(body, init, jax.random.split(k1, steps))

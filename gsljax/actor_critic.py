@@ -31,6 +31,7 @@ import optax
 from flax.training.train_state import TrainState
 
 from gsljax import networks
+from gsljax.batching import where_apply
 from gsljax.config import convert_fields
 from gsljax.env import EnvConfig, GasSourceEnv
 from gsljax.grid import check_positive
@@ -137,7 +138,9 @@ class Transition(NamedTuple):
     obs: jax.Array  # (T, N, *obs_shape) float32
     action: jax.Array  # (T, N) int32
     reward: jax.Array  # (T, N) float32
-    done: jax.Array  # (T, N) bool
+    terminated: jax.Array  # (T, N) bool: the episode ended in a terminal state (nothing follows it)
+    truncated: jax.Array  # (T, N) bool: the episode was cut at T_max (its return would have gone on)
+    final_value: jax.Array  # (T, N) float32: V(final observation) where truncated and not terminated, else 0
     value: jax.Array  # (T, N) float32
     log_prob: jax.Array  # (T, N) float32, of the action under the rollout's policy
     ep_return: jax.Array  # (T, N) return of the episode that ended at this step (where done)
@@ -155,25 +158,31 @@ class RunnerState:
     update: jax.Array  # () int32, updates done
 
 
-def gae(rewards, values, dones, last_value, gamma: float, lam: float):
-    """Generalised advantage estimation over axis 0 (time).
+def gae(rewards, values, ends, last_value, gamma: float, lam: float, final_values=None):
+    """Generalised advantage estimation over axis 0 (time), time limits bootstrapped.
 
-    ``δ_t = r_t + γ V_{t+1} (1 - d_t) - V_t``, ``A_t = δ_t + γ λ (1 - d_t) A_{t+1}``; a ``done`` at ``t``
-    means the next observation starts a new episode, so nothing is bootstrapped across it.
+    ``δ_t = r_t + γ V'_t - V_t`` with ``V'_t = V_{t+1}`` inside an episode and ``V'_t = b_t`` where it
+    ended at ``t`` (``ends``: terminated or truncated), ``A_t = δ_t + γ λ (1 - e_t) A_{t+1}``: nothing
+    flows across an episode boundary. ``b_t`` (``final_values``) is ``V(final observation)`` for a
+    truncation (the episode's return would have gone on; PureJaxRL's and CleanRL's fix of the time-limit
+    bias) and 0 for a termination; ``None`` treats every end as terminal.
 
     Returns:
         ``(advantages, targets)`` with ``targets = advantages + values``.
     """
+    if final_values is None:
+        final_values = jnp.zeros_like(values)
 
     def body(carry, xs):
         next_adv, next_value = carry
-        r, v, d = xs
-        keep = 1.0 - d.astype(v.dtype)
-        delta = r + gamma * next_value * keep - v
-        adv = delta + gamma * lam * keep * next_adv
+        r, v, e, b = xs
+        end = e.astype(v.dtype)
+        delta = r + gamma * (next_value * (1.0 - end) + b * end) - v
+        adv = delta + gamma * lam * (1.0 - end) * next_adv
         return (adv, v), adv
 
-    _, adv = jax.lax.scan(body, (jnp.zeros_like(last_value), last_value), (rewards, values, dones), reverse=True)
+    xs = (rewards, values, ends, final_values)
+    _, adv = jax.lax.scan(body, (jnp.zeros_like(last_value), last_value), xs, reverse=True)
     return adv, adv + values
 
 
@@ -223,6 +232,9 @@ def make_update(config: TrainConfig):
     def apply_fn(params, obs):
         return net.apply(params, networks.add_channel(obs, obs_ndim))
 
+    def critic(params, one_obs):  # V of one observation
+        return apply_fn(params, one_obs[None])[1][0].astype(jnp.float32)
+
     def init(key):
         k_net, k_env, k_run = jax.random.split(jax.random.fold_in(key, TRAIN_STREAM), 3)
         obs, env_state = jax.vmap(env.reset, in_axes=(0, None))(jax.random.split(k_env, n_env), env_params)
@@ -241,13 +253,27 @@ def make_update(config: TrainConfig):
             logits, value = apply_fn(ts.params, obs)
             action = jax.random.categorical(k_act, logits).astype(jnp.int32)
             logp = jnp.take_along_axis(jax.nn.log_softmax(logits), action[:, None], -1)[:, 0]
-            obs2, env_state, reward, done, info = jax.vmap(env.step, in_axes=(0, 0, 0, None))(
+            obs2, env_state, reward, terminated, truncated, info = jax.vmap(env.step, in_axes=(0, 0, 0, None))(
                 jax.random.split(k_env, n_env), env_state, action, env_params
             )
+            # Truncated episodes bootstrap from V(final observation); only those rows run the critic.
+            boot = truncated & ~terminated
+            final_value = jax.vmap(
+                lambda b, o: where_apply(b, lambda o: critic(ts.params, o), (o,), jnp.zeros((), jnp.float32)),
+            )(boot, info["final_observation"])
             # The learner is float32 also where the model runs in float64 (grids above 15 cells a side).
             f32 = functools.partial(jnp.asarray, dtype=jnp.float32)
             tr = Transition(
-                obs, action, f32(reward), done, value, logp, f32(info["episode_return"]), info["episode_length"]
+                obs,
+                action,
+                f32(reward),
+                terminated,
+                truncated,
+                f32(final_value),
+                value,
+                logp,
+                f32(info["episode_return"]),
+                info["episode_length"],
             )
             return (env_state, obs2, key), tr
 
@@ -255,7 +281,8 @@ def make_update(config: TrainConfig):
 
         # ADVANTAGES
         _, last_value = apply_fn(ts.params, obs)
-        adv, targets = gae(traj.reward, traj.value, traj.done, last_value, config.gamma, config.gae_lambda)
+        ends = traj.terminated | traj.truncated
+        adv, targets = gae(traj.reward, traj.value, ends, last_value, config.gamma, config.gae_lambda, traj.final_value)
 
         # UPDATE NETWORK
         grad_fn = jax.value_and_grad(actor_critic_loss, has_aux=True)
@@ -279,7 +306,7 @@ def make_update(config: TrainConfig):
             ts, (loss, parts) = jax.lax.scan(epoch, ts, jax.random.split(k_ep, config.ppo_epochs))
             loss, parts = jnp.mean(loss), jax.tree.map(jnp.mean, parts)
 
-        done = traj.done.astype(jnp.float32)
+        done = ends.astype(jnp.float32)
         metrics = {
             "loss": loss,
             **parts,

@@ -41,8 +41,8 @@ def where_apply(mask, fn, args: tuple, base, *, chunk: float = 0.25):
 
     @jax.custom_batching.custom_vmap
     def apply(mask, args, base):
-        out = fn(*args)
-        return jax.tree.map(lambda o, b: jnp.where(mask, o, b), out, base)
+        # One example: fn runs only where needed (a branch on a scalar, never batched: vmap takes the rule).
+        return jax.lax.cond(mask, lambda: fn(*args), lambda: base)
 
     @apply.def_vmap
     def rule(axis_size, in_batched, mask, args, base):

@@ -95,20 +95,23 @@ def _rollout_steps(env: GasSourceEnv, policy: Callable, emd: metrics.EMDOptions)
         actions = jax.vmap(policy, in_axes=(0, 0, 0, None))(
             jax.random.split(k_pol, n), carry["obs"], carry["state"], pp
         )
-        obs, state, _, done, info = jax.vmap(env.step, in_axes=(0, 0, 0, None))(
+        obs, state, _, terminated, truncated, info = jax.vmap(env.step, in_axes=(0, 0, 0, None))(
             jax.random.split(k_env, n), carry["state"], actions, params
         )
-        alive = carry["alive"] & ~done
-        e_src, e_con = errors(state)
-        last = _frozen(alive, _record(state, e_src, e_con), carry["last"])
+        # Scores follow the episode's own last state (info["final_state"]: the returned state is the next
+        # episode's where one ended); a step that left the grid measured nothing and is not counted.
+        final = info["final_state"]
+        counted = carry["alive"] & ~info["left_grid"]
+        e_src, e_con = errors(final)
+        last = _frozen(counted, _record(final, e_src, e_con), carry["last"])
         carry = {
             "key": carry["key"],
             "obs": obs,
             "state": state,
-            "alive": alive,
-            "t_end": jnp.where(alive, t, carry["t_end"]),
+            "alive": carry["alive"] & ~(terminated | truncated),
+            "t_end": jnp.where(counted, t, carry["t_end"]),
             "left": carry["left"] | (carry["alive"] & info["left_grid"]),
-            "broken": carry["broken"] | (alive & _broken(state)),
+            "broken": carry["broken"] | (counted & _broken(final)),
             "last": last,
         }
         return carry, {k: last[k] for k in ("e_source", "e_con", "pos")}

@@ -243,7 +243,6 @@ class Mission:
             sbl=sbl,
             error=jnp.zeros((), dtype),
             t=jnp.zeros((), jnp.int32),
-            closing=jnp.zeros((), bool),
             ep_return=jnp.zeros((), dtype),
         )
 

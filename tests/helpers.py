@@ -94,12 +94,12 @@ SNAKE = EnvConfig(scenario=ScenarioConfig(shape=(3, 3), border=1, max_sources=1)
 
 def snake(env, key, steps=None):
     """Walk to (0, 0), then snake over the 3 x 3 grid: every cell visited, never leaving. Returns the moves
-    (the first ``steps`` of them) and ``[(obs, state, reward, done)]`` from the reset on."""
+    (the first ``steps`` of them) and ``[(obs, state, reward, terminated, truncated, info)]`` from the reset on."""
     obs, state = env.reset(key)
     x, y = np.asarray(state.pos)
     moves = ([1] * x + [3] * y + [2, 2, 0, 3, 3, 0, 2, 2])[:steps]
-    out = [(obs, state, None, None)]
+    out = [(obs, state, None, None, None, None)]
     for a in moves:
-        obs, state, r, d, _ = env.step(jax.random.PRNGKey(a), state, a)
-        out.append((obs, state, r, d))
+        obs, state, r, term, trunc, info = env.step(jax.random.PRNGKey(a), state, a)
+        out.append((obs, state, r, term, trunc, info))
     return moves, out

@@ -76,15 +76,20 @@ def test_inverse_without_jit_tiny_grid():
 
 
 def test_covering_the_grid_ends_the_episode():
-    """The snake visits every cell of the 3 x 3 grid without leaving: the episode is then closed by the
-    next step (reward 0, done), whatever its action."""
+    """The snake visits every cell of the 3 x 3 grid without leaving: the move onto the last cell is a
+    termination (not a truncation) with its usual reward, and the same step starts the next episode, the
+    covered grid kept in ``info["final_state"]`` / ``info["final_observation"]``."""
     env = GasSourceEnv(SNAKE)
     _, out = snake(env, jax.random.PRNGKey(0))
-    assert not any(bool(d) for _, _, _, d in out[1:])
-    state = out[-1][1]
-    assert bool(state.visited.all()) and bool(state.closing)
-    obs, state, r, d, info = env.step(jax.random.PRNGKey(1), state, 0)
-    assert bool(d) and float(r) == 0.0 and not bool(info["left_grid"])
+    assert not any(bool(term) or bool(trunc) for *_, term, trunc, _ in out[1:-1])
+    obs, state, r, term, trunc, info = out[-1]
+    assert bool(term) and not bool(trunc) and not bool(info["left_grid"])
+    assert float(r) >= env.default_params.lower_bound - 1e-6  # a fresh cell: eq. (11)'s lower bound at least
+    final = info["final_state"]
+    assert bool(final.visited.all()) and int(final.t) == len(out) - 1 == int(info["episode_length"])
+    np.testing.assert_array_equal(np.asarray(info["final_observation"]), np.asarray(env.get_obs(final)))
+    assert int(state.t) == 0 and int(state.visited.sum()) == 1  # the next episode's start
+    np.testing.assert_array_equal(np.asarray(obs), np.asarray(env.get_obs(state)))
 
 
 def test_one_episode_without_jit_equals_the_jitted_one():
@@ -96,10 +101,10 @@ def test_one_episode_without_jit_equals_the_jitted_one():
     with jax.disable_jit():
         _, eager = snake(env, jax.random.PRNGKey(0), 3)
     assert len(eager) == len(moves) + 1 == 4
-    for (o1, s1, r1, d1), (o2, s2, r2, d2) in zip(jitted, eager, strict=True):
+    for (o1, s1, r1, d1, t1, _), (o2, s2, r2, d2, t2, _) in zip(jitted, eager, strict=True):
         np.testing.assert_allclose(np.asarray(o2), np.asarray(o1), rtol=1e-4, atol=1e-6)
         np.testing.assert_allclose(np.asarray(s2.sbl.post.f_var), np.asarray(s1.sbl.post.f_var), rtol=1e-3, atol=1e-8)
         np.testing.assert_allclose(np.asarray(s2.sbl.post.u_mean), np.asarray(s1.sbl.post.u_mean), rtol=1e-3, atol=1e-6)
         if r1 is not None:
             np.testing.assert_allclose(float(r2), float(r1), rtol=1e-3, atol=1e-6)
-            assert bool(d1) == bool(d2)
+            assert (bool(d1), bool(t1)) == (bool(d2), bool(t2))

@@ -54,7 +54,8 @@ def _scripted(env, key, n_fresh=6):
         pos = pos + np.asarray(MOVES[a])
     plan += [3] * (int(pos[1]) + 1)  # -y until off the grid
     for i, a in enumerate(plan):
-        obs, state, r, d, info = env.step(jax.random.PRNGKey(100 + i), state, a)
+        obs, state, r, term, trunc, info = env.step(jax.random.PRNGKey(100 + i), state, a)
+        d = term | trunc
         states.append(state)
         observations.append(obs)
         rewards.append(float(r))
@@ -273,25 +274,57 @@ def test_the_environment_rewards_with_its_registry_function(scripted):
     assert 0.0 in rewards[:-1]  # the scripted revisit
 
 
-def test_termination_by_t_max_then_closing_step_and_auto_reset(env):
+def test_truncation_at_t_max_resets_on_the_same_step(env):
+    """Move ``T_max`` is a truncation (not a termination) with its usual reward; the same step returns the
+    next episode at ``t = 0`` and keeps the ended one in ``info["final_state"]`` / ``["final_observation"]``."""
     obs, state = env.reset(jax.random.PRNGKey(11))
     start = np.asarray(state.pos)
     first = 0 if start[0] < SMALL.shape[0] - 1 else 1
+    rewards = []
     for i in range(SMALL.t_max):  # back and forth along x: never leaves, revisits from the second move on
         a = first if i % 2 == 0 else 1 - first
-        obs, state, r, d, info = env.step(jax.random.PRNGKey(i), state, a)
-        assert not bool(d)
-        assert int(state.t) == i + 1
-    assert bool(state.closing)
-    ret = float(state.ep_return)
-    obs, new, r, d, info = env.step(jax.random.PRNGKey(999), state, 0)  # closes: reward 0, done
-    assert bool(d) and float(r) == 0.0 and not bool(info["left_grid"])
-    assert int(info["episode_length"]) == SMALL.t_max + 1 and abs(float(info["episode_return"]) - ret) < 1e-5
+        prev = state
+        obs, state, r, term, trunc, info = env.step(jax.random.PRNGKey(i), state, a)
+        rewards.append(float(r))
+        assert not bool(term) and bool(trunc) == (i == SMALL.t_max - 1)
+        if i < SMALL.t_max - 1:
+            assert int(state.t) == i + 1
+    assert rewards[-1] == 0.0  # a revisit, rewarded as any revisit (eq. 11)
+    final = info["final_state"]
+    assert int(final.t) == SMALL.t_max == int(info["episode_length"])
+    assert abs(float(info["episode_return"]) - sum(rewards)) < 1e-5
+    assert int(final.sbl.n_updates) == SMALL.t_max + 1  # the start and every move measured
+    np.testing.assert_array_equal(np.asarray(final.pos), np.asarray(prev.pos) + np.asarray(MOVES[a]))
+    np.testing.assert_array_equal(np.asarray(info["final_observation"]), np.asarray(env.get_obs(final)))
     # The returned state is the next episode at t = 0, with its start measured.
-    assert int(new.t) == 0 and int(new.visited.sum()) == 1 and int(new.sbl.n_updates) == 1
-    np.testing.assert_array_equal(np.asarray(new.pos), np.asarray(new.scenario.start))
-    assert float(new.ep_return) == 0.0
-    assert not np.allclose(np.asarray(new.scenario.f), np.asarray(state.scenario.f))
+    assert int(state.t) == 0 and int(state.visited.sum()) == 1 and int(state.sbl.n_updates) == 1
+    np.testing.assert_array_equal(np.asarray(state.pos), np.asarray(state.scenario.start))
+    assert float(state.ep_return) == 0.0
+    assert not np.allclose(np.asarray(state.scenario.f), np.asarray(final.scenario.f))
+    np.testing.assert_array_equal(np.asarray(obs), np.asarray(env.get_obs(state)))
+
+
+def test_leaving_terminates_with_the_state_before_the_move(scripted):
+    """Leaving the grid is a termination (reward -1, eq. 16) that measures nothing: the ended episode's
+    final state is the one before the move, posterior and all."""
+    states, _, dones, infos, _ = scripted
+    assert dones[-1] and not any(dones[:-1])
+    info, before = infos[-1], states[-2]
+    assert bool(info["terminated"]) and not bool(info["truncated"]) and bool(info["left_grid"])
+    final = info["final_state"]
+    np.testing.assert_array_equal(np.asarray(final.pos), np.asarray(before.pos))
+    np.testing.assert_array_equal(np.asarray(final.visited), np.asarray(before.visited))
+    np.testing.assert_array_equal(np.asarray(final.sbl.post.f_mean), np.asarray(before.sbl.post.f_mean))
+    assert int(final.t) == int(before.t) + 1 == int(info["episode_length"])
+
+
+def test_leaving_on_move_t_max_is_both_terminated_and_truncated():
+    cfg = dataclasses.replace(SMALL, t_max=1)
+    env = GasSourceEnv(cfg)
+    _, state = env.reset(jax.random.PRNGKey(3))
+    state = state.replace(pos=state.pos.at[0].set(0))  # on the x = 0 edge: -x leaves
+    _, _, r, term, trunc, info = env.step(jax.random.PRNGKey(4), state, 1)
+    assert bool(term) and bool(trunc) and bool(info["left_grid"]) and float(r) == -1.0
 
 
 def test_vmap_equals_loop(env):
@@ -309,11 +342,17 @@ def test_vmap_equals_loop(env):
         st_b = out_b[1]
         resets += int(np.asarray(out_b[3]).sum())
         for i in range(n):
-            o, s, r, d, _ = env.step(skeys[i], singles[i][1], int(actions[i]))
+            o, s, r, term, trunc, info = env.step(skeys[i], singles[i][1], int(actions[i]))
             singles[i] = (o, s)
             np.testing.assert_allclose(np.asarray(out_b[0][i]), np.asarray(o), rtol=2e-4, atol=2e-5)
             np.testing.assert_allclose(float(out_b[2][i]), float(r), rtol=2e-3, atol=2e-5)
-            assert bool(out_b[3][i]) == bool(d)
+            assert (bool(out_b[3][i]), bool(out_b[4][i])) == (bool(term), bool(trunc))
+            np.testing.assert_allclose(
+                np.asarray(out_b[5]["final_observation"][i]),
+                np.asarray(info["final_observation"]),
+                rtol=2e-4,
+                atol=2e-5,
+            )
             np.testing.assert_array_equal(np.asarray(st_b.pos[i]), np.asarray(s.pos))
     assert resets >= 2
 
@@ -381,7 +420,7 @@ def test_a_grid_float32_cannot_solve_steps_in_float64():
         env = GasSourceEnv(cfg)
         obs, state = env.reset(jax.random.PRNGKey(0))
         for t in range(3):
-            obs, state, reward, done, _ = env.step(jax.random.PRNGKey(t), state, t % 4)
+            obs, state, *_ = env.step(jax.random.PRNGKey(t), state, t % 4)
         assert state.sbl.post.f_mean.dtype == jnp.float64
         assert all(bool(jnp.all(jnp.isfinite(x))) for x in jax.tree.leaves(state.sbl.post))
         assert bool(jnp.all(state.sbl.post.f_var >= 0))

@@ -186,12 +186,12 @@ def test_env_refuses_bad_actions_outside_jit_and_flags_them_inside(small_env):
     c = env.step(key, state, 2.0)  # an integral float is the integer
     for other in (b, c):
         np.testing.assert_array_equal(other[1].pos, a[1].pos)
-    assert not bool(a[4]["invalid_action"])
+    assert not bool(a[5]["invalid_action"])
     # Inside jit the action cannot be checked: it is clamped into range and flagged.
     step = jax.jit(env.step)
     for bad, like in ((7, 3), (-1, 0)):
-        _, s_bad, _, _, info = step(key, state, jnp.int32(bad))
-        _, s_like, _, _, _ = step(key, state, jnp.int32(like))
+        _, s_bad, _, _, _, info = step(key, state, jnp.int32(bad))
+        _, s_like, *_ = step(key, state, jnp.int32(like))
         assert bool(info["invalid_action"])
         np.testing.assert_array_equal(s_bad.pos, s_like.pos)
 

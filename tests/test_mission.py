@@ -39,8 +39,8 @@ def test_same_numbers_as_the_environment_and_greedys_choice():
     for t, wish in enumerate([0, 2, 2, 1, 3, 0, 0, 2, 2, 2, 1, 1]):
         if t:  # the wished move, or the next one that stays on the grid
             action = next(a for a in np.roll(np.arange(4), -wish) if _inside(state.pos + policies.MOVES[a]))
-            _, state, _, done, _ = env.step(jax.random.PRNGKey(t), state, int(action))
-            assert not bool(done)
+            _, state, _, term, trunc, _ = env.step(jax.random.PRNGKey(t), state, int(action))
+            assert not bool(term | trunc)
         cell = np.asarray(state.pos)
         x, y = (cell + rng.uniform(0.05, 0.95, 2)) * H
         m.observe(x, y, float(state.measured[cell[0], cell[1]]))

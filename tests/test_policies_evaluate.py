@@ -77,8 +77,8 @@ def test_oracle_samples_every_source_in_the_manhattan_bound():
         bound += min(d)
         pos = np.array(left.pop(int(np.argmin(d))))
     for i in range(bound):
-        obs, state, r, d, _ = step(jax.random.PRNGKey(i), state, pol(jax.random.PRNGKey(i), obs, state))
-        assert not bool(d)
+        obs, state, r, term, trunc, _ = step(jax.random.PRNGKey(i), state, pol(jax.random.PRNGKey(i), obs, state))
+        assert not bool(term | trunc)
     assert all(bool(state.visited[c[0], c[1]]) for c in src)
 
 

@@ -45,6 +45,58 @@ def test_gae_against_direct_sums():
         np.testing.assert_allclose(np.asarray(g[t]), ret, rtol=1e-5, atol=1e-6)
 
 
+def _lambda_returns(r, v, term, trunc, boot, last, gamma, lam):
+    """G^λ_t as the (1 - λ)-weighted mixture of n-step returns (not the recursion): each n-step return runs to
+    at most the episode's end, bootstrapped there from V(final observation) after a truncation, from 0 after a
+    termination, and from ``last`` at the end of the rollout."""
+    t_len = r.shape[0]
+    out = np.zeros_like(r)
+    for i in range(r.shape[1]):
+        for t in range(t_len):
+            e = next((k for k in range(t, t_len) if term[k, i] or trunc[k, i]), t_len - 1)
+            n_max = e - t + 1
+            if term[e, i]:
+                tail = 0.0
+            elif trunc[e, i]:
+                tail = boot[e, i]
+            else:
+                tail = last[i]
+            g_n = []
+            for n in range(1, n_max + 1):
+                g = sum(gamma**k * r[t + k, i] for k in range(n))
+                g_n.append(g + gamma**n * (v[t + n, i] if n < n_max else tail))
+            out[t, i] = (1 - lam) * sum(lam ** (n - 1) * g_n[n - 1] for n in range(1, n_max)) + lam ** (
+                n_max - 1
+            ) * g_n[-1]
+    return out
+
+
+@pytest.mark.parametrize("lam", [0.8, 1.0])
+def test_gae_bootstraps_truncations_and_not_terminations(lam):
+    """Targets equal the λ-returns computed from their definition: a truncation bootstraps from
+    V(final observation), a termination from 0, and nothing crosses an episode's end."""
+    rng = np.random.default_rng(1)
+    t_len, n, gamma = 9, 4, 0.9
+    r, v, boot = (rng.normal(size=(t_len, n)) for _ in range(3))
+    term = rng.uniform(size=(t_len, n)) < 0.15
+    trunc = rng.uniform(size=(t_len, n)) < 0.2
+    term[2, 0], trunc[2, 0] = True, True  # both at once: a termination (nothing to bootstrap)
+    trunc[4, 1], term[4, 1] = True, False
+    last = rng.normal(size=n)
+    final_values = np.where(trunc & ~term, boot, 0.0)  # what the trainer stores
+    adv, targets = actor_critic.gae(
+        *(jnp.asarray(a) for a in (r, v, term | trunc, last)), gamma, lam, jnp.asarray(final_values)
+    )
+    expect = _lambda_returns(r, v, term, trunc, boot, last, gamma, lam)
+    np.testing.assert_allclose(np.asarray(targets), expect, rtol=1e-5, atol=1e-5)
+    np.testing.assert_allclose(np.asarray(adv), expect - v, rtol=1e-5, atol=1e-5)
+    # Without bootstrapping a truncation is terminal: the old, biased targets differ exactly there.
+    _, biased = actor_critic.gae(*(jnp.asarray(a) for a in (r, v, term | trunc, last)), gamma, lam)
+    np.testing.assert_allclose(np.asarray(biased), _lambda_returns(r, v, term | trunc, trunc & False, boot, last,
+                                                                   gamma, lam), rtol=1e-5, atol=1e-5)  # fmt: skip
+    assert abs(float(targets[4, 1] - biased[4, 1])) > 1e-3
+
+
 def test_categorical_logp_and_entropy():
     logits = jnp.array([[0.0, 1.0, -2.0, 0.5], [3.0, 3.0, 3.0, 3.0]])
     logp, ent = actor_critic.categorical(logits)
@@ -64,7 +116,9 @@ def test_loss_by_hand(algorithm):
     apply_fn = lambda params, obs: (logits * params, values * params)  # noqa: E731
     action = jnp.array([1, 0, 3], jnp.int32)
     old_logp = jnp.array([-1.0, -0.1, -3.0])  # ratios e^{0.26}, e^{-0.21}, e^{1.61}: clipping matters
-    batch = actor_critic.Transition(jnp.zeros((3, 1)), action, None, None, None, old_logp, None, None)
+    batch = actor_critic.Transition(
+        jnp.zeros((3, 1)), action, None, None, None, None, value=None, log_prob=old_logp, ep_return=None, ep_length=None
+    )
     adv = jnp.array([1.0, -2.0, 0.5])
     targets = jnp.array([1.0, 0.0, 0.0])
     total, parts = actor_critic.actor_critic_loss(1.0, apply_fn, batch, adv, targets, cfg)

@@ -5,15 +5,17 @@ step moves one cell, measures ``o_t = f[c_a[t]]`` and updates the SBL inverse mo
 ``prior_every`` measurements). The episode ends when the robot leaves the grid (reward -1, eq. 16),
 when every cell is visited, or after ``T_max`` moves.
 
-Implementation notes. Every step computes exactly one Gaussian posterior — a Sherman-Morrison update
-between γ refreshes, a refactorisation after one (gsljax.inverse) — and under ``vmap`` each
-environment pays only for the route it takes, and only ended episodes draw a scenario
-(gsljax.batching). On a step that ends the
-episode the environment resets inside ``step`` and the posterior it computes is the new episode's
-``t = 0`` one. To make that possible an episode that ends by ``T_max`` or by covering the grid takes its
-last measurement normally (reward as usual) and is then *closed* by the following step, whatever its
-action: that step has reward 0, ``done = True`` and returns the next episode's first observation.
-Leaving the grid ends the episode on the step that leaves.
+Step API (gymnax 1.x): ``step`` returns ``(obs, state, reward, terminated, truncated, info)``.
+``terminated``: the robot left the grid (reward -1, eq. 16; no measurement) or has visited every cell;
+``truncated``: that was move ``T_max``. The auto-reset happens on the same step: where an episode ended,
+``obs``/``state`` are the next episode's first, and ``info["final_observation"]`` / ``info["final_state"]``
+are the ended episode's last (what a learner bootstraps a truncation from; docs/model.md §5, the step protocol).
+
+Implementation notes. Every step computes one Gaussian posterior per environment — a Sherman-Morrison
+update between γ refreshes, a refactorisation after one (gsljax.inverse) — and, for the environments
+whose episode just ended, the next episode's ``t = 0`` posterior too. Under ``vmap`` each environment
+pays only for the route it takes, and only ended episodes draw a scenario and factor its model
+(gsljax.batching.where_apply), about one step in ``T_max``.
 """
 
 from __future__ import annotations
@@ -26,7 +28,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from gsljax import forward, inverse, metrics, scenario
+from gsljax import forward, inverse, metrics, scenario, spaces
 from gsljax.batching import where_apply
 from gsljax.config import convert_fields
 from gsljax.env.observations import OBSERVATIONS
@@ -162,7 +164,6 @@ class EnvState:
         sbl: the robot's :class:`gsljax.inverse.SBLState` after the latest measurement.
         error: the reward's tracked error after the latest measurement (0 if it tracks none).
         t: int32 moves taken in this episode (index of the latest measurement).
-        closing: bool, the episode took its last measurement; the next step closes it.
         ep_return: float, reward summed over this episode so far.
     """
 
@@ -173,7 +174,6 @@ class EnvState:
     sbl: inverse.SBLState
     error: jax.Array
     t: jax.Array
-    closing: jax.Array
     ep_return: jax.Array
 
 
@@ -198,7 +198,7 @@ class GasSourceEnv:
         >>> from gsljax.scenario import ScenarioConfig
         >>> env = GasSourceEnv(EnvConfig(ScenarioConfig(shape=(6, 5), border=1), observation="compact"))
         >>> obs, state = env.reset(jax.random.PRNGKey(0))
-        >>> obs, state, reward, done, info = env.step(jax.random.PRNGKey(1), state, 0)
+        >>> obs, state, reward, terminated, truncated, info = env.step(jax.random.PRNGKey(1), state, 0)
         >>> obs.shape
         (6, 5, 3)
     """
@@ -273,6 +273,10 @@ class GasSourceEnv:
 
     @functools.partial(jax.jit, static_argnums=0)
     def _reset(self, key, params):
+        return self._first(key, params)
+
+    def _first(self, key, params):
+        """``(obs, state)`` of a new episode (unjitted: also the auto-reset inside :meth:`step`)."""
         cfg = self.config
         scen, value, sbl = self._new_episode(key, params)
         sbl = inverse.recompute_unchecked(sbl)
@@ -285,13 +289,12 @@ class GasSourceEnv:
             sbl=sbl,
             error=self._error(scen, sbl.post),
             t=jnp.zeros((), jnp.int32),
-            closing=jnp.zeros((), bool),
             ep_return=jnp.zeros((), scen.f.dtype),
         )
         return self.get_obs(state), state
 
     def step(self, key: jax.Array, state: EnvState, action, params: EnvParams | None = None):
-        """Moves, measures, updates the inverse model and rewards; resets automatically when done.
+        """Moves, measures, updates the inverse model and rewards; resets automatically when the episode ends.
 
         Args:
             key: a ``jax.random`` key.
@@ -302,9 +305,15 @@ class GasSourceEnv:
             params: :class:`EnvParams` (``default_params`` if ``None``), checked when concrete.
 
         Returns:
-            ``(obs, state, reward, done, info)``; when ``done`` the observation and state are the next
-            episode's first. ``info`` holds ``episode_return`` and ``episode_length`` (of the episode
-            that just ended; meaningful where ``done``), ``left_grid``, ``t`` and ``invalid_action``.
+            ``(obs, state, reward, terminated, truncated, info)`` as gymnax 1.x's ``Environment.step``:
+            ``terminated`` where the robot left the grid (reward -1, no measurement) or has now visited
+            every cell, ``truncated`` where this was move ``T_max`` (both may hold). Where either holds,
+            ``obs`` and ``state`` are already the next episode's first (same-step auto-reset) and the
+            ended episode's last observation and state are ``info["final_observation"]`` and
+            ``info["final_state"]`` (equal to ``obs`` and ``state`` elsewhere). ``info`` also holds
+            ``terminated``, ``truncated``, ``episode_return`` and ``episode_length`` (of the episode that
+            ended; meaningful where it ended), ``left_grid``, ``t`` (moves before this one) and
+            ``invalid_action``.
         """
         params = self.default_params if params is None else _check_params(params)
         return self._step(key, state, check_action(action), params)
@@ -317,50 +326,64 @@ class GasSourceEnv:
         invalid = (action < 0) | (action >= NUM_ACTIONS) | (action != jnp.round(action))
         action = jnp.clip(jnp.round(action), 0, NUM_ACTIONS - 1).astype(jnp.int32)
         target = state.pos + jnp.asarray(MOVES)[action]
-        left = jnp.any((target < 0) | (target >= shape)) & ~state.closing
-        done = left | state.closing
-        pos = jnp.where(done, state.pos, target)
+        left = jnp.any((target < 0) | (target >= shape))
+        pos = jnp.where(left, state.pos, target)
 
-        # CONTINUE: measure the new cell (its posterior is computed below, once, for whichever branch).
+        # The move and its measurement (none where the robot left): the one posterior of every step.
         value = self._measure(k_meas, state.scenario, pos, params)
-        hit = cell_mask(pos, cfg.shape)
+        hit = cell_mask(pos, cfg.shape) & ~left
         fresh = ~jnp.any(state.visited & hit)
-        sbl_cont = inverse.record_unchecked(state.sbl, pos, value)
-
-        # RESET where done: the next episode's scenario and start measurement. Under vmap only the
-        # environments whose episode ended draw one (gsljax.batching.where_apply).
-        scen, value_new, sbl = where_apply(
-            done, self._new_episode, (k_reset, params), (state.scenario, value, sbl_cont), chunk=1 / 16
-        )
-        sbl = inverse.recompute_unchecked(sbl)
-        error = self._error(scen, sbl.post)
-
+        sbl = inverse.recompute_unchecked(inverse.record_unchecked(state.sbl, pos, value, valid=~left))
+        error = jnp.where(left, state.error, self._error(state.scenario, sbl.post))
         info = StepInfo(value, fresh, state.scenario.u[pos[0], pos[1]], state.error, error)
-        reward = jnp.where(done, jnp.where(left, params.leave_penalty, 0.0), self._reward.fn(info, params)).astype(
-            state.ep_return.dtype
-        )
-        hit_new = cell_mask(scen.start, cfg.shape)
-        visited = jnp.where(done, hit_new, state.visited | hit)
-        measured = jnp.where(done, jnp.where(hit_new, value_new, 0.0), jnp.where(hit, value, state.measured))
-        t = jnp.where(done, 0, state.t + 1)
-        closing = ~done & ((t >= cfg.t_max) | jnp.all(visited))
-        ep_return = state.ep_return + reward
-        new_state = EnvState(
-            scenario=scen,
-            pos=jnp.where(done, scen.start, pos),
+        reward = jnp.where(left, params.leave_penalty, self._reward.fn(info, params)).astype(state.ep_return.dtype)
+        visited = state.visited | hit
+        t = state.t + 1
+        terminated = left | jnp.all(visited)
+        truncated = t >= cfg.t_max
+        final = EnvState(
+            scenario=state.scenario,
+            pos=pos,
             visited=visited,
-            measured=measured,
+            measured=jnp.where(hit, value, state.measured),
             sbl=sbl,
             error=error,
             t=t.astype(jnp.int32),
-            closing=closing,
-            ep_return=jnp.where(done, 0.0, ep_return),
+            ep_return=state.ep_return + reward,
         )
+        final_obs = self.get_obs(final)
+
+        # Same-step auto-reset: where the episode ended, the next episode's first observation and state.
+        # Under vmap only the environments that ended pay for it (gsljax.batching.where_apply).
+        done = terminated | truncated
+        obs, new_state = where_apply(done, self._first, (k_reset, params), (final_obs, final), chunk=1 / 64)
         out = {
-            "episode_return": ep_return,
-            "episode_length": state.t + 1,
+            "terminated": terminated,
+            "truncated": truncated,
+            "final_observation": final_obs,
+            "final_state": final,
+            "episode_return": final.ep_return,
+            "episode_length": t,
             "left_grid": left,
             "t": state.t,
             "invalid_action": invalid,
         }
-        return self.get_obs(new_state), new_state, reward, done, out
+        return obs, new_state, reward, terminated, truncated, out
+
+    # gymnax's Environment interface: spaces, name.
+    @property
+    def name(self) -> str:
+        return "GasSource-v0"
+
+    def action_space(self, params: EnvParams | None = None) -> spaces.Discrete:
+        """The four moves (gymnax ``Discrete(4)``)."""
+        del params
+        return spaces.Discrete(NUM_ACTIONS)
+
+    def observation_space(self, params: EnvParams | None = None) -> spaces.Box:
+        """Images in ``[0, 255]``; the other observations unbounded (measurements carry noise)."""
+        del params
+        shape = self.observation_shape()
+        if self.config.observation.startswith("image"):
+            return spaces.Box(0.0, 255.0, shape)
+        return spaces.Box(-np.inf, np.inf, shape)
