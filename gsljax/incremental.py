@@ -299,19 +299,20 @@ def record_unchecked(state: SBLState, cell: jax.Array, value: jax.Array, valid=T
     )
 
 
-def recompute_unchecked(state: SBLState) -> SBLState:
+def recompute_unchecked(state: SBLState, *, full: bool = False) -> SBLState:
     """Folds the recorded measurement into the Gaussian posterior; then ``γ <- E[u²]`` where due.
 
     A scenario with nothing recorded is returned unchanged. ``γ`` is refreshed on every
     ``prior_every``-th measurement (paper Sec. V-B: once every 5 steps), after its posterior, which
     makes the next posterior a full refactorisation. Per scenario exactly one of the two posterior
-    routes runs under ``vmap`` (see :mod:`gsljax.batching`).
+    routes runs under ``vmap`` (see :mod:`gsljax.batching`). ``full=True`` (static) says every scenario
+    needs the factorisation (a new episode's first measurement): it runs directly, without the choice.
     """
     if state.n_updates.ndim:
-        return jax.vmap(recompute_unchecked)(state)
+        return jax.vmap(functools.partial(recompute_unchecked, full=full))(state)
     # Without a pending measurement _fold returns the state as it was (no tree-wide select over the
     # factors, which would copy them on every step).
-    new = _fold(state)
+    new = _refactor(state) if full else _fold(state)
     due = state.pending & (state.n_updates % state.prior_every == 0)
     gamma = jnp.where(due, new.norm.u_mean**2 + new.norm.u_var, state.gamma)
     return new.replace(

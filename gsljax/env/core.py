@@ -279,7 +279,7 @@ class GasSourceEnv:
         """``(obs, state)`` of a new episode (unjitted: also the auto-reset inside :meth:`step`)."""
         cfg = self.config
         scen, value, sbl = self._new_episode(key, params)
-        sbl = inverse.recompute_unchecked(sbl)
+        sbl = inverse.recompute_unchecked(sbl, full=True)  # a new model: always a factorisation
         hit = cell_mask(scen.start, cfg.shape)
         state = EnvState(
             scenario=scen,
@@ -356,7 +356,7 @@ class GasSourceEnv:
         # Same-step auto-reset: where the episode ended, the next episode's first observation and state.
         # Under vmap only the environments that ended pay for it (gsljax.batching.where_apply).
         done = terminated | truncated
-        obs, new_state = where_apply(done, self._first, (k_reset, params), (final_obs, final), chunk=1 / 64)
+        obs, new_state = where_apply(done, self._first, (k_reset, params), (final_obs, final), chunk=1 / 16)
         out = {
             "terminated": terminated,
             "truncated": truncated,
