@@ -109,6 +109,36 @@ class NumpyEnv:
         return r
 
 
+def vector_rate(reward, batch, observation, steps=20):
+    """env-steps/s of ``gymnasium.make_vec(..., vectorization_mode="vector_entry_point")``: NumPy actions in,
+    NumPy observations, rewards, flags and info out, one jitted vmapped step per call (warm-up excluded)."""
+    import gymnasium
+
+    import gsljax.gym
+
+    venv = gymnasium.make_vec(
+        gsljax.gym.ENV_ID,
+        num_envs=batch,
+        vectorization_mode="vector_entry_point",
+        reward=reward,
+        observation=observation,
+    )
+    venv.reset(seed=0)
+    rng = np.random.default_rng(0)
+    acts = rng.integers(0, 4, (steps, batch))
+    t0 = time.perf_counter()
+    venv.step(acts[0])  # compile
+    comp = time.perf_counter() - t0
+    best = float("inf")
+    for _ in range(3):
+        t0 = time.perf_counter()
+        for a in acts:
+            obs, *_ = venv.step(a)
+        best = min(best, time.perf_counter() - t0)
+    venv.close()
+    return batch * steps / best, comp
+
+
 def numpy_rate(reward, n_envs=8, budget_s=4.0):
     rng = np.random.default_rng(0)
     envs = [NumpyEnv(EnvConfig(), reward, rng) for _ in range(n_envs)]
@@ -126,6 +156,7 @@ def main():
     ap.add_argument("--rewards", nargs="+", default=sorted(REWARDS), choices=sorted(REWARDS))
     ap.add_argument("--steps", type=int, default=20, help="env steps per timed call (scan length)")
     ap.add_argument("--observation", default="compact")
+    ap.add_argument("--vector", action="store_true", help="also the Gymnasium vector env (needs the [gym] extra)")
     args = ap.parse_args()
     print("machine:", machine())
     for reward in args.rewards:
@@ -139,6 +170,12 @@ def main():
                 "steps/s",
                 f"{1e6 / rate:.0f} us/env-step; compile {comp:.1f}s; obs {args.observation}",
             )
+            if args.vector:
+                v_rate, v_comp = vector_rate(reward, b, args.observation, args.steps)
+                print(
+                    f"  gymnasium vector env, batch {b}: {v_rate:10.1f} steps/s = {rate / v_rate:.2f}x the pure "
+                    f"env's time per step (host round-trip included); compile {v_comp:.1f}s"
+                )
 
 
 if __name__ == "__main__":

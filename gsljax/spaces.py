@@ -1,15 +1,40 @@
 """Observation and action spaces in gymnax's form (``Discrete``, ``Box``): ``sample(key)``, ``contains(x)``.
 
-The same attributes and methods as ``gymnax.environments.spaces`` (``n``, ``shape``, ``dtype``, ``low``,
-``high``), so that gymnax-style wrappers and PureJaxRL-style code read them unchanged, without gymnax
-installed; :mod:`gsljax.gym` converts them to Gymnasium's spaces.
+:func:`discrete` and :func:`box` (what ``GasSourceEnv.action_space`` / ``observation_space`` return) give
+gymnax's own classes where gymnax is installed — its wrappers check ``isinstance`` against them (e.g.
+``FlattenObservationWrapper``) — and otherwise the classes here, with the same attributes and methods
+(``n``, ``shape``, ``dtype``, ``low``, ``high``, ``sample``, ``contains``). :mod:`gsljax.gym` converts either to
+Gymnasium's spaces.
 """
 
 from __future__ import annotations
 
+import functools
+
 import jax
 import jax.numpy as jnp
 import numpy as np
+
+
+@functools.cache
+def _gymnax_spaces():
+    try:
+        from gymnax.environments import spaces
+    except ImportError:
+        return None
+    return spaces
+
+
+def discrete(n: int):
+    """``Discrete(n)``: gymnax's where installed, else :class:`Discrete`."""
+    gx = _gymnax_spaces()
+    return (gx.Discrete if gx is not None else Discrete)(n)
+
+
+def box(low, high, shape: tuple[int, ...], dtype=jnp.float32):
+    """``Box(low, high, shape, dtype)``: gymnax's where installed, else :class:`Box`."""
+    gx = _gymnax_spaces()
+    return (gx.Box if gx is not None else Box)(low, high, shape, dtype)
 
 
 class Discrete:

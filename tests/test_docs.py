@@ -44,6 +44,43 @@ def test_every_model_doc_citation_points_at_a_section():
     assert cited >= 10
 
 
+def _imported_gsljax_modules(path: Path) -> set[str]:
+    """The ``gsljax.X`` modules a file imports anywhere (top level or inside functions)."""
+    import ast
+
+    found = set()
+    for node in ast.walk(ast.parse(path.read_text())):
+        if isinstance(node, ast.ImportFrom) and node.module and node.module.split(".")[0] == "gsljax":
+            if node.module == "gsljax":
+                found |= {f"gsljax.{a.name}" for a in node.names}
+            else:
+                found.add(".".join(node.module.split(".")[:2]))
+        elif isinstance(node, ast.Import):
+            found |= {".".join(a.name.split(".")[:2]) for a in node.names if a.name.startswith("gsljax.")}
+    return found
+
+
+def test_modules_import_only_those_above_them_in_the_readme_table():
+    """README "What is here": data flows one way; each module imports only modules above it in the table
+    (those of one row may import each other), lazily or not."""
+    readme = (ROOT / "README.md").read_text()
+    lines = readme[readme.index("| module | what it does |") :].splitlines()[2:]
+    rows = [re.findall(r"`(gsljax\.\w+)`", line.split("|")[1]) for line in lines if line.startswith("|")]
+    rank = {m: i for i, row in enumerate(rows) for m in row}
+    checked = 0
+    for path in sorted((ROOT / "gsljax").rglob("*.py")):
+        parts = path.relative_to(ROOT).with_suffix("").parts
+        module = ".".join(parts[:2])
+        if module in ("gsljax.__init__", "gsljax.__main__"):
+            continue
+        assert module in rank, f"{module} is missing from the README's module table"
+        for other in _imported_gsljax_modules(path) - {module}:
+            assert other in rank, f"{path.name} imports {other}, which is missing from the README's module table"
+            assert rank[other] <= rank[module], f"{module} imports {other}, listed below it in the README's table"
+            checked += 1
+    assert checked >= 30
+
+
 @pytest.mark.slow
 def test_readme_examples_run(capsys):
     """The README's Python blocks run as written (on the paper's 14 x 14 grid, so in the slow tier)."""

@@ -230,9 +230,11 @@ class GasSourceEnv:
         """Shape of one observation (traced once per config: environments with equal configs share it)."""
         return _observation_shape(self)
 
-    def get_obs(self, state: EnvState) -> jax.Array:
+    def get_obs(self, state: EnvState, params: EnvParams | None = None, key: jax.Array | None = None) -> jax.Array:
         """The observation, float32 also when the model runs in float64 (grids above 15 cells a side):
-        it is a network's input, and float64 would only slow the network down."""
+        it is a network's input, and float64 would only slow the network down. (``params`` and ``key``:
+        gymnax's signature; the observation depends on neither.)"""
+        del params, key
         return self._obs(state, self.config).astype(jnp.float32)
 
     def _error(self, scen, post):
@@ -375,15 +377,15 @@ class GasSourceEnv:
     def name(self) -> str:
         return "GasSource-v0"
 
-    def action_space(self, params: EnvParams | None = None) -> spaces.Discrete:
-        """The four moves (gymnax ``Discrete(4)``)."""
+    def action_space(self, params: EnvParams | None = None):
+        """The four moves, ``Discrete(4)`` (gymnax's class where gymnax is installed; gsljax.spaces)."""
         del params
-        return spaces.Discrete(NUM_ACTIONS)
+        return spaces.discrete(NUM_ACTIONS)
 
-    def observation_space(self, params: EnvParams | None = None) -> spaces.Box:
-        """Images in ``[0, 255]``; the other observations unbounded (measurements carry noise)."""
+    def observation_space(self, params: EnvParams | None = None):
+        """A ``Box``: images in ``[0, 255]``, the other observations unbounded (measurements carry noise)."""
         del params
         shape = self.observation_shape()
         if self.config.observation.startswith("image"):
-            return spaces.Box(0.0, 255.0, shape)
-        return spaces.Box(-np.inf, np.inf, shape)
+            return spaces.box(0.0, 255.0, shape)
+        return spaces.box(-np.inf, np.inf, shape)
