@@ -11,5 +11,5 @@ lr: 3.0e-4
 normalize_advantages: true
 num_envs: 256
 num_steps: 20                  # the paper's forward steps
-total_env_steps: 5120000       # ~12 min of training here (~11 000 env-steps/s with PPO), then ~3 min of evaluation
+total_env_steps: 5120000       # ~17-20 min of training here (~5 000 env-steps/s, PPO, 2 CPU devices), then ~2.5 min of scoring
 updates_per_chunk: 20

@@ -61,7 +61,13 @@ def _config(kwargs: dict) -> tuple[EnvConfig, EnvParams]:
         unknown = set(params) - {f.name for f in dataclasses.fields(EnvParams)}
         if unknown:
             raise ValueError(f"{ENV_ID}: params: unknown key(s) {sorted(unknown)}")
-        params = EnvParams(**{k: float(v) for k, v in params.items()})
+        values = {}
+        for k, v in params.items():
+            try:
+                values[k] = float(v)
+            except (TypeError, ValueError):
+                raise ValueError(f"{ENV_ID}: params.{k}: expected a number, got {v!r}") from None
+        params = EnvParams(**values)
     elif not isinstance(params, EnvParams):
         raise ValueError(f"{ENV_ID}: params: expected an EnvParams or a mapping, got {type(params).__name__}")
     return cfg, params.check()
@@ -202,7 +208,9 @@ def _batched(env: GasSourceEnv, num_envs: int):
         obs, state = jax.vmap(env._reset, in_axes=(0, None))(jax.random.split(k_reset, num_envs), params)
         return key, obs, state
 
-    @jax.jit
+    # The batch state is donated: each call reuses its buffers instead of writing a fresh copy of every
+    # environment's model factors (the host keeps only the returned state).
+    @functools.partial(jax.jit, donate_argnums=(0, 1))
     def step(key, state, actions, params):
         key, k = jax.random.split(key)
         obs, state, reward, term, trunc, info = jax.vmap(env._step, in_axes=(0, 0, 0, None))(
@@ -243,7 +251,8 @@ class GasSourceVectorEnv(VectorEnv):
 
     @property
     def state(self):
-        """The batched :class:`gsljax.env.EnvState` (leading axis ``num_envs``; ``None`` before ``reset``)."""
+        """The batched :class:`gsljax.env.EnvState` (leading axis ``num_envs``; ``None`` before ``reset``).
+        ``step`` donates it to the jitted step (its buffers are reused): copy what you keep across steps."""
         return self._state
 
     def reset(self, *, seed: int | None = None, options: dict | None = None):
@@ -275,11 +284,10 @@ class GasSourceVectorEnv(VectorEnv):
             info[k], info[f"_{k}"] = np.asarray(v), self._all
         ended = terminated | truncated
         if ended.any():
-            idx = np.flatnonzero(ended)
-            last = np.asarray(final_obs[jnp.asarray(idx)])
+            last = np.asarray(final_obs)  # on the host as a whole: a gather of a varying count would recompile
             objs = np.full(self.num_envs, None, dtype=object)
-            for j, i in enumerate(idx):
-                objs[i] = last[j]
+            for i in np.flatnonzero(ended):
+                objs[i] = last[i].copy()
             info["final_obs"], info["_final_obs"] = objs, ended
             final_info = {}
             for k in _INFO_KEYS:

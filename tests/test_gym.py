@@ -40,6 +40,16 @@ def test_make_builds_the_config_and_spaces(env):
     # The module-prefixed id imports gsljax.gym itself (Gymnasium 1.x has no plugin entry points).
     e2 = gymnasium.make("gsljax.gym:gsljax/GasSource-v0", **KW)
     assert e2.unwrapped.env.config == CFG
+    e3 = gymnasium.make(gsljax.gym.ENV_ID, config=CFG, params={"noise_std": "0.05"})
+    assert e3.unwrapped.env.config == CFG and e3.unwrapped.params.noise_std == 0.05
+    with pytest.raises(ValueError, match="unknown key"):
+        gymnasium.make(gsljax.gym.ENV_ID, params={"noise": 0.1})
+    with pytest.raises(ValueError, match="noise_std"):
+        gymnasium.make(gsljax.gym.ENV_ID, params={"noise_std": -1.0})
+    with pytest.raises(ValueError, match="params.lower_bound: expected a number"):
+        gymnasium.make(gsljax.gym.ENV_ID, params={"lower_bound": "low"})
+    with pytest.raises(ValueError, match="either config"):
+        gymnasium.make(gsljax.gym.ENV_ID, config=CFG, t_max=3)
 
 
 def test_env_checker_passes(env):
