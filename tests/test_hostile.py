@@ -313,7 +313,7 @@ def test_the_environment_is_equivariant_to_the_strength_unit():
         obs, state = jax.vmap(env.reset)(keys)
         step = jax.jit(jax.vmap(env.step))
         for t in range(10):
-            obs, state, _, _, _ = step(keys + t, state, jnp.full(8, t % 4))
+            obs, state, *_ = step(keys + t, state, jnp.full(8, t % 4))
         outs.append((obs, state.sbl.post))
     (obs0, p0), (obs1, p1) = outs
     np.testing.assert_allclose(obs1, obs0, rtol=1e-4, atol=1e-5)
