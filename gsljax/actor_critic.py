@@ -61,7 +61,9 @@ class TrainConfig:
         normalize_advantages: standardise advantages per update.
         network: ``"auto"`` (``image`` for image observations, else ``grid``), ``"grid"``, ``"image"`` or
             ``"image_centred"`` (the image network re-centred on the agent; :mod:`gsljax.networks`).
-        eval_episodes: episodes of the running ``E_source`` shown after every chunk (0 disables).
+        eval_episodes: episodes of the running ``E_source`` (0 disables it).
+        eval_every: chunks between running evaluations (the last chunk is always evaluated); 5 by
+            default: one evaluation of 64 episodes costs about a quarter of a chunk's training here.
         seed: training seed; with ``seeds > 1`` the seeds ``seed, seed + 1, …`` train side by side (vmapped).
         seeds: independent runs in one program (``jax.vmap`` over the whole update; no device sharding).
     """
@@ -84,6 +86,7 @@ class TrainConfig:
     normalize_advantages: bool = True
     network: str = "auto"
     eval_episodes: int = 64
+    eval_every: int = 5
     seed: int = 0
     seeds: int = 1
 
@@ -93,7 +96,15 @@ class TrainConfig:
             raise ValueError(f"TrainConfig.env: expected an EnvConfig, got {type(self.env).__name__}")
         if self.algorithm not in ("a2c", "ppo"):
             raise ValueError(f"TrainConfig.algorithm: must be 'a2c' or 'ppo', got {self.algorithm!r}")
-        for name in ("num_envs", "num_steps", "total_env_steps", "updates_per_chunk", "ppo_epochs", "seeds"):
+        for name in (
+            "num_envs",
+            "num_steps",
+            "total_env_steps",
+            "updates_per_chunk",
+            "ppo_epochs",
+            "seeds",
+            "eval_every",
+        ):
             if getattr(self, name) < 1:
                 raise ValueError(f"TrainConfig.{name}: must be an integer >= 1, got {getattr(self, name)!r}")
         if self.ppo_minibatches < 1:
@@ -340,7 +351,7 @@ def make_chunks(config: TrainConfig):
     evaluation (which the update does not read; the key is ``init``'s argument) share the compiled chunk."""
     if not isinstance(config, TrainConfig):
         raise ValueError(f"config: expected a TrainConfig, got {type(config).__name__}")
-    return _make_chunks(dataclasses.replace(config, total_env_steps=1, eval_episodes=0, seed=0, seeds=1))
+    return _make_chunks(dataclasses.replace(config, total_env_steps=1, eval_episodes=0, eval_every=1, seed=0, seeds=1))
 
 
 @functools.cache

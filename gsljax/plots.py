@@ -106,7 +106,10 @@ def learning_curve(metrics_csv: str | Path, path: str | Path, reference: dict | 
     fig, axes = plt.subplots(1, 2, figsize=(10, 3.6), constrained_layout=True)
     axes[0].plot(steps, [float(r["mean_return"]) for r in rows])
     axes[0].set_title("mean episode return (training episodes)")
-    axes[1].plot(steps, [float(r["eval_E_source"]) for r in rows], label="agent (running eval)")
+    # The running evaluation runs every ``eval_every`` chunks: the other rows hold NaN.
+    ev = np.array([float(r["eval_E_source"]) for r in rows])
+    ok = np.isfinite(ev)
+    axes[1].plot(steps[ok], ev[ok], "o-", ms=3, label="agent (running eval)")
     for name, style in (("greedy", "--"), ("random", ":")):
         if reference and name in reference:
             axes[1].axhline(reference[name]["E_source"]["mean"], ls=style, color="k", label=name)

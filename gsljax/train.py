@@ -141,7 +141,7 @@ def run(
         wall = time.perf_counter() - t0
         steps = config.steps_per_update * config.updates_per_chunk
         e_src = float("nan")
-        if evaluating:
+        if evaluating and ((chunk + 1) % config.eval_every == 0 or chunk == config.num_chunks - 1):
             scores = []
             for params in agent.seed_params(agent.host_params(runner.train_state.params), config.seeds):
                 roll = evaluate.rollout(
@@ -269,7 +269,10 @@ def main(argv=None):
         else:
             out = Path(args.out)
             cfg = load_config(args.config, args.set + ([f"seeds={args.seeds}"] if args.seeds is not None else []))
-        if not args.distributed:  # one CPU device per core, before anything touches a device
+        # One CPU device (JAX's default): XLA's threads already use every core, and splitting the batch over
+        # one device per core trained 5 200-5 850 env-steps/s against 8 050-8 200 on one (2026-12-16, 2 cores).
+        # $GSLJAX_CPU_DEVICES still asks for more, before anything touches a device.
+        if not args.distributed and os.environ.get(devices.CPU_DEVICES_VAR):
             devices.use_cpu_cores(batch=cfg.num_envs)
         if jax.process_index() == 0:  # before anything compiles
             config_lib.check_output_dir(out, "--resume" if args.resume else "--out")

@@ -49,6 +49,7 @@ TINY = [
     "num_steps=8",
     "updates_per_chunk=4",
     "eval_episodes=0",
+    "eval_every=1",  # where a test turns the running evaluation on, after every chunk
 ]
 
 

@@ -182,6 +182,19 @@ def _params(runner):
     return [np.asarray(x) for x in jax.tree.leaves(runner.train_state.params)]
 
 
+def test_the_running_evaluation_runs_every_eval_every_chunks_and_at_the_end(tmp_path):
+    cfg = train.load_config(None, TINY + ["total_env_steps=3072", "eval_episodes=4", "eval_every=2"])
+    train.run(cfg, tmp_path / "run", progress=False)
+    rows = list(csv.DictReader(open(tmp_path / "run" / "metrics.csv")))
+    assert [np.isfinite(float(r["eval_E_source"])) for r in rows] == [False, True, True]  # chunk 1, and the last
+    from gsljax import plots
+
+    plots.learning_curve(tmp_path / "run" / "metrics.csv", tmp_path / "curve.png")  # NaN rows skipped
+    assert (tmp_path / "curve.png").stat().st_size > 1000
+    with pytest.raises(ValueError, match="eval_every"):
+        train.load_config(None, ["eval_every=0"])
+
+
 def test_resume_equals_an_uninterrupted_run(tiny_run, tmp_path):
     cfg, full, _ = tiny_run
     assert cfg.num_chunks == 3
