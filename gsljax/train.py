@@ -134,6 +134,7 @@ def run(
     bar = tqdm(total=config.num_chunks, initial=start, desc="train", unit="chunk", disable=not (progress and primary))
     episodes = sum(int(r["episodes"]) for r in rows)
     done_chunks = 0
+    shown_e_src = float("nan")
     for chunk in range(start, config.num_chunks):
         t0 = time.perf_counter()
         runner, m = update_chunk(runner)
@@ -181,11 +182,13 @@ def run(
                     writer.add_scalar(f"train/{k}", v, row["env_steps"])
             writer.flush()
         episodes += row["episodes"]
+        if np.isfinite(e_src):
+            shown_e_src = e_src
         bar.set_postfix(
             episodes=episodes,
             steps_s=f"{row['steps_per_s']:.0f}",
             ret=f"{row['mean_return']:.2f}",
-            E_src=f"{e_src:.1f}",
+            E_src=f"{shown_e_src:.1f}",  # the latest running evaluation (every eval_every chunks)
         )
         bar.update(1)
         done_chunks += 1
