@@ -28,6 +28,24 @@ def time_jax(fn, *args, repeats: int = 5):
     return compile_s, best
 
 
+def random_steps(env, batch: int, steps: int):
+    """Jitted ``run(state, key) -> (state, per-step sums)``: ``steps`` steps of ``jax.vmap(env.step)`` over
+    ``batch`` environments with random moves, scanned in one program (the observation and reward are summed
+    so that nothing is dead code)."""
+
+    @jax.jit
+    def run(state, key):
+        def body(s, k):
+            k_a, k_s = jax.random.split(k)
+            actions = jax.random.randint(k_a, (batch,), 0, 4)
+            obs, s, r, *_ = jax.vmap(env.step)(jax.random.split(k_s, batch), s, actions)
+            return s, r.sum() + obs.sum()
+
+        return jax.lax.scan(body, state, jax.random.split(key, steps))
+
+    return run
+
+
 def time_py(fn, n_items: int, budget_s: float = 3.0):
     """Seconds per item of a plain Python/NumPy loop over ``n_items`` items (stops early after budget)."""
     t0 = time.perf_counter()

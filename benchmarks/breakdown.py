@@ -20,7 +20,7 @@ from pathlib import Path
 import jax
 import jax.numpy as jnp
 
-from _common import machine, time_jax
+from _common import machine, random_steps, time_jax
 from gsljax import actor_critic, agent, evaluate, incremental, scenario, train
 from gsljax.env import EnvConfig, GasSourceEnv
 
@@ -64,19 +64,8 @@ def part(rows, name, fn, args, per, repeats=5, note=""):
 
 def batch_state(env, batch, steps=37, seed=0):
     """A batch part-way through episodes (random moves: mixed chain lengths and γ phases)."""
-    keys = jax.random.split(jax.random.PRNGKey(seed), batch)
-    _, state = jax.vmap(env.reset)(keys)
-
-    @jax.jit
-    def run(state, key):
-        def body(s, k):
-            k_a, k_s = jax.random.split(k)
-            a = jax.random.randint(k_a, (batch,), 0, 4)
-            return jax.vmap(env.step)(jax.random.split(k_s, batch), s, a)[1], None
-
-        return jax.lax.scan(body, state, jax.random.split(key, steps))[0]
-
-    return jax.block_until_ready(run(state, jax.random.PRNGKey(seed + 1)))
+    _, state = jax.vmap(env.reset)(jax.random.split(jax.random.PRNGKey(seed), batch))
+    return jax.block_until_ready(random_steps(env, batch, steps)(state, jax.random.PRNGKey(seed + 1))[0])
 
 
 def env_parts(rows, cfg: EnvConfig, batch: int):
@@ -176,29 +165,6 @@ XLA_VARIANTS = {
 }
 
 
-def step_rate(batch, observation, steps=20):
-    """env-steps/s of the whole step scanned ``steps`` times (the benchmarks/env.py measurement), the batch
-    sharded over the CPU devices when there are several."""
-    from gsljax import devices
-
-    env = GasSourceEnv(EnvConfig(observation=observation))
-    keys = devices.shard_batch(jax.random.split(jax.random.PRNGKey(0), batch))
-    _, state = jax.jit(jax.vmap(env.reset))(keys)
-
-    @jax.jit
-    def run(state, key):
-        def body(s, k):
-            k_a, k_s = jax.random.split(k)
-            a = jax.random.randint(k_a, (batch,), 0, 4)
-            obs, s, r, *_ = jax.vmap(env.step)(jax.random.split(k_s, batch), s, a)
-            return s, r.sum()
-
-        return jax.lax.scan(body, state, jax.random.split(key, steps))
-
-    _, t = time_jax(run, state, jax.random.PRNGKey(1), repeats=3)
-    return batch * steps / t
-
-
 def xla_options(batch, observation):
     out = {}
     for name, env_vars in XLA_VARIANTS.items():
@@ -207,7 +173,7 @@ def xla_options(batch, observation):
             "import os, sys; sys.path.insert(0, 'benchmarks');"
             "n = os.environ.get('GSLJAX_PROFILE_DEVICES');"
             "import jax; n and jax.config.update('jax_num_cpu_devices', int(n));"
-            f"from breakdown import step_rate; print(step_rate({batch}, {observation!r}))"
+            f"from env import gsljax_rate; print(gsljax_rate('concentration', {batch}, 20, {observation!r})[0])"
         )
         res = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, cwd=_ROOT)
         try:

@@ -13,28 +13,20 @@ from pathlib import Path
 import jax
 import numpy as np
 
-from _common import dense_posterior, machine, report, time_jax
+from _common import dense_posterior, machine, random_steps, report, time_jax
+from gsljax import devices
 from gsljax.env import REWARDS, EnvConfig, GasSourceEnv
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 
 def gsljax_rate(reward, batch, steps, observation):
+    """env-steps/s and compile seconds of ``steps`` random-move steps scanned in one program, the batch split
+    over the CPU devices where there are several (one by default)."""
     env = GasSourceEnv(EnvConfig(reward=reward, observation=observation))
-    keys = jax.random.split(jax.random.PRNGKey(0), batch)
-    _, state = jax.vmap(env.reset)(keys)
-
-    @jax.jit
-    def run(state, key):
-        def body(s, k):
-            k_a, k_s = jax.random.split(k)
-            actions = jax.random.randint(k_a, (batch,), 0, 4)
-            obs, s, r, *_ = jax.vmap(env.step)(jax.random.split(k_s, batch), s, actions)
-            return s, r.sum() + obs.sum()
-
-        return jax.lax.scan(body, state, jax.random.split(key, steps))
-
-    comp, t = time_jax(run, state, jax.random.PRNGKey(1), repeats=3)
+    keys = devices.shard_batch(jax.random.split(jax.random.PRNGKey(0), batch))
+    _, state = jax.jit(jax.vmap(env.reset))(keys)
+    comp, t = time_jax(random_steps(env, batch, steps), state, jax.random.PRNGKey(1), repeats=3)
     return batch * steps / t, comp
 
 

@@ -31,7 +31,6 @@ from collections.abc import Mapping
 
 import gymnasium
 import jax
-import jax.numpy as jnp
 import numpy as np
 from gymnasium import spaces as gym_spaces
 from gymnasium.vector import AutoresetMode, VectorEnv
@@ -39,6 +38,7 @@ from gymnasium.vector.utils import batch_space
 
 from gsljax import config as config_lib
 from gsljax.env import NUM_ACTIONS, EnvConfig, EnvParams, GasSourceEnv
+from gsljax.env.core import check_action
 
 ENV_ID = "gsljax/GasSource-v0"
 _INFO_KEYS = ("t", "left_grid", "episode_return", "episode_length")
@@ -64,7 +64,7 @@ def _config(kwargs: dict) -> tuple[EnvConfig, EnvParams]:
         values = {}
         for k, v in params.items():
             try:
-                values[k] = float(v)
+                values[k] = config_lib.convert(v, float)  # the config files' conversion ("1e-2" -> 0.01)
             except (TypeError, ValueError):
                 raise ValueError(f"{ENV_ID}: params.{k}: expected a number, got {v!r}") from None
         params = EnvParams(**values)
@@ -82,18 +82,11 @@ def _gym_space(space) -> gym_spaces.Space:
     return gym_spaces.Box(low, high, shape=shape, dtype=np.float32)
 
 
-def _action(a, name="action") -> int:
-    """One action as a Python int in ``0..3``, or a ``ValueError``."""
-    n = np.asarray(a)
-    if n.shape != () or n.dtype == bool or not (np.issubdtype(n.dtype, np.integer) or _integral(n)):
-        raise ValueError(f"{name}: expected an integer move in {{0, 1, 2, 3}}, got {a!r}")
-    if not 0 <= int(n) < NUM_ACTIONS:
-        raise ValueError(f"{name}: expected a move in {{0: +x, 1: -x, 2: +y, 3: -y}}, got {a!r}")
-    return int(n)
-
-
-def _integral(n) -> bool:
-    return np.issubdtype(n.dtype, np.floating) and bool(np.all(np.isfinite(n) & (n == np.round(n))))
+def _action(a) -> int:
+    """One action as a Python int in ``0..3`` (:func:`gsljax.env.core.check_action`), or a ``ValueError``."""
+    if np.ndim(a) != 0:
+        raise ValueError(f"action: expected one integer move in {{0, 1, 2, 3}}, got {a!r}")
+    return int(check_action(a))
 
 
 def _seed_key(np_random: np.random.Generator) -> jax.Array:
@@ -270,13 +263,8 @@ class GasSourceVectorEnv(VectorEnv):
         a = np.asarray(actions)
         if a.shape != (self.num_envs,):
             raise ValueError(f"actions: expected shape ({self.num_envs},), got {a.shape}")
-        if a.dtype == bool or not (np.issubdtype(a.dtype, np.integer) or _integral(a)):
-            raise ValueError(f"actions: expected integer moves in {{0, 1, 2, 3}}, got {a.dtype}")
-        if a.size and (a.min() < 0 or a.max() >= NUM_ACTIONS):
-            bad = int(np.flatnonzero((a < 0) | (a >= NUM_ACTIONS))[0])
-            raise ValueError(f"actions[{bad}]: expected a move in {{0: +x, 1: -x, 2: +y, 3: -y}}, got {a[bad]!r}")
         self._key, obs, self._state, reward, term, trunc, final_obs, host = self._step_fn(
-            self._key, self._state, jnp.asarray(a, jnp.int32), self.params
+            self._key, self._state, check_action(a, "actions"), self.params
         )
         terminated, truncated = np.asarray(term), np.asarray(trunc)
         info = {}

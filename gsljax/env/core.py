@@ -132,9 +132,10 @@ class EnvParams:
         return self
 
 
-def check_action(action) -> jax.Array:
-    """A concrete action must be an integer in ``{0, 1, 2, 3}`` (``ValueError`` otherwise); a traced one is
-    passed on (the step clamps it into range and flags it in ``info["invalid_action"]``)."""
+def check_action(action, name: str = "action") -> jax.Array:
+    """A concrete action must be an integer in ``{0, 1, 2, 3}`` (``ValueError`` naming ``name``, and the first
+    bad entry of an array, otherwise); a traced one is passed on (the step clamps it into range and flags it
+    in ``info["invalid_action"]``)."""
     if not is_concrete(action):
         return action.astype(jnp.int32) if jnp.issubdtype(action.dtype, jnp.integer) else action
     try:
@@ -142,13 +143,18 @@ def check_action(action) -> jax.Array:
     except (TypeError, ValueError):
         n = np.asarray(None)
     if n.dtype == object or n.dtype.kind in "USV":
-        raise ValueError(f"action: expected an integer move in {{0, 1, 2, 3}}, got {action!r}")
+        raise ValueError(f"{name}: expected an integer move in {{0, 1, 2, 3}}, got {action!r}")
     a = jnp.asarray(n)
     if n.dtype == bool or not np.issubdtype(n.dtype, np.integer):
         if not (np.issubdtype(n.dtype, np.floating) and np.all(n == np.round(n))):
-            raise ValueError(f"action: expected an integer move in {{0, 1, 2, 3}}, got {action!r}")
+            raise ValueError(f"{name}: expected an integer move in {{0, 1, 2, 3}}, got {action!r}")
     if n.size and (n.min() < 0 or n.max() >= NUM_ACTIONS):
-        raise ValueError(f"action: expected a move in {{0: +x, 1: -x, 2: +y, 3: -y}}, got {action!r}")
+        moves = "a move in {0: +x, 1: -x, 2: +y, 3: -y}"
+        if n.ndim == 0:
+            raise ValueError(f"{name}: expected {moves}, got {action!r}")
+        bad = tuple(int(i) for i in np.argwhere((n < 0) | (n >= NUM_ACTIONS))[0])
+        where = ", ".join(map(str, bad))
+        raise ValueError(f"{name}[{where}]: expected {moves}, got {n[bad]!r}")
     return a.astype(jnp.int32)
 
 
