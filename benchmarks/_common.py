@@ -7,6 +7,8 @@ import time
 import jax
 import numpy as np
 
+from gsljax import devices
+
 
 def machine() -> str:
     import os
@@ -30,16 +32,16 @@ def time_jax(fn, *args, repeats: int = 5):
 
 def random_steps(env, batch: int, steps: int):
     """Jitted ``run(state, key) -> (state, per-step sums)``: ``steps`` steps of ``jax.vmap(env.step)`` over
-    ``batch`` environments with random moves, scanned in one program (the observation and reward are summed
-    so that nothing is dead code)."""
+    ``batch`` environments with random moves, scanned in one program (each row's observation and reward are
+    summed so that nothing is dead code); with several CPU devices each steps its share (``devices.vmap``)."""
 
     @jax.jit
     def run(state, key):
         def body(s, k):
             k_a, k_s = jax.random.split(k)
             actions = jax.random.randint(k_a, (batch,), 0, 4)
-            obs, s, r, *_ = jax.vmap(env.step)(jax.random.split(k_s, batch), s, actions)
-            return s, r.sum() + obs.sum()
+            obs, s, r, *_ = devices.vmap(env.step)(jax.random.split(k_s, batch), s, actions)
+            return s, r + obs.reshape(batch, -1).sum(-1)  # per row: no cross-device reduction per step
 
         return jax.lax.scan(body, state, jax.random.split(key, steps))
 

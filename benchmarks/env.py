@@ -149,8 +149,12 @@ def main():
     ap.add_argument("--steps", type=int, default=20, help="env steps per timed call (scan length)")
     ap.add_argument("--observation", default="compact")
     ap.add_argument("--vector", action="store_true", help="also the Gymnasium vector env (needs the [gym] extra)")
+    ap.add_argument(
+        "--devices", type=int, default=1, help="CPU devices to split the batch over (the trainer uses one per core)"
+    )
     args = ap.parse_args()
-    print("machine:", machine())
+    jax.config.update("jax_num_cpu_devices", args.devices)  # before anything touches a device
+    print("machine:", machine(), f"({args.devices} CPU devices)")
     for reward in args.rewards:
         base = numpy_rate(reward)
         for b in args.batch:

@@ -49,7 +49,8 @@ def main(argv=None):
     if inverse.enable_float64_if_needed(sc_cfg.shape):
         print(f"note: {sc_cfg.shape[0]}x{sc_cfg.shape[1]} needs the inverse model in float64; running in float64")
     devices.use_cpu_cores()  # before anything touches a device
-    fn = functools.partial(_demo, sc_cfg=sc_cfg, sbl_cfg=sbl_cfg, steps=args.steps)
+    # Each device its own scenarios (shard_map), as in the trainer and the evaluator.
+    fn = devices.per_device(functools.partial(_demo, sc_cfg=sc_cfg, sbl_cfg=sbl_cfg, steps=args.steps))
     run = cache.program("demo", fn, static=(sc_cfg, sbl_cfg, args.steps))
     k_s, k_w = jax.random.split(jax.random.PRNGKey(args.seed))
     keys = devices.shard_batch((jax.random.split(k_s, args.scenarios), jax.random.split(k_w, args.scenarios)))

@@ -30,7 +30,7 @@ import jax.numpy as jnp
 import optax
 from flax.training.train_state import TrainState
 
-from gsljax import networks
+from gsljax import devices, networks
 from gsljax.batching import where_apply
 from gsljax.config import convert_fields
 from gsljax.env import EnvConfig, GasSourceEnv
@@ -45,7 +45,7 @@ class TrainConfig:
 
     ``TrainConfig()`` is the main job, what ``python -m gsljax.train`` runs (``configs/default.yaml``):
     PPO on the agent-centred window of the model's maps with the concentration reward, 5.12 M env steps,
-    the best agent we trained in ~15 minutes on 2 CPU cores (README "Training agents"). The other loss
+    the best agent we trained in ~12 minutes on 2 CPU cores (README "Training agents"). The other loss
     settings are the paper's A3C ones (Sec. V: discount 0.95, entropy 0.01, value 0.5, GAE τ = 1,
     20 forward steps, max gradient norm 50); its lr 1e-4 A2C recipe is in ``configs/agents/``.
 
@@ -203,13 +203,23 @@ def categorical(logits):
     return logp, -jnp.sum(jnp.exp(logp) * logp, axis=-1)
 
 
-def actor_critic_loss(params, apply_fn, batch: Transition, adv, targets, config: TrainConfig):
-    """Total loss and its parts: policy gradient (A2C) or clipped surrogate (PPO), value, entropy."""
+def actor_critic_loss(params, apply_fn, batch: Transition, adv, targets, config: TrainConfig, axis_name=None):
+    """Total loss and its parts: policy gradient (A2C) or clipped surrogate (PPO), value, entropy.
+
+    ``axis_name``: the batch is one device's share of a minibatch split over that ``shard_map`` axis (equal
+    shares); the advantages are then standardised with the whole minibatch's mean and spread, so the
+    devices' mean gradient is the gradient of the whole minibatch's loss.
+    """
     logits, value = apply_fn(params, batch.obs)
     logp_all, entropy = categorical(logits)
     logp = jnp.take_along_axis(logp_all, batch.action[..., None], -1)[..., 0]
     if config.normalize_advantages:
-        adv = (adv - adv.mean()) / (adv.std() + 1e-8)
+        if axis_name is None:
+            adv = (adv - adv.mean()) / (adv.std() + 1e-8)
+        else:
+            mean = jax.lax.pmean(adv.mean(), axis_name)
+            var = jax.lax.pmean(jnp.mean((adv - mean) ** 2), axis_name)
+            adv = (adv - mean) / (jnp.sqrt(var) + 1e-8)
     if config.algorithm == "ppo":
         ratio = jnp.exp(logp - batch.log_prob)
         clipped = jnp.clip(ratio, 1.0 - config.ppo_clip, 1.0 + config.ppo_clip)
@@ -246,9 +256,49 @@ def make_update(config: TrainConfig):
     def critic(params, one_obs):  # V of one observation
         return apply_fn(params, one_obs[None])[1][0].astype(jnp.float32)
 
+    # Several devices: the gradient steps run per device under shard_map (XLA's automatic partitioning
+    # gathered every shuffled minibatch onto each device: PPO updates ran 3.5x slower on two than on one).
+    mesh = devices.batch_mesh(n_env)
+    grad_fn = jax.value_and_grad(actor_critic_loss, has_aux=True)
+
+    def gradient_steps(ts, data, key, axis_name=None):
+        """A2C's one step or PPO's epochs × minibatches on ``data = (traj, adv, targets)`` ``(T, N, ...)``
+        (with ``axis_name``: this device's ``N``; minibatches drawn per device, gradients averaged)."""
+        flat = jax.tree.map(lambda x: x.reshape((-1,) + x.shape[2:]), data)
+        size = flat[1].shape[0]
+        if axis_name is not None:  # each device its own shuffle
+            key = jax.random.fold_in(key, jax.lax.axis_index(axis_name))
+
+        def step(ts, b):
+            (loss, parts), grads = grad_fn(ts.params, apply_fn, *b, config, axis_name)
+            if axis_name is not None:
+                grads, loss, parts = jax.lax.pmean((grads, loss, parts), axis_name)
+            return ts.apply_gradients(grads=grads), (loss, parts)
+
+        if config.algorithm == "a2c":
+            ts, (loss, parts) = step(ts, flat)
+            return ts, loss, parts
+
+        def epoch(ts, k):
+            perm = jax.random.permutation(k, size)
+            mb = jax.tree.map(lambda x: x[perm].reshape((config.ppo_minibatches, -1) + x.shape[1:]), flat)
+            return jax.lax.scan(step, ts, mb)
+
+        ts, (loss, parts) = jax.lax.scan(epoch, ts, jax.random.split(key, config.ppo_epochs))
+        return ts, jnp.mean(loss), jax.tree.map(jnp.mean, parts)
+
+    def env_step_one(key, state, action, params, net_params):
+        # One environment's step; each device runs its own rows (devices.vmap). Truncated episodes
+        # bootstrap from V(final observation); only those rows run the critic.
+        obs, state, reward, terminated, truncated, info = env.step(key, state, action, params)
+        boot = truncated & ~terminated
+        zero = jnp.zeros((), jnp.float32)
+        final_value = where_apply(boot, lambda o: critic(net_params, o), (info["final_observation"],), zero)
+        return obs, state, reward, terminated, truncated, info, final_value
+
     def init(key):
         k_net, k_env, k_run = jax.random.split(jax.random.fold_in(key, TRAIN_STREAM), 3)
-        obs, env_state = jax.vmap(env.reset, in_axes=(0, None))(jax.random.split(k_env, n_env), env_params)
+        obs, env_state = devices.vmap(env.reset, in_axes=(0, None))(jax.random.split(k_env, n_env), env_params)
         params = net.init(k_net, networks.add_channel(obs[:1], obs_ndim))
         tx = optax.chain(optax.clip_by_global_norm(config.max_grad_norm), optax.adam(config.lr))
         ts = TrainState.create(apply_fn=net.apply, params=params, tx=tx)
@@ -264,14 +314,9 @@ def make_update(config: TrainConfig):
             logits, value = apply_fn(ts.params, obs)
             action = jax.random.categorical(k_act, logits).astype(jnp.int32)
             logp = jnp.take_along_axis(jax.nn.log_softmax(logits), action[:, None], -1)[:, 0]
-            obs2, env_state, reward, terminated, truncated, info = jax.vmap(env.step, in_axes=(0, 0, 0, None))(
-                jax.random.split(k_env, n_env), env_state, action, env_params
-            )
-            # Truncated episodes bootstrap from V(final observation); only those rows run the critic.
-            boot = truncated & ~terminated
-            final_value = jax.vmap(
-                lambda b, o: where_apply(b, lambda o: critic(ts.params, o), (o,), jnp.zeros((), jnp.float32)),
-            )(boot, info["final_observation"])
+            obs2, env_state, reward, terminated, truncated, info, final_value = devices.vmap(
+                env_step_one, in_axes=(0, 0, 0, None, None)
+            )(jax.random.split(k_env, n_env), env_state, action, env_params, ts.params)
             # The learner is float32 also where the model runs in float64 (grids above 15 cells a side).
             f32 = functools.partial(jnp.asarray, dtype=jnp.float32)
             tr = Transition(
@@ -296,26 +341,16 @@ def make_update(config: TrainConfig):
         adv, targets = gae(traj.reward, traj.value, ends, last_value, config.gamma, config.gae_lambda, traj.final_value)
 
         # UPDATE NETWORK
-        grad_fn = jax.value_and_grad(actor_critic_loss, has_aux=True)
-        flat = jax.tree.map(lambda x: x.reshape((n_steps * n_env,) + x.shape[2:]), (traj, adv, targets))
-        if config.algorithm == "a2c":
-            (loss, parts), grads = grad_fn(ts.params, apply_fn, *flat, config)
-            ts = ts.apply_gradients(grads=grads)
-        else:
+        key, k_ep = jax.random.split(key)
+        if mesh is None:
+            ts, loss, parts = gradient_steps(ts, (traj, adv, targets), k_ep)
+        else:  # each device steps on its own rows; gradients averaged over devices (data parallel)
+            from jax.sharding import PartitionSpec as P
 
-            def epoch(ts, k):
-                perm = jax.random.permutation(k, n_steps * n_env)
-                mb = jax.tree.map(lambda x: x[perm].reshape((config.ppo_minibatches, -1) + x.shape[1:]), flat)
-
-                def minibatch(ts, b):
-                    (loss, parts), grads = grad_fn(ts.params, apply_fn, *b, config)
-                    return ts.apply_gradients(grads=grads), (loss, parts)
-
-                return jax.lax.scan(minibatch, ts, mb)
-
-            key, k_ep = jax.random.split(key)
-            ts, (loss, parts) = jax.lax.scan(epoch, ts, jax.random.split(k_ep, config.ppo_epochs))
-            loss, parts = jnp.mean(loss), jax.tree.map(jnp.mean, parts)
+            local = functools.partial(gradient_steps, axis_name="batch")
+            ts, loss, parts = jax.shard_map(
+                local, mesh=mesh, in_specs=(P(), P(None, "batch"), P()), out_specs=P(), check_vma=False
+            )(ts, (traj, adv, targets), k_ep)
 
         done = ends.astype(jnp.float32)
         metrics = {

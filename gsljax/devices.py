@@ -28,8 +28,10 @@ def shard(runner, num_envs: int):
         raise ValueError(f"TrainConfig.num_envs: {num_envs} does not split over {len(devices)} devices")
     from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
-    mesh = Mesh(np.array(devices), ("data",))
-    batch, repl = NamedSharding(mesh, PartitionSpec("data")), NamedSharding(mesh, PartitionSpec())
+    # The mesh the update's shard_map regions use (one process), so the update returns the runner placed
+    # exactly as it took it and its second call does not compile again.
+    mesh = batch_mesh(num_envs) if jax.process_count() == 1 else Mesh(np.array(devices), ("batch",))
+    batch, repl = NamedSharding(mesh, PartitionSpec("batch")), NamedSharding(mesh, PartitionSpec())
     env_state, obs = jax.device_put((runner.env_state, runner.obs), batch)
     ts, key, update = jax.device_put((runner.train_state, runner.key, runner.update), repl)
     return runner.replace(train_state=ts, env_state=env_state, obs=obs, key=key, update=update)
@@ -107,8 +109,9 @@ def _largest_divisor(n: int, limit: int) -> int:
     return max(d for d in range(1, limit + 1) if n % d == 0)
 
 
-def _mesh(n: int):
-    """A 1-D mesh of the most local devices that split a batch of ``n`` evenly (``None``: one device)."""
+def batch_mesh(n: int):
+    """A 1-D mesh (axis ``"batch"``) of the most local devices that split a batch of ``n`` evenly; ``None``
+    where that is one device (or the run spans several processes, which shard through ``jax.sharding``)."""
     local = jax.local_devices()
     count = _largest_divisor(n, len(local))
     if count == 1 or jax.process_count() > 1:
@@ -125,7 +128,7 @@ def shard_batch(tree, size: int | None = None):
     putting a tree already placed so is free."""
     leaves = jax.tree.leaves(tree)
     n = leaves[0].shape[0] if size is None and leaves else size
-    mesh = _mesh(n) if leaves else None
+    mesh = batch_mesh(n) if leaves else None
     if mesh is None:
         return tree
     from jax.sharding import NamedSharding, PartitionSpec
@@ -134,9 +137,53 @@ def shard_batch(tree, size: int | None = None):
     return jax.tree.map(lambda x: jax.device_put(x, batch if jnp.ndim(x) and x.shape[0] == n else repl), tree)
 
 
+def vmap(fn, in_axes=0):
+    """``jax.vmap(fn, in_axes)`` run on every device at once, each on its own slice of the batch.
+
+    Where :func:`shard_batch` would split the batch (several local devices dividing it), the vmapped
+    ``fn`` runs under ``jax.shard_map`` (:func:`per_device`). XLA's automatic partitioning of the plain
+    ``vmap`` instead gathers whole batches for the environment's batch-wide steps (``batching.where_apply``
+    sorts the rows that need a branch), which made two devices slower than one (RESULTS.md "Devices").
+    Results equal ``jax.vmap(fn, in_axes)`` row for row. One device: ``jax.vmap`` itself.
+
+    Args:
+        fn: a per-example function; every output gets the batch axis (as under ``jax.vmap``).
+        in_axes: ``0`` (every argument batched along its leading axis) or a tuple of ``0`` / ``None``
+            per positional argument (``None``: shared by every row, replicated).
+    """
+    return per_device(jax.vmap(fn, in_axes=in_axes), in_axes)
+
+
+def per_device(fn, in_axes=0):
+    """``fn``, a function of whole batches (leading axis of the arguments with ``in_axes`` 0, and of every
+    output), run on every device at once on its own rows: ``jax.shard_map`` over :func:`batch_mesh`, with
+    no cross-device operation, so ``fn`` must treat rows independently. One device: ``fn`` itself.
+
+    Args:
+        fn: batch function; every output leads with the batch axis.
+        in_axes: ``0`` (every argument batched) or a tuple of ``0`` / ``None`` per positional argument.
+    """
+
+    def run(*args):
+        axes = (in_axes,) * len(args) if not isinstance(in_axes, tuple) else in_axes
+        if any(a not in (0, None) for a in axes) or len(axes) != len(args):
+            raise ValueError(f"devices: in_axes must be 0 or a tuple of 0/None per argument, got {in_axes!r}")
+        leaves = [x for a, arg in zip(axes, args, strict=True) if a == 0 for x in jax.tree.leaves(arg)]
+        mesh = batch_mesh(leaves[0].shape[0]) if leaves else None
+        if mesh is None:
+            return fn(*args)
+        from jax.sharding import PartitionSpec
+
+        specs = tuple(PartitionSpec("batch") if a == 0 else PartitionSpec() for a in axes)
+        # check_vma off: the environment's scans and loops carry per-device values that start replicated.
+        return jax.shard_map(fn, mesh=mesh, in_specs=specs, out_specs=PartitionSpec("batch"), check_vma=False)(*args)
+
+    return run
+
+
 def replicate(tree, size: int):
     """``tree`` replicated over the devices :func:`shard_batch` splits a batch of ``size`` over."""
-    mesh = _mesh(size)
+    mesh = batch_mesh(size)
     if mesh is None:
         return tree
     from jax.sharding import NamedSharding, PartitionSpec

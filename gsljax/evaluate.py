@@ -71,10 +71,10 @@ def _frozen(alive, new, old):
 
 def _rollout_steps(env: GasSourceEnv, policy: Callable, emd: metrics.EMDOptions):
     """``start(keys, params) -> (carry, first)`` and ``one(carry, t, params, policy_params)``, untraced."""
-    errors = jax.vmap(functools.partial(_errors, emd=emd))
+    errors = devices.vmap(functools.partial(_errors, emd=emd))
 
     def start(key, params):
-        obs, state = jax.vmap(env.reset, in_axes=(0, None))(key, params)
+        obs, state = devices.vmap(env.reset, in_axes=(0, None))(key, params)
         e_src, e_con = errors(state)
         n = e_src.shape[0]
         carry = {
@@ -92,10 +92,10 @@ def _rollout_steps(env: GasSourceEnv, policy: Callable, emd: metrics.EMDOptions)
     def one(carry, t, params, pp):
         n = carry["alive"].shape[0]
         k_pol, k_env = jax.random.split(jax.random.fold_in(carry["key"], t))
-        actions = jax.vmap(policy, in_axes=(0, 0, 0, None))(
+        actions = devices.vmap(policy, in_axes=(0, 0, 0, None))(
             jax.random.split(k_pol, n), carry["obs"], carry["state"], pp
         )
-        obs, state, _, terminated, truncated, info = jax.vmap(env.step, in_axes=(0, 0, 0, None))(
+        obs, state, _, terminated, truncated, info = devices.vmap(env.step, in_axes=(0, 0, 0, None))(
             jax.random.split(k_env, n), carry["state"], actions, params
         )
         # Scores follow the episode's own last state (info["final_state"]: the returned state is the next

@@ -272,10 +272,10 @@ def main(argv=None):
         else:
             out = Path(args.out)
             cfg = load_config(args.config, args.set + ([f"seeds={args.seeds}"] if args.seeds is not None else []))
-        # One CPU device (JAX's default): XLA's threads already use every core, and splitting the batch over
-        # one device per core trained 5 200-5 850 env-steps/s against 8 050-8 200 on one (2026-12-16, 2 cores).
-        # $GSLJAX_CPU_DEVICES still asks for more, before anything touches a device.
-        if not args.distributed and os.environ.get(devices.CPU_DEVICES_VAR):
+        # One CPU device per core (before anything touches a device; $GSLJAX_CPU_DEVICES sets the count):
+        # each device steps its own environments and minibatch rows (devices.vmap, shard_map), which trained
+        # 1.3x faster than one device on 2 cores (RESULTS.md "Devices").
+        if not args.distributed:
             devices.use_cpu_cores(batch=cfg.num_envs)
         if jax.process_index() == 0:  # before anything compiles
             config_lib.check_output_dir(out, "--resume" if args.resume else "--out")

@@ -296,7 +296,7 @@ from pathlib import Path
 from gsljax import train
 from tests.conftest import TINY
 assert len(jax.devices()) == int(sys.argv[1])
-cfg = train.load_config(None, TINY + ["total_env_steps=2000", "algorithm=ppo", "ppo_minibatches=2"])
+cfg = train.load_config(None, TINY + ["total_env_steps=2000"] + sys.argv[4:])
 runner = train.run(cfg, Path(sys.argv[2]), progress=False)
 if int(sys.argv[1]) > 1:
     assert len(runner.obs.sharding.device_set) == int(sys.argv[1])
@@ -305,11 +305,18 @@ np.save(sys.argv[3], np.concatenate([np.ravel(x) for x in jax.tree.leaves(runner
 
 
 @pytest.mark.slow
-def test_two_simulated_devices_match_one(tmp_path):
-    """Sharding over two simulated CPU devices (``jax_num_cpu_devices``) gives the one-device parameters.
+@pytest.mark.parametrize(
+    "overrides",
+    [["algorithm=a2c"], ["algorithm=ppo", "ppo_minibatches=1", "ppo_epochs=2"]],
+    ids=["a2c", "ppo-full-batch"],
+)
+def test_two_simulated_devices_match_one(tmp_path, overrides):
+    """Two simulated CPU devices (``jax_num_cpu_devices``; each steps its own environments and gradient rows
+    under ``shard_map``, gradients and advantage statistics averaged over devices) give the one-device
+    parameters. PPO with several minibatches draws them per device (so its parameters differ from one
+    device's, as any reshuffle would); with the whole batch as the minibatch the two must agree.
 
-    Slow (~50 s) and outside the default run: ``test_two_processes_match_one`` checks the same sharded update
-    over two global devices against one device, in the default run."""
+    Slow (~50 s each): ``test_two_processes_match_one`` checks the multi-process update."""
     import subprocess
     import sys
 
@@ -317,7 +324,7 @@ def test_two_simulated_devices_match_one(tmp_path):
     for n in (1, 2):
         path = tmp_path / f"p{n}.npy"
         subprocess.run(
-            [sys.executable, "-c", _SHARD_SCRIPT, str(n), str(tmp_path / f"run{n}"), str(path)],
+            [sys.executable, "-c", _SHARD_SCRIPT, str(n), str(tmp_path / f"run{n}"), str(path), *overrides],
             check=True,
             cwd=ROOT,
             env=subprocess_env(),
