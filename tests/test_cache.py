@@ -70,6 +70,17 @@ def test_user_policies_carry_no_program_key():
     assert getattr(evaluate._ignore_params(lambda k, o, s: 0), "program_key", None) is None
 
 
+def test_devices_vmap_on_one_device_is_jax_vmap_and_refuses_other_axes():
+    def row(x, w):
+        return jnp.cumsum(x * w)
+
+    x, w = jnp.arange(12.0).reshape(3, 4), jnp.array([1.0, -2.0, 0.5, 3.0])
+    np.testing.assert_array_equal(devices.vmap(row, in_axes=(0, None))(x, w), jax.vmap(row, in_axes=(0, None))(x, w))
+    for bad in (1, (0,), (0, 1)):
+        with pytest.raises(ValueError, match="in_axes must be 0 or a tuple of 0/None per argument"):
+            devices.vmap(row, in_axes=bad)(x, w)
+
+
 def test_shard_batch_on_one_device_is_the_identity():
     tree = {"a": jnp.ones((4, 2)), "b": jnp.zeros(3)}
     assert devices.shard_batch(tree) is tree and devices.replicate(tree, 4) is tree
@@ -79,6 +90,7 @@ _TWO_DEVICES = """
 import json, sys
 import jax
 jax.config.update("jax_num_cpu_devices", 2)
+import jax.numpy as jnp
 import numpy as np
 from gsljax import cache, devices, evaluate, policies
 from gsljax.env import EnvConfig
@@ -99,6 +111,11 @@ for name in ("plain", "stored", "loaded", "partial"):
     out[name] = {k: np.asarray(roll[k]).tolist() for k in ("e_source", "e_con", "t_end", "pos")}
 keys = devices.shard_batch(jax.random.split(jax.random.PRNGKey(0), 6))
 out["devices"] = len(keys.sharding.device_set)
+row = lambda x, w: jnp.cumsum(x * w) + jnp.sort(x)  # per-row work; w shared
+x, w = jnp.arange(24.0).reshape(6, 4) % 5, jnp.array([1.0, -2.0, 0.5, 3.0])
+got = jax.jit(devices.vmap(row, in_axes=(0, None)))(x, w)
+out["vmap_devices"] = len(got.sharding.device_set)
+out["vmap_equal"] = bool(np.array_equal(np.asarray(got), np.asarray(jax.vmap(row, in_axes=(0, None))(x, w))))
 print(json.dumps(out))
 """
 
@@ -116,6 +133,7 @@ def test_rollout_over_two_devices_and_from_the_store_equals_one_device(tmp_path)
     assert res.returncode == 0, res.stderr[-3000:]
     got = json.loads(res.stdout.strip().splitlines()[-1])
     assert got["devices"] == 2
+    assert got["vmap_devices"] == 2 and got["vmap_equal"]  # devices.vmap: one shard_map region per device
     assert got["files"] == 2  # start and one advance
     for name in ("plain", "stored", "loaded", "partial"):
         for k in ("t_end", "pos"):
