@@ -141,7 +141,7 @@ def test_vector_env_equals_the_pure_env_step_for_step():
     pure = GasSourceEnv(CFG)
     obs_v, _ = venv.reset(seed=seed)
     k_reset, key = jax.random.split(jax.random.PRNGKey(seed))
-    obs_p, state = jax.vmap(pure.reset)(jax.random.split(k_reset, n))
+    obs_p, state = jax.jit(jax.vmap(pure.reset))(jax.random.split(k_reset, n))  # jitted: eager vmap is op by op
     np.testing.assert_allclose(obs_v, np.asarray(obs_p), rtol=1e-6, atol=1e-6)
     rng, ended = np.random.default_rng(0), 0
     step = jax.jit(jax.vmap(pure.step))
@@ -191,11 +191,12 @@ def test_vector_record_episode_statistics_matches_the_env():
 
 
 def test_bad_vector_actions_are_refused():
-    venv = gsljax.gym.GasSourceVectorEnv(num_envs=2, **KW)
+    venv = gsljax.gym.GasSourceVectorEnv(num_envs=4, **KW)  # 4: the programs of the step-for-step test
     with pytest.raises(RuntimeError, match="reset"):
-        venv.step(np.zeros(2, int))
+        venv.step(np.zeros(4, int))
     venv.reset(seed=0)
-    for bad, msg in ((np.zeros(3, int), "shape"), (np.array([0, 4]), r"actions\[1\]"), (np.array([0.5, 1]), "integer")):
+    bad_actions = ((np.zeros(3, int), "shape"), (np.array([0, 1, 2, 4]), r"actions\[3\]"), (np.full(4, 0.5), "integer"))
+    for bad, msg in bad_actions:
         with pytest.raises(ValueError, match=msg):
             venv.step(bad)
 
@@ -206,7 +207,7 @@ def test_spaces_of_the_pure_env_are_gymnax_like():
     assert disc.n == 4 and bool(disc.contains(jnp.int32(3))) and not bool(disc.contains(jnp.int32(4)))
     assert tuple(box.shape) == pure.observation_shape()
     assert float(np.min(box.low)) == 0.0 and float(np.max(box.high)) == 255.0
-    obs, _ = pure.reset(jax.random.PRNGKey(0))
+    obs, _ = jax.jit(pure.reset)(jax.random.PRNGKey(0))
     assert bool(box.contains(obs)) and bool(box.contains(box.sample(jax.random.PRNGKey(1))))
     assert int(disc.sample(jax.random.PRNGKey(2))) in range(4)
 
@@ -246,7 +247,7 @@ def test_gymnax_wrappers_run_the_pure_env():
     params, n = env.default_params, 4
     size = int(np.prod(pure.observation_shape()))
     assert env.observation_space(params).shape == (size,)
-    obs, state = jax.vmap(env.reset, in_axes=(0, None))(jax.random.split(jax.random.PRNGKey(0), n), params)
+    obs, state = jax.jit(jax.vmap(env.reset, in_axes=(0, None)))(jax.random.split(jax.random.PRNGKey(0), n), params)
     step = jax.jit(jax.vmap(env.step, in_axes=(0, 0, 0, None)))
     rng, seen = np.random.default_rng(2), 0
     for t in range(12):
