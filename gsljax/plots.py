@@ -122,6 +122,50 @@ def learning_curve(metrics_csv: str | Path, path: str | Path, reference: dict | 
     plt.close(fig)
 
 
+def _read_metrics(metrics_csv: str | Path) -> dict[str, np.ndarray]:
+    """The columns of a run's ``metrics.csv`` as float arrays; ``ValueError`` naming what is missing."""
+    import csv
+
+    with open(metrics_csv) as fh:
+        rows = list(csv.DictReader(fh))
+    need = ("env_steps", "mean_return", "eval_E_source")
+    if not rows or any(k not in rows[0] for k in need):
+        raise ValueError(f"{metrics_csv}: expected rows with columns {list(need)}")
+    return {k: np.array([float(r[k]) for r in rows]) for k in need}
+
+
+def convergence(runs: dict[str, str | Path], path: str | Path, reference: dict | None = None) -> None:
+    """The paper's Fig. 5 for several runs: mean training-episode return and the running ``E_source`` (the
+    trainer's held-out evaluation every ``eval_every`` chunks; the mean over seeds for ``--seeds`` runs)
+    against env steps per seed, one line per run, from each run's ``metrics.csv`` (a run still training
+    plots as far as it got).
+
+    Args:
+        runs: label -> path of a run's ``metrics.csv``.
+        path: output image path.
+        reference: an ``eval.json`` summary whose Greedy ``E_source`` is drawn as a line.
+    """
+    if not runs:
+        raise ValueError("convergence: no runs given")
+    curves = {label: _read_metrics(csv_path) for label, csv_path in runs.items()}
+    plt = _plt()
+    fig, axes = plt.subplots(1, 2, figsize=(11, 3.8), constrained_layout=True)
+    for label, c in curves.items():
+        axes[0].plot(c["env_steps"], c["mean_return"], label=label)
+        ok = np.isfinite(c["eval_E_source"])
+        axes[1].plot(c["env_steps"][ok], c["eval_E_source"][ok], "o-", ms=3, label=label)
+    if reference and "greedy" in reference:  # (Random's, ~2.5x higher, would flatten the curves)
+        axes[1].axhline(reference["greedy"]["E_source"]["mean"], ls="--", color="k", label="Greedy")
+    axes[0].set_title("mean episode return (training episodes)")
+    axes[1].set_title("running E_source (held-out episodes; lower is better)")
+    for ax in axes:
+        ax.set_xlabel("env steps (per seed)")
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=7)
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+
+
 def _agent_curves(summary: dict, key: str) -> np.ndarray:
     """``(seeds, T + 1)`` per-step curves of a run's agent (one row per seed of a ``--seeds`` run)."""
     names = summary["agent"].get("seeds", ["agent"])
@@ -175,25 +219,39 @@ def compare_runs(runs: dict[str, dict], path: str | Path) -> None:
 
 
 def main(argv=None) -> None:
-    """``python -m gsljax.plots --run LABEL=DIR ... --out FIG.png``: :func:`compare_runs` of training runs."""
+    """``python -m gsljax.plots --run LABEL=DIR ... --out FIG.png``: :func:`compare_runs` of training runs
+    (their final ``eval.json``); with ``--convergence``, :func:`convergence` (their ``metrics.csv``; the
+    paper's Fig. 5)."""
     import argparse
     import json
 
     ap = argparse.ArgumentParser(prog="python -m gsljax.plots", description=main.__doc__)
     ap.add_argument("--run", action="append", required=True, metavar="LABEL=DIR", help="a `gsljax.train --out` dir")
     ap.add_argument("--out", required=True, help="output image path")
+    ap.add_argument(
+        "--convergence",
+        action="store_true",
+        help="learning curves from each run's metrics.csv (Greedy's line from the first run's eval.json if it has one)",
+    )
     args = ap.parse_args(argv)
-    runs = {}
+    dirs = {}
     for item in args.run:
         label, sep, directory = item.partition("=")
         if not sep or not label or not directory:
             ap.error(f"--run: expected LABEL=DIR, got {item!r}")
-        path = Path(directory) / "eval.json"
-        if not path.exists():
-            ap.error(f"--run {item}: {path} does not exist (the run has not finished its final evaluation)")
-        runs[label] = json.loads(path.read_text())
+        dirs[label] = Path(directory)
+    name = "metrics.csv" if args.convergence else "eval.json"
+    for label, d in dirs.items():
+        if not (d / name).exists():
+            why = "not a training run" if args.convergence else "the run has not finished its final evaluation"
+            ap.error(f"--run {label}={d}: {d / name} does not exist ({why})")
     try:
-        compare_runs(runs, args.out)
+        if args.convergence:
+            first = dirs[next(iter(dirs))] / "eval.json"
+            reference = json.loads(first.read_text()) if first.exists() else None
+            convergence({label: d / "metrics.csv" for label, d in dirs.items()}, args.out, reference)
+        else:
+            compare_runs({label: json.loads((d / "eval.json").read_text()) for label, d in dirs.items()}, args.out)
     except ValueError as err:
         ap.error(str(err))
     print(f"wrote {args.out}")

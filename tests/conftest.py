@@ -75,9 +75,11 @@ def small_env():
 
 
 def subprocess_env() -> dict:
-    """The environment for a ``python`` subprocess of a test: this session's compilation cache, no other
-    JAX settings of the parent."""
+    """The environment for a ``python`` subprocess of a test: this session's compilation cache, one CPU
+    device (the CLIs take one per core, and PPO draws its minibatches per device: the runs the tests compare
+    with are this process's, on one device), no other JAX settings of the parent."""
     env = {k: v for k, v in os.environ.items() if not k.startswith(("JAX_", "XLA_FLAGS", "GSLJAX_"))}
+    env["GSLJAX_CPU_DEVICES"] = "1"
     env["JAX_COMPILATION_CACHE_DIR"] = _CACHE
     env["XLA_FLAGS"] = TEST_XLA_FLAGS
     env["JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS"] = "0.2"

@@ -49,3 +49,36 @@ def test_compare_runs_cli(tmp_path, capsys):
         assert msg in capsys.readouterr().err
     with pytest.raises(ValueError, match="no runs"):
         plots.compare_runs({}, out)
+
+
+def _metrics(path, chunks=6, every=2, start=8.0):
+    rows = ["chunk,update,env_steps,episodes,mean_return,eval_E_source"]
+    for c in range(chunks):
+        ev = 40.0 - c if (c + 1) % every == 0 or c == chunks - 1 else float("nan")
+        rows.append(f"{c},{20 * (c + 1)},{102400 * (c + 1)},900,{start + c},{ev}")
+    path.mkdir()
+    (path / "metrics.csv").write_text("\n".join(rows) + "\n")
+
+
+def test_convergence_figure_from_metrics_csv(tmp_path, capsys):
+    """Fig. 5: learning curves of several runs from their metrics.csv (NaN rows of the running evaluation
+    skipped), Greedy's line from the first run's eval.json where it has one; bad input named."""
+    _metrics(tmp_path / "a")
+    _metrics(tmp_path / "b", start=5.0)
+    (tmp_path / "a" / "eval.json").write_text(json.dumps(_summary(20.0)))
+    cols = plots._read_metrics(tmp_path / "a" / "metrics.csv")
+    assert cols["env_steps"][-1] == 6 * 102400 and int(np.isfinite(cols["eval_E_source"]).sum()) == 3
+    out = tmp_path / "fig5.png"
+    plots.main(["--convergence", "--run", f"A={tmp_path / 'a'}", "--run", f"B={tmp_path / 'b'}", "--out", str(out)])
+    assert out.stat().st_size > 10_000 and "wrote" in capsys.readouterr().out
+    (tmp_path / "c").mkdir()
+    (tmp_path / "c" / "metrics.csv").write_text("chunk,loss\n0,1.0\n")
+    for args, msg in (
+        (["--run", f"N={tmp_path / 'nowhere'}"], "not a training run"),
+        (["--run", f"C={tmp_path / 'c'}"], "expected rows with columns"),
+    ):
+        with pytest.raises(SystemExit):
+            plots.main(["--convergence", *args, "--out", str(out)])
+        assert msg in capsys.readouterr().err
+    with pytest.raises(ValueError, match="no runs"):
+        plots.convergence({}, out)
