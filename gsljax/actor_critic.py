@@ -65,7 +65,8 @@ class TrainConfig:
         eval_every: chunks between running evaluations (the last chunk is always evaluated); 5 by
             default: one evaluation of 64 episodes costs about a quarter of a chunk's training here.
         seed: training seed; with ``seeds > 1`` the seeds ``seed, seed + 1, …`` train side by side (vmapped).
-        seeds: independent runs in one program (``jax.vmap`` over the whole update; no device sharding).
+        seeds: independent runs in one program (``jax.vmap`` over the whole update; with several devices its
+            per-device regions still split each seed's environments and minibatches over them).
     """
 
     env: EnvConfig = EnvConfig()
@@ -257,7 +258,8 @@ def make_update(config: TrainConfig):
         return apply_fn(params, one_obs[None])[1][0].astype(jnp.float32)
 
     # Several devices: the gradient steps run per device under shard_map (XLA's automatic partitioning
-    # gathered every shuffled minibatch onto each device: PPO updates ran 3.5x slower on two than on one).
+    # gathered every shuffled minibatch onto each device: PPO trained 7 330 env-steps/s on two devices
+    # against 10 550 on one; per device 13 750, RESULTS.md "Devices").
     mesh = devices.batch_mesh(n_env)
     grad_fn = jax.value_and_grad(actor_critic_loss, has_aux=True)
 

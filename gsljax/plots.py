@@ -97,17 +97,13 @@ def learning_curve(metrics_csv: str | Path, path: str | Path, reference: dict | 
 
     ``reference`` (an ``eval.json`` summary) adds Greedy's and Random's final ``E_source`` as lines.
     """
-    import csv
-
+    cols = _read_metrics(metrics_csv)
     plt = _plt()
-    with open(metrics_csv) as fh:
-        rows = list(csv.DictReader(fh))
-    steps = np.array([float(r["env_steps"]) for r in rows])
+    steps, ev = cols["env_steps"], cols["eval_E_source"]
     fig, axes = plt.subplots(1, 2, figsize=(10, 3.6), constrained_layout=True)
-    axes[0].plot(steps, [float(r["mean_return"]) for r in rows])
+    axes[0].plot(steps, cols["mean_return"])
     axes[0].set_title("mean episode return (training episodes)")
     # The running evaluation runs every ``eval_every`` chunks: the other rows hold NaN.
-    ev = np.array([float(r["eval_E_source"]) for r in rows])
     ok = np.isfinite(ev)
     axes[1].plot(steps[ok], ev[ok], "o-", ms=3, label="agent (running eval)")
     for name, style in (("greedy", "--"), ("random", ":")):
