@@ -27,7 +27,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from gsljax import agent, cache, devices, inverse, metrics, policies
+from gsljax import agent, cache, devices, inverse, metrics, planners, policies
 from gsljax import config as config_lib
 from gsljax.actor_critic import TrainConfig
 from gsljax.env import EnvConfig, EnvParams, GasSourceEnv
@@ -364,6 +364,21 @@ def main(argv=None):
     ap.add_argument("--grid", type=int, help="square grid size, e.g. 20 for the 20 x 20 variant (Fig. 3)")
     ap.add_argument("--greedy-length", type=float, default=1.0, help="Greedy's region length in cells")
     ap.add_argument(
+        "--horizon",
+        type=int,
+        nargs="+",
+        default=[3],
+        help="lookahead: moves per planned sequence (several: one run each, named lookahead_hH; default 3)",
+    )
+    ap.add_argument(
+        "--criterion",
+        nargs="+",
+        choices=planners.CRITERIA,
+        default=["var_f"],
+        help="lookahead: what a planned measurement scores (several: one run each; default var_f)",
+    )
+    ap.add_argument("--beam", type=int, default=256, help="lookahead: partial sequences kept per level")
+    ap.add_argument(
         "--emd-solver",
         choices=metrics.SOLVERS,
         default=metrics.SCORES.solver,
@@ -403,7 +418,14 @@ def main(argv=None):
                 pols[name] = (act, p)
         options = {"greedy": {"length": args.greedy_length}}
         for name in names:
-            pols[name] = (policies.make(name, env.config, **options.get(name, {})), None)
+            if name != "lookahead":
+                pols[name] = (policies.make(name, env.config, **options.get(name, {})), None)
+                continue
+            for h in args.horizon:
+                for crit in args.criterion:
+                    label = f"lookahead_h{h}" + (f"_{crit}" if len(args.criterion) > 1 else "")
+                    options[label] = {"horizon": h, "criterion": crit, "beam": args.beam}
+                    pols[label] = (policies.make("lookahead", env.config, **options[label]), None)
     except ValueError as err:
         ap.error(str(err))
 

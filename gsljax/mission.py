@@ -109,6 +109,7 @@ class Mission:
         policy: ``"greedy"``, ``"random"``, another policy of :data:`gsljax.policies.POLICIES` (one without
             ``scores`` moves as it chooses when that move is allowed, else uniformly at random among the
             allowed), or a trained run's directory (``python -m gsljax.train --out``).
+        policy_options: options of a named policy, e.g. ``{"horizon": 3}`` for ``"lookahead"``.
         blocked: points ``[(x, y), ...]`` (m) whose cells the robot must never be sent to (obstacles).
         start: optional ``(x, y)``: the robot's position before its first reading.
         max_rate: the strongest emission rate expected (unit·m²/s); needed by a trained agent.
@@ -131,6 +132,7 @@ class Mission:
         diffusivity: float,
         policy="greedy",
         *,
+        policy_options=None,
         blocked=(),
         start=None,
         max_rate: float | None = None,
@@ -163,11 +165,13 @@ class Mission:
         )
         self._params = None
         if isinstance(policy, str | Path) and str(policy) not in policies.POLICIES:
+            if policy_options:
+                raise ValueError("policy_options: only a named policy takes options, not a trained run")
             env_cfg, pol, self._params, sample = self._agent(Path(policy), sc, config, sample_actions, agent_seed)
             kind = "agent"
         else:
             env_cfg = EnvConfig(scenario=sc, inverse=config or inverse.SBLConfig(), observation="compact")
-            pol, kind, sample = self._baseline(policy, env_cfg), "baseline", False
+            pol, kind, sample = self._baseline(policy, env_cfg, policy_options or {}), "baseline", False
         self.policy_name = str(policy)
         inverse.enable_float64_if_needed(self.area.shape)
         self._core = _Core(env_cfg, pol, kind, sample)
@@ -183,12 +187,12 @@ class Mission:
         self.readings = 0
 
     @staticmethod
-    def _baseline(policy, env_cfg):
+    def _baseline(policy, env_cfg, options):
         if callable(policy):
             raise ValueError("policy: give a name in gsljax.policies.POLICIES or a trained run's directory")
         if policy == "oracle":
             raise ValueError("policy: 'oracle' knows the true sources; a mission does not")
-        pol = policies.make(policy, env_cfg)
+        pol = policies.make(policy, env_cfg, **options)
         if not hasattr(pol, "scores"):  # a registered policy that only acts: its move if allowed, else random
             act = pol
 

@@ -1,11 +1,12 @@
-"""The non-learned policies: Random and Greedy (the paper's baselines) and a source-knowing oracle.
+"""The non-learned policies: Random and Greedy (the paper's baselines), two planners on the robot's own
+model (``lookahead``, ``infotaxis``; :mod:`gsljax.planners`) and a source-knowing oracle.
 
 A policy is a pure function ``policy(key, obs, state) -> action`` of one environment (``jax.vmap`` it
 for a batch), with actions as in :mod:`gsljax.env` (0 = +x, 1 = -x, 2 = +y, 3 = -y). Build one with
-:func:`make` (a name in :data:`POLICIES` and its options). Random and Greedy also carry
-``policy.scores(key, obs, state) -> (4,)``, their preference for each move (the action is the best allowed
-one, ties broken at random: :func:`pick`), so that a caller can mask moves (:mod:`gsljax.mission`: blocked
-cells).
+:func:`make` (a name in :data:`POLICIES` and its options). Random, Greedy and the planners also
+carry ``policy.scores(key, obs, state) -> (4,)``, their preference for each move (the action is the best
+allowed one, ties broken at random: :func:`pick`), so that a caller can mask moves (:mod:`gsljax.mission`:
+blocked cells).
 """
 
 from __future__ import annotations
@@ -14,7 +15,9 @@ import functools
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
+from gsljax import planners
 from gsljax.env.core import EnvConfig
 from gsljax.grid import MOVES
 
@@ -80,8 +83,7 @@ def greedy_policy(config: EnvConfig, length: float = 1.0):
     if not float(length) > 0:
         raise ValueError(f"length: must be > 0, got {length!r}")
     nx, ny = config.shape
-    kx = jnp.exp(-((jnp.arange(nx)[:, None] - jnp.arange(nx)[None, :]) ** 2) / (2.0 * length**2))
-    ky = jnp.exp(-((jnp.arange(ny)[:, None] - jnp.arange(ny)[None, :]) ** 2) / (2.0 * length**2))
+    kx, ky = planners.window_matrix(length, nx), planners.window_matrix(length, ny)
 
     def scores(key, obs, state):
         del key, obs
@@ -119,7 +121,84 @@ def oracle_policy(config: EnvConfig):
     return policy
 
 
-POLICIES = {"random": random_policy, "greedy": greedy_policy, "oracle": oracle_policy}
+def lookahead_policy(
+    config: EnvConfig, horizon: int = 3, criterion: str = "var_f", beam: int = 256, length: float = 1.0
+):
+    """Receding-horizon planning on the robot's model: the first move of the best ``horizon``-move sequence.
+
+    Each sequence is scored exactly for the current ``γ`` by rank-one downdates of the posterior covariance
+    (:func:`gsljax.planners.tree_scores`; docs/model.md §5g): the sum over its measurements of ``criterion``
+    — ``"var_f"`` the drop of total ``Var(f)``, ``"window"`` Greedy's windowed uncertainty of each cell
+    entered (``horizon=1`` is Greedy), ``"var_u"`` the drop of ``Var(u)`` weighted by the source belief.
+    Every sequence is scored while ``4^horizon ≤ beam`` (exhaustive), otherwise a beam of ``beam`` partial
+    sequences per level. Sequences never leave the grid; they may revisit cells (a repeat measurement
+    scores what it still teaches). Replanned every step.
+
+    Args:
+        config: the environment's :class:`EnvConfig`.
+        horizon: moves per planned sequence, 1 … 8.
+        criterion: a name in :data:`gsljax.planners.CRITERIA`.
+        beam: most partial sequences kept per level, ≥ 4.
+        length: the ``window`` criterion's region length in cells (Greedy's ``ℓ``), > 0.
+    """
+    if isinstance(horizon, bool) or not isinstance(horizon, int | np.integer) or not 1 <= horizon <= 8:
+        raise ValueError(f"horizon: must be an integer in 1..8, got {horizon!r}")
+    if criterion not in planners.CRITERIA:
+        raise ValueError(f"criterion: must be one of {planners.CRITERIA}, got {criterion!r}")
+    if isinstance(beam, bool) or not isinstance(beam, int | np.integer) or beam < 4:
+        raise ValueError(f"beam: must be an integer >= 4, got {beam!r}")
+    if not float(length) > 0:
+        raise ValueError(f"length: must be > 0, got {length!r}")
+    nx, ny = config.shape
+    window = (planners.window_matrix(length, nx), planners.window_matrix(length, ny))
+
+    def scores(key, obs, state):
+        del key, obs
+        return planners.tree_scores(
+            state.sbl, state.pos, config.shape, int(horizon), criterion, beam=int(beam), window=window
+        )
+
+    def policy(key, obs, state):
+        _, inside = neighbours(state.pos, config.shape)
+        return pick(key, inside, jnp.where(inside, scores(key, obs, state), 0.0))
+
+    policy.scores = scores
+    return policy
+
+
+def infotaxis_policy(config: EnvConfig, quadrature: int = 5):
+    """Infotaxis on the SBL posterior: the move whose measurement most lowers the expected entropy of the
+    source belief ``π ∝ E[max(u, 0)]`` (:func:`gsljax.planners.expected_entropy_drop`; docs/model.md §5g).
+
+    One step ahead, as Vergassola et al.'s infotaxis: for each neighbour cell the reading is predicted by the
+    posterior, ``y ~ N(f̂_c, h_c + 1/τm)``, and ``E_y[H(π | y)]`` is Gauss–Hermite quadrature with
+    ``quadrature`` nodes over it (no sampling). Never off the grid.
+    """
+    if isinstance(quadrature, bool) or not isinstance(quadrature, int | np.integer) or not 1 <= quadrature <= 32:
+        raise ValueError(f"quadrature: must be an integer in 1..32, got {quadrature!r}")
+    nodes, weights = np.polynomial.hermite_e.hermegauss(int(quadrature))
+    weights = weights / weights.sum()
+
+    def scores(key, obs, state):
+        del key, obs
+        cells, _ = neighbours(state.pos, config.shape)
+        return planners.expected_entropy_drop(state.sbl, cells, nodes, weights)
+
+    def policy(key, obs, state):
+        _, inside = neighbours(state.pos, config.shape)
+        return pick(key, inside, jnp.where(inside, scores(key, obs, state), 0.0))
+
+    policy.scores = scores
+    return policy
+
+
+POLICIES = {
+    "random": random_policy,
+    "greedy": greedy_policy,
+    "oracle": oracle_policy,
+    "lookahead": lookahead_policy,
+    "infotaxis": infotaxis_policy,
+}
 _BUILT_IN = dict(POLICIES)  # a policy registered by a user is never stored (its code is not gsljax's)
 
 

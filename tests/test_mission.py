@@ -145,3 +145,18 @@ def test_a_registered_policy_without_scores_is_masked_too(monkeypatch):
     assert m.next_waypoint() == (3.5 * H, 2.5 * H)
     m.mark_unreachable(3.5 * H, 2.5 * H)
     assert {m.next_waypoint() for _ in range(30)} == {(1.5 * H, 2.5 * H), (2.5 * H, 3.5 * H), (2.5 * H, 1.5 * H)}
+
+
+def test_a_planner_drives_a_mission_and_is_masked():
+    """lookahead (H = 2) in a mission: its waypoint is its best-scored move; blocked, the best of the rest."""
+    m = _mission((0.4, -0.3), policy="lookahead", policy_options={"horizon": 2}, start=(3.5 * H, 2.5 * H))
+    for x, y, v in ((3.5, 2.5, 0.2), (3.2, 2.1, 0.25), (2.5, 2.5, 0.1)):
+        m.observe(x * H, y * H, v)
+    scores = np.asarray(policies.make("lookahead", m._core.env_config, horizon=2).scores(None, None, m.state))
+    pos, area = np.array(m.cell), Area(*AREA, CFG.shape)
+    order = [pos + policies.MOVES[a] for a in np.argsort(-scores)]
+    assert m.next_waypoint() == area.centre(order[0])
+    m.mark_unreachable(*area.centre(order[0]))
+    assert m.next_waypoint() == area.centre(order[1])
+    with pytest.raises(ValueError, match="horizon"):
+        _mission(policy="lookahead", policy_options={"horizon": 0})
