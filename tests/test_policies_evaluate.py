@@ -174,6 +174,11 @@ def test_cli_end_to_end(tmp_path, capsys):
         [
             "--policy",
             "oracle",
+            "lookahead",
+            "--horizon",
+            "1",
+            "--criterion",
+            "window",
             "--episodes",
             "3",
             "--out",
@@ -186,8 +191,10 @@ def test_cli_end_to_end(tmp_path, capsys):
             "--quiet",
         ]
     )
-    one = json.loads(out1.read_text())
-    assert one["policy"] == "oracle" and one["config"]["scenario"]["shape"] == [9, 9]
+    oracle, look = json.loads(out1.read_text())["runs"]
+    assert oracle["policy"] == "oracle" and oracle["config"]["scenario"]["shape"] == [9, 9]
+    assert look["policy"] == "lookahead_h1"
+    assert look["policy_options"] == {"horizon": 1, "criterion": "window", "beam": 256}
     assert "oracle" in capsys.readouterr().out
 
 
