@@ -11,7 +11,7 @@ import itertools
 import jax
 import numpy as np
 
-from benchmarks._common import machine, time_jax, time_py
+from _common import machine, time_jax, time_py
 from gsljax import devices, forward, policies
 from gsljax.env import EnvConfig, GasSourceEnv
 from gsljax.grid import MOVES
@@ -62,7 +62,10 @@ def main():
     ap.add_argument("--devices", type=int, default=None, help="CPU devices (default: one per core)")
     ap.add_argument("--agent", metavar="RUN", help="also time a trained agent's decision (a train --out dir)")
     args = ap.parse_args()
-    devices.use_cpu_cores(args.devices, batch=args.batch)
+    if args.devices:
+        jax.config.update("jax_num_cpu_devices", args.devices)  # before anything touches a device
+    else:
+        devices.use_cpu_cores(batch=args.batch)  # one per core, as the evaluator
     env = GasSourceEnv(EnvConfig(observation="compact"))
     obs, state = states(env, args.batch)
     keys = jax.random.split(jax.random.PRNGKey(1), args.batch)
@@ -79,7 +82,7 @@ def main():
         from gsljax import agent
 
         tcfg, params = agent.load(args.agent)
-        params = agent.seed_params(params, tcfg.seeds)[0]
+        params = devices.replicate(agent.seed_params(params, tcfg.seeds)[0], args.batch)
         a_env = GasSourceEnv(tcfg.env)
         a_obs, a_state = states(a_env, args.batch)
         act = agent.policy(tcfg)

@@ -342,7 +342,7 @@ def figure(res: dict, path: Path) -> None:
 def main(argv=None):
     ap = argparse.ArgumentParser(prog="python -m gsljax.robot", description=__doc__.split("\n\n")[0])
     who = ap.add_mutually_exclusive_group()
-    who.add_argument("--policy", default=None, help="greedy (default) or random")
+    who.add_argument("--policy", default=None, help="greedy (default), random, lookahead (H = 3) or infotaxis")
     who.add_argument("--checkpoint", metavar="RUN", help="a trained run (python -m gsljax.train --out)")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--missions", type=int, default=1, help="run seeds seed .. seed+N-1 and summarise")
