@@ -19,7 +19,7 @@ def states(small_env):
     """Eight environments of the shared 7 x 6 environment after 7 random moves (staying inside), and the
     same after 6: the 7th measurement is not a γ refresh, so the posterior used the state's γ."""
     env = small_env
-    obs, state = jax.vmap(env.reset)(jax.random.split(jax.random.PRNGKey(5), 8))
+    obs, state = jax.jit(jax.vmap(env.reset))(jax.random.split(jax.random.PRNGKey(5), 8))
     walk = jax.jit(jax.vmap(policies.make("random", env.config, fallback="inside")))
     step = jax.jit(jax.vmap(env.step))
     for t in range(7):

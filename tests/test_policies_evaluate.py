@@ -1,6 +1,7 @@
 """Baseline policies by construction, the evaluator's bookkeeping against hand computations, and its CLI."""
 
 import dataclasses
+import functools
 import json
 from pathlib import Path
 
@@ -28,11 +29,16 @@ def _actions(policy, state, n=200):
     return np.asarray(jax.jit(jax.vmap(policy, in_axes=(0, None, None)))(keys, None, state))
 
 
+@functools.cache
+def _batch16():
+    env = GasSourceEnv(SMALL)
+    return env, *jax.jit(jax.vmap(env.reset))(jax.random.split(jax.random.PRNGKey(0), 16))
+
+
 @pytest.mark.parametrize("name", sorted(policies.POLICIES))
 def test_every_policy_gives_valid_actions_under_vmap(name):
-    env = GasSourceEnv(SMALL)
+    env, obs, state = _batch16()  # one reset for every policy
     pol = policies.make(name, env.config)
-    obs, state = jax.vmap(env.reset)(jax.random.split(jax.random.PRNGKey(0), 16))
     a = jax.jit(jax.vmap(pol))(jax.random.split(jax.random.PRNGKey(1), 16), obs, state)
     assert a.shape == (16,) and a.dtype == jnp.int32
     assert ((np.asarray(a) >= 0) & (np.asarray(a) < 4)).all()
