@@ -36,7 +36,7 @@ def numpy_lookahead(env, state, i, horizon):
     a = forward.operator_dense(np.asarray(state.scenario.wind[i]), (nx, ny), boundary=cfg.scenario.boundary)
     d = sbl.gamma.ravel() + 1.0 / cfg.inverse.tau_s
     q = a.T @ (a / d[:, None]) + cfg.inverse.tau_m * np.diag(sbl.counts.ravel())
-    sigma = np.linalg.inv(q)
+    sigma = np.linalg.inv(q)  # not _common.dense_posterior: that also forms Var(u), 4x this decision's time
     pos = np.asarray(state.pos[i])
     best = np.full(4, -np.inf)
     for moves in itertools.product(range(4), repeat=horizon):

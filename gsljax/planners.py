@@ -51,6 +51,17 @@ def columns(sbl, cells: jax.Array) -> jax.Array:
     return base - jnp.einsum("kr,kxy->rxy", sbl.chain[:, cells[:, 0], cells[:, 1]], sbl.chain)
 
 
+def _beta(w: jax.Array, cell: jax.Array, tau_m: float):
+    """``(β, w_c)`` of one more reading at ``cell``, ``w = Σ e_c`` its covariance column: ``β = τm/(1 + τm w_c)``."""
+    wc = jnp.maximum(w[cell[0], cell[1]], 0.0)
+    return tau_m / (1.0 + tau_m * wc), wc
+
+
+def _ratio(sbl) -> jax.Array:
+    """``ρ = γ/d = γ/(γ + 1/τs)`` of the latest posterior: ``E[u] = ρ A μ_f``, ``Var(u) ∋ ρ² diag(AΣAᵀ)`` (§5b)."""
+    return sbl.norm.gamma / (sbl.norm.gamma + 1.0 / sbl.tau_s)
+
+
 def measure(cols: jax.Array, j: jax.Array, cell: jax.Array, tau_m: float):
     """One more measurement at ``cell``, the ``j``-th of the cells whose columns ``cols`` ``(k, nx, ny)`` hold.
 
@@ -58,8 +69,7 @@ def measure(cols: jax.Array, j: jax.Array, cell: jax.Array, tau_m: float):
     ``Σ − β w wᵀ`` (row ``c`` of the old columns is ``Σ[c, cells]``). ``h`` drops by ``β w²``.
     """
     w = cols[j]
-    wc = jnp.maximum(w[cell[0], cell[1]], 0.0)
-    beta = tau_m / (1.0 + tau_m * wc)
+    beta, _ = _beta(w, cell, tau_m)
     row = cols[:, cell[0], cell[1]]
     return beta, w, cols - beta * row[:, None, None] * w[None]
 
@@ -92,16 +102,13 @@ def expected_entropy_drop(sbl, cells: jax.Array, nodes: np.ndarray, weights: np.
     with ``nodes``/``weights`` (probabilists', weights summing to 1): deterministic, no sampling.
     """
     post = sbl.norm
-    gamma = post.gamma
-    d = gamma + 1.0 / sbl.tau_s
-    ratio = gamma / d
-    floor = gamma / (1.0 + sbl.tau_s * gamma)
+    ratio = _ratio(sbl)
+    floor = post.gamma / (1.0 + sbl.tau_s * post.gamma)
     now = entropy(source_belief(post.u_mean, post.u_var))
     cols = columns(sbl, cells)
 
     def one(w, cell):
-        wc = jnp.maximum(w[cell[0], cell[1]], 0.0)
-        beta = sbl.tau_m / (1.0 + sbl.tau_m * wc)
+        beta, wc = _beta(w, cell, sbl.tau_m)
         aw = apply_stencil(sbl.coef, w)
         u_var = jnp.maximum(post.u_var - ratio**2 * beta * aw**2, floor)
         step = ratio * beta * jnp.sqrt(wc + 1.0 / sbl.tau_m) * aw  # the change of E[u] per unit z
@@ -146,9 +153,7 @@ def tree_scores(sbl, pos: jax.Array, shape, horizon: int, criterion: str, *, bea
         unit2 = sbl.unit**2
         extra = (kx @ sbl.post.f_var @ ky)[cells[:, 0], cells[:, 1]]  # (r,) region uncertainty of each reachable cell
     elif criterion == "var_u":
-        post = sbl.norm
-        ratio = post.gamma / (post.gamma + 1.0 / sbl.tau_s)
-        weight = source_belief(post.u_mean, post.u_var) * ratio**2
+        weight = source_belief(sbl.norm.u_mean, sbl.norm.u_var) * _ratio(sbl) ** 2
         extra = jnp.zeros(r, dtype)
     elif criterion == "var_f":
         extra = jnp.zeros(r, dtype)

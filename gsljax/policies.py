@@ -91,12 +91,28 @@ def greedy_policy(config: EnvConfig, length: float = 1.0):
         region = kx @ state.sbl.post.f_var @ ky  # separable Gaussian window, region[n] for every cell n
         return region[cells[:, 0], cells[:, 1]]
 
+    return _best_allowed(config, scores)
+
+
+def _best_allowed(config: EnvConfig, scores):
+    """``policy(key, obs, state)``: the best of ``scores`` among the moves that stay on the grid (:func:`pick`),
+    carrying ``scores`` as ``policy.scores``."""
+
     def policy(key, obs, state):
         _, inside = neighbours(state.pos, config.shape)
         return pick(key, inside, scores(key, obs, state))
 
     policy.scores = scores
     return policy
+
+
+def _check_int(name: str, value, lo: int, hi: int | None = None) -> int:
+    """``value`` as an int in ``lo..hi`` (no upper bound when ``hi`` is None), else a ``ValueError`` naming it."""
+    ok = not isinstance(value, bool) and isinstance(value, int | np.integer) and value >= lo
+    if not ok or (hi is not None and value > hi):
+        span = f"in {lo}..{hi}" if hi is not None else f">= {lo}"
+        raise ValueError(f"{name}: must be an integer {span}, got {value!r}")
+    return int(value)
 
 
 def oracle_policy(config: EnvConfig):
@@ -141,12 +157,10 @@ def lookahead_policy(
         beam: most partial sequences kept per level, ≥ 4.
         length: the ``window`` criterion's region length in cells (Greedy's ``ℓ``), > 0.
     """
-    if isinstance(horizon, bool) or not isinstance(horizon, int | np.integer) or not 1 <= horizon <= 8:
-        raise ValueError(f"horizon: must be an integer in 1..8, got {horizon!r}")
+    horizon = _check_int("horizon", horizon, 1, 8)
     if criterion not in planners.CRITERIA:
         raise ValueError(f"criterion: must be one of {planners.CRITERIA}, got {criterion!r}")
-    if isinstance(beam, bool) or not isinstance(beam, int | np.integer) or beam < 4:
-        raise ValueError(f"beam: must be an integer >= 4, got {beam!r}")
+    beam = _check_int("beam", beam, 4)
     if not float(length) > 0:
         raise ValueError(f"length: must be > 0, got {length!r}")
     nx, ny = config.shape
@@ -154,16 +168,9 @@ def lookahead_policy(
 
     def scores(key, obs, state):
         del key, obs
-        return planners.tree_scores(
-            state.sbl, state.pos, config.shape, int(horizon), criterion, beam=int(beam), window=window
-        )
+        return planners.tree_scores(state.sbl, state.pos, config.shape, horizon, criterion, beam=beam, window=window)
 
-    def policy(key, obs, state):
-        _, inside = neighbours(state.pos, config.shape)
-        return pick(key, inside, jnp.where(inside, scores(key, obs, state), 0.0))
-
-    policy.scores = scores
-    return policy
+    return _best_allowed(config, scores)  # the -inf of a move off the grid is never allowed
 
 
 def infotaxis_policy(config: EnvConfig, quadrature: int = 5):
@@ -174,9 +181,7 @@ def infotaxis_policy(config: EnvConfig, quadrature: int = 5):
     posterior, ``y ~ N(f̂_c, h_c + 1/τm)``, and ``E_y[H(π | y)]`` is Gauss–Hermite quadrature with
     ``quadrature`` nodes over it (no sampling). Never off the grid.
     """
-    if isinstance(quadrature, bool) or not isinstance(quadrature, int | np.integer) or not 1 <= quadrature <= 32:
-        raise ValueError(f"quadrature: must be an integer in 1..32, got {quadrature!r}")
-    nodes, weights = np.polynomial.hermite_e.hermegauss(int(quadrature))
+    nodes, weights = np.polynomial.hermite_e.hermegauss(_check_int("quadrature", quadrature, 1, 32))
     weights = weights / weights.sum()
 
     def scores(key, obs, state):
@@ -184,12 +189,7 @@ def infotaxis_policy(config: EnvConfig, quadrature: int = 5):
         cells, _ = neighbours(state.pos, config.shape)
         return planners.expected_entropy_drop(state.sbl, cells, nodes, weights)
 
-    def policy(key, obs, state):
-        _, inside = neighbours(state.pos, config.shape)
-        return pick(key, inside, jnp.where(inside, scores(key, obs, state), 0.0))
-
-    policy.scores = scores
-    return policy
+    return _best_allowed(config, scores)
 
 
 POLICIES = {

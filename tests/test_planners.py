@@ -33,8 +33,9 @@ def _one(tree, i):
     return jax.tree.map(lambda x: x[i], tree)
 
 
-def _dense(env, state, extra_cells=()):
-    """The dense posterior (normalised units) of one environment's measurements plus ``extra_cells``."""
+def _dense(env, state, extra_cells=(), extra_values=None):
+    """The dense posterior (normalised units) of one environment's measurements plus ``extra_cells`` (with
+    ``extra_values``; zeros by default: variances do not depend on the values)."""
     sbl = state.sbl
     counts, sums = np.asarray(sbl.counts), np.asarray(sbl.sums) / float(sbl.unit)
     cells, values = [], []
@@ -43,7 +44,7 @@ def _dense(env, state, extra_cells=()):
         cells += [(x, y)] * n
         values += [sums[x, y] / n] * n
     cells += [tuple(c) for c in extra_cells]
-    values += [0.0] * len(extra_cells)  # variances do not depend on the values
+    values += [0.0] * len(extra_cells) if extra_values is None else list(extra_values)
     cfg = env.config.inverse
     return dense_posterior(
         np.array(cells),
@@ -162,26 +163,11 @@ def test_infotaxis_entropy_drop_equals_dense_posteriors_at_the_quadrature_nodes(
         return float(planners.entropy(planners.source_belief(jnp.asarray(m), jnp.asarray(v))))
 
     now = belief_entropy(base["u_mean"], base["u_var"])
-    counts, sums = np.asarray(sbl.counts), np.asarray(sbl.sums) / float(sbl.unit)
     for k, (x, y) in enumerate(np.asarray(cells)):
         sd = np.sqrt(base["f_var"][x, y] + 1.0 / env.config.inverse.tau_m)
         after = 0.0
         for z, wq in zip(nodes, weights, strict=True):
-            cl, vl = [], []
-            for cx, cy in zip(*np.nonzero(counts), strict=True):
-                n = int(counts[cx, cy])
-                cl += [(cx, cy)] * n
-                vl += [sums[cx, cy] / n] * n
-            post = dense_posterior(
-                np.array(cl + [(x, y)]),
-                np.array(vl + [base["f_mean"][x, y] + z * sd]),
-                np.asarray(state.scenario.wind, np.float64),
-                env.config.shape,
-                np.asarray(sbl.gamma, np.float64),
-                env.config.inverse.tau_s,
-                env.config.inverse.tau_m,
-                boundary=env.config.scenario.boundary,
-            )
+            post = _dense(env, state, [(x, y)], [base["f_mean"][x, y] + z * sd])
             after += wq * belief_entropy(post["u_mean"], post["u_var"])
         np.testing.assert_allclose(got[k], now - after, rtol=0.05, atol=2e-4)
 
@@ -231,3 +217,12 @@ def test_a_beam_scores_no_more_than_the_exhaustive_search(states):
 def test_planner_options_are_checked(small_env, name, options, match):
     with pytest.raises(ValueError, match=match):
         policies.make(name, small_env.config, **options)
+
+
+@pytest.mark.parametrize("flag,value", [("--horizon", "0"), ("--beam", "2")])
+def test_evaluate_cli_refuses_bad_planner_options(tmp_path, capsys, flag, value):
+    from gsljax import evaluate
+
+    with pytest.raises(SystemExit) as err:
+        evaluate.main(["--policy", "lookahead", flag, value, "--episodes", "2", "--out", str(tmp_path / "x.json")])
+    assert err.value.code == 2 and flag.lstrip("-") in capsys.readouterr().err

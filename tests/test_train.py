@@ -538,5 +538,7 @@ def test_a_trained_run_drives_a_mission_with_its_logits_masked(tiny_run):
         m.mark_unreachable(*m.area.centre(target))
     with pytest.raises(ValueError, match="max_rate"):
         Mission(area=(5, 5), grid=(5, 5), wind=(0.0, 0.0), diffusivity=1.0, policy=str(out))
+    with pytest.raises(ValueError, match="policy_options: only a named policy"):
+        Mission(area=(5, 5), grid=(5, 5), wind=(0.0, 0.0), diffusivity=1.0, policy=str(out), policy_options={"a": 1})
     with pytest.raises(ValueError, match="trained on a 5 x 5 grid"):
         Mission(area=(6, 6), grid=(6, 6), wind=(0.0, 0.0), diffusivity=1.0, policy=str(out), max_rate=1.0)
