@@ -14,8 +14,10 @@ import shutil
 import tempfile
 
 # Tests run tiny programs, so XLA's backend optimisations cost far more compile time than they save (a
-# trainer test: 45 s -> 31 s at level 0); results are the same programs' (the oracles' tolerances hold).
-TEST_XLA_FLAGS = "--xla_backend_optimization_level=0"
+# trainer test: 45 s -> 31 s at level 0), and XLA:CPU's fusion emitters compile about twice as slowly as its
+# elemental emitters (the 7 x 6 environment's vmapped step: 5.4 s -> 2.7 s); results are the same programs'
+# (the oracles' tolerances hold).
+TEST_XLA_FLAGS = "--xla_backend_optimization_level=0 --xla_cpu_use_fusion_emitters=false"
 os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + " " + TEST_XLA_FLAGS).strip()
 
 import jax  # noqa: E402
@@ -106,3 +108,34 @@ def _no_program_store_across_tests():
     from gsljax import cache
 
     cache.disable_programs()
+
+
+# `GSLJAX_TEST_COMPILES=FILE`: each worker appends, per test, the seconds JAX spent tracing, lowering and
+# compiling (XLA backend) and the number of backend compiles to FILE (tab-separated), to see which tests pay
+# for programs no other test shares.
+_COMPILES = os.environ.get("GSLJAX_TEST_COMPILES")
+if _COMPILES:
+    from jax._src import monitoring as _monitoring
+
+    _spent = {"trace": 0.0, "lower": 0.0, "compile": 0.0, "n": 0}
+    _EVENTS = {
+        "/jax/core/compile/jaxpr_trace_duration": "trace",
+        "/jax/core/compile/jaxpr_to_mlir_module_duration": "lower",
+        "/jax/core/compile/backend_compile_duration": "compile",
+    }
+
+    def _on_duration(event, secs, **_):
+        key = _EVENTS.get(event)
+        if key:
+            _spent[key] += secs
+            _spent["n"] += key == "compile"
+
+    _monitoring.register_event_duration_secs_listener(_on_duration)
+
+    @pytest.hookimpl(hookwrapper=True)
+    def pytest_runtest_protocol(item, nextitem):
+        before = dict(_spent)
+        yield
+        with open(_COMPILES, "a") as f:
+            d = {k: _spent[k] - before[k] for k in _spent}
+            f.write(f"{item.nodeid}\t{d['trace']:.2f}\t{d['lower']:.2f}\t{d['compile']:.2f}\t{d['n']}\n")

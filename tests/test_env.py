@@ -301,7 +301,8 @@ def test_truncation_at_t_max_resets_on_the_same_step(env):
     np.testing.assert_array_equal(np.asarray(state.pos), np.asarray(state.scenario.start))
     assert float(state.ep_return) == 0.0
     assert not np.allclose(np.asarray(state.scenario.f), np.asarray(final.scenario.f))
-    np.testing.assert_array_equal(np.asarray(obs), np.asarray(env.get_obs(state)))
+    # the step's observation and get_obs(state) are two float32 programs: equal to a few ulps
+    np.testing.assert_allclose(np.asarray(obs), np.asarray(env.get_obs(state)), rtol=1e-5, atol=1e-8)
 
 
 def test_leaving_terminates_with_the_state_before_the_move(scripted):

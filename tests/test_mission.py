@@ -48,7 +48,8 @@ def test_same_numbers_as_the_environment_and_greedys_choice():
         est, post = m.estimate(), state.sbl.post
         for ours, theirs, unit in ((est.f_mean, post.f_mean, 1), (est.f_var, post.f_var, 1),
                                    (est.u_mean, post.u_mean, K), (est.u_var, post.u_var, K**2)):  # fmt: skip
-            np.testing.assert_allclose(ours, np.asarray(theirs) * unit, rtol=2e-5, atol=1e-9)
+            theirs = np.asarray(theirs) * unit  # two float32 programs: agree to a few ulps of the largest entry
+            np.testing.assert_allclose(ours, theirs, rtol=2e-5, atol=1e-6 * np.abs(theirs).max())
         want = np.asarray(state.pos) + policies.MOVES[int(greedy(jax.random.PRNGKey(0), None, state))]
         assert m.next_waypoint() == Area(*AREA, CFG.shape).centre(want)
 
