@@ -32,3 +32,26 @@ env:
     solver: dual             # dual or sinkhorn
     epsilon: null            # null: the solver's default (dual 1/32, sinkhorn 0.05 cells)
     iterations: null         # null: the solver's default (dual 6 rungs, sinkhorn 100)
+  # The world the robot measures in (docs/model.md §10; `python -m gsljax.robustness`). These defaults are the
+  # matched world: the truth is the model's own steady field. Strengths of each mismatch, drawn per episode at
+  # the strength with a random sign (randomize: false) or uniformly up to it (randomize: true, domain
+  # randomisation for training).
+  truth:
+    wind_direction: 0.0      # degrees between the true wind and the wind the robot is told
+    wind_speed: 0.0          # relative error of the told speed (< 0.4)
+    diffusivity: 0.0         # log2 of true / assumed diffusivity (<= 0.9)
+    walls: 0                 # zero-flux walls on random sides that the model does not know (0-2)
+    refine: 1                # the truth solved on a grid this many times finer (1-4)
+    plume: steady            # or filaments: a time-varying plume of filaments hopping with the wind
+    meander: 0.0             # filaments: std of the wind direction's meander, degrees
+    meander_time: 4.0        # its correlation time (time unit: a cell's diffusion time h^2/K)
+    dwell: 0.0               # filaments: time the robot averages a reading over (0: instantaneous)
+    move_time: 1.0           # time a move takes
+    filament_dt: 0.25        # the filaments' step on the truth grid (<= 1/4)
+    filament_age: 64.0       # filaments older than this are dropped
+    release_every: 2         # a source releases a filament every this many steps
+    noise: 0.0               # additive sensor noise, std in units of conc_scale * max_strength
+    gain_noise: 0.0          # log-normal gain error sigma (mean 1)
+    lag: 0.0                 # sensor time constant (first-order response; 0: none)
+    saturation: .inf         # readings clipped at this, in units of conc_scale * max_strength
+    randomize: false

@@ -145,10 +145,14 @@ def solve_unchecked(u: jax.Array, wind: jax.Array, boundary: Boundary) -> jax.Ar
 
 
 def _block_thomas(u: jax.Array, wind: jax.Array, boundary: Boundary) -> jax.Array:
+    return solve_stencil_unchecked(u, stencil(wind, u.shape[-2:], boundary))
+
+
+def solve_stencil_unchecked(u: jax.Array, coef: jax.Array) -> jax.Array:
+    """``A⁻¹ u`` for an operator given by its stencil ``coef`` ``(..., 5, nx, ny)`` (:func:`stencil`'s
+    layout; an M-matrix, e.g. one whose walls are traced), batched over the leading dims; no checks."""
     # Block Thomas over x-lines: A is block tridiagonal with ny × ny tridiagonal diagonal blocks and
     # diagonal off-diagonal blocks. Cost nx · ny³; every Schur complement is an M-matrix, so no pivoting.
-    nx, ny = u.shape[-2:]
-    coef = stencil(wind, (nx, ny), boundary)
     t, east, west = _line_blocks(coef)
     # Move the line axis first for the scan: (nx, batch..., ny[, ny]).
     t = jnp.moveaxis(t, -3, 0)

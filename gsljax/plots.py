@@ -162,6 +162,32 @@ def convergence(runs: dict[str, str | Path], path: str | Path, reference: dict |
     plt.close(fig)
 
 
+def robustness(payload: dict, path: str | Path) -> None:
+    """``E_source`` against mismatch strength, one panel per axis, a line per policy (± standard error),
+    from ``python -m gsljax.robustness``'s ``robustness.json`` payload."""
+    rows = payload["rows"]
+    axes_names = list(dict.fromkeys(r["axis"] for r in rows))
+    policies = list(dict.fromkeys(r["policy"] for r in rows))
+    if not axes_names:
+        raise ValueError("robustness: no rows")
+    plt = _plt()
+    fig, axes = plt.subplots(1, len(axes_names), figsize=(3.6 * len(axes_names), 3.4), squeeze=False,
+                             constrained_layout=True)  # fmt: skip
+    for ax, axis in zip(axes[0], axes_names, strict=True):
+        for pol in policies:
+            rs = sorted((r for r in rows if r["axis"] == axis and r["policy"] == pol), key=lambda r: r["strength"])
+            x = [r["strength"] for r in rs]
+            ax.errorbar(x, [r["E_source"]["mean"] for r in rs], yerr=[r["E_source"]["se"] for r in rs],
+                        marker="o", ms=3, capsize=2, label=pol)  # fmt: skip
+        ax.set_title(axis)
+        ax.set_xlabel(payload.get("axes", {}).get(axis, "strength"), fontsize=7)
+        ax.grid(alpha=0.3)
+    axes[0][0].set_ylabel("E_source (lower is better)")
+    axes[0][-1].legend(fontsize=7)
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+
+
 def _agent_curves(summary: dict, key: str) -> np.ndarray:
     """``(seeds, T + 1)`` per-step curves of a run's agent (one row per seed of a ``--seeds`` run)."""
     names = summary["agent"].get("seeds", ["agent"])

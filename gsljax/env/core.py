@@ -28,7 +28,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from gsljax import forward, inverse, metrics, scenario, spaces
+from gsljax import forward, inverse, metrics, scenario, spaces, truth
 from gsljax.batching import where_apply
 from gsljax.config import convert_fields
 from gsljax.env.observations import OBSERVATIONS
@@ -55,6 +55,8 @@ class EnvConfig:
             scenarios, 0.57), so that scaling the strengths scales nothing the agent sees.
         emd: the EMD of the sources reward (eq. 12), a :class:`gsljax.metrics.EMDOptions`; default the
             exact dual (~25-30 µs a step; Sinkhorn, the scores' convention, ~170 µs with ~0.1 cell of blur).
+        truth: the world the robot measures in, a :class:`gsljax.truth.TruthConfig` (docs/model.md §10);
+            the default is the matched world (the truth is the model's own steady field).
 
     The defaults are the main job's environment (``python -m gsljax.train``): the concentration reward
     and the agent-centred window of the model's maps. (Runs saved with the retired keys ``emd_solver``,
@@ -71,6 +73,7 @@ class EnvConfig:
     pixels_per_cell: int = 4
     conc_scale: float = 0.6
     emd: metrics.EMDOptions = metrics.EMDOptions("dual")
+    truth: truth.TruthConfig = truth.TruthConfig()
 
     def __post_init__(self):
         convert_fields(self)
@@ -91,6 +94,8 @@ class EnvConfig:
         check_positive("EnvConfig.conc_scale", self.conc_scale)
         if not isinstance(self.emd, metrics.EMDOptions):
             raise ValueError(f"EnvConfig.emd: expected an EMDOptions, got {type(self.emd).__name__}")
+        if not isinstance(self.truth, truth.TruthConfig):
+            raise ValueError(f"EnvConfig.truth: expected a TruthConfig, got {type(self.truth).__name__}")
 
     @property
     def shape(self) -> tuple[int, int]:
@@ -171,6 +176,8 @@ class EnvState:
         error: the reward's tracked error after the latest measurement (0 if it tracks none).
         t: int32 moves taken in this episode (index of the latest measurement).
         ep_return: float, reward summed over this episode so far.
+        world: the truth's state (:class:`gsljax.truth.World`: a filament plume, the sensor's lag) where the
+            world is not the model (``EnvConfig.truth``); ``None`` in the matched world.
     """
 
     scenario: scenario.Scenario
@@ -181,6 +188,7 @@ class EnvState:
     error: jax.Array
     t: jax.Array
     ep_return: jax.Array
+    world: truth.World | None = None
 
 
 def _check_params(params) -> EnvParams:
@@ -248,23 +256,42 @@ class GasSourceEnv:
             return jnp.zeros((), post.f_mean.dtype)
         return self._reward.error(scen, post, self.config).astype(post.f_mean.dtype)
 
-    def _measure(self, key, scen, pos, params):
-        value = scen.f[pos[0], pos[1]]
-        return value + params.noise_std * jax.random.normal(key, value.shape, value.dtype)
+    @property
+    def _unit(self) -> float:
+        """The truth's noise and saturation unit: ``conc_scale · max_strength``."""
+        return self.config.conc_scale * self.config.scenario.max_strength
+
+    def _measure(self, key, state, pos, params):
+        """``(world, value)``: the reading at ``pos`` after a move (the truth's, with the params' noise)."""
+        # (the noise keeps the key it had before the truth existed: matched episodes are unchanged)
+        k_noise, k_world = key, jax.random.fold_in(key, 1)
+        scen, world = state.scenario, state.world
+        if world is None:
+            value = scen.f[pos[0], pos[1]]
+        else:
+            world, value = truth.measure(k_world, world, scen, pos, self.config.truth, self._unit)
+        return world, value + params.noise_std * jax.random.normal(k_noise, value.shape, value.dtype)
 
     def _new_episode(self, key, params):
-        """A new scenario and the SBL state holding its start measurement (posterior not yet computed)."""
+        """A new scenario, the truth's state and the SBL state holding the start measurement (posterior not
+        yet computed). The scenario holds the wind the robot is told and the truth's mean field."""
         k_scen, k_noise = jax.random.split(key)
+        k_world = jax.random.fold_in(key, 1)
         cfg = self.config
         scen = scenario.sample_unchecked(k_scen, cfg.scenario)
+        world = None
+        if cfg.truth.matched:
+            value = scen.f[scen.start[0], scen.start[1]]
+        else:
+            scen, world, value = truth.episode(k_world, scen, cfg.truth, cfg.scenario.boundary, self._unit)
+        value = value + params.noise_std * jax.random.normal(k_noise, value.shape, value.dtype)
         coef = forward.stencil(scen.wind, cfg.shape, cfg.scenario.boundary)
         gamma = jnp.full(cfg.shape, cfg.inverse.gamma0, scen.f.dtype)
-        value = self._measure(k_noise, scen, scen.start, params)
         # The model measures in units of the strongest possible source (docs/model.md §5f): the paper's
         # setting at the default strengths (max 1), and the same episodes, scaled, at any other.
         empty = inverse.empty_unchecked(coef, gamma, cfg.inverse, scale=cfg.scenario.max_strength)
         sbl = inverse.record_unchecked(empty, scen.start, value)
-        return scen, value, sbl
+        return scen, value, sbl, world
 
     def reset(self, key: jax.Array, params: EnvParams | None = None):
         """Draws a scenario and measures the start cell (``t = 0``).
@@ -286,7 +313,7 @@ class GasSourceEnv:
     def _first(self, key, params):
         """``(obs, state)`` of a new episode (unjitted: also the auto-reset inside :meth:`step`)."""
         cfg = self.config
-        scen, value, sbl = self._new_episode(key, params)
+        scen, value, sbl, world = self._new_episode(key, params)
         sbl = inverse.recompute_unchecked(sbl, full=True)  # a new model: always a factorisation
         hit = cell_mask(scen.start, cfg.shape)
         state = EnvState(
@@ -298,6 +325,7 @@ class GasSourceEnv:
             error=self._error(scen, sbl.post),
             t=jnp.zeros((), jnp.int32),
             ep_return=jnp.zeros((), scen.f.dtype),
+            world=world,
         )
         return self.get_obs(state), state
 
@@ -338,7 +366,7 @@ class GasSourceEnv:
         pos = jnp.where(left, state.pos, target)
 
         # The move and its measurement (none where the robot left): the one posterior of every step.
-        value = self._measure(k_meas, state.scenario, pos, params)
+        world, value = self._measure(k_meas, state, pos, params)
         hit = cell_mask(pos, cfg.shape) & ~left
         fresh = ~jnp.any(state.visited & hit)
         sbl = inverse.recompute_unchecked(inverse.record_unchecked(state.sbl, pos, value, valid=~left))
@@ -358,6 +386,7 @@ class GasSourceEnv:
             error=error,
             t=t.astype(jnp.int32),
             ep_return=state.ep_return + reward,
+            world=world,
         )
         final_obs = self.get_obs(final)
 

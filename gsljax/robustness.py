@@ -1,0 +1,189 @@
+"""How policies fare when the world is not the model: each mismatch axis at several strengths.
+
+``python -m gsljax.robustness --policy greedy lookahead --checkpoint RUN ... --episodes 500 --seed 0 --out DIR``
+scores every policy on the same evaluation episodes (those of ``python -m gsljax.evaluate --seed S``) in worlds
+that differ from the robot's model along one axis at a time (:data:`AXES`, docs/model.md §10). Strength 0 is
+the matched world, the same evaluation for every axis. Writes ``DIR/robustness.json``::
+
+    {"rows": [{"axis", "strength", "policy", "E_source": {"mean", "se"}, "E_con": {...}, "truth": {...}}], ...}
+
+and ``DIR/robustness.png`` (``E_source`` against strength, one panel per axis, a line per policy).
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import sys
+import time
+from pathlib import Path
+
+from gsljax import agent, cache, devices, evaluate, inverse, policies
+from gsljax import config as config_lib
+from gsljax.env import EnvConfig
+from gsljax.truth import TruthConfig
+
+# axis -> (what its strength is, the TruthConfig at strength s, default strengths; the first is 0: matched)
+AXES = {
+    "wind_direction": (
+        "degrees between the told and the true wind",
+        lambda s: TruthConfig(wind_direction=s),
+        (0, 15, 30, 60),
+    ),
+    "wind_speed": ("relative error of the told wind speed", lambda s: TruthConfig(wind_speed=s), (0, 0.1, 0.2, 0.35)),
+    "diffusivity": (
+        "log2 of true / assumed diffusivity (either way)",
+        lambda s: TruthConfig(diffusivity=s),
+        (0, 0.3, 0.6, 0.9),
+    ),
+    "walls": ("zero-flux walls the model does not know", lambda s: TruthConfig(walls=int(s)), (0, 1, 2)),
+    "refine": ("the truth's grid is 1 + s times finer", lambda s: TruthConfig(refine=1 + int(s)), (0, 1, 3)),
+    "noise": (
+        "additive noise, std in units of conc_scale * max_strength",
+        lambda s: TruthConfig(noise=s),
+        (0, 0.05, 0.1, 0.2),
+    ),
+    "gain": ("log-normal gain error sigma", lambda s: TruthConfig(gain_noise=s), (0, 0.1, 0.3, 0.5)),
+    "lag": ("sensor time constant, in move times", lambda s: TruthConfig(lag=s), (0, 0.5, 1, 2)),
+    "plume": (
+        "filament plume read over a dwell of 1/s time units (0: the steady field)",
+        lambda s: TruthConfig(plume="filaments", dwell=1.0 / s) if s else TruthConfig(),
+        (0, 0.25, 1, 4),
+    ),
+}
+DEFAULT_AXES = ("wind_direction", "diffusivity", "noise", "plume")
+
+
+def truth_at(axis: str, strength: float) -> TruthConfig:
+    """The world of ``axis`` at ``strength`` (``ValueError`` naming the axis for a strength it cannot take)."""
+    if axis not in AXES:
+        raise ValueError(f"unknown axis {axis!r}; choose from {sorted(AXES)}")
+    if strength < 0:
+        raise ValueError(f"{axis}: strengths are >= 0, got {strength!r}")
+    try:
+        return AXES[axis][1](strength)
+    except ValueError as err:
+        raise ValueError(f"{axis} at strength {strength:g}: {err}") from None
+
+
+def parse_strengths(items, axes) -> dict[str, tuple[float, ...]]:
+    """``AXIS=v1,v2,...`` overrides of the default strengths (0 is always included)."""
+    out = {a: tuple(float(s) for s in AXES[a][2]) for a in axes}
+    for item in items:
+        name, sep, values = item.partition("=")
+        if not sep or name not in AXES:
+            raise ValueError(f"--strengths: expected AXIS=v1,v2,... with AXIS one of {sorted(AXES)}, got {item!r}")
+        try:
+            vals = sorted({0.0, *(float(v) for v in values.split(",") if v.strip())})
+        except ValueError:
+            raise ValueError(f"--strengths: {item!r} holds a value that is not a number") from None
+        for v in vals:
+            truth_at(name, v)
+        out[name] = tuple(vals)
+    return out
+
+
+def run(pols: dict, base: EnvConfig, strengths: dict, episodes: int, seed: int, progress: bool = True) -> list[dict]:
+    """Rows of the study: for each axis and strength, every policy of ``pols`` (``name -> (policy,
+    policy_params, env_config)``) on the same ``episodes``. Strength 0 is evaluated once and shared."""
+    matched = {}
+    rows = []
+    for axis, values in strengths.items():
+        for s in values:
+            world = truth_at(axis, s)
+            for name, (pol, pp, cfg) in pols.items():
+                key = (name, world)
+                if key not in matched:
+                    env = evaluate.scoring_env(dataclasses.replace(cfg, truth=world))
+                    t0 = time.perf_counter()
+                    roll = evaluate.rollout(env, pol, episodes, seed, progress=progress, policy_params=pp)
+                    res = evaluate.summarise(name, roll, cfg.t_max, seed, env.config)
+                    matched[key] = {
+                        "E_source": res["E_source"],
+                        "E_con": res["E_con"],
+                        "nonfinite_episodes": res["nonfinite_episodes"],
+                        "wall_time_s": time.perf_counter() - t0,
+                    }
+                    r = matched[key]
+                    print(
+                        f"{axis:>15} {s:6g} {name:>14}: E_source {r['E_source']['mean']:7.2f} ± "
+                        f"{r['E_source']['se']:.2f}   E_con {r['E_con']['mean']:7.2f} ± {r['E_con']['se']:.2f}"
+                        f"   ({r['wall_time_s']:.0f} s)",
+                        flush=True,
+                    )
+                rows.append({"axis": axis, "strength": s, "policy": name, **matched[key], "truth": _changed(world)})
+    return rows
+
+
+def _changed(world: TruthConfig) -> dict:
+    """The fields of ``world`` that differ from the matched world's (JSON-safe)."""
+    default = config_lib.to_dict(TruthConfig())
+    return {k: (v if v != float("inf") else "inf") for k, v in config_lib.to_dict(world).items() if v != default[k]}
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(prog="python -m gsljax.robustness", description=__doc__.split("\n\n")[0])
+    ap.add_argument("--policy", nargs="+", default=[], choices=sorted(policies.POLICIES), help="baseline policies")
+    ap.add_argument("--checkpoint", nargs="+", default=[], metavar="DIR", help="trained runs (`gsljax.train --out`)")
+    ap.add_argument("--label", nargs="+", default=[], help="names for the checkpoints' agents (default: DIR's name)")
+    ap.add_argument("--axes", nargs="+", default=list(DEFAULT_AXES), choices=sorted(AXES))
+    ap.add_argument("--strengths", nargs="+", default=[], metavar="AXIS=V1,V2", help="strengths of an axis")
+    ap.add_argument("--episodes", type=int, default=500)
+    ap.add_argument("--seed", type=int, default=evaluate.DEFAULT_SEED)
+    ap.add_argument("--horizon", type=int, default=3, help="lookahead's horizon")
+    ap.add_argument("--config", help="YAML with an 'env:' section for the baselines (default: a checkpoint's)")
+    ap.add_argument("--out", required=True, help="output directory")
+    ap.add_argument("--quiet", action="store_true", help="no progress bars")
+    args = ap.parse_args(argv)
+    if args.episodes < 1:
+        ap.error("--episodes must be >= 1")
+    if not args.policy and not args.checkpoint:
+        ap.error("give --policy and/or --checkpoint")
+    if args.label and len(args.label) != len(args.checkpoint):
+        ap.error("--label: one name per --checkpoint")
+    try:
+        strengths = parse_strengths(args.strengths, args.axes)
+        out = config_lib.check_output_dir(args.out, "--out")
+        cache.enable()
+        devices.use_cpu_cores()
+        runs = [(agent.load_config(d), d) for d in args.checkpoint]
+        base = runs[0][0].env if runs and not args.config else evaluate.load_env_config(args.config)
+        for tcfg, d in runs:  # the same episodes only where the scenarios and the model are the same
+            if (tcfg.env.scenario, tcfg.env.inverse, tcfg.env.t_max) != (base.scenario, base.inverse, base.t_max):
+                raise ValueError(f"--checkpoint {d}: its scenarios, model or T_max differ from the others'")
+            if not tcfg.env.truth.matched and not tcfg.env.truth.randomize:
+                raise ValueError(f"--checkpoint {d}: trained in a fixed mismatched world; this study sets the world")
+        inverse.enable_float64_if_needed(base.shape)
+        pols = {}
+        for i, (tcfg, d) in enumerate(runs):
+            params = agent.load_params(d, tcfg)
+            label = args.label[i] if args.label else Path(d).name
+            act = agent.policy(tcfg)
+            for name, p in zip(agent.seed_names(tcfg), agent.seed_params(params, tcfg.seeds), strict=True):
+                pols[label if tcfg.seeds == 1 else f"{label}_{name}"] = (act, p, tcfg.env)
+        for name in args.policy:
+            opts = {"horizon": args.horizon} if name == "lookahead" else {}
+            pols[name] = (policies.make(name, base, **opts), None, base)
+    except ValueError as err:
+        ap.error(str(err))
+    t0 = time.perf_counter()
+    rows = run(pols, base, strengths, args.episodes, args.seed, progress=not args.quiet)
+    payload = {
+        "rows": rows,
+        "axes": {a: AXES[a][0] for a in strengths},
+        "episodes": args.episodes,
+        "seed": args.seed,
+        "checkpoints": args.checkpoint,
+        "wall_time_s": time.perf_counter() - t0,
+    }
+    (out / "robustness.json").write_text(json.dumps(payload, indent=1))
+    from gsljax import plots
+
+    plots.robustness(payload, out / "robustness.png")
+    print(f"wrote {out / 'robustness.json'} and {out / 'robustness.png'}", file=sys.stderr)
+    return payload
+
+
+if __name__ == "__main__":
+    main()
