@@ -1,0 +1,279 @@
+"""Scores policies the way the paper does (eqs. 17-18): one jitted, batched rollout over many episodes.
+
+:func:`rollout` runs every episode at once (``vmap`` over episodes, ``lax.scan`` over time, a Python loop
+over chunks of steps for the progress bar) and records ``e_source[t] = EMD(û[t], u)`` and
+``e_con[t] = ‖f̂[t] - f‖₂`` for ``t = 0 … T_max`` (the last value repeated after the episode ends);
+:func:`summarise` turns them into the scores with standard errors and the per-step curves. The CLIs on top:
+``python -m gsljax.evaluate`` (:mod:`gsljax.evaluate`) and ``python -m gsljax.robustness``.
+
+Evaluation episodes are drawn from ``fold_in(PRNGKey(seed), EVAL_STREAM)``; the trainer draws from other
+streams, so evaluation scenarios are never trained on.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+from collections.abc import Callable
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from gsljax import cache, devices, metrics
+from gsljax import config as config_lib
+from gsljax.env import EnvConfig, EnvParams, GasSourceEnv
+
+EVAL_STREAM = 0x0E7A1  # fold_in tag of the evaluation episodes
+DEFAULT_SEED = 0
+
+
+def episode_keys(seed: int) -> jax.Array:
+    """The root key of the evaluation episodes for ``seed`` (disjoint from training's streams)."""
+    return jax.random.fold_in(jax.random.PRNGKey(seed), EVAL_STREAM)
+
+
+def scoring_env(config: EnvConfig) -> GasSourceEnv:
+    """The environment scores are computed in: ``config`` with the cheapest reward (scores do not use it)."""
+    return GasSourceEnv(dataclasses.replace(config, reward="model_free"))
+
+
+def _errors(state, emd: metrics.EMDOptions):
+    post, scen = state.sbl.post, state.scenario
+    e_src = metrics.emd_unchecked(post.u_mean, scen.u, scen.source_cells.shape[-2], emd)
+    return e_src, metrics.l2_error(post.f_mean, scen.f)
+
+
+def _record(state, e_src, e_con):
+    """What the rollout keeps per episode while it is alive (held after it ends)."""
+    post = state.sbl.post
+    return {"e_source": e_src, "e_con": e_con, "pos": state.pos, "u_mean": post.u_mean, "f_var": post.f_var}
+
+
+def _broken(state):
+    """``True`` where the model's posterior holds NaN or inf (counted by the scores, never averaged in)."""
+    post = state.sbl.post
+    fields = (post.f_mean, post.f_var, post.u_mean, post.u_var)
+    return ~functools.reduce(jnp.logical_and, [jnp.all(jnp.isfinite(a), axis=(-2, -1)) for a in fields])
+
+
+def _frozen(alive, new, old):
+    return jax.tree.map(lambda a, b: jnp.where(alive.reshape(alive.shape + (1,) * (a.ndim - 1)), a, b), new, old)
+
+
+def _rollout_steps(env: GasSourceEnv, policy: Callable, emd: metrics.EMDOptions):
+    """``start(keys, params) -> (carry, first)`` and ``one(carry, t, params, policy_params)``, untraced."""
+    errors = devices.vmap(functools.partial(_errors, emd=emd))
+
+    def start(key, params):
+        obs, state = devices.vmap(env.reset, in_axes=(0, None))(key, params)
+        e_src, e_con = errors(state)
+        n = e_src.shape[0]
+        carry = {
+            "key": jax.random.fold_in(key[0], 1),
+            "obs": obs,
+            "state": state,
+            "alive": jnp.ones(n, bool),
+            "t_end": jnp.zeros(n, jnp.int32),
+            "left": jnp.zeros(n, bool),
+            "broken": _broken(state),
+            "last": _record(state, e_src, e_con),
+        }
+        return carry, {"e_source": e_src, "e_con": e_con, "pos": state.pos}
+
+    def one(carry, t, params, pp):
+        n = carry["alive"].shape[0]
+        k_pol, k_env = jax.random.split(jax.random.fold_in(carry["key"], t))
+        actions = devices.vmap(policy, in_axes=(0, 0, 0, None))(
+            jax.random.split(k_pol, n), carry["obs"], carry["state"], pp
+        )
+        obs, state, _, terminated, truncated, info = devices.vmap(env.step, in_axes=(0, 0, 0, None))(
+            jax.random.split(k_env, n), carry["state"], actions, params
+        )
+        # Scores follow the episode's own last state (info["final_state"]: the returned state is the next
+        # episode's where one ended); a step that left the grid measured nothing and is not counted.
+        final = info["final_state"]
+        counted = carry["alive"] & ~info["left_grid"]
+        e_src, e_con = errors(final)
+        last = _frozen(counted, _record(final, e_src, e_con), carry["last"])
+        carry = {
+            "key": carry["key"],
+            "obs": obs,
+            "state": state,
+            "alive": carry["alive"] & ~(terminated | truncated),
+            "t_end": jnp.where(counted, t, carry["t_end"]),
+            "left": carry["left"] | (carry["alive"] & info["left_grid"]),
+            "broken": carry["broken"] | (counted & _broken(final)),
+            "last": last,
+        }
+        return carry, {k: last[k] for k in ("e_source", "e_con", "pos")}
+
+    return start, one
+
+
+_FIRST = ("e_source", "e_con", "pos")
+
+
+def _outcome(carry):  # what rollout() reads from the final carry
+    return carry["t_end"], carry["left"], carry["broken"], carry["last"]["u_mean"][0], carry["last"]["f_var"][0]
+
+
+@functools.cache
+def make_rollout(env: GasSourceEnv, policy: Callable, chunk: int, emd: metrics.EMDOptions, params_tree):
+    """``start(keys, params_leaves) -> (carry_leaves, first, u_true0)`` and ``advance(carry_leaves, t0,
+    params_leaves, policy_params) -> (carry_leaves, ys, outcome)``: ``chunk`` steps of every episode of
+    ``policy(key, obs, state, policy_params)`` per call, ``e_source`` by ``emd``. Memoised: equal
+    environments with the same policy share one compiled rollout; new weights never recompile. Flat lists
+    of arrays in and out, so :func:`gsljax.cache.program` can store the programs when ``policy`` has a
+    ``program_key`` (all gsljax-built policies do): a later process runs them without tracing."""
+    start, one = _rollout_steps(env, policy, emd)
+    carry_tree = {}
+
+    def start_flat(keys, params_leaves):
+        carry, first = start(keys, params_tree.unflatten(params_leaves))
+        leaves, carry_tree["tree"] = jax.tree.flatten(carry)
+        return leaves, tuple(first[k] for k in _FIRST), carry["state"].scenario.u[0]
+
+    def advance_flat(leaves, t0, params_leaves, pp_leaves, pp_tree):
+        if "tree" not in carry_tree:  # the start program came from the store: trace it for the carry's tree
+            n = leaves[0].shape[0] if leaves[0].ndim else leaves[1].shape[0]
+            jax.eval_shape(start_flat, jax.ShapeDtypeStruct((n, 2), jnp.uint32), params_leaves)
+        carry = carry_tree["tree"].unflatten(leaves)
+        params, pp = params_tree.unflatten(params_leaves), pp_tree.unflatten(pp_leaves)
+        steps = t0 + jnp.arange(chunk, dtype=jnp.int32)
+        carry, ys = jax.lax.scan(lambda c, t: one(c, t, params, pp), carry, steps)
+        return jax.tree.leaves(carry), tuple(ys[k] for k in _FIRST), _outcome(carry)
+
+    key = getattr(policy, "program_key", None)
+    static = None if key is None else (env.config, key, chunk, emd, str(params_tree))
+    start_p = cache.program("rollout_start", start_flat, static=static)
+    advance_programs = {}
+
+    def advance(leaves, t0, params_leaves, pp):
+        pp_leaves, pp_tree = jax.tree.flatten(pp)
+        prog = advance_programs.get(pp_tree)
+        if prog is None:
+            fn = functools.partial(advance_flat, pp_tree=pp_tree)
+            st = None if static is None else (*static, str(pp_tree))
+            prog = advance_programs[pp_tree] = cache.program("rollout_advance", fn, static=st)
+        return prog(leaves, jnp.asarray(t0, jnp.int32), params_leaves, pp_leaves)
+
+    return start_p, advance
+
+
+def rollout(
+    env: GasSourceEnv,
+    policy: Callable,
+    episodes: int,
+    seed: int = DEFAULT_SEED,
+    params: EnvParams | None = None,
+    *,
+    chunk: int = 20,
+    progress: bool = True,
+    policy_params=None,
+    emd: metrics.EMDOptions = metrics.SCORES,
+) -> dict:
+    """Runs ``episodes`` evaluation episodes of ``policy`` to ``T_max`` and returns NumPy arrays.
+
+    Args:
+        env: the environment.
+        policy: ``policy(key, obs, state) -> action`` (a baseline from :mod:`gsljax.policies`), or
+            ``policy(key, obs, state, policy_params)`` when ``policy_params`` is given (a trained agent).
+        episodes: number of episodes (all run at once).
+        seed: evaluation seed; episodes come from :func:`episode_keys`.
+        params: :class:`EnvParams`.
+        chunk: steps per jitted call (the progress bar ticks once per call).
+        progress: show a progress bar.
+        policy_params: traced policy parameters (network weights).
+        emd: the EMD of ``e_source`` (default: the scores' OTT Sinkhorn; ``EMDOptions("dual")`` the exact dual).
+
+    Returns:
+        dict with ``e_source``, ``e_con`` ``(episodes, T_max + 1)`` (held at the last value after the
+        episode ends), ``t_end`` ``(episodes,)`` (``t'`` of eqs. 17-18), ``left_grid`` ``(episodes,)``,
+        ``nonfinite`` ``(episodes,)`` (the model's posterior held NaN or inf at some step of the episode),
+        ``pos`` ``(episodes, T_max + 1, 2)``, and ``example``: episode 0's true ``u``, final ``u_mean``,
+        ``f_var``, ``t_end`` and path.
+    """
+    if not (isinstance(episodes, int) and episodes >= 1):
+        raise ValueError(f"episodes: must be an integer >= 1, got {episodes!r}")
+    params = env.default_params if params is None else params
+    t_max = env.config.t_max
+    chunk = max(1, min(chunk, t_max))
+    if policy_params is None:
+        policy = _ignore_params(policy)
+    params_leaves, params_tree = jax.tree.flatten(devices.replicate(params, episodes))
+    start, advance = make_rollout(env, policy, chunk, emd, params_tree)  # memoised per (env, policy)
+    keys = devices.shard_batch(jax.random.split(episode_keys(seed), episodes))  # every core; same results
+    carry, first, u0 = start(keys, params_leaves)
+    carry = devices.shard_batch(carry, episodes)  # placed as advance returns it: one program for every call
+    pp = devices.replicate(policy_params, episodes)
+    out = [{k: np.asarray(v)[None] for k, v in zip(_FIRST, first, strict=True)}]
+    bar = _progress(t_max, progress, f"{episodes} episodes")
+    t = 1
+    while t <= t_max:
+        carry, ys, outcome = advance(carry, t, params_leaves, pp)
+        n = min(chunk, t_max - t + 1)
+        out.append({k: np.asarray(v)[:n] for k, v in zip(_FIRST, ys, strict=True)})
+        t += chunk
+        bar.update(n)
+    bar.close()
+    ys = {k: np.concatenate([o[k] for o in out], 0).swapaxes(0, 1) for k in out[0]}
+    t_end, left, broken, u_mean0, f_var0 = (np.asarray(a) for a in outcome)
+    example = {"u_true": np.asarray(u0), "u_mean": u_mean0, "f_var": f_var0, "t_end": int(t_end[0])}
+    return {
+        "e_source": ys["e_source"],
+        "e_con": ys["e_con"],
+        "pos": ys["pos"],
+        "t_end": t_end,
+        "left_grid": left,
+        "nonfinite": broken,
+        "example": {**example, "pos": ys["pos"][0]},
+    }
+
+
+@functools.cache
+def _ignore_params(policy):
+    """``policy(key, obs, state)`` as ``policy(key, obs, state, params)`` (one wrapper per policy)."""
+
+    def wrapped(k, o, s, pp):
+        return policy(k, o, s)
+
+    if getattr(policy, "program_key", None) is not None:
+        wrapped.program_key = policy.program_key
+    return wrapped
+
+
+def _progress(total, enabled, desc):
+    from tqdm.auto import tqdm
+
+    return tqdm(total=total, desc=desc, unit="step", disable=not enabled, leave=False)
+
+
+def summarise(name: str, roll: dict, t_max: int, seed: int, config: EnvConfig, **extra) -> dict:
+    """Episode scores (eqs. 17-18) with standard errors and the mean normalised per-step curves.
+
+    Episodes whose model state went non-finite are counted (``nonfinite_episodes``), never averaged in:
+    then each score's ``mean`` is NaN and ``finite_mean``/``finite_se`` summarise the other episodes."""
+    t_end = jnp.asarray(roll["t_end"])
+    broken = np.asarray(roll["nonfinite"])
+    result = {"policy": name, "episodes": int(roll["t_end"].size), "seed": seed}
+    result["nonfinite_episodes"] = int(broken.sum())
+    per_step = {}
+    for key, err in (("E_source", "e_source"), ("E_con", "e_con")):
+        e = np.asarray(roll[err])
+        bad = broken | ~np.all(np.isfinite(e), axis=-1)
+        scores = np.asarray(metrics.episode_score(jnp.asarray(np.where(bad[:, None], 1.0, e)), t_end, t_max))
+        scores = np.where(bad, np.nan, scores)
+        ok = scores[~bad]
+        result[key] = {"mean": float(scores.mean()), "se": metrics.standard_error(scores)}
+        if bad.any():
+            result[key].update(finite_mean=float(ok.mean()) if ok.size else float("nan"),
+                               finite_se=metrics.standard_error(ok))  # fmt: skip
+        # Per-step curve: e[t] / e[0] with the last error held after t', so the curve sums to E.
+        per_step[err] = (e[~bad] / e[~bad][:, :1]).mean(0).tolist()
+    result["per_step"] = per_step
+    result["mean_episode_length"] = float(roll["t_end"].mean())
+    result["left_grid_fraction"] = float(roll["left_grid"].mean())
+    result.update(extra)
+    result["config"] = config_lib.to_dict(config)
+    return result
