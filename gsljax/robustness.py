@@ -7,7 +7,8 @@ the matched world, the same evaluation for every axis. Writes ``DIR/robustness.j
 
     {"rows": [{"axis", "strength", "policy", "E_source": {"mean", "se"}, "E_con": {...}, "truth": {...}}], ...}
 
-and ``DIR/robustness.png`` (``E_source`` against strength, one panel per axis, a line per policy).
+``DIR/robustness.png`` (``E_source`` against strength, one panel per axis, a line per policy) and
+``DIR/robustness.md`` (the same as a table).
 """
 
 from __future__ import annotations
@@ -24,30 +25,30 @@ from gsljax import config as config_lib
 from gsljax.env import EnvConfig
 from gsljax.truth import TruthConfig
 
-# axis -> (what its strength is, the TruthConfig at strength s, default strengths; the first is 0: matched)
+# axis -> (its strength's unit, the TruthConfig at strength s, default strengths; the first, 0, is the matched world)
 AXES = {
     "wind_direction": (
-        "degrees between the told and the true wind",
+        "told wind turned by (degrees)",
         lambda s: TruthConfig(wind_direction=s),
         (0, 15, 30, 60),
     ),
-    "wind_speed": ("relative error of the told wind speed", lambda s: TruthConfig(wind_speed=s), (0, 0.1, 0.2, 0.35)),
+    "wind_speed": ("told speed error (relative)", lambda s: TruthConfig(wind_speed=s), (0, 0.1, 0.2, 0.35)),
     "diffusivity": (
-        "log2 of true / assumed diffusivity (either way)",
+        "log2(true / assumed diffusivity)",
         lambda s: TruthConfig(diffusivity=s),
         (0, 0.3, 0.6, 0.9),
     ),
-    "walls": ("zero-flux walls the model does not know", lambda s: TruthConfig(walls=int(s)), (0, 1, 2)),
-    "refine": ("the truth's grid is 1 + s times finer", lambda s: TruthConfig(refine=1 + int(s)), (0, 1, 3)),
+    "walls": ("unknown walls", lambda s: TruthConfig(walls=int(s)), (0, 1, 2)),
+    "refine": ("truth grid 1 + s times finer", lambda s: TruthConfig(refine=1 + int(s)), (0, 1, 3)),
     "noise": (
-        "additive noise, std in units of conc_scale * max_strength",
+        "noise std / (conc_scale max_strength)",
         lambda s: TruthConfig(noise=s),
         (0, 0.05, 0.1, 0.2),
     ),
-    "gain": ("log-normal gain error sigma", lambda s: TruthConfig(gain_noise=s), (0, 0.1, 0.3, 0.5)),
-    "lag": ("sensor time constant, in move times", lambda s: TruthConfig(lag=s), (0, 0.5, 1, 2)),
+    "gain": ("gain sigma (log-normal)", lambda s: TruthConfig(gain_noise=s), (0, 0.1, 0.3, 0.5)),
+    "lag": ("sensor time constant (move times)", lambda s: TruthConfig(lag=s), (0, 0.5, 1, 2)),
     "plume": (
-        "filament plume read over a dwell of 1/s time units (0: the steady field)",
+        "1 / dwell (filaments; 0: steady)",
         lambda s: TruthConfig(plume="filaments", dwell=1.0 / s) if s else TruthConfig(),
         (0, 0.25, 1, 4),
     ),
@@ -116,6 +117,20 @@ def run(pols: dict, base: EnvConfig, strengths: dict, episodes: int, seed: int, 
     return rows
 
 
+def table(payload: dict) -> str:
+    """A Markdown table of the rows: ``E_source`` (± standard error) per axis and strength, a column per policy."""
+    rows = payload["rows"]
+    pols = list(dict.fromkeys(r["policy"] for r in rows))
+    cells = {(r["axis"], r["strength"], r["policy"]): r["E_source"] for r in rows}
+    lines = ["| axis | strength | " + " | ".join(pols) + " |", "|---|---|" + "---|" * len(pols)]
+    for axis, s in dict.fromkeys((r["axis"], r["strength"]) for r in rows):
+        vals = [cells.get((axis, s, p)) for p in pols]
+        lines.append(
+            f"| {axis} | {s:g} | " + " | ".join(f"{v['mean']:.2f} ± {v['se']:.2f}" if v else "" for v in vals) + " |"
+        )
+    return "\n".join(lines) + "\n"
+
+
 def _changed(world: TruthConfig) -> dict:
     """The fields of ``world`` that differ from the matched world's (JSON-safe)."""
     default = config_lib.to_dict(TruthConfig())
@@ -178,10 +193,12 @@ def main(argv=None):
         "wall_time_s": time.perf_counter() - t0,
     }
     (out / "robustness.json").write_text(json.dumps(payload, indent=1))
+    (out / "robustness.md").write_text(table(payload))
     from gsljax import plots
 
     plots.robustness(payload, out / "robustness.png")
-    print(f"wrote {out / 'robustness.json'} and {out / 'robustness.png'}", file=sys.stderr)
+    print(table(payload))
+    print(f"wrote {out / 'robustness.json'}, robustness.md and robustness.png", file=sys.stderr)
     return payload
 
 

@@ -285,6 +285,9 @@ def test_robustness_cli_strength_zero_is_the_matched_evaluation(tmp_path, capsys
     assert rows["noise", 0.0, "greedy"]["E_source"] == res["E_source"]
     assert rows["noise", 0.2, "greedy"]["E_source"]["mean"] != res["E_source"]["mean"]  # the world changed
     assert (out / "robustness.png").stat().st_size > 1000
+    md = (out / "robustness.md").read_text()
+    e = rows["noise", 0.2, "greedy"]["E_source"]
+    assert f"| noise | 0.2 | {e['mean']:.2f} ± {e['se']:.2f} |" in md
     with pytest.raises(SystemExit):
         robustness.main(["--policy", "greedy", "--strengths", "diffusivity=2", "--out", str(out)])
     assert "diffusivity at strength 2" in capsys.readouterr().err
