@@ -170,7 +170,7 @@ class Plume:
     """The filament plume: ``cells`` ``(P, 2)`` int32 on the truth's grid, ``mass`` ``(P,)`` (0: none),
     ``theta`` the wind's meander angle, ``wind`` the true mean wind (the truth grid's model wind), ``n``
     steps so far, ``source`` ``(P, 2)`` the robot-grid cell of each slot's source, ``rate`` ``(P,)`` its mass
-    per release, ``walls`` ``(4,)`` the episode's unknown walls."""
+    per release, ``walls`` ``(4,)`` every wall the filaments stop at (the scenarios' and the unknown ones)."""
 
     cells: jax.Array
     mass: jax.Array
@@ -354,11 +354,14 @@ def read_plume(key, plume: Plume, m: Mismatch, cell, cfg: TruthConfig, shape):
     return plume, values.mean()
 
 
-def start_plume(key, u, source_cells, n_sources, true_wind, m: Mismatch, cfg: TruthConfig, shape) -> Plume:
+def start_plume(
+    key, u, source_cells, n_sources, true_wind, m: Mismatch, cfg: TruthConfig, shape, boundary: Boundary
+) -> Plume:
     """A plume at its statistical steady state: sources releasing and filaments moving for ``filament_age``.
 
     ``u``: the true sources ``(nx, ny)`` (their strengths at ``source_cells`` ``(S, 2)``, the first
-    ``n_sources`` used); ``true_wind`` in the robot's cells per unit."""
+    ``n_sources`` used); ``true_wind`` in the robot's cells per unit; the filaments stop at the walls of
+    ``boundary`` (the scenarios') and at the episode's unknown ones."""
     slots = cfg.slots()
     n_src = source_cells.shape[0]
     dtype = u.dtype
@@ -373,7 +376,7 @@ def start_plume(key, u, source_cells, n_sources, true_wind, m: Mismatch, cfg: Tr
         n=jnp.zeros((), jnp.int32),
         source=jnp.repeat(source_cells.astype(jnp.int32), slots, 0),
         rate=jnp.repeat(strength * cfg.release_every * cfg.time_step(), slots),
-        walls=m.walls,
+        walls=m.walls | jnp.array([boundary.x_lo, boundary.x_hi, boundary.y_lo, boundary.y_hi]),
     )
     return advance(k_run, plume, m, cfg, shape, cfg.steps(cfg.filament_age))
 
@@ -399,7 +402,7 @@ def episode(key, scen, cfg: TruthConfig, boundary: Boundary, unit: float):
     f = steady_field(scen.u, scen.wind, m, cfg, boundary) if changes_field(cfg) else scen.f
     plume = None
     if cfg.plume == "filaments":
-        plume = start_plume(k_plume, scen.u, scen.source_cells, scen.n_sources, scen.wind, m, cfg, shape)
+        plume = start_plume(k_plume, scen.u, scen.source_cells, scen.n_sources, scen.wind, m, cfg, shape, boundary)
         c = concentration(plume, scen.start, cfg.refine)
     else:
         c = f[scen.start[0], scen.start[1]]

@@ -134,14 +134,22 @@ def test_a_finer_truth_is_the_fine_dense_solve_read_at_the_centres():
         assert 0.02 < rel_err(got, coarse) < 0.5, (k, rel_err(got, coarse))
 
 
-def _plume_mean(cfg, walls, steps, seed=0):
+def _plume_mean(cfg, walls, steps, seed=0, boundary=None):
     """The time mean of the plume's concentration on every cell over ``steps`` steps after its spin-up."""
     u = jnp.asarray(_sources(), jnp.float32)
     cells = jnp.array([[2, 2], [3, 1], [0, 0]], jnp.int32)
     m = _mismatch(walls=walls)
     k = cfg.refine
     plume = truth.start_plume(
-        jax.random.PRNGKey(seed), u, cells, jnp.asarray(2), jnp.asarray(WIND, jnp.float32), m, cfg, SHAPE
+        jax.random.PRNGKey(seed),
+        u,
+        cells,
+        jnp.asarray(2),
+        jnp.asarray(WIND, jnp.float32),
+        m,
+        cfg,
+        SHAPE,
+        boundary or Boundary(),
     )
     grid = [(x, y) for x in range(SHAPE[0]) for y in range(SHAPE[1])]
 
@@ -158,10 +166,11 @@ def test_the_filament_plumes_time_mean_is_the_steady_field():
     """Without meander the filaments hop with the model's operator as their generator, so their mean density
     is A⁻¹u exactly (up to the dropped old filaments, < 0.5 %): the time mean converges to it as 1/√T."""
     cfg = truth.TruthConfig(plume="filaments", release_every=1)
-    walls = (False, False, True, False)
-    ref = _dense(_sources(), WIND, SHAPE, {"y_lo": "neumann"})
-    mean_short, _ = _plume_mean(cfg, walls, 500)
-    mean, values = _plume_mean(cfg, walls, 8000)
+    walls = (False, False, True, False)  # an unknown wall at y_lo, beside the scenarios' own wall at x_lo
+    ref = _dense(_sources(), WIND, SHAPE, {"x_lo": "neumann", "y_lo": "neumann"})
+    static = Boundary.parse({"x_lo": "neumann"})
+    mean_short, _ = _plume_mean(cfg, walls, 500, boundary=static)
+    mean, values = _plume_mean(cfg, walls, 8000, boundary=static)
     err, err_short = rel_err(mean, ref), rel_err(mean_short, ref)
     assert err < 0.05, err
     assert err < err_short  # it converges
