@@ -22,7 +22,6 @@ from pathlib import Path
 
 from gsljax import agent, cache, devices, evaluate, inverse, policies, scoring
 from gsljax import config as config_lib
-from gsljax.env import EnvConfig
 from gsljax.truth import TruthConfig
 
 # axis -> (its strength's unit, the TruthConfig at strength s, default strengths; the first, 0, is the matched world)
@@ -85,18 +84,7 @@ def parse_strengths(items, axes) -> dict[str, tuple[float, ...]]:
     return out
 
 
-def _release_programs() -> None:
-    """Drops the compiled rollout programs of a finished world: each world compiles programs of its own, and a
-    process holding every one runs out of memory maps (XLA:CPU maps ~1 400 regions per rollout program here;
-    Linux allows 65 530 per process: a 4-axis study of 3 policies crashed in its 23rd world)."""
-    import gc
-
-    scoring.make_rollout.cache_clear()  # the programs go with their last reference (no global cache clear)
-    scoring._ignore_params.cache_clear()
-    gc.collect()
-
-
-def run(pols: dict, base: EnvConfig, strengths: dict, episodes: int, seed: int, progress: bool = True) -> list[dict]:
+def run(pols: dict, strengths: dict, episodes: int, seed: int, progress: bool = True) -> list[dict]:
     """Rows of the study: for each axis and strength, every policy of ``pols`` (``name -> (policy,
     policy_params, env_config)``) on the same ``episodes``. Strength 0 is evaluated once and shared."""
     matched = {}
@@ -117,7 +105,7 @@ def run(pols: dict, base: EnvConfig, strengths: dict, episodes: int, seed: int, 
                         "nonfinite_episodes": res["nonfinite_episodes"],
                         "wall_time_s": time.perf_counter() - t0,
                     }
-                    _release_programs()
+                    scoring.release_programs()  # a study compiles programs per world: hold none past it
                     r = matched[key]
                     print(
                         f"{axis:>15} {s:6g} {name:>14}: E_source {r['E_source']['mean']:7.2f} ± "
@@ -195,7 +183,7 @@ def main(argv=None):
     except ValueError as err:
         ap.error(str(err))
     t0 = time.perf_counter()
-    rows = run(pols, base, strengths, args.episodes, args.seed, progress=not args.quiet)
+    rows = run(pols, strengths, args.episodes, args.seed, progress=not args.quiet)
     payload = {
         "rows": rows,
         "axes": {a: AXES[a][0] for a in strengths},

@@ -243,6 +243,19 @@ def _ignore_params(policy):
     return wrapped
 
 
+def release_programs() -> None:
+    """Drops every memoised rollout program (they go with their last reference; no global JAX cache clear).
+
+    For a process that scores many worlds in turn (``gsljax.robustness``): XLA:CPU maps ~1 400 memory regions
+    per rollout program here and Linux allows 65 530 per process, so a study holding every world's programs
+    crashed in its 23rd world."""
+    import gc
+
+    make_rollout.cache_clear()
+    _ignore_params.cache_clear()
+    gc.collect()
+
+
 def _progress(total, enabled, desc):
     from tqdm.auto import tqdm
 

@@ -191,6 +191,11 @@ class EnvState:
     world: truth.World | None = None
 
 
+def _noisy(key, value, params: EnvParams):
+    """``value`` plus the params' Gaussian measurement noise (docs/model.md §4)."""
+    return value + params.noise_std * jax.random.normal(key, value.shape, value.dtype)
+
+
 def _check_params(params) -> EnvParams:
     if not isinstance(params, EnvParams):
         raise ValueError(f"params: expected an EnvParams, got {type(params).__name__}")
@@ -270,7 +275,7 @@ class GasSourceEnv:
             value = scen.f[pos[0], pos[1]]
         else:
             world, value = truth.measure(k_world, world, scen, pos, self.config.truth, self._unit)
-        return world, value + params.noise_std * jax.random.normal(k_noise, value.shape, value.dtype)
+        return world, _noisy(k_noise, value, params)
 
     def _new_episode(self, key, params):
         """A new scenario, the truth's state and the SBL state holding the start measurement (posterior not
@@ -284,7 +289,7 @@ class GasSourceEnv:
             value = scen.f[scen.start[0], scen.start[1]]
         else:
             scen, world, value = truth.episode(k_world, scen, cfg.truth, cfg.scenario.boundary, self._unit)
-        value = value + params.noise_std * jax.random.normal(k_noise, value.shape, value.dtype)
+        value = _noisy(k_noise, value, params)
         coef = forward.stencil(scen.wind, cfg.shape, cfg.scenario.boundary)
         gamma = jnp.full(cfg.shape, cfg.inverse.gamma0, scen.f.dtype)
         # The model measures in units of the strongest possible source (docs/model.md §5f): the paper's
