@@ -157,12 +157,15 @@ class TruthConfig:
 @flax.struct.dataclass
 class Mismatch:
     """One episode's drawn mismatch: ``angle`` (radians, told = true turned by it), ``speed`` (told / true),
-    ``ratio`` (true / assumed diffusivity), ``walls`` ``(4,)`` bool for ``x_lo, x_hi, y_lo, y_hi``."""
+    ``ratio`` (true / assumed diffusivity), ``walls`` ``(4,)`` bool for ``x_lo, x_hi, y_lo, y_hi``, and
+    ``sensor`` ``(3,)``: the fractions of the configured ``noise``, ``gain_noise`` and ``lag`` this episode's
+    sensor has (ones, or uniform in ``[0, 1]`` with ``randomize``)."""
 
     angle: jax.Array
     speed: jax.Array
     ratio: jax.Array
     walls: jax.Array
+    sensor: jax.Array
 
 
 @flax.struct.dataclass
@@ -203,7 +206,9 @@ def draw(key: jax.Array, cfg: TruthConfig) -> Mismatch:
     n_walls = jax.random.randint(k_n, (), 0, cfg.walls + 1) if cfg.randomize else cfg.walls
     order = jax.random.permutation(k_walls, 4)  # the sides, in random order: the first n_walls get walls
     walls = jnp.zeros(4, bool).at[order].set(jnp.arange(4) < n_walls)
-    return Mismatch(angle=angle, speed=speed, ratio=ratio, walls=walls)
+    # The sensor's own key (folded in, so the draws above are those of the world before it had one).
+    sensor = jax.random.uniform(jax.random.fold_in(key, 7), (3,)) if cfg.randomize else jnp.ones(3)
+    return Mismatch(angle=angle, speed=speed, ratio=ratio, walls=walls, sensor=sensor)
 
 
 def _rotate(v, angle):
@@ -407,7 +412,7 @@ def episode(key, scen, cfg: TruthConfig, boundary: Boundary, unit: float):
     else:
         c = f[scen.start[0], scen.start[1]]
     world = World(mismatch=m, plume=plume, lagged=c)
-    value = _sensor(k_read, c, cfg, unit)
+    value = _sensor(k_read, c, m, cfg, unit)
     return scen.replace(wind=told_wind(scen.wind, m), f=f), world, value
 
 
@@ -420,20 +425,27 @@ def measure(key, world: World, scen, cell, cfg: TruthConfig, unit: float):
     else:
         c = scen.f[cell[0], cell[1]]
     lagged = c
+    m = world.mismatch
     if cfg.lag > 0:  # first order: the response relaxes towards c over the move (c held over it)
-        lagged = c + (world.lagged - c) * math.exp(-(cfg.move_time + cfg.dwell) / cfg.lag)
-    return world.replace(plume=plume, lagged=lagged), _sensor(k_read, lagged, cfg, unit)
+        if cfg.randomize:  # this episode's time constant, a fraction of the configured one (0: no lag)
+            keep = jnp.exp(-(cfg.move_time + cfg.dwell) / jnp.maximum(m.sensor[2] * cfg.lag, 1e-30))
+        else:
+            keep = math.exp(-(cfg.move_time + cfg.dwell) / cfg.lag)
+        lagged = c + (world.lagged - c) * keep
+    return world.replace(plume=plume, lagged=lagged), _sensor(k_read, lagged, m, cfg, unit)
 
 
-def _sensor(key, c, cfg: TruthConfig, unit: float):
-    """The reading of a sensor responding ``c``: a log-normal gain (mean 1), saturation, additive noise."""
+def _sensor(key, c, m: Mismatch, cfg: TruthConfig, unit: float):
+    """The reading of a sensor responding ``c``: a log-normal gain (mean 1), saturation, additive noise, at
+    the episode's fractions ``m.sensor`` of the configured ``gain_noise`` and ``noise``."""
     k_gain, k_noise = jax.random.split(key)
     value = c
     if cfg.gain_noise:
-        g = cfg.gain_noise
+        g = cfg.gain_noise * m.sensor[1] if cfg.randomize else cfg.gain_noise
         value = value * jnp.exp(g * jax.random.normal(k_gain, (), c.dtype) - g * g / 2)
     if math.isfinite(cfg.saturation):
         value = jnp.minimum(value, cfg.saturation * unit)
     if cfg.noise:
-        value = value + cfg.noise * unit * jax.random.normal(k_noise, (), c.dtype)
+        std = cfg.noise * m.sensor[0] if cfg.randomize else cfg.noise
+        value = value + std * unit * jax.random.normal(k_noise, (), c.dtype)
     return value

@@ -1,5 +1,6 @@
 """Shipped configs load, equal the library defaults, and the demo CLI runs end to end."""
 
+import dataclasses
 from pathlib import Path
 
 import pytest
@@ -143,3 +144,14 @@ def test_sections_loader_with_overrides(tmp_path):
     assert cfg.t_max == 50 and cfg.emd.solver == "sinkhorn"
     with pytest.raises(ValueError, match=r"unknown section\(s\) \['train'\]"):
         evaluate.load_env_config(None, overrides=["train.lr=1"])
+
+
+def test_the_randomised_config_is_the_main_job_in_randomised_worlds():
+    from gsljax import train
+
+    cfg = train.load_config(str(ROOT / "configs" / "robust" / "randomised.yaml"))
+    assert cfg.env.truth.randomize and not cfg.env.truth.matched
+    assert (
+        dataclasses.replace(cfg, env=dataclasses.replace(cfg.env, truth=train.TrainConfig().env.truth))
+        == train.TrainConfig()
+    )

@@ -26,7 +26,7 @@ def _sources(shape=SHAPE):
 
 
 def _mismatch(angle=0.0, speed=1.0, ratio=1.0, walls=(False,) * 4):
-    return truth.Mismatch(jnp.asarray(angle), jnp.asarray(speed), jnp.asarray(ratio), jnp.asarray(walls))
+    return truth.Mismatch(jnp.asarray(angle), jnp.asarray(speed), jnp.asarray(ratio), jnp.asarray(walls), jnp.ones(3))
 
 
 def _dense(u, wind, shape, boundary="dirichlet"):
@@ -68,6 +68,11 @@ def test_draws_at_and_up_to_the_strengths():
     a = np.abs(np.asarray(rand.angle))
     assert a.max() <= math.radians(30) + 1e-6 and a.min() < math.radians(3) and a.max() > math.radians(27)
     assert set(np.asarray(rand.walls).sum(-1).tolist()) == {0, 1, 2}
+    np.testing.assert_array_equal(fixed.sensor, 1.0)  # the sensor as configured
+    frac = np.asarray(rand.sensor)  # randomised: uniform fractions, independent of each other and of the rest
+    assert frac.min() >= 0 and frac.max() <= 1
+    np.testing.assert_allclose(frac.mean(0), 0.5, atol=0.05)
+    assert abs(np.corrcoef(frac[:, 0], frac[:, 2])[0, 1]) < 0.15 and abs(np.corrcoef(frac[:, 0], a)[0, 1]) < 0.15
 
 
 def test_the_told_wind_is_the_true_one_turned_and_scaled():
@@ -227,6 +232,22 @@ def test_lag_noise_gain_and_saturation():
     np.testing.assert_allclose(np.log(g / c0).std(), 0.3, rtol=0.05)
     sat = np.asarray(start(keys[:10], truth.TruthConfig(saturation=0.5 * c0 / unit)))
     np.testing.assert_allclose(sat, 0.5 * c0, rtol=1e-6)
+    # randomised: each episode's noise std is s·noise with s ~ U[0, 1], so E[(v - c)²] = noise² unit² / 3,
+    # and the gain's log, s·σ·Z - s²σ²/2, has mean square σ²/3 + σ⁴/20 (a fixed σ would fail either)
+    v = np.asarray(start(keys, truth.TruthConfig(noise=0.1, randomize=True)))
+    np.testing.assert_allclose(np.sqrt(np.mean((v - c0) ** 2)), 0.1 * unit / np.sqrt(3), rtol=0.05)
+    g = np.asarray(start(keys, truth.TruthConfig(gain_noise=0.3, randomize=True)))
+    np.testing.assert_allclose(np.sqrt(np.mean(np.log(g / c0) ** 2)), np.sqrt(0.09 / 3 + 0.3**4 / 20), rtol=0.05)
+    # a randomised lag: the recursion with this episode's time constant s·τ
+    cfg = truth.TruthConfig(lag=1.5, move_time=1.0, randomize=True)
+    key = jax.random.PRNGKey(0)
+    tau = 1.5 * float(truth.draw(jax.random.split(key, 3)[0], cfg).sensor[2])
+    got = readings(cfg, key)
+    want = [c[0]]
+    for ct in c[1:]:
+        want.append(ct + (want[-1] - ct) * math.exp(-1.0 / tau))
+    np.testing.assert_allclose(got, want, rtol=1e-5)
+    assert np.abs(np.asarray(want) - readings(truth.TruthConfig(lag=1.5), key)).max() > 1e-3  # another τ than 1.5
 
 
 def test_the_environment_in_a_mismatched_world():
