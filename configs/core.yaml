@@ -19,3 +19,4 @@ inverse:
   gamma0: 0.1
   iterations: 30     # 30 beat 10 (2.01) and 3 (2.23) at T=100; one-shot cost is linear in it
   prior_every: 5     # paper: gamma refreshed once every 5 steps
+  learn_tau_m: false # true: tau_m learnt from the residuals by EM with gamma, at most tau_m (docs/model.md §5h)

@@ -16,6 +16,7 @@ env:
     gamma0: 0.1
     iterations: 30     # only used by one-shot estimate(); the env runs one posterior per step
     prior_every: 5     # paper: gamma refreshed once every 5 steps
+    learn_tau_m: false # true: tau_m learnt from the residuals (EM, at most tau_m; docs/model.md §5h)
   # T_max: moves per episode. 200 (the paper's magnitudes suggest it): Greedy's mean normalised source error
   # is down to 1.1 % by t = 200, so longer episodes add almost nothing to E_source; Greedy/Random then comes out
   # at the paper's ratios (README "Model choices").

@@ -32,6 +32,7 @@ from gsljax.sbl import (
     check_scale,
     factor_posterior,
     in_units,
+    learnt_tau_m,
     precision_diag,
     scale_range,
     sigma_column,
@@ -60,6 +61,9 @@ class SBLState:
         coef: ``(..., 5, nx, ny)`` operator stencil (the known wind and boundary).
         counts: ``(..., nx, ny)`` measurements per cell (``N``).
         sums: ``(..., nx, ny)`` sum of measured values per cell (``b``, in the measurements' units).
+        sumsq: ``(..., nx, ny)`` sum of their squares (for a learnt ``τm``, §5h).
+        tau: ``(...)`` the measurement precision of the next posterior, normalised: ``tau_m``, or with
+            ``learn_tau_m`` its latest EM estimate (refreshed with ``γ``).
         gamma: ``(..., nx, ny)`` prior variances the next Gaussian posterior uses, in units of ``scale²``.
         n_updates: ``(...)`` int32 measurements added so far.
         norm: the latest :class:`Posterior` of the normalised model (its ``gamma`` equals ``gamma``).
@@ -73,13 +77,15 @@ class SBLState:
         stale: ``(...)`` bool, the next posterior needs a full factorisation.
         pending_cell, pending_value, pending: the measurement recorded by :func:`record_unchecked`
             and not yet folded into the posterior.
-        tau_s, tau_m, prior_every: static hyperparameters copied from the :class:`SBLConfig`.
+        tau_s, tau_m, prior_every, learn_tau_m: static hyperparameters copied from the :class:`SBLConfig`.
         auto_scale: static; ``scale`` follows the data (``True``) or is fixed.
     """
 
     coef: jax.Array
     counts: jax.Array
     sums: jax.Array
+    sumsq: jax.Array
+    tau: jax.Array
     gamma: jax.Array
     n_updates: jax.Array
     norm: Posterior
@@ -97,6 +103,13 @@ class SBLState:
     tau_m: float = flax.struct.field(pytree_node=False, default=SBLConfig.tau_m)
     prior_every: int = flax.struct.field(pytree_node=False, default=SBLConfig.prior_every)
     auto_scale: bool = flax.struct.field(pytree_node=False, default=True)
+    learn_tau_m: bool = flax.struct.field(pytree_node=False, default=False)
+
+    @property
+    def precision(self):
+        """The normalised measurement precision the posterior uses: the static ``tau_m``, or the traced
+        ``tau`` when it is learnt (so the default model's programs are those of a constant)."""
+        return self.tau if self.learn_tau_m else self.tau_m
 
     @property
     def unit(self) -> jax.Array:
@@ -105,8 +118,9 @@ class SBLState:
 
     @property
     def post(self) -> Posterior:
-        """The latest Gaussian posterior in the measurements' units (``f̂``, ``h``, ``û``, ``Var(u)``, ``γ``)."""
-        return in_units(self.norm, self.unit)
+        """The latest Gaussian posterior in the measurements' units (``f̂``, ``h``, ``û``, ``Var(u)``, ``γ``,
+        ``τm``)."""
+        return in_units(self.norm.replace(tau_m=self.tau), self.unit)
 
 
 def _blank(coef, gamma, config: SBLConfig, stale: bool, scale=None) -> SBLState:
@@ -120,6 +134,8 @@ def _blank(coef, gamma, config: SBLConfig, stale: bool, scale=None) -> SBLState:
         coef=coef,
         counts=zeros,
         sums=zeros,
+        sumsq=zeros,
+        tau=jnp.full(batch, config.tau_m, gamma.dtype),
         gamma=gamma,
         n_updates=jnp.zeros(batch, jnp.int32),
         norm=Posterior(zeros, zeros, zeros, zeros, gamma),
@@ -137,14 +153,16 @@ def _blank(coef, gamma, config: SBLConfig, stale: bool, scale=None) -> SBLState:
         tau_m=config.tau_m,
         prior_every=config.prior_every,
         auto_scale=scale is None,
+        learn_tau_m=config.learn_tau_m,
     )
 
 
 def _refactor(state: SBLState) -> SBLState:
     """The posterior by a full factorisation of the current ``Q``, which becomes the new base."""
     sums = state.sums / state.unit[..., None, None]
+    tau = state.tau[..., None, None] if state.learn_tau_m else state.tau_m
     f_mean, f_var, u_mean, u_var, asa, p_inv, l = factor_posterior(
-        state.coef, state.counts, sums, state.gamma, state.tau_s, state.tau_m
+        state.coef, state.counts, sums, state.gamma, state.tau_s, tau
     )
     return state.replace(
         norm=Posterior(f_mean, f_var, u_mean, u_var, state.gamma),
@@ -168,11 +186,12 @@ def _sherman_morrison(state: SBLState) -> SBLState:
     e = jax.nn.one_hot(cx * ny + cy, nx * ny, dtype=state.gamma.dtype).reshape(nx, ny)
     w = sigma_column(state.p_inv, state.l, e)
     w = w - jnp.einsum("k,kxy->xy", state.chain[:, cx, cy], state.chain)
-    q_diag = precision_diag(state.coef, state.counts, state.gamma, state.tau_s, state.tau_m)  # with this measurement
+    tau = state.precision  # one scenario: a number
+    q_diag = precision_diag(state.coef, state.counts, state.gamma, state.tau_s, tau)  # with this measurement
     # Before this measurement Q_cc was smaller by τm; w_c = Var(f_c) is at least its inverse (round-off
     # must not drive 1 + τm w_c to zero or below).
-    w_c = jnp.maximum(w[cx, cy], 1.0 / (q_diag[cx, cy] - state.tau_m))
-    beta = state.tau_m / (1.0 + state.tau_m * w_c)
+    w_c = jnp.maximum(w[cx, cy], 1.0 / (q_diag[cx, cy] - tau))
+    beta = tau / (1.0 + tau * w_c)
     post = state.norm
     value = state.pending_value / state.unit
     f_mean = post.f_mean + beta * (value - post.f_mean[cx, cy]) * w
@@ -276,6 +295,7 @@ def record_unchecked(state: SBLState, cell: jax.Array, value: jax.Array, valid=T
     value = jnp.asarray(value, state.sums.dtype)
     counts = state.counts + hit
     sums = state.sums + jnp.where(hit, value[..., None, None], 0.0)
+    sumsq = state.sumsq + jnp.where(hit, value[..., None, None] ** 2, 0.0)
     n = state.n_updates + valid.astype(jnp.int32)
     cell = jnp.broadcast_to(jnp.asarray(cell, jnp.int32), state.pending_cell.shape)
     if state.auto_scale:
@@ -291,6 +311,7 @@ def record_unchecked(state: SBLState, cell: jax.Array, value: jax.Array, valid=T
     return state.replace(
         counts=counts,
         sums=sums,
+        sumsq=sumsq,
         n_updates=n,
         stale=state.stale | (state.pending & valid),
         pending_cell=jnp.where(valid[..., None], cell, state.pending_cell),
@@ -315,8 +336,14 @@ def recompute_unchecked(state: SBLState, *, full: bool = False) -> SBLState:
     new = _refactor(state) if full else _fold(state)
     due = state.pending & (state.n_updates % state.prior_every == 0)
     gamma = jnp.where(due, new.norm.u_mean**2 + new.norm.u_var, state.gamma)
+    tau = state.tau
+    if state.learn_tau_m:  # §5h: the precision's EM update beside γ's, from the same posterior
+        u = new.unit
+        learnt = learnt_tau_m(new.counts, new.sums / u, new.sumsq / u**2, new.norm.f_mean, new.norm.f_var, state.tau_m)
+        tau = jnp.where(due, learnt, state.tau)
     return new.replace(
         gamma=gamma,
+        tau=tau,
         norm=new.norm.replace(gamma=gamma),
         stale=jnp.where(state.pending, due, state.stale),
         pending=jnp.zeros_like(state.pending),

@@ -44,6 +44,7 @@ from gsljax.sbl import (
     data_scale,
     enable_float64_if_needed,
     in_units,
+    learnt_tau_m,
     sbl_iteration,
 )
 
@@ -83,13 +84,21 @@ def _estimate(cells, values, mask, wind, gamma, scale, shape, boundary, config):
     onehot = jax.nn.one_hot(flat, nx * ny, dtype=values.dtype) * mask[..., None]
     counts = jnp.sum(onehot, axis=-2).reshape(onehot.shape[:-2] + shape)
     sums = jnp.einsum("...tc,...t->...c", onehot, values).reshape(counts.shape)
+    tau = jnp.full(values.shape[:-1], config.tau_m, values.dtype)
+    if config.learn_tau_m:
+        sumsq = jnp.einsum("...tc,...t->...c", onehot, values**2).reshape(counts.shape)
 
-    def body(post, _):
-        return sbl_iteration(coef, counts, sums, post.gamma, config.tau_s, config.tau_m), None
+    def body(carry, _):
+        post, tau = carry
+        post = sbl_iteration(coef, counts, sums, post.gamma, config.tau_s, tau if config.learn_tau_m else config.tau_m)
+        if config.learn_tau_m:  # §5h: the precision's EM update beside γ's, from the same posterior
+            tau = learnt_tau_m(counts, sums, sumsq, post.f_mean, post.f_var, config.tau_m)
+        return (post, tau), None
 
     # The posterior rides in the carry: only the last one is kept (not a stack of all K).
     zero = jnp.zeros_like(gamma)
-    post, _ = jax.lax.scan(body, Posterior(zero, zero, zero, zero, gamma), None, length=config.iterations)
+    (post, tau), _ = jax.lax.scan(body, (Posterior(zero, zero, zero, zero, gamma), tau), None, length=config.iterations)
+    post = post.replace(tau_m=tau)
     return in_units(post, scale)
 
 
@@ -147,7 +156,9 @@ def estimate(
         boundary: ``"dirichlet"`` or a mapping of sides to ``"neumann"``, as in :func:`gsljax.forward.solve`.
 
     Returns:
-        :class:`Posterior` with fields of shape ``(..., nx, ny)``.
+        :class:`Posterior` with fields of shape ``(..., nx, ny)`` (``tau_m``: ``(...)``, the measurement
+        precision in the measurements' units: ``config.tau_m / scale²``, or the learnt one with
+        ``config.learn_tau_m``; ``1/√tau_m`` is the noise std the model assumes).
 
     Example:
         >>> import jax.numpy as jnp

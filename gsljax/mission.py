@@ -27,6 +27,7 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+import math
 from pathlib import Path
 
 import jax
@@ -315,4 +316,7 @@ class Mission:
         f_mean, f_var = np.asarray(post.f_mean, np.float64), np.asarray(post.f_var, np.float64)
         u_mean, u_var = self.rates(), np.asarray(post.u_var, np.float64) * self.diffusivity**2
         xs, ys = self.area.centres()
-        return Estimate(f_mean, f_var, u_mean, u_var, xs, ys, self.area.candidates(u_mean, u_var, min_relative))
+        noise_sd = 1.0 / math.sqrt(float(post.tau_m))
+        return Estimate(
+            f_mean, f_var, u_mean, u_var, xs, ys, self.area.candidates(u_mean, u_var, min_relative), noise_sd
+        )

@@ -108,10 +108,10 @@ def expected_entropy_drop(sbl, cells: jax.Array, nodes: np.ndarray, weights: np.
     cols = columns(sbl, cells)
 
     def one(w, cell):
-        beta, wc = _beta(w, cell, sbl.tau_m)
+        beta, wc = _beta(w, cell, sbl.precision)
         aw = apply_stencil(sbl.coef, w)
         u_var = jnp.maximum(post.u_var - ratio**2 * beta * aw**2, floor)
-        step = ratio * beta * jnp.sqrt(wc + 1.0 / sbl.tau_m) * aw  # the change of E[u] per unit z
+        step = ratio * beta * jnp.sqrt(wc + 1.0 / sbl.precision) * aw  # the change of E[u] per unit z
         after = jax.vmap(lambda z: entropy(source_belief(post.u_mean + z * step, u_var)))(jnp.asarray(nodes, w.dtype))
         return now - jnp.sum(jnp.asarray(weights, w.dtype) * after)
 
@@ -145,7 +145,7 @@ def tree_scores(sbl, pos: jax.Array, shape, horizon: int, criterion: str, *, bea
     cells = jnp.clip(pos[None, :] + jnp.asarray(offsets), 0, grid_max)
     cols = columns(sbl, cells)  # (r, nx, ny), normalised units
     moves = jnp.asarray(MOVES)
-    tau_m = sbl.tau_m
+    tau_m = sbl.precision
     dtype = cols.dtype
 
     if criterion == "window":

@@ -10,7 +10,9 @@ own unit, §5f) and writes
   rate of each cell, ``q = u·K`` in sensor unit · m²/s, and its variance), all ``(NX, NY)`` indexed
   ``[x, y]``, with the cell centres ``x`` ``(NX,)``, ``y`` ``(NY,)`` in metres;
 - ``DIR/sources.json``: the candidate sources (local maxima of ``E[q]`` of at least ``--min-relative`` of the
-  largest) with position, cell, rate and its standard deviation, and what was read and skipped;
+  largest) with position, cell, rate and its standard deviation, what was read and skipped, and
+  ``noise_sd``, the sensor noise std the model assumed (``--set inverse.learn_tau_m=true``: learnt from the
+  readings, docs/model.md §5h);
 - ``DIR/map.png``: the concentration estimate with the measured points, its standard deviation, and the
   source map with the candidates.
 
@@ -129,7 +131,8 @@ def estimate(log: Log, area: Area, wind, diffusivity: float, config=None, min_re
     f_mean, f_var = np.asarray(post.f_mean, np.float64), np.asarray(post.f_var, np.float64)
     u_mean, u_var = area.rate(np.asarray(post.u_mean, np.float64), k), np.asarray(post.u_var, np.float64) * k**2
     xs, ys = area.centres()
-    return Estimate(f_mean, f_var, u_mean, u_var, xs, ys, area.candidates(u_mean, u_var, min_relative))
+    noise_sd = 1.0 / math.sqrt(float(post.tau_m))
+    return Estimate(f_mean, f_var, u_mean, u_var, xs, ys, area.candidates(u_mean, u_var, min_relative), noise_sd)
 
 
 def main(argv=None):
@@ -179,12 +182,14 @@ def main(argv=None):
         "units": {"f": "sensor unit", "rate": "sensor unit * m^2/s (emission rate of a cell, u*K)", "x, y": "m"},
         "inverse": dataclasses.asdict(sbl_cfg),
         "min_relative": args.min_relative,
+        "noise_sd": est.noise_sd,
         "sources": est.sources,
     }
     (out / "sources.json").write_text(json.dumps(summary, indent=1))
     print(
         f"{log.value.size} readings in {summary['cells_visited']} of {area.shape[0] * area.shape[1]} cells"
         + (f" ({len(log.skipped)} bad rows skipped)" if log.skipped else "")
+        + f"; sensor noise sd {'learnt' if sbl_cfg.learn_tau_m else 'assumed'} {est.noise_sd:.3g}"
     )
     for s in est.sources[:5]:
         print(f"  source at ({s['x']:.2f}, {s['y']:.2f}) m: rate {s['rate']:.4g} ± {s['rate_sd']:.2g}")

@@ -48,6 +48,9 @@ class SBLConfig:
     of 1 % of the largest reading.
         iterations: full SBL iterations ``K`` run by :func:`estimate` (each: Gaussian posterior, then γ).
         prior_every: :func:`update` refreshes ``γ`` on every ``prior_every``-th measurement (paper: 5).
+        learn_tau_m: also learn the measurement precision from the residuals (EM, docs/model.md §5h): with
+            each γ update ``τm ← N / Σ_t E[(o_t − f_{c_t})²]``, kept in ``[10, tau_m]`` — ``tau_m`` is then
+            the most the readings are trusted (the sensor's best case). Off by default (the paper's model).
 
     The defaults were chosen by recovery error on held-out simulated episodes; see README "Model choices"
     and ``benchmarks/RESULTS.md``.
@@ -58,6 +61,7 @@ class SBLConfig:
     gamma0: float = 0.1
     iterations: int = 30
     prior_every: int = 5
+    learn_tau_m: bool = False
 
     # What float32 solves (measured against float64 on 64 random walks of 100 steps, every other setting at
     # its default; benchmarks/RESULTS.md "Hyperparameter ranges"): no non-finite value anywhere, errors of
@@ -91,6 +95,9 @@ class Posterior:
         u_mean: ``E[u]``, the source map ``û``.
         u_var: ``Var(u)``.
         gamma: the prior variances after this posterior's γ update (use them to warm-start).
+    tau_m: ``(...)`` the measurement precision after this posterior's update, in the measurements'
+        units (``1/τm`` is the noise variance the model assumes; learnt with ``SBLConfig.learn_tau_m``);
+        ``None`` inside the models, where it is held elsewhere.
     """
 
     f_mean: jax.Array
@@ -98,6 +105,7 @@ class Posterior:
     u_mean: jax.Array
     u_var: jax.Array
     gamma: jax.Array
+    tau_m: jax.Array | None = None
 
 
 def _diag(vals: jax.Array, k: int) -> jax.Array:
@@ -305,8 +313,10 @@ def sigma_column(p_inv, l, e):
 def in_units(post: Posterior, scale) -> Posterior:
     """A posterior of the normalised model (measurements divided by ``scale``) in the measurements' units:
     means times ``scale``, variances and ``γ`` times ``scale²`` (docs/model.md §5f). ``scale`` ``(...)``."""
-    s = jnp.asarray(scale)[..., None, None]
-    return Posterior(post.f_mean * s, post.f_var * s**2, post.u_mean * s, post.u_var * s**2, post.gamma * s**2)
+    s0 = jnp.asarray(scale)
+    s = s0[..., None, None]
+    tau = None if post.tau_m is None else post.tau_m / s0**2
+    return Posterior(post.f_mean * s, post.f_var * s**2, post.u_mean * s, post.u_var * s**2, post.gamma * s**2, tau)
 
 
 def data_scale(values, mask=None) -> jax.Array:
@@ -323,9 +333,30 @@ def data_scale(values, mask=None) -> jax.Array:
 
 
 def sbl_iteration(coef, counts, sums, gamma, tau_s, tau_m):
-    """One SBL iteration: the Gaussian posterior for ``gamma``, then ``γ <- E[u²]``."""
-    f_mean, f_var, u_mean, u_var = gaussian_posterior(coef, counts, sums, gamma, tau_s, tau_m)
+    """One SBL iteration: the Gaussian posterior for ``gamma`` (and ``tau_m``: a number, or ``(...)``),
+    then ``γ <- E[u²]``."""
+    tau = tau_m if isinstance(tau_m, float) else jnp.asarray(tau_m)[..., None, None]
+    f_mean, f_var, u_mean, u_var = gaussian_posterior(coef, counts, sums, gamma, tau_s, tau)
     return Posterior(f_mean, f_var, u_mean, u_var, u_mean**2 + u_var)
+
+
+# The least measurement precision learnt (SBLConfig.RANGES' floor: below it float32 loses accuracy).
+TAU_M_FLOOR = 10.0
+
+
+def learnt_tau_m(counts, sums, sumsq, f_mean, f_var, cap: float) -> jax.Array:
+    """The EM update of the measurement precision (docs/model.md §5h), ``(...)`` from ``(..., nx, ny)`` fields.
+
+    ``τm ← N / Σ_t E[(o_t − f_{c_t})²]``, the expectation under the Gaussian posterior ``(f_mean, f_var)``:
+    per cell ``Σ_{t∈c} (o_t − μ_c)² + N_c h_c`` with ``Σ_{t∈c} (o_t − μ_c)² = sumsq_c − 2 μ_c b_c + N_c μ_c²``
+    (``b`` = ``sums``, ``sumsq`` the sum of squared values; all in the model's normalised units). Kept in
+    ``[TAU_M_FLOOR, cap]``; ``cap`` with no measurement.
+    """
+    n = jnp.sum(counts, (-2, -1))
+    residual = jnp.maximum(sumsq - 2.0 * f_mean * sums + counts * f_mean**2, 0.0)  # >= 0 up to round-off
+    expected = jnp.sum(residual + counts * f_var, (-2, -1))
+    tiny = jnp.finfo(f_mean.dtype).tiny
+    return jnp.where(n > 0, jnp.clip(n / jnp.maximum(expected, tiny), TAU_M_FLOOR, cap), cap).astype(f_mean.dtype)
 
 
 # Largest grid side the float32 posterior is accurate on. The banded form factorises Q = Aᵀ D⁻¹ A + M,

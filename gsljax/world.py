@@ -175,7 +175,8 @@ class Area:
 class Estimate:
     """The model's maps in world units, each ``(NX, NY)`` indexed ``[x, y]``: ``f_mean``, ``f_var`` (sensor
     unit, its square), ``u_mean``, ``u_var`` (emission rate per cell, sensor unit · m²/s, its square);
-    ``x``, ``y``: cell centres (m); ``sources``: candidate sources (:meth:`Area.candidates`)."""
+    ``x``, ``y``: cell centres (m); ``sources``: candidate sources (:meth:`Area.candidates`); ``noise_sd``: the
+    sensor noise std the model assumes, ``1/√τm`` (sensor unit; learnt with ``SBLConfig.learn_tau_m``)."""
 
     f_mean: np.ndarray
     f_var: np.ndarray
@@ -184,3 +185,4 @@ class Estimate:
     x: np.ndarray
     y: np.ndarray
     sources: list
+    noise_sd: float = math.nan

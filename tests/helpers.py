@@ -48,16 +48,31 @@ def data_scale(values, mask=None):
     return m if m > 0 else 1.0
 
 
-def dense_sbl(cells, values, wind, shape, gamma0, tau_s, tau_m, iterations, *, scale=1.0, **kw):
-    """``iterations`` SBL iterations with the dense oracle; returns the last posterior dict.
+def dense_tau(cells, values, post, mask=None):
+    """The EM update of the measurement precision (docs/model.md §5h), measurement by measurement, in the
+    units of ``values``: ``N / Σ_t ((o_t − μ_{c_t})² + h_{c_t})`` (unclipped; the callers clip it)."""
+    c = np.asarray(cells)
+    keep = np.ones(len(c), bool) if mask is None else np.asarray(mask)
+    mu, h = post["f_mean"][c[:, 0], c[:, 1]], post["f_var"][c[:, 0], c[:, 1]]
+    return keep.sum() / np.sum(((np.asarray(values, np.float64) - mu) ** 2 + h)[keep])
+
+
+def dense_sbl(cells, values, wind, shape, gamma0, tau_s, tau_m, iterations, *, scale=1.0, learn_tau_m=False, **kw):
+    """``iterations`` SBL iterations with the dense oracle; returns the last posterior dict (with
+    ``tau_m``, the precision after the last update, in the measurements' units).
 
     ``scale``: the unit the hyperparameters are in (``"auto"``: :func:`data_scale`). A model normalised
-    by ``s`` is the model in the measurements' units with ``τs/s²``, ``τm/s²`` and ``γ0·s²``."""
+    by ``s`` is the model in the measurements' units with ``τs/s²``, ``τm/s²`` and ``γ0·s²``.
+    ``learn_tau_m``: with each γ update, τm's EM update (:func:`dense_tau`), in ``[10, τm]`` normalised."""
     s = data_scale(values, kw.get("mask")) if scale == "auto" else float(scale)
     g = np.broadcast_to(np.asarray(gamma0, np.float64), shape) * s**2
+    tau = tau_m / s**2
     for _ in range(iterations):
-        post = dense_posterior(cells, values, wind, shape, g, tau_s / s**2, tau_m / s**2, **kw)
+        post = dense_posterior(cells, values, wind, shape, g, tau_s / s**2, tau, **kw)
         g = post["gamma"]
+        if learn_tau_m:
+            tau = float(np.clip(dense_tau(cells, values, post, kw.get("mask")), 10.0 / s**2, tau_m / s**2))
+    post["tau_m"] = tau
     return post
 
 
@@ -68,22 +83,39 @@ def rel_err(a, b):
 
 
 def dense_incremental(
-    cells, values, wind, shape, gamma0, tau_s, tau_m, prior_every, *, scale=1.0, boundary="dirichlet"
+    cells,
+    values,
+    wind,
+    shape,
+    gamma0,
+    tau_s,
+    tau_m,
+    prior_every,
+    *,
+    scale=1.0,
+    boundary="dirichlet",
+    learn_tau_m=False,
 ):
     """The environment's inverse-model schedule with the dense oracle: after each measurement the
     Gaussian posterior for the current γ, then γ <- E[u²] on every ``prior_every``-th measurement.
 
     ``scale="auto"``: the unit is the largest |o| so far (docs/model.md §5f) and γ is held in units of
-    it: the posterior after measurement t is that of ``τs/s_t²``, ``τm/s_t²``, ``γ'·s_t²``."""
+    it: the posterior after measurement t is that of ``τs/s_t²``, ``τm/s_t²``, ``γ'·s_t²``.
+    ``learn_tau_m``: τm too is refreshed with γ (:func:`dense_tau`), held normalised like γ; each
+    posterior dict then has ``tau_m`` (after the update, in the measurements' units)."""
     g = np.full(shape, float(gamma0))  # in units of the scale²
+    tau = float(tau_m)  # normalised
     posts = []
     for t in range(len(cells)):
         s = data_scale(values[: t + 1]) if scale == "auto" else float(scale)
         post = dense_posterior(
-            cells[: t + 1], values[: t + 1], wind, shape, g * s**2, tau_s / s**2, tau_m / s**2, boundary=boundary
+            cells[: t + 1], values[: t + 1], wind, shape, g * s**2, tau_s / s**2, tau / s**2, boundary=boundary
         )
         if (t + 1) % prior_every == 0:
             g = post["gamma"] / s**2
+            if learn_tau_m:
+                tau = float(np.clip(dense_tau(cells[: t + 1], values[: t + 1], post) * s**2, 10.0, tau_m))
+        post["tau_m"] = tau / s**2
         posts.append(post)
     return posts
 

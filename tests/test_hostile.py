@@ -41,7 +41,9 @@ def test_one_shot_estimate_is_equivariant_to_the_measurement_unit():
     for i, c in enumerate(SCALES):
         got = _power(jax.tree.map(lambda a, i=i: a[i], batch), c)
         for k in FIELDS:
-            assert rel_err(got[k], getattr(ref, k)) < 1e-5, (c, k)
+            # float32 round-off through 30 iterations: up to 1.3e-5 (u_var at c = 1e-6) on some x86 CPUs
+            # (2026-12-18), 1.1e-5 with XLA's default flags, below 1e-5 on others
+            assert rel_err(got[k], getattr(ref, k)) < 3e-5, (c, k)
 
 
 def test_incremental_model_is_equivariant_to_the_measurement_unit():

@@ -134,6 +134,19 @@ def test_replay_of_a_known_scenario_matches_the_dense_reference_and_estimate(tmp
     assert best["cell"] == [3, 2] and (best["x"], best["y"]) == (17.5, 12.5) and best["relative"] == 1.0
     assert all(s["rate"] > 0 and s["rate_sd"] >= 0 for s in summary["sources"])
     assert (out / "map.png").stat().st_size > 5000
+    np.testing.assert_allclose(summary["noise_sd"], np.abs(values).max() / np.sqrt(200.0), rtol=1e-5)  # assumed
+    # a noisy sensor, the precision learnt (docs/model.md §5h): the dense EM's posterior and noise level
+    noisy = values + 0.2 * np.abs(values).max() * rng.normal(size=values.shape)  # above the cap: 1/√200 = 7 %
+    rows = [f"{0.5 * i},{float(p[0])!r},{float(p[1])!r},{float(noisy[i])!r}" for i, p in enumerate(pts)]
+    replay.main([str(_write(tmp_path / "noisy.csv", rows)), "--area", "45", "30", "--grid", "9", "6", "--wind",
+                 *map(str, wind), "--diffusivity", str(k), "--out", str(tmp_path / "learnt"), *SMALL,
+                 "--set", "inverse.learn_tau_m=true", "--no-figure"])  # fmt: skip
+    got = np.load(tmp_path / "learnt" / "estimate.npz")
+    ref = dense_sbl(cells, noisy, v, AREA.shape, 1.0, 20.0, 200.0, 6, scale="auto", learn_tau_m=True)
+    assert rel_err(got["f_mean"], ref["f_mean"]) < 2e-3 and rel_err(got["u_mean"], k * ref["u_mean"]) < 2e-3
+    learnt = json.loads((tmp_path / "learnt" / "sources.json").read_text())["noise_sd"]
+    np.testing.assert_allclose(learnt, 1.0 / np.sqrt(ref["tau_m"]), rtol=2e-3)
+    assert learnt > 1.5 * np.abs(noisy).max() / np.sqrt(200.0)  # above the cap's noise level: it was learnt
 
 
 def test_replay_cli_refuses_bad_input_with_one_line(tmp_path, capsys):
