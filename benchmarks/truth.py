@@ -1,9 +1,11 @@
 """Cost of a world that is not the model (gsljax.truth): env-steps/s of the default environment in each world,
 beside the matched world in the same run, and the filament plume's filament-steps/s against NumPy.
 
-gsljax: ``jax.vmap(env.step)`` with random moves scanned over ``--steps`` steps in one ``jax.jit`` (compile
-excluded, the batch split over the CPU devices). Baseline: the same filament hop (docs/model.md §10) in NumPy,
-vectorised over every environment's filaments at once.
+gsljax: ``jax.vmap(env.step)`` scanned over ``--steps`` steps in one ``jax.jit`` (compile excluded, the batch
+split over the CPU devices), with two kinds of moves: random ones (episodes end when the robot leaves the grid,
+after ~15 moves: a reset, and the filament plume's spin-up, every few steps) and random moves kept inside the
+grid (episodes of ``T_max`` = 200 moves, as a trained agent's or Greedy's). Baseline: the same filament hop
+(docs/model.md §10) in NumPy, vectorised over every environment's filaments at once.
 
     python benchmarks/truth.py [--batch 1024] [--steps 20]
 """
@@ -21,6 +23,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from _common import machine, random_steps, time_jax  # noqa: E402
 from gsljax import devices  # noqa: E402
 from gsljax.env import EnvConfig, GasSourceEnv  # noqa: E402
+from gsljax.grid import MOVES  # noqa: E402
 from gsljax.truth import TruthConfig  # noqa: E402
 
 WORLDS = {
@@ -34,11 +37,36 @@ WORLDS = {
 }
 
 
-def rate(world, batch, steps):
+def inside_steps(env, batch: int, steps: int):
+    """:func:`random_steps` with every move that would leave the grid replaced by its opposite."""
+    nx, ny = env.config.scenario.shape
+    moves = jax.numpy.asarray(MOVES)
+
+    @jax.jit
+    def run(state, key):
+        def body(s, k):
+            k_a, k_s = jax.random.split(k)
+            a = jax.random.randint(k_a, (batch,), 0, 4)
+            to = s.pos + moves[a]
+            off = (to[:, 0] < 0) | (to[:, 0] >= nx) | (to[:, 1] < 0) | (to[:, 1] >= ny)
+            a = jax.numpy.where(off, a ^ 1, a)  # +x <-> -x, +y <-> -y
+            obs, s, r, *_ = devices.vmap(env.step)(jax.random.split(k_s, batch), s, a)
+            return s, r + obs.reshape(batch, -1).sum(-1)
+
+        return jax.lax.scan(body, state, jax.random.split(key, steps))
+
+    return run
+
+
+def rate(world, batch, steps, inside=False):
     env = GasSourceEnv(EnvConfig(truth=world))
     keys = devices.shard_batch(jax.random.split(jax.random.PRNGKey(0), batch))
     _, state = jax.jit(jax.vmap(env.reset))(keys)
-    comp, t = time_jax(random_steps(env, batch, steps), state, jax.random.PRNGKey(1), repeats=3)
+    run = (inside_steps if inside else random_steps)(env, batch, steps)
+    if inside:  # into the episodes' steady mix of ages (a reset every 200 moves), outside the timing
+        for i in range(EnvConfig().t_max // steps):
+            state = run(state, jax.random.PRNGKey(100 + i))[0]
+    comp, t = time_jax(run, state, jax.random.PRNGKey(1), repeats=3)
     return batch * steps / t, comp
 
 
@@ -69,11 +97,16 @@ def main():
     args = ap.parse_args()
     devices.use_cpu_cores()
     print(f"# {machine()}, {jax.device_count()} devices, batch {args.batch}, the default env (egocentric_model)")
-    base = None
+    base = base_in = None
+    print(f"{'':>38}  random moves (episodes of ~15)         moves kept in the grid (episodes of 200)")
     for name, world in WORLDS.items():
         r, comp = rate(world, args.batch, args.steps)
-        base = base or r
-        print(f"{name:>38}: {r:9.0f} env-steps/s  ({base / r:4.2f}x the matched step's cost; compile {comp:.0f} s)")
+        r_in, _ = rate(world, args.batch, args.steps, inside=True)
+        base, base_in = base or r, base_in or r_in
+        print(
+            f"{name:>38}: {r:9.0f} env-steps/s ({base / r:4.2f}x the matched cost)   "
+            f"{r_in:9.0f} env-steps/s ({base_in / r_in:4.2f}x)   compile {comp:.0f} s"
+        )
     slots = TruthConfig().slots() * EnvConfig().scenario.max_sources
     fil = TruthConfig().steps(TruthConfig().move_time)
     r = rate(WORLDS["filaments, instantaneous"], args.batch, args.steps)[0]

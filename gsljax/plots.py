@@ -171,9 +171,11 @@ def robustness(payload: dict, path: str | Path) -> None:
     if not axes_names:
         raise ValueError("robustness: no rows")
     plt = _plt()
-    fig, axes = plt.subplots(1, len(axes_names), figsize=(3.6 * len(axes_names), 3.4), squeeze=False,
-                             constrained_layout=True)  # fmt: skip
-    for ax, axis in zip(axes[0], axes_names, strict=True):
+    cols = min(len(axes_names), 5)  # at most 5 panels a row
+    nrows = -(-len(axes_names) // cols)
+    fig, axes = plt.subplots(nrows, cols, figsize=(3.3 * cols, 3.0 * nrows), squeeze=False, constrained_layout=True)
+    flat = axes.ravel()
+    for ax, axis in zip(flat, axes_names, strict=False):
         for pol in policies:
             rs = sorted((r for r in rows if r["axis"] == axis and r["policy"] == pol), key=lambda r: r["strength"])
             x = [r["strength"] for r in rs]
@@ -182,8 +184,11 @@ def robustness(payload: dict, path: str | Path) -> None:
         ax.set_title(axis)
         ax.set_xlabel(payload.get("axes", {}).get(axis, "strength"), fontsize=7)
         ax.grid(alpha=0.3)
-    axes[0][0].set_ylabel("E_source (lower is better)")
-    axes[0][-1].legend(fontsize=7)
+    for ax in flat[len(axes_names) :]:
+        ax.axis("off")
+    for row in axes:
+        row[0].set_ylabel("E_source (lower is better)")
+    flat[len(axes_names) - 1].legend(fontsize=7)
     fig.savefig(path, dpi=100)
     plt.close(fig)
 

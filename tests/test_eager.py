@@ -47,14 +47,16 @@ def test_emd_dual_without_jit_on_a_tiny_grid():
     assert got == pytest.approx(jitted, rel=1e-5, abs=1e-6)
 
 
-def test_inverse_without_jit_tiny_grid():
+@pytest.mark.parametrize("learn", [False, True])
+def test_inverse_without_jit_tiny_grid(learn):
     """Every op eager (``jax.disable_jit()``): the one-shot estimate against the dense SBL oracle, and the
-    incremental model measurement by measurement against the oracle's schedule and the jitted update."""
+    incremental model measurement by measurement against the oracle's schedule and the jitted update; with
+    the measurement precision fixed and learnt (docs/model.md §5h)."""
     rng = np.random.default_rng(2)
     shape = (3, 3)
     cells, vals = _log(rng, shape, 4)
     wind = np.array([0.3, -0.4])
-    cfg = inverse.SBLConfig(tau_s=10.0, tau_m=100.0, gamma0=1.0, iterations=2, prior_every=2)
+    cfg = inverse.SBLConfig(tau_s=10.0, tau_m=100.0, gamma0=1.0, iterations=2, prior_every=2, learn_tau_m=learn)
     eager = []
     with jax.disable_jit():
         post = inverse.estimate(jnp.asarray(cells), jnp.asarray(vals), jnp.asarray(wind), shape, config=cfg)
@@ -62,17 +64,19 @@ def test_inverse_without_jit_tiny_grid():
         for t in range(4):
             state = inverse.update(state, jnp.asarray(cells[t]), vals[t])
             eager.append(state.post)
-    ref = dense_sbl(cells, vals, wind, shape, 1.0, 10.0, 100.0, 2, scale="auto")  # the data's own unit
-    for k in FIELDS:
+    ref = dense_sbl(cells, vals, wind, shape, 1.0, 10.0, 100.0, 2, scale="auto", learn_tau_m=learn)  # data's unit
+    for k in FIELDS + ("tau_m",):
         assert rel_err(getattr(post, k), ref[k]) < 1e-3, k
-    refs = dense_incremental(cells, vals, wind, shape, 1.0, 10.0, 100.0, 2, scale="auto")
+    refs = dense_incremental(cells, vals, wind, shape, 1.0, 10.0, 100.0, 2, scale="auto", learn_tau_m=learn)
     state = inverse.init(jnp.asarray(wind), shape, config=cfg)
     for t in range(4):
         state = inverse.update(state, jnp.asarray(cells[t]), vals[t])
-        for k in FIELDS:
+        for k in FIELDS + ("tau_m",):
             if k != "gamma":  # the state's γ is refreshed only on every prior_every-th measurement
                 assert rel_err(getattr(eager[t], k), refs[t][k]) < 1e-3, (t, k)
             np.testing.assert_allclose(getattr(eager[t], k), getattr(state.post, k), rtol=1e-4, atol=1e-7)
+    if learn:
+        assert float(state.post.tau_m) * float(state.unit) ** 2 < 50.0  # learnt: half the cap or less
 
 
 def test_covering_the_grid_ends_the_episode():
