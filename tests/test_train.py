@@ -474,8 +474,11 @@ def test_make_train_in_one_jit_equals_the_chunked_path():
     for _ in range(cfg.num_chunks):
         runner, summary = update_chunk(runner)
     assert int(whole.update) == int(runner.update) == cfg.num_updates
+    # Two programs, float32: their round-off differs. Adam's step is ~lr·m/√v, so for a parameter whose
+    # gradient is near zero a rounding difference moves it by a fraction of lr (3e-4): one of 19 200 differed
+    # by 6e-7 (2026-12-18, AVX-512 CPU). A different update would differ by ~lr in most parameters.
     for a, b in zip(jax.tree.leaves(whole.train_state.params), jax.tree.leaves(runner.train_state.params), strict=True):
-        np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-5, atol=1e-7)
+        np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-5, atol=1e-5)
     assert m["loss"].shape == (cfg.num_updates,)
     np.testing.assert_allclose(float(actor_critic.reduce_metrics(m)["loss"]), float(summary["loss"]), rtol=1e-5)
     assert not np.allclose(np.asarray(jax.tree.leaves(whole.train_state.params)[1]), 0)
