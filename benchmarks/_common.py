@@ -5,6 +5,7 @@ import platform
 import time
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 
 from gsljax import devices
@@ -30,16 +31,23 @@ def time_jax(fn, *args, repeats: int = 5):
     return compile_s, best
 
 
-def random_steps(env, batch: int, steps: int):
+def random_steps(env, batch: int, steps: int, inside: bool = False):
     """Jitted ``run(state, key) -> (state, per-step sums)``: ``steps`` steps of ``jax.vmap(env.step)`` over
     ``batch`` environments with random moves, scanned in one program (each row's observation and reward are
-    summed so that nothing is dead code); with several CPU devices each steps its share (``devices.vmap``)."""
+    summed so that nothing is dead code); with several CPU devices each steps its share (``devices.vmap``).
+    ``inside``: a move that would leave the grid is replaced by its opposite (episodes run to ``T_max``)."""
+    from gsljax.policies import neighbours
+
+    shape = env.config.scenario.shape
 
     @jax.jit
     def run(state, key):
         def body(s, k):
             k_a, k_s = jax.random.split(k)
             actions = jax.random.randint(k_a, (batch,), 0, 4)
+            if inside:
+                ok = jax.vmap(lambda p: neighbours(p, shape)[1])(s.pos)[jnp.arange(batch), actions]
+                actions = jnp.where(ok, actions, actions ^ 1)  # +x <-> -x, +y <-> -y
             obs, s, r, *_ = devices.vmap(env.step)(jax.random.split(k_s, batch), s, actions)
             return s, r + obs.reshape(batch, -1).sum(-1)  # per row: no cross-device reduction per step
 

@@ -23,7 +23,6 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from _common import machine, random_steps, time_jax  # noqa: E402
 from gsljax import devices  # noqa: E402
 from gsljax.env import EnvConfig, GasSourceEnv  # noqa: E402
-from gsljax.grid import MOVES  # noqa: E402
 from gsljax.truth import TruthConfig  # noqa: E402
 
 WORLDS = {
@@ -37,32 +36,11 @@ WORLDS = {
 }
 
 
-def inside_steps(env, batch: int, steps: int):
-    """:func:`random_steps` with every move that would leave the grid replaced by its opposite."""
-    nx, ny = env.config.scenario.shape
-    moves = jax.numpy.asarray(MOVES)
-
-    @jax.jit
-    def run(state, key):
-        def body(s, k):
-            k_a, k_s = jax.random.split(k)
-            a = jax.random.randint(k_a, (batch,), 0, 4)
-            to = s.pos + moves[a]
-            off = (to[:, 0] < 0) | (to[:, 0] >= nx) | (to[:, 1] < 0) | (to[:, 1] >= ny)
-            a = jax.numpy.where(off, a ^ 1, a)  # +x <-> -x, +y <-> -y
-            obs, s, r, *_ = devices.vmap(env.step)(jax.random.split(k_s, batch), s, a)
-            return s, r + obs.reshape(batch, -1).sum(-1)
-
-        return jax.lax.scan(body, state, jax.random.split(key, steps))
-
-    return run
-
-
 def rate(world, batch, steps, inside=False):
     env = GasSourceEnv(EnvConfig(truth=world))
     keys = devices.shard_batch(jax.random.split(jax.random.PRNGKey(0), batch))
     _, state = jax.jit(jax.vmap(env.reset))(keys)
-    run = (inside_steps if inside else random_steps)(env, batch, steps)
+    run = random_steps(env, batch, steps, inside=inside)
     if inside:  # into the episodes' steady mix of ages (a reset every 200 moves), outside the timing
         for i in range(EnvConfig().t_max // steps):
             state = run(state, jax.random.PRNGKey(100 + i))[0]

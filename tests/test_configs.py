@@ -75,6 +75,7 @@ def test_yaml_numbers_without_a_dot_are_numbers(tmp_path):
         (lambda: inverse.SBLConfig(iterations=2.5), "SBLConfig.iterations: expected an integer, got 2.5"),
         (lambda: inverse.SBLConfig(iterations=True), "SBLConfig.iterations: expected an integer, got True"),
         (lambda: inverse.SBLConfig(tau_m=[1.0]), r"SBLConfig.tau_m: expected a number, got \[1.0\]"),
+        (lambda: inverse.SBLConfig(learn_tau_m="maybe"), "SBLConfig.learn_tau_m: expected true or false, got 'maybe'"),
         (lambda: scenario.ScenarioConfig(shape=(5,)), "ScenarioConfig.shape: expected tuple"),
         (lambda: scenario.ScenarioConfig(shape="5x5"), "ScenarioConfig.shape: expected tuple"),
         (lambda: scenario.ScenarioConfig(max_sources="many"), "ScenarioConfig.max_sources: expected an integer"),

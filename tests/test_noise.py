@@ -7,7 +7,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from gsljax import forward, inverse, scenario, truth
+from gsljax import forward, inverse, policies, scenario, truth
 from gsljax.env import EnvConfig, GasSourceEnv
 from tests.helpers import dense_incremental, dense_sbl, rel_err
 
@@ -103,7 +103,7 @@ def test_incremental_learnt_precision_matches_the_dense_schedule_and_vmaps():
 def test_the_environment_learns_its_sensors_noise():
     """In a world whose sensor has noise of std σ, the environment's model (learn_tau_m) ends its episodes
     believing a noise std near σ (in the model's unit, the strongest source's: σ = noise·conc_scale);
-    with a noise-free sensor it stays at the cap, and the default model never moves."""
+    with a noise-free sensor it stays near the cap."""
     base = EnvConfig(scenario.ScenarioConfig(shape=(8, 8), border=1, max_sources=2), t_max=60, observation="compact")
     learn = dataclasses.replace(base.inverse, learn_tau_m=True)
     noisy = dataclasses.replace(base, inverse=learn, truth=truth.TruthConfig(noise=0.05))
@@ -119,9 +119,7 @@ def test_the_environment_learns_its_sensors_noise():
                 state = carry
                 # a random walk kept inside the grid: moves off it are replaced by their opposite
                 a = jax.random.randint(k, (), 0, 4)
-                pos = state.pos + jnp.asarray([[1, 0], [-1, 0], [0, 1], [0, -1]])[a]
-                off = jnp.any((pos < 0) | (pos > 7))
-                a = jnp.where(off, a ^ 1, a)
+                a = jnp.where(policies.neighbours(state.pos, cfg.scenario.shape)[1][a], a, a ^ 1)
                 _, state, _, _, _, _ = env.step(k, state, a, params)
                 return state, None
 
