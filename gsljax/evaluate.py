@@ -4,8 +4,11 @@
 ``--checkpoint RUN_DIR`` for an agent trained by ``python -m gsljax.train``; :func:`score_run` is the
 trainer's final evaluation) runs every episode at once (:func:`gsljax.scoring.rollout`), records
 ``e_source[t] = EMD(û[t], u)`` and ``e_con[t] = ‖f̂[t] - f‖₂`` for ``t = 0 … T_max`` (the last value
-repeated after the episode ends) and writes the scores, their standard errors, the per-step curves and two
-figures. The rollout engine and the scores live in :mod:`gsljax.scoring` (re-exported here).
+repeated after the episode ends) and writes the scores, their standard errors, each episode's scores, the
+per-step curves and two figures. Every policy plays the same episodes, so each is also compared with one of
+them (``--versus``, default Greedy) pairwise: the mean per-episode difference and the ratio of the scores,
+with standard errors in which the episodes' own difficulty cancels (docs/model.md §7). The rollout engine
+and the scores live in :mod:`gsljax.scoring` (re-exported here).
 
 Evaluation episodes are drawn from ``fold_in(PRNGKey(seed), EVAL_STREAM)``; the trainer draws from other
 streams, so evaluation scenarios are never trained on.
@@ -35,6 +38,7 @@ from gsljax.scoring import (  # noqa: F401  (the public names of the evaluator, 
     rollout,
     scoring_env,
     summarise,
+    versus,
 )
 
 
@@ -47,6 +51,24 @@ def load_env_config(path: str | None = None, grid: int | None = None, overrides=
             raise ValueError(f"--grid: must be an integer >= 5, got {grid!r}")
         cfg = dataclasses.replace(cfg, scenario=dataclasses.replace(cfg.scenario, shape=(grid, grid)))
     return cfg
+
+
+def over_seeds(seeds: list[dict], versus: str | None = None) -> dict:
+    """An agent's seeds as one row: each score's mean over the per-seed means with the standard error over
+    seeds (docs/model.md §7), and with ``versus`` the same of each seed's paired ``vs_<versus>`` difference
+    and ratio (``seeds``: the per-seed results, each with ``policy``, ``E_source``, ``E_con``)."""
+    row = {"seeds": [r["policy"] for r in seeds]}
+    for key in ("E_source", "E_con"):
+        v = np.array([r[key]["mean"] for r in seeds])
+        row[key] = {"mean": float(v.mean()), "se": metrics.standard_error(v)}
+    if versus is not None:
+        row[f"vs_{versus}"] = {}
+        for key in ("E_source", "E_con"):
+            row[f"vs_{versus}"][key] = {}
+            for part in ("difference", "ratio"):
+                v = np.array([r[f"vs_{versus}"][key][part]["mean"] for r in seeds])
+                row[f"vs_{versus}"][key][part] = {"mean": float(v.mean()), "se": metrics.standard_error(v)}
+    return row
 
 
 def score_run(
@@ -76,15 +98,14 @@ def score_run(
         roll = rollout(env, pol, episodes, DEFAULT_SEED, progress=progress, policy_params=pp, emd=emd)
         res = summarise(name, roll, config.env.t_max, DEFAULT_SEED, config.env)
         results.append(res)
-        keys = ("E_source", "E_con", "mean_episode_length", "left_grid_fraction", "nonfinite_episodes")
+        keys = ("E_source", "E_con", "mean_episode_length", "left_grid_fraction", "nonfinite_episodes", "scores")
         summary[name] = {k: res[k] for k in keys}
         summary[name]["per_step"] = res["per_step"]
-    if config.seeds > 1:  # across seeds: mean of the per-seed scores, standard error over seeds
-        names = agent.seed_names(config)
-        summary["agent"] = {"seeds": names}
-        for key in ("E_source", "E_con"):
-            v = np.array([summary[n][key]["mean"] for n in names])
-            summary["agent"][key] = {"mean": float(v.mean()), "se": float(v.std(ddof=1) / np.sqrt(v.size))}
+    by_name = {res["policy"]: res for res in results}
+    for name in agent.seed_names(config):  # each seed against Greedy on the same episodes (docs/model.md §7)
+        summary[name]["vs_greedy"] = versus(by_name[name], by_name["greedy"])
+    if config.seeds > 1:
+        summary["agent"] = over_seeds([summary[n] | {"policy": n} for n in agent.seed_names(config)], "greedy")
     summary["episodes"] = episodes
     summary["seed"] = DEFAULT_SEED
     summary["agent_actions"] = "argmax" if deterministic else "sampled"
@@ -135,6 +156,12 @@ def main(argv=None):
         default=metrics.SCORES.solver,
         help="EMD of e_source: sinkhorn (default, the scores' convention) or dual (exact dual, no entropic blur)",
     )
+    ap.add_argument(
+        "--versus",
+        metavar="NAME",
+        help="compare every other policy with this one on the same episodes (paired difference and ratio; "
+        "default: greedy when it is scored)",
+    )
     ap.add_argument("--no-figures", action="store_true")
     ap.add_argument("--quiet", action="store_true", help="no progress bar")
     args = ap.parse_args(argv)
@@ -177,6 +204,8 @@ def main(argv=None):
                     label = f"lookahead_h{h}" + (f"_{crit}" if len(args.criterion) > 1 else "")
                     options[label] = {"horizon": h, "criterion": crit, "beam": args.beam}
                     pols[label] = (policies.make("lookahead", env.config, **options[label]), None)
+        if args.versus is not None and (args.versus not in pols or len(pols) < 2):
+            raise ValueError(f"--versus: {args.versus!r} must be one of two or more scored policies, got {list(pols)}")
     except ValueError as err:
         ap.error(str(err))
 
@@ -207,9 +236,30 @@ def main(argv=None):
                 f"E_con {res['E_con']['finite_mean']:.2f})",
                 file=sys.stderr,
             )
+    ref = args.versus or ("greedy" if "greedy" in rolls and len(rolls) > 1 else None)
+    if ref is not None:
+        base = next(r for r in results if r["policy"] == ref)
+        for res in results:
+            if res is base:
+                continue
+            res[f"vs_{ref}"] = vs = versus(res, base)
+            d, q = vs["E_source"]["difference"], vs["E_source"]["ratio"]
+            print(
+                f"{res['policy']:>8} - {ref}: E_source {d['mean']:+.2f} ± {d['se']:.2f} (paired), "
+                f"ratio {q['mean']:.3f} ± {q['se']:.3f}"
+            )
+    payload = results[0] if len(results) == 1 else {"runs": results}
+    if args.checkpoint and tcfg.seeds > 1:  # the run's seeds as one row, as its own eval.json has them
+        seeds = [r for r in results if r["policy"] in agent.seed_names(tcfg)]
+        vs = ref if ref is not None and all(f"vs_{ref}" in r for r in seeds) else None
+        payload["agent"] = row = over_seeds(seeds, vs)
+        e, extra = row["E_source"], ""
+        if vs is not None:
+            q = row[f"vs_{ref}"]["E_source"]["ratio"]
+            extra = f"; / {ref}: {q['mean']:.3f} ± {q['se']:.3f}"
+        print(f"   agent: E_source {e['mean']:8.2f} ± {e['se']:.2f} over {tcfg.seeds} seeds{extra}")
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
-    payload = results[0] if len(results) == 1 else {"runs": results}
     out.write_text(json.dumps(payload, indent=1))
     print(f"wrote {out}")
     if not args.no_figures:

@@ -320,6 +320,33 @@ def standard_error(a) -> float:
     return float(a.std(ddof=1) / np.sqrt(a.size)) if a.size > 1 else float("nan")
 
 
+def paired(a, b) -> dict:
+    """Policy ``a`` against policy ``b`` scored on the *same* episodes (``a[i]``, ``b[i]``: episode ``i``'s
+    scores, 1-D, equal length).
+
+    ``difference``: mean of ``a - b`` with the standard error of those per-episode differences — the
+    episodes' own difficulty cancels, so it is smaller than the two scores' standard errors combined
+    when the scores are correlated (they are: a hard scenario is hard for every policy). ``ratio``:
+    ``mean(a) / mean(b)`` with its delta-method standard error ``se(a - r b) / |mean(b)|`` (first order in
+    the sample means' errors; docs/model.md §7). Episodes where either score is not finite (a non-finite
+    model state) are left out of both and counted in ``excluded``."""
+    a = np.asarray(a, np.float64)
+    b = np.asarray(b, np.float64)
+    if a.ndim != 1 or a.shape != b.shape:
+        raise ValueError(f"paired: need two 1-D score arrays of the same length, got shapes {a.shape} and {b.shape}")
+    ok = np.isfinite(a) & np.isfinite(b)
+    a, b = a[ok], b[ok]
+    nan = float("nan")
+    if a.size == 0:
+        diff = {"mean": nan, "se": nan}
+        ratio = {"mean": nan, "se": nan}
+    else:
+        r = float(a.mean() / b.mean()) if b.mean() != 0 else nan
+        diff = {"mean": float((a - b).mean()), "se": standard_error(a - b)}
+        ratio = {"mean": r, "se": standard_error(a - r * b) / abs(float(b.mean())) if np.isfinite(r) else nan}
+    return {"difference": diff, "ratio": ratio, "episodes": int(a.size), "excluded": int((~ok).sum())}
+
+
 def l1_error(f_est, f_true) -> jax.Array:
     """``‖f_est - f_true‖₁`` over the grid, shape ``(...)`` (eq. 10)."""
     return jnp.sum(jnp.abs(jnp.asarray(f_est) - jnp.asarray(f_true)), axis=(-2, -1))

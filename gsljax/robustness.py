@@ -5,7 +5,10 @@ scores every policy on the same evaluation episodes (those of ``python -m gsljax
 that differ from the robot's model along one axis at a time (:data:`AXES`, docs/model.md §10). Strength 0 is
 the matched world, the same evaluation for every axis. Writes ``DIR/robustness.json``::
 
-    {"rows": [{"axis", "strength", "policy", "E_source": {"mean", "se"}, "E_con": {...}, "truth": {...}}], ...}
+    {"rows": [{"axis", "strength", "policy", "E_source": {"mean", "se"}, "E_con": {...}, "scores": {...},
+               "truth": {...}, "vs": {"policy", "E_source": {"difference", "ratio"}, "E_con": ...}}], ...}
+
+(``vs``: the row against ``--versus``'s policy, default Greedy, on the same episodes; docs/model.md §7.)
 
 ``DIR/robustness.png`` (``E_source`` against strength, one panel per axis, a line per policy) and
 ``DIR/robustness.md`` (the same as a table).
@@ -84,9 +87,15 @@ def parse_strengths(items, axes) -> dict[str, tuple[float, ...]]:
     return out
 
 
-def run(pols: dict, strengths: dict, episodes: int, seed: int, progress: bool = True) -> list[dict]:
+def run(
+    pols: dict, strengths: dict, episodes: int, seed: int, progress: bool = True, versus: str | None = None
+) -> list[dict]:
     """Rows of the study: for each axis and strength, every policy of ``pols`` (``name -> (policy,
-    policy_params, env_config)``) on the same ``episodes``. Strength 0 is evaluated once and shared."""
+    policy_params, env_config)``) on the same ``episodes``, with each episode's scores. Strength 0 is
+    evaluated once and shared. With ``versus`` (a name in ``pols``), every other policy's row also holds
+    ``vs``: its paired difference and ratio to that policy in the same world (docs/model.md §7)."""
+    if versus is not None and versus not in pols:
+        raise ValueError(f"versus: {versus!r} is not among the policies {list(pols)}")
     matched = {}
     rows = []
     for axis, values in strengths.items():
@@ -104,6 +113,9 @@ def run(pols: dict, strengths: dict, episodes: int, seed: int, progress: bool = 
                         "E_con": res["E_con"],
                         "nonfinite_episodes": res["nonfinite_episodes"],
                         "wall_time_s": time.perf_counter() - t0,
+                        "episodes": res["episodes"],
+                        "seed": res["seed"],
+                        "scores": res["scores"],
                     }
                     scoring.release_programs()  # a study compiles programs per world: hold none past it
                     r = matched[key]
@@ -114,6 +126,12 @@ def run(pols: dict, strengths: dict, episodes: int, seed: int, progress: bool = 
                         flush=True,
                     )
                 rows.append({"axis": axis, "strength": s, "policy": name, **matched[key], "truth": _changed(world)})
+    if versus is not None:
+        ref = {(r["axis"], r["strength"]): r for r in rows if r["policy"] == versus}
+        for r in rows:
+            base = ref[r["axis"], r["strength"]]
+            if r is not base:
+                r["vs"] = {"policy": versus, **scoring.versus(r, base)}
     return rows
 
 
@@ -128,6 +146,22 @@ def table(payload: dict) -> str:
         lines.append(
             f"| {axis} | {s:g} | " + " | ".join(f"{v['mean']:.2f} ± {v['se']:.2f}" if v else "" for v in vals) + " |"
         )
+    diffs = {(r["axis"], r["strength"], r["policy"]): r["vs"] for r in rows if "vs" in r}
+    if diffs:
+        ref = next(iter(diffs.values()))["policy"]
+        others = [p for p in pols if p != ref]
+        lines += ["", f"`E_source` minus {ref}'s on the same episodes (± paired standard error):", ""]
+        lines += ["| axis | strength | " + " | ".join(others) + " |", "|---|---|" + "---|" * len(others)]
+        for axis, s in dict.fromkeys((r["axis"], r["strength"]) for r in rows):
+            vals = [diffs.get((axis, s, p)) for p in others]
+            lines.append(
+                f"| {axis} | {s:g} | "
+                + " | ".join(
+                    f"{v['E_source']['difference']['mean']:+.2f} ± {v['E_source']['difference']['se']:.2f}" if v else ""
+                    for v in vals
+                )
+                + " |"
+            )
     return "\n".join(lines) + "\n"
 
 
@@ -148,6 +182,11 @@ def main(argv=None):
     ap.add_argument("--seed", type=int, default=evaluate.DEFAULT_SEED)
     ap.add_argument("--horizon", type=int, default=3, help="lookahead's horizon")
     ap.add_argument("--config", help="YAML with an 'env:' section for the baselines (default: a checkpoint's)")
+    ap.add_argument(
+        "--versus",
+        metavar="NAME",
+        help="the policy every other one is compared with, episode by episode (default: greedy when scored)",
+    )
     ap.add_argument("--out", required=True, help="output directory")
     ap.add_argument("--quiet", action="store_true", help="no progress bars")
     args = ap.parse_args(argv)
@@ -180,10 +219,13 @@ def main(argv=None):
         for name in args.policy:
             opts = {"horizon": args.horizon} if name == "lookahead" else {}
             pols[name] = (policies.make(name, base, **opts), None, base)
+        versus = args.versus or ("greedy" if "greedy" in pols and len(pols) > 1 else None)
+        if versus is not None and versus not in pols:
+            raise ValueError(f"--versus: {versus!r} is not among the policies {list(pols)}")
     except ValueError as err:
         ap.error(str(err))
     t0 = time.perf_counter()
-    rows = run(pols, strengths, args.episodes, args.seed, progress=not args.quiet)
+    rows = run(pols, strengths, args.episodes, args.seed, progress=not args.quiet, versus=versus)
     payload = {
         "rows": rows,
         "axes": {a: AXES[a][0] for a in strengths},

@@ -263,7 +263,8 @@ def _progress(total, enabled, desc):
 
 
 def summarise(name: str, roll: dict, t_max: int, seed: int, config: EnvConfig, **extra) -> dict:
-    """Episode scores (eqs. 17-18) with standard errors and the mean normalised per-step curves.
+    """Episode scores (eqs. 17-18) with standard errors, each episode's scores (``scores``: ``{"E_source":
+    [...], "E_con": [...]}``, in episode order, for :func:`versus`) and the mean normalised per-step curves.
 
     Episodes whose model state went non-finite are counted (``nonfinite_episodes``), never averaged in:
     then each score's ``mean`` is NaN and ``finite_mean``/``finite_se`` summarise the other episodes."""
@@ -271,14 +272,15 @@ def summarise(name: str, roll: dict, t_max: int, seed: int, config: EnvConfig, *
     broken = np.asarray(roll["nonfinite"])
     result = {"policy": name, "episodes": int(roll["t_end"].size), "seed": seed}
     result["nonfinite_episodes"] = int(broken.sum())
-    per_step = {}
+    per_step, result["scores"] = {}, {}
     for key, err in (("E_source", "e_source"), ("E_con", "e_con")):
         e = np.asarray(roll[err])
         bad = broken | ~np.all(np.isfinite(e), axis=-1)
         scores = np.asarray(metrics.episode_score(jnp.asarray(np.where(bad[:, None], 1.0, e)), t_end, t_max))
-        scores = np.where(bad, np.nan, scores)
+        scores = np.where(bad, np.nan, scores).astype(np.float64)  # means and paired comparisons in float64
         ok = scores[~bad]
         result[key] = {"mean": float(scores.mean()), "se": metrics.standard_error(scores)}
+        result["scores"][key] = scores.tolist()  # per episode (NaN where broken), for paired comparisons
         if bad.any():
             result[key].update(finite_mean=float(ok.mean()) if ok.size else float("nan"),
                                finite_se=metrics.standard_error(ok))  # fmt: skip
@@ -290,3 +292,15 @@ def summarise(name: str, roll: dict, t_max: int, seed: int, config: EnvConfig, *
     result.update(extra)
     result["config"] = config_lib.to_dict(config)
     return result
+
+
+def versus(result: dict, reference: dict) -> dict:
+    """``{"E_source": paired, "E_con": paired}``: :func:`gsljax.metrics.paired` of two :func:`summarise`
+    results on the same episodes (``ValueError`` if their episodes or seeds differ)."""
+    for k in ("episodes", "seed"):
+        if result[k] != reference[k]:
+            raise ValueError(
+                f"versus: {result['policy']!r} and {reference['policy']!r} were not scored on the same episodes "
+                f"({k} {result[k]} vs {reference[k]})"
+            )
+    return {key: metrics.paired(result["scores"][key], reference["scores"][key]) for key in ("E_source", "E_con")}

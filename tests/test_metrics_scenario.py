@@ -165,6 +165,56 @@ def test_episode_score_by_hand():
     assert float(metrics.episode_score(jnp.ones(11), 10, 10)) == 11.0
 
 
+def test_paired_comparison_exact_cases():
+    """a = c b exactly: the ratio is c with no error, the difference (c - 1) mean(b) with |c - 1| se(b);
+    non-finite episodes are dropped from both and counted; mismatched inputs are refused."""
+    b = np.random.default_rng(1).gamma(4.0, 8.0, 300)
+    p = metrics.paired(1.25 * b, b)
+    np.testing.assert_allclose(p["ratio"]["mean"], 1.25, rtol=1e-12)
+    assert p["ratio"]["se"] < 1e-12
+    np.testing.assert_allclose(p["difference"]["mean"], 0.25 * b.mean(), rtol=1e-12)
+    np.testing.assert_allclose(p["difference"]["se"], 0.25 * b.std(ddof=1) / np.sqrt(b.size), rtol=1e-12)
+    assert (p["episodes"], p["excluded"]) == (300, 0)
+    a = 1.25 * b
+    a[3], b2 = np.nan, b.copy()
+    b2[7] = np.inf
+    q = metrics.paired(a, b2)
+    assert (q["episodes"], q["excluded"]) == (298, 2)
+    keep = np.ones(300, bool)
+    keep[[3, 7]] = False
+    np.testing.assert_allclose(q["difference"]["mean"], 0.25 * b[keep].mean(), rtol=1e-12)
+    empty = metrics.paired([np.nan], [1.0])
+    assert empty["episodes"] == 0 and np.isnan(empty["difference"]["mean"]) and np.isnan(empty["ratio"]["se"])
+    with pytest.raises(ValueError, match="same length"):
+        metrics.paired(b, b[:-1])
+    with pytest.raises(ValueError, match="1-D"):
+        metrics.paired(b.reshape(30, 10), b.reshape(30, 10))
+
+
+def test_paired_standard_errors_are_the_sampling_spread():
+    """Correlated scores b ~ N(30, 10²), a = 0.9 b + N(0, 2²) on n = 200 episodes, 3000 replicates: the
+    paired difference's true standard error is √((0.1² 10² + 2²) / n) = 0.158 (the unpaired one would be
+    √((9.06² + 10²) / n) ≈ 0.95) and the ratio's, to first order, √(2² / n) / 30 = 0.00471 (a - 0.9 b is
+    the noise alone). The reported errors match these and the replicates' spread within a few per cent."""
+    rng = np.random.default_rng(2)
+    n, reps = 200, 3000
+    b = rng.normal(30.0, 10.0, (reps, n))
+    a = 0.9 * b + rng.normal(0.0, 2.0, (reps, n))
+    out = [metrics.paired(x, y) for x, y in zip(a, b, strict=True)]
+    diff = np.array([o["difference"]["mean"] for o in out])
+    ratio = np.array([o["ratio"]["mean"] for o in out])
+    se_diff = np.array([o["difference"]["se"] for o in out])
+    se_ratio = np.array([o["ratio"]["se"] for o in out])
+    np.testing.assert_allclose(np.sqrt(np.mean(se_diff**2)), np.sqrt(5.0 / n), rtol=0.02)
+    np.testing.assert_allclose(np.sqrt(np.mean(se_ratio**2)), 2.0 / np.sqrt(n) / 30.0, rtol=0.03)
+    np.testing.assert_allclose(diff.std(), np.sqrt(5.0 / n), rtol=0.05)  # a replicate spread, ±~1.3 %
+    np.testing.assert_allclose(ratio.std(), 2.0 / np.sqrt(n) / 30.0, rtol=0.05)
+    np.testing.assert_allclose(diff.mean(), -3.0, atol=4 * np.sqrt(5.0 / n / reps))
+    np.testing.assert_allclose(ratio.mean(), 0.9, atol=4 * 2.0 / np.sqrt(n) / 30.0 / np.sqrt(reps) + 1e-4)
+    unpaired = np.hypot(a.std(axis=1, ddof=1), b.std(axis=1, ddof=1)) / np.sqrt(n)
+    assert np.all(unpaired > 4 * se_diff)
+
+
 def test_scenario_matches_paper_ranges():
     cfg = scenario.ScenarioConfig()
     s = jax.vmap(scenario.sample, in_axes=(0, None))(jax.random.split(jax.random.PRNGKey(1), 512), cfg)

@@ -173,6 +173,17 @@ def test_cli_end_to_end(tmp_path, capsys):
         assert set(r["E_source"]) == {"mean", "se"} and set(r["E_con"]) == {"mean", "se"}
         assert len(r["per_step"]["e_source"]) == len(r["per_step"]["e_con"]) == 9
         assert np.isfinite(r["E_source"]["mean"]) and r["E_source"]["mean"] > 0
+    greedy, rand = runs
+    assert "vs_greedy" not in greedy and rand["vs_greedy"]["E_source"]["episodes"] == 5
+    assert len(rand["scores"]["E_source"]) == len(rand["scores"]["E_con"]) == 5
+    np.testing.assert_allclose(np.mean(rand["scores"]["E_source"]), rand["E_source"]["mean"], rtol=1e-9)
+    d = np.subtract(rand["scores"]["E_con"], greedy["scores"]["E_con"])
+    np.testing.assert_allclose(
+        [rand["vs_greedy"]["E_con"]["difference"]["mean"], rand["vs_greedy"]["E_con"]["difference"]["se"]],
+        [d.mean(), d.std(ddof=1) / np.sqrt(5)],
+        rtol=1e-9,
+    )
+    assert "random - greedy: E_source" in capsys.readouterr().out
     assert (tmp_path / "r_per_step.png").stat().st_size > 1000
     assert (tmp_path / "r_episode_greedy.png").stat().st_size > 1000
     out1 = tmp_path / "one.json"
@@ -214,6 +225,13 @@ def test_cli_rejects_bad_configs(tmp_path, capsys, text, match):
     with pytest.raises(SystemExit):
         evaluate.main(["--config", str(bad), "--episodes", "2", "--out", str(tmp_path / "x.json")])
     assert match in capsys.readouterr().err
+
+
+def test_cli_refuses_a_comparison_with_a_policy_it_does_not_score(tmp_path, capsys):
+    for argv in (["--policy", "greedy", "random", "--versus", "oracle"], ["--policy", "greedy", "--versus", "greedy"]):
+        with pytest.raises(SystemExit):
+            evaluate.main(argv + ["--episodes", "2", "--out", str(tmp_path / "x.json")])
+        assert "--versus" in capsys.readouterr().err
 
 
 @pytest.mark.slow

@@ -397,6 +397,27 @@ def test_vmapped_seeds_equal_separate_runs(tmp_path):
             np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-4, atol=1e-6)
     a0, a1 = (jax.tree.leaves(p)[0] for p in agent.seed_params(both.train_state.params, 2))
     assert not np.allclose(a0, a1)
+    # The final evaluation of the two seeds: each seed against Greedy on the same episodes, then over seeds.
+    cfg = train.load_config(None, sets + ["seeds=2"])
+    s = evaluate.score_run(cfg, agent.host_params(both.train_state.params), tmp_path / "both", 6, progress=False)
+    ratios = []
+    for name in ("agent_seed3", "agent_seed4"):
+        vs = s[name]["vs_greedy"]["E_source"]
+        assert len(s[name]["scores"]["E_source"]) == 6 and vs["episodes"] == 6
+        g, m = s["greedy"]["E_source"]["mean"], s[name]["E_source"]["mean"]
+        np.testing.assert_allclose([vs["difference"]["mean"], vs["ratio"]["mean"]], [m - g, m / g], rtol=1e-9)
+        ratios.append(m / g)
+    over = s["agent"]["vs_greedy"]["E_source"]["ratio"]
+    np.testing.assert_allclose([over["mean"], over["se"]], [np.mean(ratios), abs(ratios[0] - ratios[1]) / 2], rtol=1e-9)
+    # The evaluator scores the saved two-seed run the same way: its seeds as one row, against Greedy.
+    argv = ["--checkpoint", str(tmp_path / "both"), "--policy", "greedy", "--episodes", "6", "--no-figures"]
+    res = evaluate.main(argv + ["--out", str(tmp_path / "e.json"), "--quiet"])
+    assert res["agent"]["seeds"] == ["agent_seed3", "agent_seed4"]
+    for key in ("E_source", "E_con"):
+        np.testing.assert_allclose(res["agent"][key]["mean"], s["agent"][key]["mean"], rtol=1e-5)
+        np.testing.assert_allclose(
+            res["agent"]["vs_greedy"][key]["ratio"]["mean"], s["agent"]["vs_greedy"][key]["ratio"]["mean"], rtol=1e-5
+        )
 
 
 def _read_events(path: Path):

@@ -298,13 +298,22 @@ def test_robustness_cli_strength_zero_is_the_matched_evaluation(tmp_path, capsys
     }
     (tmp_path / "env.yaml").write_text(yaml.safe_dump(env_yaml))
     out = tmp_path / "rob"
-    robustness.main(["--policy", "greedy", "--episodes", "4", "--axes", "noise", "wind_direction",
+    robustness.main(["--policy", "greedy", "random", "--episodes", "4", "--axes", "noise", "wind_direction",
                      "--strengths", "noise=0.2", "wind_direction=45", "--config", str(tmp_path / "env.yaml"),
                      "--out", str(out), "--quiet"])  # fmt: skip
     payload = json.loads((out / "robustness.json").read_text())
     rows = {(r["axis"], r["strength"], r["policy"]): r for r in payload["rows"]}
-    assert set(rows) == {("noise", 0.0, "greedy"), ("noise", 0.2, "greedy"), ("wind_direction", 0.0, "greedy"),
-                         ("wind_direction", 45.0, "greedy")}  # fmt: skip
+    worlds = {("noise", 0.0), ("noise", 0.2), ("wind_direction", 0.0), ("wind_direction", 45.0)}
+    assert set(rows) == {(*w, p) for w in worlds for p in ("greedy", "random")}
+    for w in worlds:  # random against Greedy in the same world, episode by episode
+        g, r = rows[(*w, "greedy")], rows[(*w, "random")]
+        assert "vs" not in g and r["vs"]["policy"] == "greedy" and len(r["scores"]["E_source"]) == 4
+        np.testing.assert_allclose(
+            r["vs"]["E_source"]["difference"]["mean"], r["E_source"]["mean"] - g["E_source"]["mean"], rtol=1e-9
+        )
+        np.testing.assert_allclose(
+            r["vs"]["E_con"]["ratio"]["mean"], r["E_con"]["mean"] / g["E_con"]["mean"], rtol=1e-9
+        )
     assert rows["noise", 0.0, "greedy"]["E_source"] == rows["wind_direction", 0.0, "greedy"]["E_source"]
     assert rows["noise", 0.2, "greedy"]["truth"] == {"noise": 0.2}
     cfg = evaluate.load_env_config(str(tmp_path / "env.yaml"))
@@ -318,6 +327,8 @@ def test_robustness_cli_strength_zero_is_the_matched_evaluation(tmp_path, capsys
     md = (out / "robustness.md").read_text()
     e = rows["noise", 0.2, "greedy"]["E_source"]
     assert f"| noise | 0.2 | {e['mean']:.2f} ± {e['se']:.2f} |" in md
+    d = rows["noise", 0.2, "random"]["vs"]["E_source"]["difference"]
+    assert "minus greedy's on the same episodes" in md and f"| noise | 0.2 | {d['mean']:+.2f} ± {d['se']:.2f} |" in md
     with pytest.raises(SystemExit):
         robustness.main(["--policy", "greedy", "--strengths", "diffusivity=2", "--out", str(out)])
     assert "diffusivity at strength 2" in capsys.readouterr().err
