@@ -35,6 +35,7 @@ from gsljax.scoring import (  # noqa: F401  (the public names of the evaluator, 
     _ignore_params,
     episode_keys,
     make_rollout,
+    reference,
     rollout,
     scoring_env,
     summarise,
@@ -53,20 +54,20 @@ def load_env_config(path: str | None = None, grid: int | None = None, overrides=
     return cfg
 
 
-def over_seeds(seeds: list[dict], versus: str | None = None) -> dict:
-    """An agent's seeds as one row: each score's mean over the per-seed means with the standard error over
-    seeds (docs/model.md §7), and with ``versus`` the same of each seed's paired ``vs_<versus>`` difference
-    and ratio (``seeds``: the per-seed results, each with ``policy``, ``E_source``, ``E_con``)."""
-    row = {"seeds": [r["policy"] for r in seeds]}
+def over_seeds(seeds: dict[str, dict], versus: str | None = None) -> dict:
+    """An agent's seeds (``name -> result`` with ``E_source``, ``E_con``) as one row: each score's mean over
+    the per-seed means with the standard error over seeds (docs/model.md §7), and with ``versus`` the same of
+    each seed's paired ``vs_<versus>`` difference and ratio."""
+    row = {"seeds": list(seeds)}
     for key in ("E_source", "E_con"):
-        v = np.array([r[key]["mean"] for r in seeds])
+        v = np.array([r[key]["mean"] for r in seeds.values()])
         row[key] = {"mean": float(v.mean()), "se": metrics.standard_error(v)}
     if versus is not None:
         row[f"vs_{versus}"] = {}
         for key in ("E_source", "E_con"):
             row[f"vs_{versus}"][key] = {}
             for part in ("difference", "ratio"):
-                v = np.array([r[f"vs_{versus}"][key][part]["mean"] for r in seeds])
+                v = np.array([r[f"vs_{versus}"][key][part]["mean"] for r in seeds.values()])
                 row[f"vs_{versus}"][key][part] = {"mean": float(v.mean()), "se": metrics.standard_error(v)}
     return row
 
@@ -105,7 +106,7 @@ def score_run(
     for name in agent.seed_names(config):  # each seed against Greedy on the same episodes (docs/model.md §7)
         summary[name]["vs_greedy"] = versus(by_name[name], by_name["greedy"])
     if config.seeds > 1:
-        summary["agent"] = over_seeds([summary[n] | {"policy": n} for n in agent.seed_names(config)], "greedy")
+        summary["agent"] = over_seeds({n: summary[n] for n in agent.seed_names(config)}, "greedy")
     summary["episodes"] = episodes
     summary["seed"] = DEFAULT_SEED
     summary["agent_actions"] = "argmax" if deterministic else "sampled"
@@ -204,8 +205,7 @@ def main(argv=None):
                     label = f"lookahead_h{h}" + (f"_{crit}" if len(args.criterion) > 1 else "")
                     options[label] = {"horizon": h, "criterion": crit, "beam": args.beam}
                     pols[label] = (policies.make("lookahead", env.config, **options[label]), None)
-        if args.versus is not None and (args.versus not in pols or len(pols) < 2):
-            raise ValueError(f"--versus: {args.versus!r} must be one of two or more scored policies, got {list(pols)}")
+        ref = reference(pols, args.versus)
     except ValueError as err:
         ap.error(str(err))
 
@@ -236,7 +236,6 @@ def main(argv=None):
                 f"E_con {res['E_con']['finite_mean']:.2f})",
                 file=sys.stderr,
             )
-    ref = args.versus or ("greedy" if "greedy" in rolls and len(rolls) > 1 else None)
     if ref is not None:
         base = next(r for r in results if r["policy"] == ref)
         for res in results:
@@ -250,8 +249,8 @@ def main(argv=None):
             )
     payload = results[0] if len(results) == 1 else {"runs": results}
     if args.checkpoint and tcfg.seeds > 1:  # the run's seeds as one row, as its own eval.json has them
-        seeds = [r for r in results if r["policy"] in agent.seed_names(tcfg)]
-        vs = ref if ref is not None and all(f"vs_{ref}" in r for r in seeds) else None
+        seeds = {r["policy"]: r for r in results if r["policy"] in agent.seed_names(tcfg)}
+        vs = ref if ref not in seeds else None  # (None too when a seed is the reference)
         payload["agent"] = row = over_seeds(seeds, vs)
         e, extra = row["E_source"], ""
         if vs is not None:

@@ -136,33 +136,28 @@ def run(
 
 
 def table(payload: dict) -> str:
-    """A Markdown table of the rows: ``E_source`` (± standard error) per axis and strength, a column per policy."""
+    """A Markdown table of the rows: ``E_source`` (± standard error) per axis and strength, a column per policy;
+    where the rows hold ``vs``, a second one of each policy's paired difference from the reference's."""
     rows = payload["rows"]
     pols = list(dict.fromkeys(r["policy"] for r in rows))
     cells = {(r["axis"], r["strength"], r["policy"]): r["E_source"] for r in rows}
-    lines = ["| axis | strength | " + " | ".join(pols) + " |", "|---|---|" + "---|" * len(pols)]
-    for axis, s in dict.fromkeys((r["axis"], r["strength"]) for r in rows):
-        vals = [cells.get((axis, s, p)) for p in pols]
-        lines.append(
-            f"| {axis} | {s:g} | " + " | ".join(f"{v['mean']:.2f} ± {v['se']:.2f}" if v else "" for v in vals) + " |"
-        )
-    diffs = {(r["axis"], r["strength"], r["policy"]): r["vs"] for r in rows if "vs" in r}
+    lines = _grid(rows, pols, cells, "{mean:.2f} ± {se:.2f}")
+    diffs = {(r["axis"], r["strength"], r["policy"]): r["vs"]["E_source"]["difference"] for r in rows if "vs" in r}
     if diffs:
-        ref = next(iter(diffs.values()))["policy"]
-        others = [p for p in pols if p != ref]
+        ref = next(r["vs"]["policy"] for r in rows if "vs" in r)
         lines += ["", f"`E_source` minus {ref}'s on the same episodes (± paired standard error):", ""]
-        lines += ["| axis | strength | " + " | ".join(others) + " |", "|---|---|" + "---|" * len(others)]
-        for axis, s in dict.fromkeys((r["axis"], r["strength"]) for r in rows):
-            vals = [diffs.get((axis, s, p)) for p in others]
-            lines.append(
-                f"| {axis} | {s:g} | "
-                + " | ".join(
-                    f"{v['E_source']['difference']['mean']:+.2f} ± {v['E_source']['difference']['se']:.2f}" if v else ""
-                    for v in vals
-                )
-                + " |"
-            )
+        lines += _grid(rows, [p for p in pols if p != ref], diffs, "{mean:+.2f} ± {se:.2f}")
     return "\n".join(lines) + "\n"
+
+
+def _grid(rows: list[dict], columns: list[str], cells: dict, fmt: str) -> list[str]:
+    """Markdown lines: a row per (axis, strength) of ``rows``, a column per name, ``fmt`` of each cell's
+    ``{"mean", "se"}`` (empty where a cell is missing)."""
+    lines = ["| axis | strength | " + " | ".join(columns) + " |", "|---|---|" + "---|" * len(columns)]
+    for axis, s in dict.fromkeys((r["axis"], r["strength"]) for r in rows):
+        vals = [cells.get((axis, s, p)) for p in columns]
+        lines.append(f"| {axis} | {s:g} | " + " | ".join(fmt.format(**v) if v else "" for v in vals) + " |")
+    return lines
 
 
 def _changed(world: TruthConfig) -> dict:
@@ -219,9 +214,7 @@ def main(argv=None):
         for name in args.policy:
             opts = {"horizon": args.horizon} if name == "lookahead" else {}
             pols[name] = (policies.make(name, base, **opts), None, base)
-        versus = args.versus or ("greedy" if "greedy" in pols and len(pols) > 1 else None)
-        if versus is not None and versus not in pols:
-            raise ValueError(f"--versus: {versus!r} is not among the policies {list(pols)}")
+        versus = scoring.reference(pols, args.versus)
     except ValueError as err:
         ap.error(str(err))
     t0 = time.perf_counter()

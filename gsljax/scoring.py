@@ -294,6 +294,17 @@ def summarise(name: str, roll: dict, t_max: int, seed: int, config: EnvConfig, *
     return result
 
 
+def reference(names, requested: str | None = None) -> str | None:
+    """The policy the others are compared with (:func:`versus`): ``requested``, which must be one of two or
+    more ``names`` (``ValueError`` naming ``--versus``), else Greedy when it is one of two or more, else None."""
+    names = list(names)
+    if requested is not None:
+        if requested not in names or len(names) < 2:
+            raise ValueError(f"--versus: {requested!r} must be one of two or more scored policies, got {names}")
+        return requested
+    return "greedy" if "greedy" in names and len(names) > 1 else None
+
+
 def versus(result: dict, reference: dict) -> dict:
     """``{"E_source": paired, "E_con": paired}``: :func:`gsljax.metrics.paired` of two :func:`summarise`
     results on the same episodes (``ValueError`` if their episodes or seeds differ)."""

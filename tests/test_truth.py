@@ -332,3 +332,6 @@ def test_robustness_cli_strength_zero_is_the_matched_evaluation(tmp_path, capsys
     with pytest.raises(SystemExit):
         robustness.main(["--policy", "greedy", "--strengths", "diffusivity=2", "--out", str(out)])
     assert "diffusivity at strength 2" in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        robustness.main(["--policy", "greedy", "random", "--versus", "oracle", "--out", str(out)])
+    assert "--versus: 'oracle' must be one of" in capsys.readouterr().err
