@@ -119,7 +119,9 @@ def learning_curve(metrics_csv: str | Path, path: str | Path, reference: dict | 
 
 
 def _read_metrics(metrics_csv: str | Path) -> dict[str, np.ndarray]:
-    """The columns of a run's ``metrics.csv`` as float arrays; ``ValueError`` naming what is missing."""
+    """The columns of a run's ``metrics.csv`` as float arrays; ``ValueError`` naming what is missing. The
+    standard errors over seeds (``mean_return_se``, ``eval_E_source_se``) are NaN where a row has none (one
+    seed, rows logged before the columns existed, or a file without them)."""
     import csv
 
     with open(metrics_csv) as fh:
@@ -127,39 +129,88 @@ def _read_metrics(metrics_csv: str | Path) -> dict[str, np.ndarray]:
     need = ("env_steps", "mean_return", "eval_E_source")
     if not rows or any(k not in rows[0] for k in need):
         raise ValueError(f"{metrics_csv}: expected rows with columns {list(need)}")
-    return {k: np.array([float(r[k]) for r in rows]) for k in need}
+    cols = {k: np.array([float(r[k]) for r in rows]) for k in need}
+    for k in ("mean_return_se", "eval_E_source_se"):
+        cols[k] = np.array([float(r.get(k) or "nan") for r in rows])
+    return cols
 
 
-def convergence(runs: dict[str, str | Path], path: str | Path, reference: dict | None = None) -> None:
+def convergence(
+    runs: dict[str, str | Path], path: str | Path, reference: dict | None = None, finals: dict | None = None
+) -> dict:
     """The paper's Fig. 5 for several runs: mean training-episode return and the running ``E_source`` (the
     trainer's held-out evaluation every ``eval_every`` chunks; the mean over seeds for ``--seeds`` runs)
     against env steps per seed, one line per run, from each run's ``metrics.csv`` (a run still training
-    plots as far as it got).
+    plots as far as it got). Where the CSV has the standard errors over seeds, a band of ± one SE.
 
     Args:
         runs: label -> path of a run's ``metrics.csv``.
         path: output image path.
         reference: an ``eval.json`` summary whose Greedy ``E_source`` is drawn as a line.
+        finals: label -> that run's ``eval.json`` summary: its final score (the trainer's final evaluation,
+            1000 episodes of evaluation seed 0 by default) drawn at the run's last step with ± its standard
+            error (over seeds for a ``--seeds`` run, over episodes for one seed).
+
+    Returns:
+        label -> what was drawn: ``steps``/``return``/``return_se`` and ``eval_steps``/``E_source``/
+        ``E_source_se`` (the rows with a running evaluation), and ``final`` ``(steps, mean, se)`` or None.
     """
     if not runs:
         raise ValueError("convergence: no runs given")
+    finals = finals or {}
     curves = {label: _read_metrics(csv_path) for label, csv_path in runs.items()}
     plt = _plt()
     fig, axes = plt.subplots(1, 2, figsize=(11, 3.8), constrained_layout=True)
+    drawn = {}
     for label, c in curves.items():
-        axes[0].plot(c["env_steps"], c["mean_return"], label=label)
         ok = np.isfinite(c["eval_E_source"])
-        axes[1].plot(c["env_steps"][ok], c["eval_E_source"][ok], "o-", ms=3, label=label)
+        d = drawn[label] = {
+            "steps": c["env_steps"],
+            "return": c["mean_return"],
+            "return_se": c["mean_return_se"],
+            "eval_steps": c["env_steps"][ok],
+            "E_source": c["eval_E_source"][ok],
+            "E_source_se": c["eval_E_source_se"][ok],
+            "final": None,
+        }
+        (line,) = axes[0].plot(d["steps"], d["return"], label=label)
+        _band(axes[0], d["steps"], d["return"], d["return_se"], line.get_color())
+        (line,) = axes[1].plot(d["eval_steps"], d["E_source"], "o-", ms=3, label=label)
+        _band(axes[1], d["eval_steps"], d["E_source"], d["E_source_se"], line.get_color())
+        agent = _final_agent(finals.get(label))
+        if agent is not None:
+            d["final"] = (float(d["steps"][-1]), agent["mean"], agent["se"])
+            se = agent["se"] if np.isfinite(agent["se"]) else 0.0
+            axes[1].errorbar(d["final"][0], agent["mean"], yerr=se, fmt="s", ms=6, capsize=4, color=line.get_color())
     if reference and "greedy" in reference:  # (Random's, ~2.5x higher, would flatten the curves)
         axes[1].axhline(reference["greedy"]["E_source"]["mean"], ls="--", color="k", label="Greedy")
     axes[0].set_title("mean episode return (training episodes)")
-    axes[1].set_title("running E_source (held-out episodes; lower is better)")
+    title = "running E_source (held-out episodes; lower is better)"
+    if any(d["final"] is not None for d in drawn.values()):
+        title += "\nsquares: final evaluation ± SE (over seeds for a --seeds run)"
+    axes[1].set_title(title, fontsize=9)
     for ax in axes:
         ax.set_xlabel("env steps (per seed)")
         ax.grid(alpha=0.3)
         ax.legend(fontsize=7)
     fig.savefig(path, dpi=100)
     plt.close(fig)
+    return drawn
+
+
+def _band(ax, x, mean, se, color) -> None:
+    """± one standard error around ``mean`` where ``se`` is finite (nothing for a one-seed run)."""
+    ok = np.isfinite(se)
+    if ok.any():
+        ax.fill_between(x[ok], (mean - se)[ok], (mean + se)[ok], color=color, alpha=0.2, lw=0)
+
+
+def _final_agent(summary: dict | None) -> dict | None:
+    """The agent's final ``E_source`` ``{"mean", "se"}`` of an ``eval.json`` (over seeds for a --seeds run)."""
+    if not summary or "agent" not in summary:
+        return None
+    e = summary["agent"]["E_source"]
+    return {"mean": float(e["mean"]), "se": float(e.get("se", float("nan")))}
 
 
 def robustness(payload: dict, path: str | Path) -> None:
@@ -258,7 +309,8 @@ def main(argv=None) -> None:
     ap.add_argument(
         "--convergence",
         action="store_true",
-        help="learning curves from each run's metrics.csv (Greedy's line from the first run's eval.json if it has one)",
+        help="learning curves from each run's metrics.csv, each finished run's final score from its eval.json "
+        "(Greedy's line from the first run's)",
     )
     args = ap.parse_args(argv)
     dirs = {}
@@ -274,9 +326,10 @@ def main(argv=None) -> None:
             ap.error(f"--run {label}={d}: {d / name} does not exist ({why})")
     try:
         if args.convergence:
-            first = dirs[next(iter(dirs))] / "eval.json"
-            reference = json.loads(first.read_text()) if first.exists() else None
-            convergence({label: d / "metrics.csv" for label, d in dirs.items()}, args.out, reference)
+            evals = {label: d / "eval.json" for label, d in dirs.items()}
+            finals = {label: json.loads(p.read_text()) for label, p in evals.items() if p.exists()}
+            reference = finals.get(next(iter(dirs)))  # Greedy's line from the first run's final evaluation
+            convergence({label: d / "metrics.csv" for label, d in dirs.items()}, args.out, reference, finals)
         else:
             compare_runs({label: json.loads((d / "eval.json").read_text()) for label, d in dirs.items()}, args.out)
     except ValueError as err:

@@ -21,7 +21,7 @@ import jax.numpy as jnp
 import numpy as np
 import yaml
 
-from gsljax import agent, cache, devices, evaluate, inverse
+from gsljax import agent, cache, devices, evaluate, inverse, metrics
 from gsljax import config as config_lib
 from gsljax.actor_critic import RunnerState, TrainConfig, make_chunks
 from gsljax.checkpoints import Checkpoints, crash_point
@@ -48,6 +48,10 @@ CSV_FIELDS = [
     "value_loss",
     "entropy",
     "eval_E_source",
+    # Standard errors over the seeds of a --seeds run (NaN for one seed; empty in rows of runs logged before
+    # these columns existed): the spread of mean_return and of eval_E_source across the seeds.
+    "mean_return_se",
+    "eval_E_source_se",
 ]
 
 
@@ -138,10 +142,11 @@ def run(
     for chunk in range(start, config.num_chunks):
         t0 = time.perf_counter()
         runner, m = update_chunk(runner)
-        m = {k: np.mean(v) if k != "episodes" else np.sum(v) for k, v in jax.device_get(m).items()}
+        per_seed = jax.device_get(m)  # each value (seeds,) for a --seeds run, a scalar otherwise
+        m = {k: np.mean(v) if k != "episodes" else np.sum(v) for k, v in per_seed.items()}
         wall = time.perf_counter() - t0
         steps = config.steps_per_update * config.updates_per_chunk
-        e_src = float("nan")
+        e_src = e_src_se = float("nan")
         if evaluating and ((chunk + 1) % config.eval_every == 0 or chunk == config.num_chunks - 1):
             scores = []
             for params in agent.seed_params(agent.host_params(runner.train_state.params), config.seeds):
@@ -154,7 +159,7 @@ def run(
                     policy_params=params,
                 )
                 scores.append(evaluate.summarise("agent", roll, config.env.t_max, 0, config.env)["E_source"]["mean"])
-            e_src = float(np.mean(scores))
+            e_src, e_src_se = float(np.mean(scores)), metrics.standard_error(scores)
         row = {
             "chunk": chunk,
             "update": int(np.max(runner.update)),
@@ -167,6 +172,8 @@ def run(
                 for k in ("mean_return", "mean_length", "mean_reward", "loss", "pg_loss", "value_loss", "entropy")
             },
             "eval_E_source": e_src,
+            "mean_return_se": metrics.standard_error(per_seed["mean_return"]),
+            "eval_E_source_se": e_src_se,
         }
         rows.append(row)
         # The chunk's CSV row first, then its checkpoint: a kill between the two redoes the chunk on

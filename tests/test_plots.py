@@ -82,3 +82,29 @@ def test_convergence_figure_from_metrics_csv(tmp_path, capsys):
         assert msg in capsys.readouterr().err
     with pytest.raises(ValueError, match="no runs"):
         plots.convergence({}, out)
+
+
+def test_convergence_draws_seed_bands_and_final_scores(tmp_path):
+    """A --seeds run's CSV carries the standard errors over seeds: ± one SE is drawn around its curves, where
+    the rows have one (a run resumed across the columns' introduction has empty cells first); the final
+    evaluation's agent score over seeds is drawn at the last step. Older CSVs (no SE columns) still read."""
+    rows = ["chunk,update,env_steps,episodes,mean_return,eval_E_source,mean_return_se,eval_E_source_se"]
+    rows += ["0,20,102400,900,8.0,40.0,,", "1,40,204800,900,9.0,nan,0.25,nan", "2,60,307200,900,10.0,38.0,0.5,1.5"]
+    (tmp_path / "a").mkdir()
+    (tmp_path / "a" / "metrics.csv").write_text("\n".join(rows) + "\n")
+    _metrics(tmp_path / "b")
+    final = _summary(36.0, seeds=3)  # agent over seeds: 37.0 +- 0.5
+    drawn = plots.convergence(
+        {"A": tmp_path / "a" / "metrics.csv", "B": tmp_path / "b" / "metrics.csv"},
+        tmp_path / "f.png",
+        reference=final,
+        finals={"A": final},
+    )
+    a = drawn["A"]
+    np.testing.assert_array_equal(a["return_se"], [np.nan, 0.25, 0.5])
+    np.testing.assert_array_equal(a["eval_steps"], [102400, 307200])
+    np.testing.assert_array_equal(a["E_source_se"], [np.nan, 1.5])
+    assert a["final"] == (307200.0, 37.0, 0.5)
+    assert drawn["B"]["final"] is None and np.isnan(drawn["B"]["E_source_se"]).all()
+    old = plots._read_metrics("tests/data/run_2026_12_15/metrics.csv")  # logged before the SE columns
+    assert np.isnan(old["eval_E_source_se"]).all() and np.isfinite(old["mean_return"]).all()

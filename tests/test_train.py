@@ -385,18 +385,31 @@ def test_two_processes_match_one(tmp_path):
 @pytest.mark.slow
 def test_vmapped_seeds_equal_separate_runs(tmp_path):
     sets = TINY + ["total_env_steps=1000", "seed=3"]
-    both = train.run(train.load_config(None, sets + ["seeds=2"]), tmp_path / "both", progress=False)
+    both = train.run(train.load_config(None, sets + ["seeds=2", "eval_episodes=4"]), tmp_path / "both", progress=False)
+    returns = []
     for i in range(2):
         one = train.run(
             train.load_config(None, TINY + ["total_env_steps=1000", f"seed={3 + i}"]),
             tmp_path / f"s{i}",
             progress=False,
         )
+        returns.append(float(list(csv.DictReader(open(tmp_path / f"s{i}" / "metrics.csv")))[-1]["mean_return"]))
         mine = agent.seed_params(both.train_state.params, 2)[i]
         for a, b in zip(jax.tree.leaves(mine), jax.tree.leaves(one.train_state.params), strict=True):
             np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-4, atol=1e-6)
     a0, a1 = (jax.tree.leaves(p)[0] for p in agent.seed_params(both.train_state.params, 2))
     assert not np.allclose(a0, a1)
+    # The CSV's spread over seeds: the return's from the two separate runs, the running evaluation's from
+    # the evaluator scoring each seed of the saved run on the running evaluation's episodes.
+    (row,) = list(csv.DictReader(open(tmp_path / "both" / "metrics.csv")))
+    np.testing.assert_allclose(float(row["mean_return"]), np.mean(returns), rtol=1e-4)
+    np.testing.assert_allclose(float(row["mean_return_se"]), abs(returns[0] - returns[1]) / 2, rtol=1e-3, atol=1e-6)
+    argv = ["--checkpoint", str(tmp_path / "both"), "--episodes", "4", "--seed", str(evaluate.DEFAULT_SEED + 1)]
+    res = evaluate.main(argv + ["--no-figures", "--out", str(tmp_path / "r.json"), "--quiet"])
+    seeds = [r["E_source"]["mean"] for r in res["runs"]]
+    assert [r["policy"] for r in res["runs"]] == ["agent_seed3", "agent_seed4"]
+    np.testing.assert_allclose(float(row["eval_E_source"]), np.mean(seeds), rtol=1e-5)
+    np.testing.assert_allclose(float(row["eval_E_source_se"]), abs(seeds[0] - seeds[1]) / 2, rtol=1e-4, atol=1e-6)
     # The final evaluation of the two seeds: each seed against Greedy on the same episodes, then over seeds.
     cfg = train.load_config(None, sets + ["seeds=2"])
     s = evaluate.score_run(cfg, agent.host_params(both.train_state.params), tmp_path / "both", 6, progress=False)
