@@ -299,11 +299,13 @@ def test_robustness_cli_strength_zero_is_the_matched_evaluation(tmp_path, capsys
     (tmp_path / "env.yaml").write_text(yaml.safe_dump(env_yaml))
     out = tmp_path / "rob"
     robustness.main(["--policy", "greedy", "random", "--episodes", "4", "--axes", "noise", "wind_direction",
-                     "--strengths", "noise=0.2", "wind_direction=45", "--config", str(tmp_path / "env.yaml"),
+                     "--strengths", "noise=0.2", "wind_direction=0", "--config", str(tmp_path / "env.yaml"),
                      "--out", str(out), "--quiet"])  # fmt: skip
     payload = json.loads((out / "robustness.json").read_text())
     rows = {(r["axis"], r["strength"], r["policy"]): r for r in payload["rows"]}
-    worlds = {("noise", 0.0), ("noise", 0.2), ("wind_direction", 0.0), ("wind_direction", 45.0)}
+    # Two worlds (the matched one, shared by both axes at strength 0, and noise 0.2): each policy's rollout
+    # compiles per world, so a third would add two compiles and check nothing more.
+    worlds = {("noise", 0.0), ("noise", 0.2), ("wind_direction", 0.0)}
     assert set(rows) == {(*w, p) for w in worlds for p in ("greedy", "random")}
     for w in worlds:  # random against Greedy in the same world, episode by episode
         g, r = rows[(*w, "greedy")], rows[(*w, "random")]
