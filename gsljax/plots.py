@@ -136,7 +136,11 @@ def _read_metrics(metrics_csv: str | Path) -> dict[str, np.ndarray]:
 
 
 def convergence(
-    runs: dict[str, str | Path], path: str | Path, reference: dict | None = None, finals: dict | None = None
+    runs: dict[str, str | Path],
+    path: str | Path,
+    reference: dict | None = None,
+    finals: dict | None = None,
+    running: dict[str, dict] | None = None,
 ) -> dict:
     """The paper's Fig. 5 for several runs: mean training-episode return and the running ``E_source`` (the
     trainer's held-out evaluation every ``eval_every`` chunks; the mean over seeds for ``--seeds`` runs)
@@ -146,10 +150,14 @@ def convergence(
     Args:
         runs: label -> path of a run's ``metrics.csv``.
         path: output image path.
-        reference: an ``eval.json`` summary whose Greedy ``E_source`` is drawn as a line.
+        reference: an ``eval.json`` summary whose Greedy ``E_source`` is drawn beside the final scores (the
+            final evaluation's episodes; the running curves' are others, not comparable in level).
         finals: label -> that run's ``eval.json`` summary: its final score (the trainer's final evaluation,
             1000 episodes of evaluation seed 0 by default) drawn at the run's last step with ± its standard
             error (over seeds for a ``--seeds`` run, over episodes for one seed).
+        running: legend text -> Greedy's ``E_source`` ``{"mean", "se"}`` on the running evaluation's episodes
+            (:func:`gsljax.evaluate.running_greedy`), each drawn as a dashed line across the running curves:
+            the level they compare with.
 
     Returns:
         label -> what was drawn: ``steps``/``return``/``return_se`` and ``eval_steps``/``E_source``/
@@ -182,12 +190,23 @@ def convergence(
             d["final"] = (float(d["steps"][-1]), agent["mean"], agent["se"])
             se = agent["se"] if np.isfinite(agent["se"]) else 0.0
             axes[1].errorbar(d["final"][0], agent["mean"], yerr=se, fmt="s", ms=6, capsize=4, color=line.get_color())
+    for (text, g), style in zip((running or {}).items(), ("--", "-.", ":"), strict=False):
+        # No band: the agents' running curves are on the same episodes, so their gap to this line is known far
+        # better than this line's own standard error over episodes (given in the legend) says.
+        axes[1].axhline(g["mean"], ls=style, color="0.3", lw=1, label=f"{text}: {g['mean']:.2f} ± {g['se']:.2f}")
+    # Greedy's final score sits beside the final squares, not as a line across the running curves: those are
+    # the running evaluation's few episodes (another seed), whose level differs from the final evaluation's
+    # by more than the agents do (e.g. ~28 against ~25 for Agent B at 20 M steps).
     if reference and "greedy" in reference:  # (Random's, ~2.5x higher, would flatten the curves)
-        axes[1].axhline(reference["greedy"]["E_source"]["mean"], ls="--", color="k", label="Greedy")
+        g = reference["greedy"]["E_source"]
+        x = 1.02 * max(float(d["steps"][-1]) for d in drawn.values())
+        axes[1].errorbar(
+            x, g["mean"], yerr=g.get("se", 0.0), fmt="D", ms=5, capsize=4, color="k", label="Greedy, final evaluation"
+        )
     axes[0].set_title("mean episode return (training episodes)")
-    title = "running E_source (held-out episodes; lower is better)"
-    if any(d["final"] is not None for d in drawn.values()):
-        title += "\nsquares: final evaluation ± SE (over seeds for a --seeds run)"
+    title = "running E_source (the running evaluation's episodes; lower is better)"
+    if reference or any(d["final"] is not None for d in drawn.values()):
+        title += "\nat the end: the final evaluation (1000 other episodes) ± SE (over seeds)"
     axes[1].set_title(title, fontsize=9)
     for ax in axes:
         ax.set_xlabel("env steps (per seed)")
@@ -310,7 +329,7 @@ def main(argv=None) -> None:
         "--convergence",
         action="store_true",
         help="learning curves from each run's metrics.csv, each finished run's final score from its eval.json "
-        "(Greedy's line from the first run's)",
+        "(Greedy's beside them from the first run's), and Greedy scored on the running evaluation's episodes",
     )
     args = ap.parse_args(argv)
     dirs = {}
@@ -329,12 +348,41 @@ def main(argv=None) -> None:
             evals = {label: d / "eval.json" for label, d in dirs.items()}
             finals = {label: json.loads(p.read_text()) for label, p in evals.items() if p.exists()}
             reference = finals.get(next(iter(dirs)))  # Greedy's line from the first run's final evaluation
-            convergence({label: d / "metrics.csv" for label, d in dirs.items()}, args.out, reference, finals)
+            running = _running_references(dirs)
+            convergence({label: d / "metrics.csv" for label, d in dirs.items()}, args.out, reference, finals, running)
         else:
             compare_runs({label: json.loads((d / "eval.json").read_text()) for label, d in dirs.items()}, args.out)
     except ValueError as err:
         ap.error(str(err))
     print(f"wrote {args.out}")
+
+
+def _running_references(dirs: dict[str, Path]) -> dict[str, dict]:
+    """Greedy on each distinct set of running-evaluation episodes among the runs (same environment but for
+    the observation, same ``eval_episodes``): legend text -> its ``E_source``. Runs without a saved config or
+    without a running evaluation get none."""
+    import dataclasses
+
+    from gsljax import agent, evaluate
+
+    groups: dict[tuple, list[str]] = {}
+    configs = {}
+    for label, d in dirs.items():
+        if not (d / "config.yaml").exists():
+            continue
+        cfg = agent.load_config(d)
+        if cfg.eval_episodes:
+            key = (dataclasses.replace(cfg.env, observation="compact", reward="model_free"), cfg.eval_episodes)
+            groups.setdefault(key, []).append(label)
+            configs[key] = cfg
+    out = {}
+    for key, labels in groups.items():
+        cfg = configs[key]
+        print(f"scoring Greedy on the running evaluation's {cfg.eval_episodes} episodes of {', '.join(labels)}")
+        g = evaluate.running_greedy(cfg.env, cfg.eval_episodes)["E_source"]
+        whose = "" if len(groups) == 1 else f" of {', '.join(labels)}"
+        out[f"Greedy, running-evaluation episodes{whose} ({cfg.eval_episodes})"] = g
+    return out
 
 
 if __name__ == "__main__":

@@ -154,7 +154,7 @@ def run(
                     env,
                     agent.policy(config),
                     config.eval_episodes,
-                    seed=evaluate.DEFAULT_SEED + 1,
+                    seed=evaluate.RUNNING_SEED,
                     progress=False,
                     policy_params=params,
                 )

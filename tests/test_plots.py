@@ -108,3 +108,38 @@ def test_convergence_draws_seed_bands_and_final_scores(tmp_path):
     assert drawn["B"]["final"] is None and np.isnan(drawn["B"]["E_source_se"]).all()
     old = plots._read_metrics("tests/data/run_2026_12_15/metrics.csv")  # logged before the SE columns
     assert np.isnan(old["eval_E_source_se"]).all() and np.isfinite(old["mean_return"]).all()
+
+
+def test_convergence_greedy_on_the_running_episodes(tmp_path):
+    """The running curves' reference: Greedy scored on the trainer's running-evaluation episodes, equal to the
+    evaluator's Greedy on those episodes (``--seed RUNNING_SEED --episodes eval_episodes``) and not to the final
+    evaluation's; runs that differ only in the observation share it (Greedy reads the model, not the
+    observation); a run without a config.yaml or without a running evaluation adds none."""
+    import dataclasses
+
+    import yaml
+
+    from gsljax import config as config_lib
+    from gsljax import evaluate, train
+    from tests.conftest import TINY
+
+    cfg = train.load_config(None, TINY + ["eval_episodes=4"])
+    runs = {}
+    for label, obs, n in (("A", "compact", 4), ("B", "compact_model", 4), ("Z", "compact", 0)):
+        runs[label] = tmp_path / label
+        _metrics(runs[label])
+        c = dataclasses.replace(cfg, eval_episodes=n, env=dataclasses.replace(cfg.env, observation=obs))
+        (runs[label] / "config.yaml").write_text(yaml.safe_dump(config_lib.to_dict(c), sort_keys=False))
+    runs["C"] = tmp_path / "c"
+    _metrics(runs["C"])
+    ((text, g),) = plots._running_references(runs).items()
+    assert text == "Greedy, running-evaluation episodes (4)"
+    (tmp_path / "env.yaml").write_text(yaml.safe_dump({"env": config_lib.to_dict(cfg.env)}))
+    argv = ["--policy", "greedy", "--episodes", "4", "--config", str(tmp_path / "env.yaml"), "--no-figures", "--quiet"]
+    on = evaluate.main(argv + ["--seed", str(evaluate.RUNNING_SEED), "--out", str(tmp_path / "g.json")])
+    np.testing.assert_allclose([g["mean"], g["se"]], [on["E_source"]["mean"], on["E_source"]["se"]], rtol=1e-6)
+    off = evaluate.main(argv + ["--seed", str(evaluate.DEFAULT_SEED), "--out", str(tmp_path / "f.json")])
+    assert off["E_source"]["mean"] != g["mean"]  # the final evaluation's episodes are others
+    out = tmp_path / "fig5.png"
+    plots.main(["--convergence", *(f"--run={k}={d}" for k, d in runs.items()), "--out", str(out)])
+    assert out.stat().st_size > 10_000
