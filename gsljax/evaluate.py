@@ -32,30 +32,17 @@ from gsljax.env import EnvConfig
 from gsljax.scoring import (  # noqa: F401  (the public names of the evaluator, re-exported)
     DEFAULT_SEED,
     EVAL_STREAM,
+    RUNNING_SEED,
     _ignore_params,
     episode_keys,
     make_rollout,
     reference,
     rollout,
+    running_greedy,
     scoring_env,
     summarise,
     versus,
 )
-
-RUNNING_SEED = DEFAULT_SEED + 1  # the trainer's running evaluation: episodes disjoint from the final one's
-
-
-def running_greedy(env_config: EnvConfig, episodes: int) -> dict:
-    """Greedy on the trainer's running-evaluation episodes (``episodes`` of :data:`RUNNING_SEED` in
-    ``env_config``): ``{"E_source": {mean, se}, "E_con": {mean, se}}``, the level a run's running
-    ``E_source`` (``metrics.csv``) compares with. Those few episodes are not the final evaluation's 1000,
-    and their level differs by more than the agents do (64 of the 14 × 14 Table 1 episodes: Greedy 33.85 ±
-    1.84 against 30.97 ± 0.40 on the 1000). Greedy reads the model's state, never the observation, and the
-    state does not depend on it: scored with the cheapest observation, one program for every run."""
-    env = scoring_env(dataclasses.replace(env_config, observation="compact"))
-    roll = rollout(env, policies.make("greedy", env.config), episodes, RUNNING_SEED, progress=False)
-    res = summarise("greedy", roll, env.config.t_max, RUNNING_SEED, env.config)
-    return {k: res[k] for k in ("E_source", "E_con")}
 
 
 def load_env_config(path: str | None = None, grid: int | None = None, overrides=()) -> EnvConfig:

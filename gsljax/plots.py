@@ -156,7 +156,7 @@ def convergence(
             1000 episodes of evaluation seed 0 by default) drawn at the run's last step with ± its standard
             error (over seeds for a ``--seeds`` run, over episodes for one seed).
         running: legend text -> Greedy's ``E_source`` ``{"mean", "se"}`` on the running evaluation's episodes
-            (:func:`gsljax.evaluate.running_greedy`), each drawn as a dashed line across the running curves:
+            (:func:`gsljax.scoring.running_greedy`), each drawn as a dashed line across the running curves:
             the level they compare with.
 
     Returns:
@@ -363,7 +363,7 @@ def _running_references(dirs: dict[str, Path]) -> dict[str, dict]:
     without a running evaluation get none."""
     import dataclasses
 
-    from gsljax import agent, evaluate
+    from gsljax import agent, scoring
 
     groups: dict[tuple, list[str]] = {}
     configs = {}
@@ -379,7 +379,7 @@ def _running_references(dirs: dict[str, Path]) -> dict[str, dict]:
     for key, labels in groups.items():
         cfg = configs[key]
         print(f"scoring Greedy on the running evaluation's {cfg.eval_episodes} episodes of {', '.join(labels)}")
-        g = evaluate.running_greedy(cfg.env, cfg.eval_episodes)["E_source"]
+        g = scoring.running_greedy(cfg.env, cfg.eval_episodes)["E_source"]
         whose = "" if len(groups) == 1 else f" of {', '.join(labels)}"
         out[f"Greedy, running-evaluation episodes{whose} ({cfg.eval_episodes})"] = g
     return out

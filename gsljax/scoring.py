@@ -20,12 +20,13 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from gsljax import cache, devices, metrics
+from gsljax import cache, devices, metrics, policies
 from gsljax import config as config_lib
 from gsljax.env import EnvConfig, EnvParams, GasSourceEnv
 
 EVAL_STREAM = 0x0E7A1  # fold_in tag of the evaluation episodes
 DEFAULT_SEED = 0
+RUNNING_SEED = DEFAULT_SEED + 1  # the trainer's running evaluation: episodes disjoint from the final one's
 
 
 def episode_keys(seed: int) -> jax.Array:
@@ -292,6 +293,19 @@ def summarise(name: str, roll: dict, t_max: int, seed: int, config: EnvConfig, *
     result.update(extra)
     result["config"] = config_lib.to_dict(config)
     return result
+
+
+def running_greedy(env_config: EnvConfig, episodes: int) -> dict:
+    """Greedy on the trainer's running-evaluation episodes (``episodes`` of :data:`RUNNING_SEED` in
+    ``env_config``): ``{"E_source": {mean, se}, "E_con": {mean, se}}``, the level a run's running
+    ``E_source`` (``metrics.csv``) compares with. Those few episodes are not the final evaluation's 1000,
+    and their level differs by more than the agents do (64 of the 14 × 14 Table 1 episodes: Greedy 33.85 ±
+    1.84 against 30.97 ± 0.40 on the 1000). Greedy reads the model's state, never the observation, and the
+    state does not depend on it: scored with the cheapest observation, one program for every run."""
+    env = scoring_env(dataclasses.replace(env_config, observation="compact"))
+    roll = rollout(env, policies.make("greedy", env.config), episodes, RUNNING_SEED, progress=False)
+    res = summarise("greedy", roll, env.config.t_max, RUNNING_SEED, env.config)
+    return {k: res[k] for k in ("E_source", "E_con")}
 
 
 def reference(names, requested: str | None = None) -> str | None:
