@@ -361,27 +361,20 @@ def _running_references(dirs: dict[str, Path]) -> dict[str, dict]:
     """Greedy on each distinct set of running-evaluation episodes among the runs (same environment but for
     the observation, same ``eval_episodes``): legend text -> its ``E_source``. Runs without a saved config or
     without a running evaluation get none."""
-    import dataclasses
-
     from gsljax import agent, scoring
 
-    groups: dict[tuple, list[str]] = {}
-    configs = {}
+    groups: dict[tuple, list[str]] = {}  # (Greedy's env config, eval_episodes) -> labels
     for label, d in dirs.items():
         if not (d / "config.yaml").exists():
             continue
         cfg = agent.load_config(d)
         if cfg.eval_episodes:
-            key = (dataclasses.replace(cfg.env, observation="compact", reward="model_free"), cfg.eval_episodes)
-            groups.setdefault(key, []).append(label)
-            configs[key] = cfg
+            groups.setdefault((scoring.greedy_config(cfg.env), cfg.eval_episodes), []).append(label)
     out = {}
-    for key, labels in groups.items():
-        cfg = configs[key]
-        print(f"scoring Greedy on the running evaluation's {cfg.eval_episodes} episodes of {', '.join(labels)}")
-        g = scoring.running_greedy(cfg.env, cfg.eval_episodes)["E_source"]
+    for (env_config, n), labels in groups.items():
+        print(f"scoring Greedy on the running evaluation's {n} episodes of {', '.join(labels)}")
         whose = "" if len(groups) == 1 else f" of {', '.join(labels)}"
-        out[f"Greedy, running-evaluation episodes{whose} ({cfg.eval_episodes})"] = g
+        out[f"Greedy, running-evaluation episodes{whose} ({n})"] = scoring.running_greedy(env_config, n)["E_source"]
     return out
 
 

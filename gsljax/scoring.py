@@ -295,14 +295,20 @@ def summarise(name: str, roll: dict, t_max: int, seed: int, config: EnvConfig, *
     return result
 
 
+def greedy_config(env_config: EnvConfig) -> EnvConfig:
+    """The config Greedy is scored in: the cheapest observation and reward. Greedy reads the model's state,
+    never the observation, and the state depends on neither: runs that differ only in them share its scores
+    and one program."""
+    return dataclasses.replace(env_config, observation="compact", reward="model_free")
+
+
 def running_greedy(env_config: EnvConfig, episodes: int) -> dict:
     """Greedy on the trainer's running-evaluation episodes (``episodes`` of :data:`RUNNING_SEED` in
     ``env_config``): ``{"E_source": {mean, se}, "E_con": {mean, se}}``, the level a run's running
     ``E_source`` (``metrics.csv``) compares with. Those few episodes are not the final evaluation's 1000,
     and their level differs by more than the agents do (64 of the 14 × 14 Table 1 episodes: Greedy 33.85 ±
-    1.84 against 30.97 ± 0.40 on the 1000). Greedy reads the model's state, never the observation, and the
-    state does not depend on it: scored with the cheapest observation, one program for every run."""
-    env = scoring_env(dataclasses.replace(env_config, observation="compact"))
+    1.84 against 30.97 ± 0.40 on the 1000). Scored in :func:`greedy_config`."""
+    env = scoring_env(greedy_config(env_config))
     roll = rollout(env, policies.make("greedy", env.config), episodes, RUNNING_SEED, progress=False)
     res = summarise("greedy", roll, env.config.t_max, RUNNING_SEED, env.config)
     return {k: res[k] for k in ("E_source", "E_con")}
