@@ -86,3 +86,40 @@ def dense_posterior(a, gamma, counts, sums, tau_s: float, tau_m: float):
     u_mean = ratio * (a @ mu)
     u_var = gamma / (1 + tau_s * gamma) + ratio**2 * np.einsum("ij,jk,ik->i", a, sig, a)
     return sig, mu, u_mean, u_var
+
+
+def banded_posterior(a, gamma, counts, sums, tau_s: float, tau_m: float, ny: int):
+    """The same posterior as :func:`dense_posterior` by the banded form (docs/model.md §5b) with LAPACK: the
+    careful SciPy yardstick of one SBL iteration. ``a`` is a ``scipy.sparse`` CSR ``(C, C)`` operator. ``Q``
+    is factorised in band storage (``dpbtrf``, half-bandwidth ``2·ny``; ``μ_f`` by ``dpbtrs``); ``Σ_f`` is
+    the factor's dense inverse (``dpotri``, level-3 BLAS: faster here than ``C`` banded solves, 2–3 ms, or a
+    selected inversion in Python), of which only the lower triangle is formed, and ``diag(A Σ_f Aᵀ) =
+    2·rowsum(A ∘ (A Σ_low)) − (A∘A) diag(Σ_f)``. Returns ``(Σ_f lower triangle, μ_f, E[u], Var(u))``."""
+    from scipy.linalg import lapack
+
+    c = a.shape[0]
+    k = 2 * ny
+    d = gamma + 1.0 / tau_s
+    q = (a.T @ a.multiply((1.0 / d)[:, None])).toarray()
+    q[np.diag_indices(c)] += tau_m * counts
+    band = np.zeros((k + 1, c))  # LAPACK's lower band storage: band[j, i] = Q[i + j, i]
+    for j in range(k + 1):
+        band[j, : c - j] = np.diagonal(q, -j)
+    chol, info = lapack.dpbtrf(band, lower=1)
+    if info != 0:
+        raise np.linalg.LinAlgError(f"dpbtrf: info {info}")
+    mu = lapack.dpbtrs(chol, tau_m * sums, lower=1)[0]
+    low = np.zeros((c, c))
+    for j in range(k + 1):
+        i = np.arange(c - j)
+        low[i + j, i] = chol[j, : c - j]
+    sig_low, info = lapack.dpotri(low, lower=1)  # lower triangle of Q⁻¹ (the upper one stays 0)
+    if info != 0:
+        raise np.linalg.LinAlgError(f"dpotri: info {info}")
+    h = np.diagonal(sig_low)
+    ad = a.toarray()
+    asa = 2 * np.einsum("ij,ij->i", ad, a @ sig_low) - (ad * ad) @ h
+    ratio = gamma / d
+    u_mean = ratio * (a @ mu)
+    u_var = gamma / (1 + tau_s * gamma) + ratio**2 * asa
+    return sig_low, mu, u_mean, u_var

@@ -1,14 +1,24 @@
-"""SBL inverse-model throughput: one-shot iterations and incremental updates vs the dense NumPy joint solve."""
+"""SBL inverse-model throughput: one-shot iterations and incremental updates, beside two NumPy/SciPy
+baselines in the same run: the dense joint solve of docs/model.md §5a (the tests' oracle) and the careful
+banded-LAPACK iteration of §5b (``_common.banded_posterior``), with, for the incremental route, the same
+schedule in SciPy (dense ``Σ_f`` downdated by Sherman–Morrison, a banded iteration on every γ refresh)."""
 
-import argparse
-import sys
+import os
+
+# The baselines work on one 196 × 196 matrix at a time, where OpenBLAS's threads only contend with XLA's
+# (measured beside a training run: 327 ms per banded iteration with its default threads, 2.1 ms with one).
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+
+import argparse  # noqa: E402
+import sys  # noqa: E402
 
 import jax
 import jax.numpy as jnp
 import numpy as np
+import scipy.sparse
 
-from _common import machine, report, time_jax, time_py
-from gsljax import inverse, scenario
+from _common import banded_posterior, machine, report, time_jax, time_py
+from gsljax import forward, inverse, scenario
 
 sys.path.insert(0, str(__import__("pathlib").Path(__file__).resolve().parents[1]))
 from tests.helpers import dense_posterior  # noqa: E402  (the §5a oracle doubles as the baseline)
@@ -47,7 +57,24 @@ def main():
         1 / per_iter,
         1 / base,
         "scen-iter/s",
-        f"{per_iter * 1e6:.0f} us/scenario/iteration; compile {comp:.1f}s",
+        f"{per_iter * 1e6:.0f} us/scenario/iteration; compile {comp:.1f}s; baseline = one dense joint solve",
+    )
+    ops = [_operator(wn[i], shape) for i in range(min(b, 256))]  # A depends on the wind only: not timed
+    sums = [np.bincount(cn[i, :, 0] * n + cn[i, :, 1], vn[i], n * n) for i in range(len(ops))]
+    counts = [np.bincount(cn[i, :, 0] * n + cn[i, :, 1], None, n * n).astype(float) for i in range(len(ops))]
+    g0 = np.full(n * n, cfg.gamma0)
+
+    def banded(i):
+        j = i % len(ops)
+        banded_posterior(ops[j], g0, counts[j], sums[j], cfg.tau_s, cfg.tau_m, n)
+
+    base_band = time_py(banded, b)
+    report(
+        f"inverse one-shot {n}x{n} batch {b} (per iter)",
+        1 / per_iter,
+        1 / base_band,
+        "scen-iter/s",
+        f"baseline = one banded-LAPACK iteration ({base_band * 1e3:.2f} ms)",
     )
 
     # INCREMENTAL: one update() = a new measurement, the Gaussian posterior, γ every prior_every calls.
@@ -71,6 +98,57 @@ def main():
         "updates/s",
         f"{per_upd * 1e6:.0f} us/scenario/update; baseline = one dense joint solve",
     )
+    k = 10
+
+    def scipy_updates(i):
+        j = i % len(ops)
+        sm_updates(ops[j], cn[j, :k], vn[j, :k], g0, cfg, n)
+
+    base_sm = time_py(scipy_updates, b // 8) / k
+    report(
+        f"inverse incremental {n}x{n} batch {b} (per update)",
+        1 / per_upd,
+        1 / base_sm,
+        "updates/s",
+        f"baseline = the same schedule in SciPy ({base_sm * 1e6:.0f} us per update)",
+    )
+
+
+def _operator(wind, shape):
+    rows, cols, vals = forward.operator_coo(wind, shape)
+    c = shape[0] * shape[1]
+    return scipy.sparse.csr_matrix((np.asarray(vals), (np.asarray(rows), np.asarray(cols))), shape=(c, c))
+
+
+def sm_updates(a, cells, values, gamma, cfg, ny):
+    """The incremental route of docs/model.md §5d in NumPy/SciPy, measurement by measurement from the
+    prior: the first measurement and the one after each γ refresh factorise (``banded_posterior``), the
+    others downdate a dense ``Σ_f`` (Sherman–Morrison, ``O(C²)``) and ``diag(A Σ_f Aᵀ)``. Returns the last
+    ``(μ_f, h)``."""
+    c = a.shape[0]
+    counts, sums = np.zeros(c), np.zeros(c)
+    tau_s, tau_m = cfg.tau_s, cfg.tau_m
+    stale, sig = True, None
+    for t, ((x, y), o) in enumerate(zip(cells, values, strict=True)):
+        cell = x * ny + y
+        counts[cell] += 1
+        sums[cell] += o
+        if stale:
+            low, mu, u_mean, u_var = banded_posterior(a, gamma, counts, sums, tau_s, tau_m, ny)
+            sig = low + np.tril(low, -1).T
+            stale = False
+        else:
+            w = sig[:, cell].copy()
+            beta = tau_m / (1 + tau_m * w[cell])
+            mu += beta * (o - mu[cell]) * w
+            sig -= beta * np.outer(w, w)
+            ratio = gamma / (gamma + 1 / tau_s)
+            u_mean = ratio * (a @ mu)
+            u_var -= ratio**2 * beta * (a @ w) ** 2
+        if (t + 1) % cfg.prior_every == 0:
+            gamma = u_mean**2 + u_var
+            stale = True
+    return mu, np.diagonal(sig)
 
 
 if __name__ == "__main__":
