@@ -38,8 +38,73 @@ def cost(fn, *args) -> tuple[float, float]:
     return float(ca.get("flops", float("nan"))), float(ca.get("bytes accessed", float("nan")))
 
 
+_ELEMENTWISE = {
+    "add", "sub", "mul", "div", "max", "min", "neg", "abs", "sign", "sqrt", "rsqrt", "exp", "exp2", "log",
+    "log1p", "expm1", "pow", "integer_pow", "square", "tanh", "logistic", "erf", "erf_inv", "atan2", "sin",
+    "cos", "rem", "floor", "ceil", "round",
+}  # fmt: skip
+
+
+def loop_flops(fn, *args) -> tuple[float, bool]:
+    """Flops of ``fn(*args)`` counted on its jaxpr with every loop's trip count: ``2·M·N·K`` per matrix
+    product (batch dimensions included), one per output element of an arithmetic primitive, the input size
+    of a reduction; a ``scan`` body times its length, a ``cond`` its dearest branch. XLA's cost analysis
+    counts a loop body once (a 14-step scan of 14 × 14 products: 5.5 kflop, against 76.8 kflop unrolled),
+    which undercounts every part built on ``lax.scan``. A ``while_loop``'s trip count depends on the data
+    (``batching.where_apply``'s chunks): its body is counted once and the second value is ``False`` (then
+    the count is a lower bound)."""
+    import math
+
+    def walk(jaxpr) -> tuple[float, bool]:
+        total, exact = 0.0, True
+        for eqn in jaxpr.eqns:
+            name = eqn.primitive.name
+            if name == "dot_general":
+                (lc, _), _ = eqn.params["dimension_numbers"]
+                k = math.prod(eqn.invars[0].aval.shape[i] for i in lc)
+                total += 2.0 * math.prod(eqn.outvars[0].aval.shape) * k
+                continue
+            if name in _ELEMENTWISE:
+                total += math.prod(eqn.outvars[0].aval.shape)
+                continue
+            if name.startswith("reduce_") or name in ("argmax", "argmin", "cumsum", "cumprod", "cummax"):
+                total += math.prod(eqn.invars[0].aval.shape)
+                continue
+            subs = []
+            for value in eqn.params.values():
+                for v in value if isinstance(value, tuple | list) else (value,):
+                    inner = getattr(v, "jaxpr", v)  # ClosedJaxpr -> Jaxpr
+                    if hasattr(inner, "eqns"):
+                        subs.append(walk(inner))
+            if not subs:
+                continue
+            if name == "cond":
+                total += max(f for f, _ in subs)
+                exact &= all(e for _, e in subs)
+            elif name == "scan":
+                total += eqn.params["length"] * sum(f for f, _ in subs)
+                exact &= all(e for _, e in subs)
+            elif name == "while":
+                total += sum(f for f, _ in subs)
+                exact = False
+            else:
+                total += sum(f for f, _ in subs)
+                exact &= all(e for _, e in subs)
+        return total, exact
+
+    return walk(jax.make_jaxpr(fn)(*args).jaxpr)
+
+
 def part(rows, name, fn, args, per, repeats=5, note=""):
-    """Times ``fn(*args)`` jitted and records it per ``per`` items."""
+    """Times ``fn(*args)`` jitted and records it per ``per`` items: XLA's flops and bytes, the flops with
+    the loops' trip counts (:func:`loop_flops`; ``≥`` where a ``while_loop`` leaves it a lower bound) and the
+    GFLOP/s from those. With ``FLOPS_ONLY`` nothing is compiled or timed (the counts need only the jaxpr)."""
+    lflops, exact = loop_flops(fn, *args)
+    bound = "" if exact else "≥"
+    if FLOPS_ONLY:
+        rows.append({"part": name, "loop_kflop_per_item": lflops / per / 1e3, "loop_count_exact": exact})
+        print(f"{name:<46} {bound}{lflops / per / 1e3:9.1f} kflop (loops' trip counts)", flush=True)
+        return
     f = jax.jit(fn)
     comp, t = time_jax(f, *args, repeats=repeats)
     flops, nbytes = cost(fn, *args)
@@ -50,16 +115,23 @@ def part(rows, name, fn, args, per, repeats=5, note=""):
             "kflop_per_item": flops / per / 1e3,
             "kbyte_per_item": nbytes / per / 1e3,
             "gflop_s": flops / t / 1e9,
+            "loop_kflop_per_item": lflops / per / 1e3,
+            "loop_count_exact": exact,
+            "loop_gflop_s": lflops / t / 1e9,
             "compile_s": comp,
             "note": note,
         }
     )
     r = rows[-1]
     print(
-        f"{name:<46} {r['us_per_item']:9.2f} µs   {r['kflop_per_item']:9.1f} kflop   {r['kbyte_per_item']:8.1f} kB"
-        f"   {r['gflop_s']:6.2f} GFLOP/s   {note}",
+        f"{name:<46} {r['us_per_item']:9.2f} µs   {r['kflop_per_item']:9.1f} kflop (XLA)   "
+        f"{bound}{r['loop_kflop_per_item']:9.1f} kflop (loops)   {r['kbyte_per_item']:8.1f} kB"
+        f"   {bound}{r['loop_gflop_s']:6.2f} GFLOP/s   {note}",
         flush=True,
     )
+
+
+FLOPS_ONLY = False
 
 
 def batch_state(env, batch, steps=37, seed=0):
@@ -143,6 +215,8 @@ def train_parts(rows, overrides=()):
     pol = agent.policy(cfg)
     host = agent.host_params(params)
     for episodes, label in ((cfg.eval_episodes, "running evaluation of a chunk"), (1000, "final scoring, one policy")):
+        if FLOPS_ONLY:
+            break
         evaluate.rollout(env, pol, episodes, progress=False, policy_params=host)  # compile
         t0 = time.perf_counter()
         evaluate.rollout(env, pol, episodes, progress=False, policy_params=host)
@@ -194,7 +268,10 @@ def main():
     ap.add_argument("--no-train", action="store_true", help="skip the training update's parts")
     ap.add_argument("--xla", action="store_true", help="also the whole step under XLA CPU options (subprocesses)")
     ap.add_argument("--json", help="write the rows here")
+    ap.add_argument("--flops-only", action="store_true", help="only count each part's flops (no compile or timing)")
     args = ap.parse_args()
+    global FLOPS_ONLY
+    FLOPS_ONLY = args.flops_only
     print("machine:", machine())
     rows = []
     env_parts(rows, EnvConfig(observation=args.observation), args.batch)

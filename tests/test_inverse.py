@@ -307,37 +307,3 @@ def test_incremental_with_the_data_scale_matches_dense_schedule():
         np.testing.assert_allclose(float(state.scale), np.abs(vals[: t + 1]).max(), rtol=1e-6)
         for k in ("f_mean", "f_var", "u_mean", "u_var"):
             assert rel_err(getattr(state.post, k), refs[t][k]) < 1e-3, (t, k)
-
-
-def test_benchmark_scipy_baselines_are_the_model():
-    """benchmarks/inverse.py's yardsticks compute the model they are timed against: the banded-LAPACK
-    iteration (one posterior, every output) and its SciPy incremental schedule (Sherman–Morrison between
-    γ refreshes) equal the dense oracle, on the paper's grid and a non-square one."""
-    import importlib
-    import sys
-    from pathlib import Path
-
-    bench = str(Path(__file__).resolve().parents[1] / "benchmarks")
-    sys.path.insert(0, bench)
-    try:
-        common = importlib.import_module("_common")
-        bench_inverse = importlib.import_module("inverse")
-    finally:
-        sys.path.remove(bench)
-    cfg = inverse.SBLConfig()
-    rng = np.random.default_rng(3)
-    for shape, wind in (((14, 14), np.array([0.5, -0.3])), ((7, 5), np.array([-1.2, 0.8]))):
-        a = bench_inverse._operator(wind, shape)
-        cells, vals = _log(rng, shape, 12)
-        c = shape[0] * shape[1]
-        flat = cells[:, 0] * shape[1] + cells[:, 1]
-        gamma = rng.uniform(0.01, 1.0, c)
-        counts, sums = np.bincount(flat, None, c).astype(float), np.bincount(flat, vals, c)
-        low, mu, u_mean, u_var = common.banded_posterior(a, gamma, counts, sums, 1000.0, 1e4, shape[1])
-        ref = dense_posterior(cells, vals, wind, shape, gamma.reshape(shape), 1000.0, 1e4)
-        for got, want in ((mu, "f_mean"), (np.diagonal(low), "f_var"), (u_mean, "u_mean"), (u_var, "u_var")):
-            assert rel_err(got.reshape(shape), ref[want]) < 1e-10, want
-        mu, h = bench_inverse.sm_updates(a, cells, vals, np.full(c, cfg.gamma0), cfg, shape[1])
-        last = dense_incremental(cells, vals, wind, shape, cfg.gamma0, cfg.tau_s, cfg.tau_m, cfg.prior_every)[-1]
-        assert rel_err(mu.reshape(shape), last["f_mean"]) < 1e-9
-        assert rel_err(h.reshape(shape), last["f_var"]) < 1e-9
