@@ -88,6 +88,18 @@ def dense_posterior(a, gamma, counts, sums, tau_s: float, tau_m: float):
     return sig, mu, u_mean, u_var
 
 
+def sparse_operator(wind, shape, **kwargs):
+    """The operator ``A`` of ``forward.operator_coo(wind, shape, **kwargs)`` as a ``scipy.sparse`` CSR
+    ``(C, C)`` matrix in flat order ``c = x * ny + y`` (the benchmarks' SciPy baselines)."""
+    import scipy.sparse
+
+    from gsljax import forward
+
+    rows, cols, vals = forward.operator_coo(wind, shape, **kwargs)
+    c = shape[0] * shape[1]
+    return scipy.sparse.csr_matrix((np.asarray(vals), (np.asarray(rows), np.asarray(cols))), shape=(c, c))
+
+
 def banded_posterior(a, gamma, counts, sums, tau_s: float, tau_m: float, ny: int):
     """The same posterior as :func:`dense_posterior` by the banded form (docs/model.md §5b) with LAPACK: the
     careful SciPy yardstick of one SBL iteration. ``a`` is a ``scipy.sparse`` CSR ``(C, C)`` operator. ``Q``

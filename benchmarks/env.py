@@ -13,7 +13,7 @@ from pathlib import Path
 import jax
 import numpy as np
 
-from _common import dense_posterior, machine, random_steps, report, time_jax
+from _common import dense_posterior, machine, random_steps, report, sparse_operator, time_jax
 from gsljax import devices
 from gsljax.env import REWARDS, EnvConfig, GasSourceEnv
 
@@ -37,9 +37,7 @@ class NumpyEnv:
         import ot
         from scipy.sparse.linalg import spsolve
 
-        from gsljax import forward
-
-        self.cfg, self.reward, self.rng, self.ot, self.spsolve, self.fwd = cfg, reward, rng, ot, spsolve, forward
+        self.cfg, self.reward, self.rng, self.ot, self.spsolve = cfg, reward, rng, ot, spsolve
         nx, ny = cfg.shape
         xy = np.stack(np.meshgrid(np.arange(nx), np.arange(ny), indexing="ij"), -1).reshape(-1, 2)
         self.cost = np.sqrt(((xy[:, None] - xy[None]) ** 2).sum(-1))
@@ -55,11 +53,9 @@ class NumpyEnv:
         self.u = np.zeros(nx * ny)
         self.u[(flat // (ny - 2 * b) + b) * ny + flat % (ny - 2 * b) + b] = rng.uniform(0.1, 1.0, n)
         wind = rng.uniform(-1, 1, 2)
-        rows, cols, vals = self.fwd.operator_coo(wind, cfg.shape)
-        from scipy.sparse import csr_matrix
-
-        self.a = csr_matrix((vals, (rows, cols)), shape=(nx * ny, nx * ny)).toarray()
-        self.f = self.spsolve(csr_matrix(self.a), self.u)
+        a = sparse_operator(wind, cfg.shape)
+        self.a = a.toarray()
+        self.f = self.spsolve(a, self.u)
         self.gamma = np.full(nx * ny, cfg.inverse.gamma0)
         self.counts = np.zeros(nx * ny)
         self.sums = np.zeros(nx * ny)

@@ -5,10 +5,9 @@ import argparse
 import jax
 import jax.numpy as jnp
 import numpy as np
-import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 
-from _common import machine, report, time_jax, time_py
+from _common import machine, report, sparse_operator, time_jax, time_py
 from gsljax import forward
 
 
@@ -24,8 +23,7 @@ def main():
         w = jnp.asarray(rng.uniform(-1, 1, (args.batch, 2)))
         solve = jax.jit(forward.solve)
         comp, t = time_jax(solve, u, w)
-        coo = [forward.operator_coo(np.asarray(w[i]), (n, n)) for i in range(64)]
-        mats = [sp.csr_matrix((v, (r, c)), shape=(n * n, n * n)) for r, c, v in coo]
+        mats = [sparse_operator(np.asarray(w[i]), (n, n)) for i in range(64)]
         un = np.asarray(u)
         base = time_py(lambda i, mats=mats, un=un: spla.spsolve(mats[i % 64], un[i % 64].ravel()), 200)
         report(
@@ -37,8 +35,7 @@ def main():
     comp, t = time_jax(jax.jit(forward.solve), u, jnp.array([0.5, -0.5]), repeats=3)
     from time import perf_counter
 
-    rows, cols, vals = forward.operator_coo(np.array([0.5, -0.5]), (n, n))
-    a = sp.csr_matrix((vals, (rows, cols)), shape=(n * n, n * n))
+    a = sparse_operator(np.array([0.5, -0.5]), (n, n))
     t0 = perf_counter()
     spla.spsolve(a, np.asarray(u).ravel())
     base = perf_counter() - t0

@@ -15,10 +15,9 @@ import sys  # noqa: E402
 import jax
 import jax.numpy as jnp
 import numpy as np
-import scipy.sparse
 
-from _common import banded_posterior, machine, report, time_jax, time_py
-from gsljax import forward, inverse, scenario
+from _common import banded_posterior, machine, report, sparse_operator, time_jax, time_py
+from gsljax import inverse, scenario
 
 sys.path.insert(0, str(__import__("pathlib").Path(__file__).resolve().parents[1]))
 from tests.helpers import dense_posterior  # noqa: E402  (the §5a oracle doubles as the baseline)
@@ -59,9 +58,10 @@ def main():
         "scen-iter/s",
         f"{per_iter * 1e6:.0f} us/scenario/iteration; compile {comp:.1f}s; baseline = one dense joint solve",
     )
-    ops = [_operator(wn[i], shape) for i in range(min(b, 256))]  # A depends on the wind only: not timed
-    sums = [np.bincount(cn[i, :, 0] * n + cn[i, :, 1], vn[i], n * n) for i in range(len(ops))]
-    counts = [np.bincount(cn[i, :, 0] * n + cn[i, :, 1], None, n * n).astype(float) for i in range(len(ops))]
+    ops = [sparse_operator(wn[i], shape) for i in range(min(b, 256))]  # A depends on the wind only: not timed
+    flat = cn[..., 0] * n + cn[..., 1]
+    sums = [np.bincount(flat[i], vn[i], n * n) for i in range(len(ops))]
+    counts = [np.bincount(flat[i], None, n * n).astype(float) for i in range(len(ops))]
     g0 = np.full(n * n, cfg.gamma0)
 
     def banded(i):
@@ -114,12 +114,6 @@ def main():
     )
 
 
-def _operator(wind, shape):
-    rows, cols, vals = forward.operator_coo(wind, shape)
-    c = shape[0] * shape[1]
-    return scipy.sparse.csr_matrix((np.asarray(vals), (np.asarray(rows), np.asarray(cols))), shape=(c, c))
-
-
 def sm_updates(a, cells, values, gamma, cfg, ny):
     """The incremental route of docs/model.md §5d in NumPy/SciPy, measurement by measurement from the
     prior: the first measurement and the one after each γ refresh factorise (``banded_posterior``), the
@@ -136,13 +130,13 @@ def sm_updates(a, cells, values, gamma, cfg, ny):
         if stale:
             low, mu, u_mean, u_var = banded_posterior(a, gamma, counts, sums, tau_s, tau_m, ny)
             sig = low + np.tril(low, -1).T
+            ratio = gamma / (gamma + 1 / tau_s)  # ρ = γ/d of §5b, fixed until the next refresh
             stale = False
         else:
             w = sig[:, cell].copy()
             beta = tau_m / (1 + tau_m * w[cell])
             mu += beta * (o - mu[cell]) * w
             sig -= beta * np.outer(w, w)
-            ratio = gamma / (gamma + 1 / tau_s)
             u_mean = ratio * (a @ mu)
             u_var -= ratio**2 * beta * (a @ w) ** 2
         if (t + 1) % cfg.prior_every == 0:

@@ -36,7 +36,7 @@ def test_benchmark_scipy_baselines_are_the_model():
     cfg = inverse.SBLConfig()
     rng = np.random.default_rng(3)
     for shape, wind in (((14, 14), np.array([0.5, -0.3])), ((7, 5), np.array([-1.2, 0.8]))):
-        a = bench_inverse._operator(wind, shape)
+        a = common.sparse_operator(wind, shape)
         cells, vals = _log(rng, shape, 12)
         c = shape[0] * shape[1]
         flat = cells[:, 0] * shape[1] + cells[:, 1]
