@@ -6,10 +6,12 @@
 env:
   reward: concentration        # eq. (11)
   observation: egocentric_model # 15 x 15 window on the agent: inside, O, visited, f_hat, u_hat, h
-algorithm: ppo                 # 4 epochs x 4 minibatches, clip 0.2
+algorithm: ppo                 # clip 0.2
+ppo_epochs: 2                  # 2 x 8: as many gradient steps per update as 4 x 4 (Table 1's runs), half the
+ppo_minibatches: 8             # gradient flops; the same score (0.854 vs 0.856 x Greedy, seed 0, 2026-12-19)
 lr: 3.0e-4
 normalize_advantages: true
 num_envs: 256
 num_steps: 20                  # the paper's forward steps
-total_env_steps: 5120000       # ~9 min of training here (~10 000 env-steps/s, PPO, one CPU device per core), then ~3 min of scoring
+total_env_steps: 5120000       # ~7 min of training here (~12 000-15 000 env-steps/s, one CPU device per core), then ~2 min of scoring
 updates_per_chunk: 20

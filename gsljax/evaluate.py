@@ -38,6 +38,7 @@ from gsljax.scoring import (  # noqa: F401  (the public names of the evaluator, 
     make_rollout,
     reference,
     rollout,
+    rollouts,
     running_greedy,
     scoring_env,
     summarise,
@@ -97,8 +98,9 @@ def score_run(
     runs["greedy"] = (policies.make("greedy", env.config), None)
     runs["random"] = (policies.make("random", env.config), None)
     results, summary = [], {}
-    for name, (pol, pp) in runs.items():
-        roll = rollout(env, pol, episodes, DEFAULT_SEED, progress=progress, policy_params=pp, emd=emd)
+    # One rollout program for the agent's seeds, Greedy and Random: one compile instead of one per policy.
+    rolls = rollouts(env, runs.values(), episodes, DEFAULT_SEED, progress=progress, emd=emd)
+    for name, roll in zip(runs, rolls, strict=True):
         res = summarise(name, roll, config.env.t_max, DEFAULT_SEED, config.env)
         results.append(res)
         keys = ("E_source", "E_con", "mean_episode_length", "left_grid_fraction", "nonfinite_episodes", "scores")
@@ -211,25 +213,30 @@ def main(argv=None):
     except ValueError as err:
         ap.error(str(err))
 
+    # Every policy in one rollout program on the same episodes: one compile, each policy on its own rows
+    # (the rollout it would get alone).
+    t0 = time.perf_counter()
+    got = rollouts(env, list(pols.values()), args.episodes, args.seed, progress=not args.quiet, emd=emd)
+    wall, batch = time.perf_counter() - t0, list(pols)
     results, rolls = [], {}
-    for name, (pol, pp) in pols.items():
-        t0 = time.perf_counter()
-        roll = rollout(env, pol, args.episodes, args.seed, progress=not args.quiet, policy_params=pp, emd=emd)
-        wall = time.perf_counter() - t0
+    for (name, (_, pp)), roll in zip(pols.items(), got, strict=True):
         opts = (
             options.get(name, {})
             if pp is None
             else {"checkpoint": args.checkpoint, "actions": "sampled" if args.sample_actions else "argmax"}
         )
+        extra = {"rollout_shared_with": [n for n in batch if n != name]} if len(batch) > 1 else {}
         res = summarise(
-            name, roll, cfg.t_max, args.seed, cfg, wall_time_s=wall, policy_options=opts, emd=config_lib.to_dict(emd)
-        )
+            name, roll, cfg.t_max, args.seed, cfg, wall_time_s=wall, policy_options=opts,
+            emd=config_lib.to_dict(emd), **extra,
+        )  # fmt: skip
         results.append(res)
         rolls[name] = roll
+        shared = f" for {len(batch)} policies in one rollout" if len(batch) > 1 else ""
         print(
             f"{name:>8}: E_source {res['E_source']['mean']:8.2f} ± {res['E_source']['se']:.2f}   "
             f"E_con {res['E_con']['mean']:8.2f} ± {res['E_con']['se']:.2f}   "
-            f"({args.episodes} episodes, T_max {cfg.t_max}, EMD {emd.solver}, {wall:.1f} s)"
+            f"({args.episodes} episodes, T_max {cfg.t_max}, EMD {emd.solver}, {wall:.1f} s{shared})"
         )
         if res["nonfinite_episodes"]:
             print(

@@ -101,31 +101,40 @@ def run(
     for axis, values in strengths.items():
         for s in values:
             world = truth_at(axis, s)
-            for name, (pol, pp, cfg) in pols.items():
-                key = (name, world)
-                if key not in matched:
+            # Policies scored in the same environment share one rollout program (scoring.rollouts).
+            batches: dict = {}
+            for name, (_, _, cfg) in pols.items():
+                if (name, world) not in matched:
                     env = evaluate.scoring_env(dataclasses.replace(cfg, truth=world))
-                    t0 = time.perf_counter()
-                    roll = evaluate.rollout(env, pol, episodes, seed, progress=progress, policy_params=pp)
-                    res = evaluate.summarise(name, roll, cfg.t_max, seed, env.config)
-                    matched[key] = {
+                    batches.setdefault(env, []).append(name)
+            for env, names in batches.items():
+                t0 = time.perf_counter()
+                runs = [pols[n][:2] for n in names]
+                rolls = evaluate.rollouts(env, runs, episodes, seed, progress=progress)
+                wall = time.perf_counter() - t0
+                for name, roll in zip(names, rolls, strict=True):
+                    res = evaluate.summarise(name, roll, env.config.t_max, seed, env.config)
+                    matched[name, world] = r = {
                         "E_source": res["E_source"],
                         "E_con": res["E_con"],
                         "nonfinite_episodes": res["nonfinite_episodes"],
-                        "wall_time_s": time.perf_counter() - t0,
+                        "wall_time_s": wall,
                         "episodes": res["episodes"],
                         "seed": res["seed"],
                         "scores": res["scores"],
                     }
-                    scoring.release_programs()  # a study compiles programs per world: hold none past it
-                    r = matched[key]
+                    if len(names) > 1:
+                        r["rollout_shared_with"] = [n for n in names if n != name]
                     print(
                         f"{axis:>15} {s:6g} {name:>14}: E_source {r['E_source']['mean']:7.2f} ± "
                         f"{r['E_source']['se']:.2f}   E_con {r['E_con']['mean']:7.2f} ± {r['E_con']['se']:.2f}"
-                        f"   ({r['wall_time_s']:.0f} s)",
+                        f"   ({wall:.0f} s" + (f" for {len(names)} policies)" if len(names) > 1 else ")"),
                         flush=True,
                     )
-                rows.append({"axis": axis, "strength": s, "policy": name, **matched[key], "truth": _changed(world)})
+                scoring.release_programs()  # a study compiles programs per world: hold none past it
+            for name in pols:
+                row = {"axis": axis, "strength": s, "policy": name, **matched[name, world], "truth": _changed(world)}
+                rows.append(row)
     if versus is not None:
         ref = {(r["axis"], r["strength"]): r for r in rows if r["policy"] == versus}
         for r in rows:

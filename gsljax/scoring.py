@@ -27,6 +27,7 @@ from gsljax.env import EnvConfig, EnvParams, GasSourceEnv
 EVAL_STREAM = 0x0E7A1  # fold_in tag of the evaluation episodes
 DEFAULT_SEED = 0
 RUNNING_SEED = DEFAULT_SEED + 1  # the trainer's running evaluation: episodes disjoint from the final one's
+PIECE_ROWS = 256  # rows per device a rollout's batch is cut to (rollouts: cache-sized pieces)
 
 
 def episode_keys(seed: int) -> jax.Array:
@@ -62,16 +63,37 @@ def _frozen(alive, new, old):
     return jax.tree.map(lambda a, b: jnp.where(alive.reshape(alive.shape + (1,) * (a.ndim - 1)), a, b), new, old)
 
 
-def _rollout_steps(env: GasSourceEnv, policy: Callable, emd: metrics.EMDOptions):
-    """``start(keys, params) -> (carry, first)`` and ``one(carry, t, params, policy_params)``, untraced."""
-    errors = devices.vmap(functools.partial(_errors, emd=emd))
+def _layout(groups: int, episodes: int, ndev: int):
+    """Where each episode of each policy sits in a rollout's batch of ``groups`` policies on ``episodes``
+    episodes over ``ndev`` devices: every device holds ``per = ceil(episodes / ndev)`` rows of every policy,
+    policy after policy, so that a device's rows of one policy are one static slice (each policy runs on
+    its own rows only). Returns ``episode`` ``(n,)`` (the episode of each row; rows past the last episode
+    repeat it and are dropped) and ``rows`` ``(groups, episodes)`` (the row of each policy's episode)."""
+    per = -(-episodes // ndev)
+    dev, rem = np.divmod(np.arange(groups * per * ndev), groups * per)
+    episode = np.minimum(dev * per + rem % per, episodes - 1).astype(np.int32)
+    e = np.arange(episodes)
+    rows = (e // per) * (groups * per) + np.arange(groups)[:, None] * per + e % per
+    return episode, rows
 
-    def start(key, params):
+
+def _rollout_steps(env: GasSourceEnv, policy: Callable, emd: metrics.EMDOptions, episodes: int):
+    """``start(keys, episode, root, params) -> (carry, first)`` and ``one(carry, t, params, policy_params)``,
+    untraced.
+
+    ``policy`` acts on a device's whole rows (:func:`_stacked`); ``episode`` (a traced ``(n,)`` array) is
+    each row's episode among ``episodes``: its rows draw that episode's per-step keys, so each policy's rows
+    are the rollout it would have alone, in any batch."""
+    errors = devices.vmap(functools.partial(_errors, emd=emd))
+    acts = devices.per_device(policy, in_axes=(0, 0, 0, None))
+
+    def start(key, episode, root, params):
         obs, state = devices.vmap(env.reset, in_axes=(0, None))(key, params)
         e_src, e_con = errors(state)
         n = e_src.shape[0]
         carry = {
-            "key": jax.random.fold_in(key[0], 1),
+            "key": root,  # the steps' keys: fold_in(root, t), split per episode
+            "episode": episode,
             "obs": obs,
             "state": state,
             "alive": jnp.ones(n, bool),
@@ -83,13 +105,13 @@ def _rollout_steps(env: GasSourceEnv, policy: Callable, emd: metrics.EMDOptions)
         return carry, {"e_source": e_src, "e_con": e_con, "pos": state.pos}
 
     def one(carry, t, params, pp):
-        n = carry["alive"].shape[0]
+        def per_row(key):  # one key per episode, the same for every policy and batch
+            return jax.random.split(key, episodes)[carry["episode"]]
+
         k_pol, k_env = jax.random.split(jax.random.fold_in(carry["key"], t))
-        actions = devices.vmap(policy, in_axes=(0, 0, 0, None))(
-            jax.random.split(k_pol, n), carry["obs"], carry["state"], pp
-        )
+        actions = acts(per_row(k_pol), carry["obs"], carry["state"], pp)
         obs, state, _, terminated, truncated, info = devices.vmap(env.step, in_axes=(0, 0, 0, None))(
-            jax.random.split(k_env, n), carry["state"], actions, params
+            per_row(k_env), carry["state"], actions, params
         )
         # Scores follow the episode's own last state (info["final_state"]: the returned state is the next
         # episode's where one ended); a step that left the grid measured nothing and is not counted.
@@ -99,6 +121,7 @@ def _rollout_steps(env: GasSourceEnv, policy: Callable, emd: metrics.EMDOptions)
         last = _frozen(counted, _record(final, e_src, e_con), carry["last"])
         carry = {
             "key": carry["key"],
+            "episode": carry["episode"],
             "obs": obs,
             "state": state,
             "alive": carry["alive"] & ~(terminated | truncated),
@@ -115,38 +138,65 @@ def _rollout_steps(env: GasSourceEnv, policy: Callable, emd: metrics.EMDOptions)
 _FIRST = ("e_source", "e_con", "pos")
 
 
-def _outcome(carry):  # what rollout() reads from the final carry
-    return carry["t_end"], carry["left"], carry["broken"], carry["last"]["u_mean"][0], carry["last"]["f_var"][0]
+def _outcome(carry, examples):  # what rollout() reads from the final carry (the examples: those rows)
+    last = carry["last"]
+    return carry["t_end"], carry["left"], carry["broken"], last["u_mean"][examples], last["f_var"][examples]
 
 
 @functools.cache
-def make_rollout(env: GasSourceEnv, policy: Callable, chunk: int, emd: metrics.EMDOptions, params_tree):
-    """``start(keys, params_leaves) -> (carry_leaves, first, u_true0)`` and ``advance(carry_leaves, t0,
-    params_leaves, policy_params) -> (carry_leaves, ys, outcome)``: ``chunk`` steps of every episode of
-    ``policy(key, obs, state, policy_params)`` per call, ``e_source`` by ``emd``. Memoised: equal
-    environments with the same policy share one compiled rollout; new weights never recompile. Flat lists
-    of arrays in and out, so :func:`gsljax.cache.program` can store the programs when ``policy`` has a
-    ``program_key`` (all gsljax-built policies do): a later process runs them without tracing."""
-    start, one = _rollout_steps(env, policy, emd)
+def _stacked(policies: tuple[Callable, ...]) -> Callable:
+    """``act(keys, obs, state, params)`` on a device's rows, which are ``len(policies)`` equal blocks
+    (:func:`_layout`): block ``g`` acted in by ``policies[g]`` (``policy(key, obs, state, policy_params)``,
+    vmapped) with ``params[g]``. Each policy runs on its own rows only. One function per tuple: one
+    compiled rollout."""
+
+    def act(keys, obs, state, params):
+        m = keys.shape[0] // len(policies)
+        out = []
+        for g, (pol, pp) in enumerate(zip(policies, params, strict=True)):
+            block = jax.tree.map(lambda x: x[g * m : (g + 1) * m], (keys, obs, state))  # noqa: B023
+            out.append(jnp.asarray(jax.vmap(pol, in_axes=(0, 0, 0, None))(*block, pp), jnp.int32))
+        return out[0] if len(out) == 1 else jnp.concatenate(out)
+
+    keys = [getattr(p, "program_key", None) for p in policies]
+    if all(k is not None for k in keys):
+        act.program_key = repr(tuple(keys))
+    return act
+
+
+@functools.cache
+def make_rollout(env: GasSourceEnv, policy: Callable, chunk: int, emd: metrics.EMDOptions, params_tree, layout):
+    """``start(keys, episode, root, params_leaves) -> (carry_leaves, first, u_true0)`` and ``advance(carry_leaves,
+    t0, params_leaves, policy_params) -> (carry_leaves, ys, outcome)``: ``chunk`` steps of every row of
+    ``policy(keys, obs, state, policy_params)`` (:func:`_stacked`: ``groups`` policies, each on its own
+    rows) per call, ``e_source`` by ``emd``; ``layout = (groups, piece, devices, episodes)``: a batch holds
+    ``piece`` of the ``episodes`` for every policy (:func:`_layout`). Memoised: equal environments with
+    the same policies share one compiled rollout; new weights never recompile. Flat lists of arrays in
+    and out, so :func:`gsljax.cache.program` can store the programs when ``policy`` has a ``program_key``
+    (all gsljax-built policies do): a later process runs them without tracing."""
+    start, one = _rollout_steps(env, policy, emd, layout[3])
+    examples = _layout(*layout[:3])[1][:, 0]  # the rows of each policy's first episode
     carry_tree = {}
 
-    def start_flat(keys, params_leaves):
-        carry, first = start(keys, params_tree.unflatten(params_leaves))
+    def start_flat(keys, episode, root, params_leaves):
+        carry, first = start(keys, episode, root, params_tree.unflatten(params_leaves))
         leaves, carry_tree["tree"] = jax.tree.flatten(carry)
         return leaves, tuple(first[k] for k in _FIRST), carry["state"].scenario.u[0]
 
     def advance_flat(leaves, t0, params_leaves, pp_leaves, pp_tree):
         if "tree" not in carry_tree:  # the start program came from the store: trace it for the carry's tree
             n = leaves[0].shape[0] if leaves[0].ndim else leaves[1].shape[0]
-            jax.eval_shape(start_flat, jax.ShapeDtypeStruct((n, 2), jnp.uint32), params_leaves)
+            rows = jax.ShapeDtypeStruct((n,), jnp.int32)
+            keys, root = jax.ShapeDtypeStruct((n, 2), jnp.uint32), jax.ShapeDtypeStruct((2,), jnp.uint32)
+            jax.eval_shape(start_flat, keys, rows, root, params_leaves)
         carry = carry_tree["tree"].unflatten(leaves)
         params, pp = params_tree.unflatten(params_leaves), pp_tree.unflatten(pp_leaves)
         steps = t0 + jnp.arange(chunk, dtype=jnp.int32)
         carry, ys = jax.lax.scan(lambda c, t: one(c, t, params, pp), carry, steps)
-        return jax.tree.leaves(carry), tuple(ys[k] for k in _FIRST), _outcome(carry)
+        return jax.tree.leaves(carry), tuple(ys[k] for k in _FIRST), _outcome(carry, examples)
 
     key = getattr(policy, "program_key", None)
-    static = None if key is None else (env.config, key, chunk, emd, str(params_tree))
+    static = None if key is None else (env.config, key, chunk, emd, str(params_tree), layout)
     start_p = cache.program("rollout_start", start_flat, static=static)
     advance_programs = {}
 
@@ -195,41 +245,96 @@ def rollout(
         ``pos`` ``(episodes, T_max + 1, 2)``, and ``example``: episode 0's true ``u``, final ``u_mean``,
         ``f_var``, ``t_end`` and path.
     """
+    return rollouts(env, [(policy, policy_params)], episodes, seed, params, chunk=chunk, progress=progress, emd=emd)[0]
+
+
+def rollouts(
+    env: GasSourceEnv,
+    runs,
+    episodes: int,
+    seed: int = DEFAULT_SEED,
+    params: EnvParams | None = None,
+    *,
+    chunk: int = 20,
+    progress: bool = True,
+    emd: metrics.EMDOptions = metrics.SCORES,
+) -> list[dict]:
+    """:func:`rollout` of several policies on the same ``episodes`` in one batched program: one compile
+    for all of them, and each policy's result the one it gets alone (the same episodes, the same per-step
+    keys; tested to float32 round-off).
+
+    Each policy acts on its own rows only (:func:`_layout`), so stacking costs nothing per step; the
+    episodes run in pieces of about :data:`PIECE_ROWS` rows per device through the one program.
+
+    Args:
+        runs: ``(policy, policy_params)`` pairs, as :func:`rollout`'s ``policy`` and ``policy_params``
+            (``None``: a baseline ``policy(key, obs, state)``).
+        the rest: as :func:`rollout`.
+
+    Returns:
+        one :func:`rollout` dict per run, in order.
+    """
     if not (isinstance(episodes, int) and episodes >= 1):
         raise ValueError(f"episodes: must be an integer >= 1, got {episodes!r}")
+    runs = list(runs)
+    if not runs:
+        raise ValueError("runs: give at least one (policy, policy_params) pair")
+    groups = len(runs)
+    ndev = len(jax.local_devices()) if jax.process_count() == 1 else 1  # as devices.batch_mesh splits them
+    # Episodes go in pieces of ~PIECE_ROWS rows per device, piece after piece through one program (the
+    # same shapes): a 1000-episode Greedy rollout ran 36.4 s in one batch of 500 rows per device, 32.4 s
+    # in two of 250; three policies in one batch of 1500 rows per device 45 s per 1000 episodes.
+    piece = -(-episodes // -(-episodes * groups // (PIECE_ROWS * ndev)))
+    pieces = -(-episodes // piece)
+    local, rows = _layout(groups, piece, ndev)
+    n = local.size
     params = env.default_params if params is None else params
     t_max = env.config.t_max
     chunk = max(1, min(chunk, t_max))
-    if policy_params is None:
-        policy = _ignore_params(policy)
-    params_leaves, params_tree = jax.tree.flatten(devices.replicate(params, episodes))
-    start, advance = make_rollout(env, policy, chunk, emd, params_tree)  # memoised per (env, policy)
-    keys = devices.shard_batch(jax.random.split(episode_keys(seed), episodes))  # every core; same results
-    carry, first, u0 = start(keys, params_leaves)
-    carry = devices.shard_batch(carry, episodes)  # placed as advance returns it: one program for every call
-    pp = devices.replicate(policy_params, episodes)
-    out = [{k: np.asarray(v)[None] for k, v in zip(_FIRST, first, strict=True)}]
-    bar = _progress(t_max, progress, f"{episodes} episodes")
-    t = 1
-    while t <= t_max:
-        carry, ys, outcome = advance(carry, t, params_leaves, pp)
-        n = min(chunk, t_max - t + 1)
-        out.append({k: np.asarray(v)[:n] for k, v in zip(_FIRST, ys, strict=True)})
-        t += chunk
-        bar.update(n)
+    policy = _stacked(tuple(pol if pp is not None else _ignore_params(pol) for pol, pp in runs))
+    params_leaves, params_tree = jax.tree.flatten(devices.replicate(params, n))
+    layout = (groups, piece, ndev, episodes)
+    start, advance = make_rollout(env, policy, chunk, emd, params_tree, layout)  # memoised per (env, policies)
+    all_keys = jax.random.split(episode_keys(seed), episodes)
+    root = jax.random.fold_in(all_keys[0], 1)  # the steps' keys, whatever the pieces
+    pp = devices.replicate(tuple(pp for _, pp in runs), n)
+    desc = f"{episodes} episodes" + (f" x {groups} policies" if groups > 1 else "")
+    bar = _progress(t_max * pieces, progress, desc)
+    parts = []
+    for k in range(pieces):
+        episode = np.minimum(k * piece + local, episodes - 1).astype(np.int32)  # past the last: repeated, dropped
+        rows_in = devices.shard_batch((all_keys[episode], jnp.asarray(episode)))  # every core; same results
+        carry, first, u0 = start(*rows_in, root, params_leaves)
+        carry = devices.shard_batch(carry, n)  # placed as advance returns it: one program for every call
+        out = [{key: np.asarray(v)[None] for key, v in zip(_FIRST, first, strict=True)}]
+        t = 1
+        while t <= t_max:
+            carry, ys, outcome = advance(carry, t, params_leaves, pp)
+            m = min(chunk, t_max - t + 1)
+            out.append({key: np.asarray(v)[:m] for key, v in zip(_FIRST, ys, strict=True)})
+            t += chunk
+            bar.update(m)
+        ys = {key: np.concatenate([o[key] for o in out], 0).swapaxes(0, 1) for key in out[0]}
+        keep = rows[:, : min(piece, episodes - k * piece)]  # (groups, this piece's episodes)
+        t_end, left, broken = (np.asarray(a) for a in outcome[:3])
+        parts.append({"t_end": t_end[keep], "left_grid": left[keep], "nonfinite": broken[keep]})
+        parts[-1].update({key: ys[key][keep] for key in _FIRST})
+        if k == 0:
+            u_mean0, f_var0 = (np.asarray(a) for a in outcome[3:])
+            example0 = {"u_true": np.asarray(u0), "t_end": t_end[rows[:, 0]], "pos": ys["pos"][rows[:, 0]]}
     bar.close()
-    ys = {k: np.concatenate([o[k] for o in out], 0).swapaxes(0, 1) for k in out[0]}
-    t_end, left, broken, u_mean0, f_var0 = (np.asarray(a) for a in outcome)
-    example = {"u_true": np.asarray(u0), "u_mean": u_mean0, "f_var": f_var0, "t_end": int(t_end[0])}
-    return {
-        "e_source": ys["e_source"],
-        "e_con": ys["e_con"],
-        "pos": ys["pos"],
-        "t_end": t_end,
-        "left_grid": left,
-        "nonfinite": broken,
-        "example": {**example, "pos": ys["pos"][0]},
-    }
+    joined = {key: np.concatenate([p[key] for p in parts], 1) for key in parts[0]}  # (groups, episodes, ...)
+    results = []
+    for g in range(groups):
+        example = {
+            "u_true": example0["u_true"],
+            "u_mean": u_mean0[g],
+            "f_var": f_var0[g],
+            "t_end": int(example0["t_end"][g]),
+            "pos": example0["pos"][g],
+        }
+        results.append({**{key: v[g] for key, v in joined.items()}, "example": example})
+    return results
 
 
 @functools.cache

@@ -148,17 +148,17 @@ def run(
         steps = config.steps_per_update * config.updates_per_chunk
         e_src = e_src_se = float("nan")
         if evaluating and ((chunk + 1) % config.eval_every == 0 or chunk == config.num_chunks - 1):
-            scores = []
-            for params in agent.seed_params(agent.host_params(runner.train_state.params), config.seeds):
-                roll = evaluate.rollout(
-                    env,
-                    agent.policy(config),
-                    config.eval_episodes,
-                    seed=evaluate.RUNNING_SEED,
-                    progress=False,
-                    policy_params=params,
-                )
-                scores.append(evaluate.summarise("agent", roll, config.env.t_max, 0, config.env)["E_source"]["mean"])
+            seeds = agent.seed_params(agent.host_params(runner.train_state.params), config.seeds)
+            rolls = evaluate.rollouts(  # every seed in one program
+                env,
+                [(agent.policy(config), params) for params in seeds],
+                config.eval_episodes,
+                seed=evaluate.RUNNING_SEED,
+                progress=False,
+            )
+            scores = [
+                evaluate.summarise("agent", roll, config.env.t_max, 0, config.env)["E_source"]["mean"] for roll in rolls
+            ]
             e_src, e_src_se = float(np.mean(scores)), metrics.standard_error(scores)
         row = {
             "chunk": chunk,

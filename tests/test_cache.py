@@ -109,6 +109,11 @@ for name in ("plain", "stored", "loaded", "partial"):
             f.unlink()
     roll = evaluate.rollout(env, policies.make("greedy", cfg), 6, seed=4, progress=False, chunk=4)
     out[name] = {k: np.asarray(roll[k]).tolist() for k in ("e_source", "e_con", "t_end", "pos")}
+cache._state["programs"] = None
+# several policies in one program over both devices, 5 episodes (odd: each device's share padded)
+both = evaluate.rollouts(env, [(policies.make("random", cfg), None), (policies.make("greedy", cfg), None)], 5,
+                         seed=4, progress=False, chunk=4)  # fmt: skip
+out["stacked"] = [{k: np.asarray(r[k]).tolist() for k in ("e_source", "t_end", "pos")} for r in both]
 keys = devices.shard_batch(jax.random.split(jax.random.PRNGKey(0), 6))
 out["devices"] = len(keys.sharding.device_set)
 row = lambda x, w: jnp.cumsum(x * w) + jnp.sort(x)  # per-row work; w shared
@@ -123,7 +128,8 @@ print(json.dumps(out))
 @pytest.mark.slow
 def test_rollout_over_two_devices_and_from_the_store_equals_one_device(tmp_path):
     """The evaluator's rollout split over two CPU devices, then stored and loaded, gives the one-device
-    rollout of this process (an independent compile of the same steps)."""
+    rollout of this process (an independent compile of the same steps); so do two policies in one rollout
+    over two devices, each on its own rows of each device."""
     env = evaluate.scoring_env(dataclasses.replace(small_config(), t_max=9))
     ref = evaluate.rollout(env, policies.make("greedy", env.config), 6, seed=4, progress=False, chunk=4)
     res = subprocess.run(
@@ -141,6 +147,11 @@ def test_rollout_over_two_devices_and_from_the_store_equals_one_device(tmp_path)
         for k in ("e_source", "e_con"):
             np.testing.assert_allclose(got[name][k], ref[k], rtol=2e-5, atol=1e-6)
     np.testing.assert_array_equal(got["stored"]["e_source"], got["loaded"]["e_source"])
+    for name, r in zip(("random", "greedy"), got["stacked"], strict=True):  # each as alone, on one device here
+        alone = evaluate.rollout(env, policies.make(name, env.config), 5, seed=4, progress=False, chunk=4)
+        for k in ("t_end", "pos"):
+            np.testing.assert_array_equal(r[k], alone[k])
+        np.testing.assert_allclose(r["e_source"], alone["e_source"], rtol=1e-4, atol=1e-5)
 
 
 _WARM = """

@@ -99,14 +99,15 @@ def test_bad_policy_options():
         policies.make("random", {"t_max": 3})
 
 
+def _plus_x(key, obs, state):  # walks off the +x border: every episode ends early
+    return jnp.int32(0)
+
+
 def test_rollout_bookkeeping_and_scores_by_hand():
     env = evaluate.scoring_env(SMALL)  # the reward the evaluator runs with (scores do not depend on it)
 
-    def plus_x(key, obs, state):  # walks off the +x border: every episode ends early
-        return jnp.int32(0)
-
-    n = 6
-    roll = evaluate.rollout(env, plus_x, n, seed=5, progress=False, chunk=3)
+    n = 5
+    roll = evaluate.rollout(env, _plus_x, n, seed=5, progress=False, chunk=3)
     t_max = SMALL.t_max
     assert roll["e_source"].shape == (n, t_max + 1) and roll["pos"].shape == (n, t_max + 1, 2)
     keys = jax.random.split(evaluate.episode_keys(5), n)
@@ -132,6 +133,48 @@ def test_rollout_bookkeeping_and_scores_by_hand():
         np.testing.assert_allclose(res[key]["mean"], np.mean(hand), rtol=1e-5)
         np.testing.assert_allclose(res[key]["se"], np.std(hand, ddof=1) / np.sqrt(n), rtol=1e-4)
         np.testing.assert_allclose(np.sum(res["per_step"][err]), np.mean(hand), rtol=1e-5)
+
+
+def test_rollouts_of_several_policies_equal_each_alone(monkeypatch):
+    """Several policies in one batched rollout program (``scoring.rollouts``) give each the rollout it gets
+    alone (in one batch): the same episodes, the same per-step keys (Random's moves), each row its own
+    policy's action — a user's policy without a program key, and one with traced parameters (twice, with
+    other values: its paths follow from its rule) — with the episodes cut into pieces (8 rows: pieces of 2
+    of the 5 episodes, the last one short)."""
+    from gsljax import scoring
+    from gsljax.grid import MOVES
+
+    def turn(key, obs, state, pp):  # a "trained" policy: its action depends on its parameters
+        return (state.pos[0] + state.pos[1] + pp) % 4
+
+    monkeypatch.setattr(scoring, "PIECE_ROWS", 8)
+    env = evaluate.scoring_env(SMALL)
+    runs = [(policies.make("random", SMALL), None), (turn, jnp.int32(1)), (_plus_x, None), (turn, jnp.int32(2))]
+    n = 5
+    together = evaluate.rollouts(env, runs, n, seed=7, progress=False, chunk=3)
+    assert len(together) == len(runs)
+    monkeypatch.setattr(scoring, "PIECE_ROWS", 256)
+    for (pol, pp), got in zip(runs, together, strict=True):
+        if pol is turn:  # each step the move its rule gives, from the same start as every other policy's
+            pos, t_end = got["pos"], got["t_end"]
+            assert (pos[:, 0] == together[0]["pos"][:, 0]).all()
+            for i in range(n):
+                for t in range(t_end[i]):
+                    step = MOVES[(pos[i, t, 0] + pos[i, t, 1] + int(pp)) % 4]
+                    np.testing.assert_array_equal(pos[i, t + 1], pos[i, t] + step)
+            continue
+        alone = evaluate.rollout(env, pol, n, seed=7, progress=False, chunk=3, policy_params=pp)
+        for k in ("pos", "t_end", "left_grid", "nonfinite"):
+            np.testing.assert_array_equal(got[k], alone[k], err_msg=k)
+        for k in ("e_source", "e_con"):
+            np.testing.assert_allclose(got[k], alone[k], rtol=1e-4, atol=1e-5, err_msg=k)  # float32 round-off
+        for k in ("u_true", "u_mean", "f_var", "pos"):
+            np.testing.assert_allclose(got["example"][k], alone["example"][k], rtol=1e-4, atol=1e-5, err_msg=k)
+        assert got["example"]["t_end"] == alone["example"]["t_end"]
+    # the policies really differ (else the test could not fail on a mix-up of rows)
+    assert len({tuple(r["pos"][:, 1:3].ravel()) for r in together}) == len(runs)
+    with pytest.raises(ValueError, match="at least one"):
+        evaluate.rollouts(env, [], n)
 
 
 @pytest.mark.slow

@@ -323,7 +323,9 @@ def test_robustness_cli_strength_zero_is_the_matched_evaluation(tmp_path, capsys
     res = evaluate.summarise(
         "greedy", evaluate.rollout(env, policies.make("greedy", cfg), 4, 0, progress=False), 6, 0, cfg
     )
-    assert rows["noise", 0.0, "greedy"]["E_source"] == res["E_source"]
+    # the study rolls Greedy out beside Random in one program: the same rollout to float32 round-off
+    for k in ("mean", "se"):
+        np.testing.assert_allclose(rows["noise", 0.0, "greedy"]["E_source"][k], res["E_source"][k], rtol=1e-5)
     assert rows["noise", 0.2, "greedy"]["E_source"]["mean"] != res["E_source"]["mean"]  # the world changed
     assert (out / "robustness.png").stat().st_size > 1000
     md = (out / "robustness.md").read_text()

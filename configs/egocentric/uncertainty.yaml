@@ -1,11 +1,14 @@
 # README Table 1 (ours): the paper's Uncertainty agent: reward eq. (15), observation O.
-# The default run's PPO settings (configs/default.yaml) on the agent-centred window of that observation
+# The default run's PPO settings as Table 1 was trained (4 epochs x 4 minibatches) on the agent-centred
+# window of that observation
 # (gsljax.env.observations.egocentric), 1.54 M env steps. The table's rows are 3 seeds:
 #   python -m gsljax.train --config configs/egocentric/uncertainty.yaml --seeds 3 --out runs/uncertainty
 env:
   reward: uncertainty
   observation: egocentric
 algorithm: ppo
+ppo_epochs: 4                  # Table 1's runs were trained with 4 epochs x 4 minibatches (the default run's
+ppo_minibatches: 4             # settings until 2026-12-19, when it moved to 2 x 8); pinned so they reproduce
 lr: 3.0e-4
 normalize_advantages: true
 num_envs: 256
