@@ -1,9 +1,10 @@
 """Scores policies the way the paper does (eqs. 17-18): one jitted, batched rollout over many episodes.
 
-:func:`rollout` runs every episode at once (``vmap`` over episodes, ``lax.scan`` over time, a Python loop
-over chunks of steps for the progress bar) and records ``e_source[t] = EMD(û[t], u)`` and
-``e_con[t] = ‖f̂[t] - f‖₂`` for ``t = 0 … T_max`` (the last value repeated after the episode ends);
-:func:`summarise` turns them into the scores with standard errors and the per-step curves. The CLIs on top:
+:func:`rollout` runs the episodes batched (``vmap`` over episodes in cache-sized pieces of ~``PIECE_ROWS``
+rows per device, ``lax.scan`` over time, a Python loop over chunks of steps for the progress bar) and
+records ``e_source[t] = EMD(û[t], u)`` and ``e_con[t] = ‖f̂[t] - f‖₂`` for ``t = 0 … T_max`` (the last value
+repeated after the episode ends); :func:`rollouts` does so for several policies on the same episodes in one
+program; :func:`summarise` turns them into the scores with standard errors and the per-step curves. The CLIs on top:
 ``python -m gsljax.evaluate`` (:mod:`gsljax.evaluate`) and ``python -m gsljax.robustness``.
 
 Evaluation episodes are drawn from ``fold_in(PRNGKey(seed), EVAL_STREAM)``; the trainer draws from other
@@ -230,7 +231,7 @@ def rollout(
         env: the environment.
         policy: ``policy(key, obs, state) -> action`` (a baseline from :mod:`gsljax.policies`), or
             ``policy(key, obs, state, policy_params)`` when ``policy_params`` is given (a trained agent).
-        episodes: number of episodes (all run at once).
+        episodes: number of episodes (batched, in pieces of ~``PIECE_ROWS`` rows per device).
         seed: evaluation seed; episodes come from :func:`episode_keys`.
         params: :class:`EnvParams`.
         chunk: steps per jitted call (the progress bar ticks once per call).
