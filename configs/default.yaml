@@ -8,7 +8,7 @@ env:
   observation: egocentric_model # 15 x 15 window on the agent: inside, O, visited, f_hat, u_hat, h
 algorithm: ppo                 # clip 0.2
 ppo_epochs: 2                  # 2 x 8: as many gradient steps per update as 4 x 4 (Table 1's runs), half the
-ppo_minibatches: 8             # gradient flops; the same score (0.854 vs 0.856 x Greedy, seed 0, 2026-12-19)
+ppo_minibatches: 8             # gradient flops; seed 0 0.854 vs 0.856 x Greedy, seed 1 0.878 vs 0.843 (2026-12-19)
 lr: 3.0e-4
 normalize_advantages: true
 num_envs: 256
