@@ -22,6 +22,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from gsljax import cache, devices, metrics, policies
+from gsljax.batching import where_apply
 from gsljax import config as config_lib
 from gsljax.env import EnvConfig, EnvParams, GasSourceEnv
 
@@ -41,9 +42,21 @@ def scoring_env(config: EnvConfig) -> GasSourceEnv:
     return GasSourceEnv(dataclasses.replace(config, reward="model_free"))
 
 
-def _errors(state, emd: metrics.EMDOptions):
+def _errors(state, emd: metrics.EMDOptions, counted=None, held=None):
+    """``(e_source, e_con)`` of one state. With ``counted`` (a boolean scalar) and ``held`` (the episode's
+    last ``e_source``), the EMD is computed only where the step counts (``held`` elsewhere): under ``vmap``
+    :func:`gsljax.batching.where_apply` runs it on the counted rows only, so an ended episode's rows (a
+    Random walk that left the grid, the rest of its ``T_max`` steps) pay no EMD."""
     post, scen = state.sbl.post, state.scenario
-    e_src = metrics.emd_unchecked(post.u_mean, scen.u, scen.source_cells.shape[-2], emd)
+    support = scen.source_cells.shape[-2]
+
+    def source(u_est, u_true):
+        return metrics.emd_unchecked(u_est, u_true, support, emd)
+
+    if counted is None:
+        e_src = source(post.u_mean, scen.u)
+    else:
+        e_src = where_apply(counted, source, (post.u_mean, scen.u), held)
     return e_src, metrics.l2_error(post.f_mean, scen.f)
 
 
@@ -86,6 +99,7 @@ def _rollout_steps(env: GasSourceEnv, policy: Callable, emd: metrics.EMDOptions,
     each row's episode among ``episodes``: its rows draw that episode's per-step keys, so each policy's rows
     are the rollout it would have alone, in any batch."""
     errors = devices.vmap(functools.partial(_errors, emd=emd))
+    counted_errors = devices.vmap(lambda state, counted, held: _errors(state, emd, counted, held))
     acts = devices.per_device(policy, in_axes=(0, 0, 0, None))
 
     def start(key, episode, root, params):
@@ -118,7 +132,7 @@ def _rollout_steps(env: GasSourceEnv, policy: Callable, emd: metrics.EMDOptions,
         # episode's where one ended); a step that left the grid measured nothing and is not counted.
         final = info["final_state"]
         counted = carry["alive"] & ~info["left_grid"]
-        e_src, e_con = errors(final)
+        e_src, e_con = counted_errors(final, counted, carry["last"]["e_source"])
         last = _frozen(counted, _record(final, e_src, e_con), carry["last"])
         carry = {
             "key": carry["key"],

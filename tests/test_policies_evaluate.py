@@ -111,6 +111,9 @@ def test_rollout_bookkeeping_and_scores_by_hand():
     t_max = SMALL.t_max
     assert roll["e_source"].shape == (n, t_max + 1) and roll["pos"].shape == (n, t_max + 1, 2)
     keys = jax.random.split(evaluate.episode_keys(5), n)
+    root = jax.random.fold_in(keys[0], 1)  # the rollout's per-step keys (scoring.rollouts)
+    step = jax.jit(env.step)
+    assert roll["t_end"].min() < roll["t_end"].max()  # rows end at different steps
     for i in range(n):
         _, s0 = env.reset(keys[i])
         t_end = SMALL.shape[0] - 1 - int(s0.pos[0])
@@ -123,6 +126,15 @@ def test_rollout_bookkeeping_and_scores_by_hand():
         te = roll["t_end"][i]
         assert (roll["e_source"][i, te:] == roll["e_source"][i, te]).all()  # held after t'
         assert (roll["pos"][i, : te + 1, 0] == s0.pos[0] + np.arange(te + 1)).all()
+        # Every counted step's EMD, by hand from the episode stepped alone with the rollout's keys (the
+        # rollout computes it only on the rows whose episode is still alive: rows are gathered, not mixed).
+        state = s0
+        for t in range(1, te + 1):
+            k_env = jax.random.split(jax.random.fold_in(root, t))[1]
+            _, _, _, _, _, info = step(jax.random.split(k_env, n)[i], state, jnp.int32(0))
+            state = info["final_state"]
+            e = float(metrics.emd(state.sbl.post.u_mean, state.scenario.u, truth_support=3))
+            np.testing.assert_allclose(roll["e_source"][i, t], e, rtol=1e-4, err_msg=f"episode {i} step {t}")
     res = evaluate.summarise("plus_x", roll, t_max, 5, SMALL)
     for key, err in (("E_source", "e_source"), ("E_con", "e_con")):
         e = roll[err].astype(np.float64)
