@@ -22,8 +22,8 @@ import jax.numpy as jnp
 import numpy as np
 
 from gsljax import cache, devices, metrics, policies
-from gsljax.batching import where_apply
 from gsljax import config as config_lib
+from gsljax.batching import where_apply
 from gsljax.env import EnvConfig, EnvParams, GasSourceEnv
 
 EVAL_STREAM = 0x0E7A1  # fold_in tag of the evaluation episodes
