@@ -9,8 +9,8 @@ need ``fn``, not the batch size. The environment uses it for the full inverse-mo
 (needed only by environments whose episode ended).
 
 The chunk loop is a ``lax.while_loop`` whose trip count is ``ceil(count / chunk)``, an unbatched
-scalar of the whole batch; under a further ``vmap`` (e.g. over seeds) it becomes batched and runs to
-the largest count, which is still exact.
+scalar of the whole batch; a further ``vmap`` (e.g. over a ``--seeds`` run's seeds) is folded into the
+rows (``S`` batches of ``B`` become one of ``S·B``), so the loop stays unbatched there too.
 """
 
 from __future__ import annotations
@@ -46,16 +46,66 @@ def where_apply(mask, fn, args: tuple, base, *, chunk: float = 0.25):
 
     @apply.def_vmap
     def rule(axis_size, in_batched, mask, args, base):
-        leaves, treedef = jax.tree.flatten((mask, args, base))
-        flags = jax.tree.leaves(in_batched)
-        leaves = [
-            x if bat else jnp.broadcast_to(x, (axis_size,) + jnp.shape(x)) for x, bat in zip(leaves, flags, strict=True)
-        ]
-        mask, args, base = jax.tree.unflatten(treedef, leaves)
-        out = _chunked(fn, mask, args, base, chunk)
+        mask, args, base = _broadcast(axis_size, in_batched, (mask, args, base))
+        pure, consts = _hoist(fn, args)
+        out = _flat_chunked(pure, chunk)(mask, args, consts, base)
         return out, jax.tree.map(lambda _: True, out)
 
     return apply(mask, args, base)
+
+
+def _broadcast(axis_size, in_batched, tree):
+    """``tree``'s leaves with the batch axis in front: the unbatched ones broadcast to ``axis_size``."""
+    leaves, treedef = jax.tree.flatten(tree)
+    flags = jax.tree.leaves(in_batched)
+    leaves = [
+        x if bat else jnp.broadcast_to(x, (axis_size,) + jnp.shape(x)) for x, bat in zip(leaves, flags, strict=True)
+    ]
+    return jax.tree.unflatten(treedef, leaves)
+
+
+def _hoist(fn, rows):
+    """``fn`` as ``pure(consts, *args)`` with every value it closes over (arrays, and tracers of an enclosing
+    ``vmap`` such as a ``--seeds`` run's) passed in ``consts``, traced once for one row of ``rows``."""
+    example = jax.tree.map(lambda x: jax.ShapeDtypeStruct(x.shape[1:], x.dtype), rows)
+    closed, shape = jax.make_jaxpr(fn, return_shape=True)(*example)
+    out_tree = jax.tree.structure(shape)
+
+    def pure(consts, *args):
+        return jax.tree.unflatten(out_tree, jax.core.eval_jaxpr(closed.jaxpr, consts, *jax.tree.leaves(args)))
+
+    return pure, list(closed.consts)
+
+
+def _flat_chunked(pure, chunk):
+    """:func:`_chunked` of ``pure(consts, *args)`` (``consts`` shared by every row) whose own batching rule
+    folds a further ``vmap`` (e.g. over a ``--seeds`` run's seeds) into the rows: ``S`` batches of ``B`` rows
+    become one of ``S·B``, so the chunk loop runs once for all of them, not as a batched ``while_loop``
+    (whose every trip selects between the old and new value of the whole carry, every row of every seed,
+    until the largest count is done: for the environment's states, most of a ``--seeds`` step).
+
+    Where the further ``vmap`` batches one of ``consts`` (the trainer's critic reads each seed's network),
+    folding would copy it to every row; there the loop is batched as before (its carry is small there)."""
+
+    def body(mask, args, consts, base):
+        return _chunked(lambda *row: pure(consts, *row), mask, args, base, chunk)
+
+    run = jax.custom_batching.custom_vmap(body)
+
+    @run.def_vmap
+    def rule(axis_size, in_batched, mask, args, consts, base):
+        m_b, a_b, c_b, b_b = in_batched
+        mask, args, base = _broadcast(axis_size, (m_b, a_b, b_b), (mask, args, base))
+        if any(c_b):
+            out = jax.vmap(body, in_axes=(0, 0, [0 if bat else None for bat in c_b], 0))(mask, args, consts, base)
+        else:
+            b = mask.shape[1]
+            flat = jax.tree.map(lambda x: x.reshape((axis_size * b,) + x.shape[2:]), (mask, args, base))
+            out = run(flat[0], flat[1], consts, flat[2])  # a third vmap folds in the same way
+            out = jax.tree.map(lambda x: x.reshape((axis_size, b) + x.shape[1:]), out)
+        return out, jax.tree.map(lambda _: True, out)
+
+    return run
 
 
 def _chunked(fn, mask, args, base, chunk):

@@ -66,6 +66,9 @@ def test_nested_vmap_and_disable_jit():
     base = {"a": jnp.zeros((3, 9, 2)), "b": jnp.zeros((3, 9, 2))}
     f = jax.vmap(jax.vmap(lambda m, x, y, b: where_apply(m, _fn, (x, y), b, chunk=0.2)))
     got = jax.jit(f)(mask, x, y, base)
+    # The outer vmap is folded into the rows: one unbatched chunk loop over all 27 (not a batched loop).
+    jaxpr = str(jax.make_jaxpr(f)(mask, x, y, base))
+    assert jaxpr.count("while") == 1 and "f32[27,2]" in jaxpr
     with jax.disable_jit():
         eager = f(mask, x, y, base)
     for i in range(3):
@@ -73,6 +76,35 @@ def test_nested_vmap_and_disable_jit():
         for k in want:
             np.testing.assert_allclose(got[k][i], want[k], rtol=1e-6, atol=1e-7)
             np.testing.assert_allclose(eager[k][i], want[k], rtol=1e-6, atol=1e-7)
+
+
+def test_nested_vmap_with_closed_over_values():
+    """``fn`` closing over values: a constant shared by every row (folded: one loop over all rows) and a
+    value the outer vmap batches (each outer batch its own, as a --seeds run's network in the critic: the
+    loop is then batched over the outer axis), each against the plain per-example ``where``."""
+    rng = np.random.default_rng(2)
+    x = jnp.asarray(rng.normal(size=(3, 9, 2)), jnp.float32)
+    y = jnp.asarray(rng.normal(size=(3, 9)), jnp.float32)
+    w = jnp.asarray(rng.normal(size=(3, 2)), jnp.float32)  # one per outer batch
+    const = jnp.asarray(rng.normal(size=2), jnp.float32)
+    mask = jnp.asarray(rng.uniform(size=(3, 9)) < 0.5)
+    base = {"a": jnp.zeros((3, 9, 2)), "b": jnp.zeros((3, 9, 2))}
+
+    def shared(m, x, y, b):
+        return where_apply(m, lambda x, y: _fn(x * const, y), (x, y), b, chunk=0.2)
+
+    def per_outer(w, m, x, y, b):
+        return jax.vmap(lambda m, x, y, b: where_apply(m, lambda x, y: _fn(x * w, y), (x, y), b, chunk=0.2))(m, x, y, b)
+
+    got_shared = jax.jit(jax.vmap(jax.vmap(shared)))(mask, x, y, base)
+    got_outer = jax.jit(jax.vmap(per_outer))(w, mask, x, y, base)
+    assert "f32[27,2]" in str(jax.make_jaxpr(jax.vmap(jax.vmap(shared)))(mask, x, y, base))  # folded
+    for i in range(3):
+        b_i = jax.tree.map(lambda a, i=i: a[i], base)
+        for got, scale in ((got_shared, const), (got_outer, w[i])):
+            want = _ref(mask[i], x[i] * scale, y[i], b_i)
+            for k in want:
+                np.testing.assert_allclose(got[k][i], want[k], rtol=1e-6, atol=1e-7)
 
 
 def test_bad_chunk():
