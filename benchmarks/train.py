@@ -2,17 +2,20 @@
 
 gsljax: one jitted chunk of ``--updates`` A2C/PPO updates (``num_envs × num_steps`` env steps each),
 compile excluded. Baseline: the plain NumPy/SciPy environment loop of ``benchmarks/env.py`` (env steps
-alone, no learning), run in the same process.
+alone, no learning), run in the same process. ``--seeds N`` times the trainer's ``--seeds`` path (N seeds
+side by side, vmapped; env steps of all seeds counted), ``--devices`` the CPU devices the batch is split over
+(the trainer uses one per core).
 """
 
 import argparse
 import time
 
 import jax
+import jax.numpy as jnp
 from env import numpy_rate
 
 from _common import machine, report
-from gsljax import actor_critic, train
+from gsljax import actor_critic, devices, train
 
 
 def main():
@@ -26,8 +29,16 @@ def main():
     ap.add_argument("--num-envs", type=int, nargs="+", default=[256, 1024])
     ap.add_argument("--algorithm", default="a2c")
     ap.add_argument("--updates", type=int, default=5)
+    ap.add_argument("--ppo", default=None, help="EPOCHSxMINIBATCHES for --algorithm ppo (default: TrainConfig's)")
+    ap.add_argument("--seeds", type=int, default=1, help="seeds side by side (vmapped), as train --seeds")
+    ap.add_argument("--devices", type=int, default=1, help="CPU devices to split the environments over")
     args = ap.parse_args()
-    print("machine:", machine())
+    ppo = []
+    if args.ppo:
+        epochs, minibatches = args.ppo.split("x")
+        ppo = [f"ppo_epochs={epochs}", f"ppo_minibatches={minibatches}"]
+    jax.config.update("jax_num_cpu_devices", args.devices)  # before anything touches a device
+    print("machine:", machine(), f"({args.devices} CPU devices, {args.seeds} seeds)")
     base = numpy_rate("concentration")
     for spec in args.observations:
         obs, _, net = spec.partition(":")
@@ -43,10 +54,16 @@ def main():
                     "lr=1e-4",
                     "normalize_advantages=false",
                     "eval_episodes=0",
-                ],
+                ]
+                + ppo,
             )
             init, update_chunk = actor_critic.make_chunks(cfg)
-            runner = jax.block_until_ready(init(jax.random.PRNGKey(0)))
+            if args.seeds > 1:  # as train.run: the same update vmapped over the seeds' keys
+                init, update_chunk = jax.jit(jax.vmap(init)), jax.jit(jax.vmap(update_chunk))
+                keys = jnp.stack([jax.random.PRNGKey(i) for i in range(args.seeds)])
+                runner = jax.block_until_ready(init(keys))
+            else:
+                runner = jax.block_until_ready(devices.shard(init(jax.random.PRNGKey(0)), n))
             t0 = time.perf_counter()
             runner, m = jax.block_until_ready(update_chunk(runner))
             comp = time.perf_counter() - t0
@@ -55,9 +72,9 @@ def main():
                 t0 = time.perf_counter()
                 runner, m = jax.block_until_ready(update_chunk(runner))
                 best = min(best, time.perf_counter() - t0)
-            rate = cfg.steps_per_update * cfg.updates_per_chunk / best
+            rate = cfg.steps_per_update * cfg.updates_per_chunk * args.seeds / best
             report(
-                f"train {args.algorithm} {spec}, {n} envs",
+                f"train {args.algorithm} {spec}, {n} envs" + (f" x {args.seeds} seeds" if args.seeds > 1 else ""),
                 rate,
                 base,
                 "steps/s",
