@@ -7,11 +7,11 @@ env:
   reward: concentration        # eq. (11)
   observation: egocentric_model # 15 x 15 window on the agent: inside, O, visited, f_hat, u_hat, h
 algorithm: ppo                 # clip 0.2
-ppo_epochs: 2                  # 2 x 8: as many gradient steps per update as 4 x 4 (Table 1's runs), half the
-ppo_minibatches: 8             # gradient flops; seed 0 0.854 vs 0.856 x Greedy, seed 1 0.878 vs 0.843 (2026-12-19)
+ppo_epochs: 4                  # 4 x 4 (Table 1's runs): over seeds 0-2 (2026-12-19) 0.836 +- 0.009 x Greedy, where
+ppo_minibatches: 4             # 2 x 8 (half the gradient flops, 10-40 % less training) gave 0.864 +- 0.007
 lr: 3.0e-4
 normalize_advantages: true
 num_envs: 256
 num_steps: 20                  # the paper's forward steps
-total_env_steps: 5120000       # ~7 min of training here (~12 000-15 000 env-steps/s, one CPU device per core), then ~2 min of scoring
+total_env_steps: 5120000       # 7-11 min of training here (one CPU device per core), then 1.5-2.5 min of scoring
 updates_per_chunk: 20

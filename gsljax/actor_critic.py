@@ -45,9 +45,9 @@ class TrainConfig:
 
     ``TrainConfig()`` is the main job, what ``python -m gsljax.train`` runs (``configs/default.yaml``):
     PPO on the agent-centred window of the model's maps with the concentration reward, 5.12 M env steps,
-    2 epochs x 8 minibatches (as many gradient steps per update as 4 x 4, half the gradient flops: seed 0
-    0.854 against 0.856 x Greedy in 492 instead of 677 s of training on 2 CPU cores, seed 1 0.878 against
-    0.843, 2026-12-19; README "Results so far"). The other loss settings are the paper's A3C ones (Sec. V:
+    4 epochs x 4 minibatches (2 x 8, as many gradient steps with half the gradient flops, trained 10-40 % faster
+    on the two CPUs of 2026-12-19 and scored 0.864 ± 0.007 x Greedy over seeds 0-2 against 4 x 4's 0.836 ± 0.009;
+    README "Results so far"). The other loss settings are the paper's A3C ones (Sec. V:
     discount 0.95, entropy 0.01, value 0.5, GAE τ = 1, 20 forward steps, max gradient norm 50); its lr 1e-4
     A2C recipe is in ``configs/agents/``.
 
@@ -83,8 +83,8 @@ class TrainConfig:
     ent_coef: float = 0.01
     vf_coef: float = 0.5
     max_grad_norm: float = 50.0
-    ppo_epochs: int = 2
-    ppo_minibatches: int = 8
+    ppo_epochs: int = 4
+    ppo_minibatches: int = 4
     ppo_clip: float = 0.2
     normalize_advantages: bool = True
     network: str = "auto"

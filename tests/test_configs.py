@@ -155,4 +155,4 @@ def test_the_randomised_config_is_the_main_job_in_randomised_worlds():
     assert (cfg.ppo_epochs, cfg.ppo_minibatches) == (4, 4)  # the main job's PPO when the recorded run trained
     default = train.TrainConfig()
     env = dataclasses.replace(cfg.env, truth=default.env.truth)
-    assert dataclasses.replace(cfg, env=env, ppo_epochs=default.ppo_epochs, ppo_minibatches=8) == default
+    assert dataclasses.replace(cfg, env=env) == default

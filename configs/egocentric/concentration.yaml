@@ -8,7 +8,7 @@ env:
   observation: egocentric
 algorithm: ppo
 ppo_epochs: 4                  # Table 1's runs were trained with 4 epochs x 4 minibatches (the default run's
-ppo_minibatches: 4             # settings until 2026-12-19, when it moved to 2 x 8); pinned so they reproduce
+ppo_minibatches: 4             # settings; 2 x 8 for a day, 2026-12-19): pinned so they reproduce
 lr: 3.0e-4
 normalize_advantages: true
 num_envs: 256

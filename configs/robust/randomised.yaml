@@ -1,5 +1,5 @@
 # Domain randomisation (issue 18, README "When the world is not the model"): the main job's agent
-# (TrainConfig(), configs/default.yaml, with its PPO of that day: 4 epochs x 4 minibatches) trained in
+# (TrainConfig(), configs/default.yaml: PPO 4 epochs x 4 minibatches) trained in
 # worlds drawn per episode, each mismatch uniformly up to the strength below (gsljax.truth.TruthConfig,
 # docs/model.md §10). The filament plume and a finer truth grid are left out of training (3.9x and 1.5x
 # the step's cost); the robustness study tests them unseen.
@@ -16,5 +16,5 @@ env:
     noise: 0.02            # additive sensor noise std up to 0.02 x conc_scale x max_strength
     gain_noise: 0.2        # log-normal gain sigma up to 0.2
     lag: 1.0               # sensor time constant up to 1 time unit (a move)
-ppo_epochs: 4        # as the main job trained until 2026-12-19 (now 2 x 8): pinned so the recorded run
+ppo_epochs: 4        # the main job's PPO (2 x 8 for a day, 2026-12-19): pinned so the recorded run
 ppo_minibatches: 4   # reproduces
