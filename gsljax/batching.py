@@ -47,11 +47,19 @@ def where_apply(mask, fn, args: tuple, base, *, chunk: float = 0.25):
     @apply.def_vmap
     def rule(axis_size, in_batched, mask, args, base):
         mask, args, base = _broadcast(axis_size, in_batched, (mask, args, base))
-        pure, consts = _hoist(fn, args)
-        out = _flat_chunked(pure, chunk)(mask, args, consts, base)
+        if any(_outer_batched(x) for x in jax.tree.leaves((mask, args, base))):  # under a further vmap
+            pure, consts = _hoist(fn, args)
+            out = _flat_chunked(pure, chunk)(mask, args, consts, base)
+        else:  # the common case: no further vmap to fold, nothing to hoist (no extra trace, the same program)
+            out = _chunked(fn, mask, args, base, chunk)
         return out, jax.tree.map(lambda _: True, out)
 
     return apply(mask, args, base)
+
+
+def _outer_batched(x) -> bool:
+    """``x`` is batched by an enclosing ``vmap`` (a batching tracer: it carries a ``batch_dim``)."""
+    return isinstance(x, jax.core.Tracer) and getattr(x, "batch_dim", None) is not None
 
 
 def _broadcast(axis_size, in_batched, tree):
@@ -70,11 +78,16 @@ def _hoist(fn, rows):
     example = jax.tree.map(lambda x: jax.ShapeDtypeStruct(x.shape[1:], x.dtype), rows)
     closed, shape = jax.make_jaxpr(fn, return_shape=True)(*example)
     out_tree = jax.tree.structure(shape)
+    # Only traced values need passing; constant arrays stay constants of the program.
+    traced = [isinstance(c, jax.core.Tracer) for c in closed.consts]
+    fixed = [c for c, t in zip(closed.consts, traced, strict=True) if not t]
 
     def pure(consts, *args):
-        return jax.tree.unflatten(out_tree, jax.core.eval_jaxpr(closed.jaxpr, consts, *jax.tree.leaves(args)))
+        it_t, it_f = iter(consts), iter(fixed)
+        every = [next(it_t) if t else next(it_f) for t in traced]
+        return jax.tree.unflatten(out_tree, jax.core.eval_jaxpr(closed.jaxpr, every, *jax.tree.leaves(args)))
 
-    return pure, list(closed.consts)
+    return pure, [c for c, t in zip(closed.consts, traced, strict=True) if t]
 
 
 def _flat_chunked(pure, chunk):
