@@ -35,7 +35,9 @@ def main():
     args = ap.parse_args()
     ppo = []
     if args.ppo:
-        epochs, minibatches = args.ppo.split("x")
+        epochs, x, minibatches = args.ppo.partition("x")
+        if not (x and epochs.isdigit() and minibatches.isdigit()):
+            ap.error(f"--ppo: expected EPOCHSxMINIBATCHES such as 4x4, got {args.ppo!r}")
         ppo = [f"ppo_epochs={epochs}", f"ppo_minibatches={minibatches}"]
     jax.config.update("jax_num_cpu_devices", args.devices)  # before anything touches a device
     print("machine:", machine(), f"({args.devices} CPU devices, {args.seeds} seeds)")

@@ -10,7 +10,9 @@ need ``fn``, not the batch size. The environment uses it for the full inverse-mo
 
 The chunk loop is a ``lax.while_loop`` whose trip count is ``ceil(count / chunk)``, an unbatched
 scalar of the whole batch; a further ``vmap`` (e.g. over a ``--seeds`` run's seeds) is folded into the
-rows (``S`` batches of ``B`` become one of ``S·B``), so the loop stays unbatched there too.
+rows (``S`` batches of ``B`` become one of ``S·B``), so the loop stays unbatched there too — unless ``fn``
+closes over a value that vmap batches (the trainer's critic reading each seed's network): that loop is
+batched over the outer axis, and runs to the largest count, which is still exact.
 """
 
 from __future__ import annotations
@@ -78,16 +80,11 @@ def _hoist(fn, rows):
     example = jax.tree.map(lambda x: jax.ShapeDtypeStruct(x.shape[1:], x.dtype), rows)
     closed, shape = jax.make_jaxpr(fn, return_shape=True)(*example)
     out_tree = jax.tree.structure(shape)
-    # Only traced values need passing; constant arrays stay constants of the program.
-    traced = [isinstance(c, jax.core.Tracer) for c in closed.consts]
-    fixed = [c for c, t in zip(closed.consts, traced, strict=True) if not t]
 
     def pure(consts, *args):
-        it_t, it_f = iter(consts), iter(fixed)
-        every = [next(it_t) if t else next(it_f) for t in traced]
-        return jax.tree.unflatten(out_tree, jax.core.eval_jaxpr(closed.jaxpr, every, *jax.tree.leaves(args)))
+        return jax.tree.unflatten(out_tree, jax.core.eval_jaxpr(closed.jaxpr, consts, *jax.tree.leaves(args)))
 
-    return pure, [c for c, t in zip(closed.consts, traced, strict=True) if t]
+    return pure, list(closed.consts)
 
 
 def _flat_chunked(pure, chunk):
