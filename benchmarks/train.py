@@ -61,18 +61,18 @@ def main():
             )
             init, update_chunk = actor_critic.make_chunks(cfg)
             if args.seeds > 1:  # as train.run: the same update vmapped over the seeds' keys
-                init, update_chunk = jax.jit(jax.vmap(init)), jax.jit(jax.vmap(update_chunk))
+                init, update_chunk = jax.jit(jax.vmap(init)), jax.jit(jax.vmap(update_chunk, in_axes=(0, None)))
                 keys = jnp.stack([jax.random.PRNGKey(i) for i in range(args.seeds)])
                 runner = jax.block_until_ready(init(keys))
             else:
                 runner = jax.block_until_ready(devices.shard(init(jax.random.PRNGKey(0)), n))
             t0 = time.perf_counter()
-            runner, m = jax.block_until_ready(update_chunk(runner))
+            runner, m = jax.block_until_ready(update_chunk(runner, cfg.num_updates))
             comp = time.perf_counter() - t0
             best = float("inf")
             for _ in range(2):
                 t0 = time.perf_counter()
-                runner, m = jax.block_until_ready(update_chunk(runner))
+                runner, m = jax.block_until_ready(update_chunk(runner, cfg.num_updates))
                 best = min(best, time.perf_counter() - t0)
             rate = cfg.steps_per_update * cfg.updates_per_chunk * args.seeds / best
             report(

@@ -59,6 +59,11 @@ class TrainConfig:
         total_env_steps: training budget; rounded up to whole chunks.
         updates_per_chunk: updates per jitted call of the CLI (one progress tick, one checkpoint).
         lr, gamma, gae_lambda, ent_coef, vf_coef, max_grad_norm: loss and optimiser (Adam).
+        lr_anneal: the learning rate falls linearly over the run, ``lr · (1 - u / num_updates)`` in update
+            ``u`` (PureJaxRL's ``ANNEAL_LR``; the last update steps with ``lr / num_updates``). The
+            run's length is an argument of the compiled chunk, not part of it, so one compile serves every
+            budget; an annealed run continued to a larger total (``--resume --set total_env_steps=``) steps
+            on the new schedule from where it is, which is not the run the larger total gives in one go.
         ppo_epochs, ppo_minibatches, ppo_clip: PPO only.
         normalize_advantages: standardise advantages per update.
         network: ``"auto"`` (``image`` for image observations, else ``grid``), ``"grid"``, ``"image"`` or
@@ -78,6 +83,7 @@ class TrainConfig:
     total_env_steps: int = 5_120_000
     updates_per_chunk: int = 20
     lr: float = 3e-4
+    lr_anneal: bool = False
     gamma: float = 0.95
     gae_lambda: float = 1.0
     ent_coef: float = 0.01
@@ -265,9 +271,18 @@ def make_update(config: TrainConfig):
     mesh = devices.batch_mesh(n_env)
     grad_fn = jax.value_and_grad(actor_critic_loss, has_aux=True)
 
-    def gradient_steps(ts, data, key, axis_name=None):
+    def apply(ts, grads, lr_scale):
+        if not config.lr_anneal:
+            return ts.apply_gradients(grads=grads)
+        # Adam's step is linear in its learning rate, so scaling the update is stepping with lr · lr_scale.
+        updates, opt_state = ts.tx.update(grads, ts.opt_state, ts.params)
+        updates = jax.tree.map(lambda u: u * lr_scale.astype(u.dtype), updates)
+        return ts.replace(step=ts.step + 1, params=optax.apply_updates(ts.params, updates), opt_state=opt_state)
+
+    def gradient_steps(ts, data, key, lr_scale, axis_name=None):
         """A2C's one step or PPO's epochs × minibatches on ``data = (traj, adv, targets)`` ``(T, N, ...)``
-        (with ``axis_name``: this device's ``N``; minibatches drawn per device, gradients averaged)."""
+        with the learning rate ``lr · lr_scale`` (with ``axis_name``: this device's ``N``; minibatches drawn
+        per device, gradients averaged)."""
         flat = jax.tree.map(lambda x: x.reshape((-1,) + x.shape[2:]), data)
         size = flat[1].shape[0]
         if axis_name is not None:  # each device its own shuffle
@@ -277,7 +292,7 @@ def make_update(config: TrainConfig):
             (loss, parts), grads = grad_fn(ts.params, apply_fn, *b, config, axis_name)
             if axis_name is not None:
                 grads, loss, parts = jax.lax.pmean((grads, loss, parts), axis_name)
-            return ts.apply_gradients(grads=grads), (loss, parts)
+            return apply(ts, grads, lr_scale), (loss, parts)
 
         if config.algorithm == "a2c":
             ts, (loss, parts) = step(ts, flat)
@@ -308,8 +323,16 @@ def make_update(config: TrainConfig):
         ts = TrainState.create(apply_fn=net.apply, params=params, tx=tx)
         return RunnerState(ts, env_state, obs, k_run, jnp.zeros((), jnp.int32))
 
-    def update(runner: RunnerState, _):
+    def update(runner: RunnerState, _, total_updates=None):
+        """One update; ``total_updates`` (the run's length, may be traced) sets ``lr_anneal``'s schedule."""
+        if config.lr_anneal and total_updates is None:
+            raise ValueError("TrainConfig.lr_anneal: the update needs the run's total_updates")
         ts = runner.train_state
+        if config.lr_anneal:
+            done = runner.update.astype(jnp.float32)
+            lr_scale = jnp.clip(1.0 - done / jnp.asarray(total_updates, jnp.float32), 0.0, 1.0)
+        else:
+            lr_scale = jnp.ones((), jnp.float32)
 
         # COLLECT TRAJECTORIES
         def env_step(carry, _):
@@ -347,14 +370,14 @@ def make_update(config: TrainConfig):
         # UPDATE NETWORK
         key, k_ep = jax.random.split(key)
         if mesh is None:
-            ts, loss, parts = gradient_steps(ts, (traj, adv, targets), k_ep)
+            ts, loss, parts = gradient_steps(ts, (traj, adv, targets), k_ep, lr_scale)
         else:  # each device steps on its own rows; gradients averaged over devices (data parallel)
             from jax.sharding import PartitionSpec as P
 
             local = functools.partial(gradient_steps, axis_name="batch")
             ts, loss, parts = jax.shard_map(
-                local, mesh=mesh, in_specs=(P(), P(None, "batch"), P()), out_specs=P(), check_vma=False
-            )(ts, (traj, adv, targets), k_ep)
+                local, mesh=mesh, in_specs=(P(), P(None, "batch"), P(), P()), out_specs=P(), check_vma=False
+            )(ts, (traj, adv, targets), k_ep, lr_scale)
 
         done = ends.astype(jnp.float32)
         metrics = {
@@ -364,6 +387,7 @@ def make_update(config: TrainConfig):
             "episodes": done.sum(),
             "return_sum": (traj.ep_return * done).sum(),
             "length_sum": (traj.ep_length * done).sum(),
+            "lr": config.lr * lr_scale,
         }
         return RunnerState(ts, env_state, obs, key, runner.update + 1), metrics
 
@@ -378,14 +402,17 @@ def make_train(config: TrainConfig):
 
     def train(key):
         runner = init(key)
-        return jax.lax.scan(update, runner, None, config.num_updates)
+        return jax.lax.scan(
+            functools.partial(update, total_updates=config.num_updates), runner, None, config.num_updates
+        )
 
     return train
 
 
 def make_chunks(config: TrainConfig):
-    """Jitted ``(init, update_chunk)`` for the CLI: ``update_chunk(runner) -> (runner, summary)`` runs
-    ``updates_per_chunk`` updates of :func:`make_train`'s scan; ``num_chunks`` calls are the whole run.
+    """Jitted ``(init, update_chunk)`` for the CLI: ``update_chunk(runner, total_updates) -> (runner, summary)``
+    runs ``updates_per_chunk`` updates of :func:`make_train`'s scan; ``num_chunks`` calls are the whole run.
+    ``total_updates`` (``config.num_updates``) is traced: only ``lr_anneal`` reads it.
     Memoised: runs in one process whose configs differ only in the budget, the seeds or the running
     evaluation (which the update does not read; the key is ``init``'s argument) share the compiled chunk."""
     if not isinstance(config, TrainConfig):
@@ -398,8 +425,9 @@ def _make_chunks(config: TrainConfig):
     init, update = make_update(config)
 
     @jax.jit
-    def update_chunk(runner: RunnerState):
-        runner, m = jax.lax.scan(update, runner, None, config.updates_per_chunk)
+    def update_chunk(runner: RunnerState, total_updates):
+        step = functools.partial(update, total_updates=total_updates)
+        runner, m = jax.lax.scan(step, runner, None, config.updates_per_chunk)
         return runner, reduce_metrics(m)
 
     # init is jitted too: its outputs then carry exactly the types update_chunk returns (no recompile).
@@ -410,7 +438,7 @@ def reduce_metrics(m: dict) -> dict:
     """Per-update metrics (leading axis: updates) -> one summary: means, episodes summed, mean episode
     return and length over the episodes that ended."""
     n = jnp.maximum(m["episodes"].sum(), 1.0)
-    out = {k: m[k].mean() for k in ("loss", "pg_loss", "value_loss", "entropy", "mean_reward")}
+    out = {k: m[k].mean() for k in ("loss", "pg_loss", "value_loss", "entropy", "mean_reward", "lr")}
     out["episodes"] = m["episodes"].sum()
     out["mean_return"] = m["return_sum"].sum() / n
     out["mean_length"] = m["length_sum"].sum() / n

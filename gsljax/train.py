@@ -47,6 +47,7 @@ CSV_FIELDS = [
     "pg_loss",
     "value_loss",
     "entropy",
+    "lr",
     "eval_E_source",
     # Standard errors over the seeds of a --seeds run (NaN for one seed; empty in rows of runs logged before
     # these columns existed): the spread of mean_return and of eval_E_source across the seeds.
@@ -110,7 +111,7 @@ def run(
     init, update_chunk = make_chunks(config)
     keys = jnp.stack([jax.random.PRNGKey(config.seed + i) for i in range(config.seeds)])
     if config.seeds > 1:  # seeds side by side: the same update, vmapped
-        init, update_chunk = jax.jit(jax.vmap(init)), jax.jit(jax.vmap(update_chunk))
+        init, update_chunk = jax.jit(jax.vmap(init)), jax.jit(jax.vmap(update_chunk, in_axes=(0, None)))
         runner = init(keys)
     else:
         runner = devices.shard(init(keys[0]), config.num_envs)
@@ -129,6 +130,14 @@ def run(
             if csv_path.exists():
                 with open(csv_path) as fh:  # rows of chunks after the checkpoint are redone
                     rows = [r for r in csv.DictReader(fh) if int(r["chunk"]) <= last]
+    if resume and config.lr_anneal and (out / "config.yaml").exists():
+        before = (yaml.safe_load((out / "config.yaml").read_text()) or {}).get("total_env_steps")
+        if before is not None and int(before) != config.total_env_steps:
+            print(
+                f"note: lr_anneal: the learning rate now falls to 0 over {config.num_updates} updates instead of the "
+                f"{int(before)} env steps the run was started for; the continued run is not the one this total "
+                "gives in one go"
+            )
     if primary:  # only now: a resume that failed above leaves the run's config as it was
         _write_atomic(out / "config.yaml", yaml.safe_dump(config_lib.to_dict(config), sort_keys=False))
 
@@ -141,7 +150,7 @@ def run(
     shown_e_src = float("nan")
     for chunk in range(start, config.num_chunks):
         t0 = time.perf_counter()
-        runner, m = update_chunk(runner)
+        runner, m = update_chunk(runner, config.num_updates)
         per_seed = jax.device_get(m)  # each value (seeds,) for a --seeds run, a scalar otherwise
         m = {k: np.mean(v) if k != "episodes" else np.sum(v) for k, v in per_seed.items()}
         wall = time.perf_counter() - t0
@@ -169,7 +178,7 @@ def run(
             "steps_per_s": round(steps / wall, 1),
             **{
                 k: float(m[k])
-                for k in ("mean_return", "mean_length", "mean_reward", "loss", "pg_loss", "value_loss", "entropy")
+                for k in ("mean_return", "mean_length", "mean_reward", "loss", "pg_loss", "value_loss", "entropy", "lr")
             },
             "eval_E_source": e_src,
             "mean_return_se": metrics.standard_error(per_seed["mean_return"]),

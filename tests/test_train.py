@@ -207,6 +207,21 @@ def test_resume_equals_an_uninterrupted_run(tiny_run, tmp_path):
     assert all(np.isfinite(float(r["eval_E_source"])) for r in rows)  # the running evaluation
 
 
+def test_an_annealed_run_gets_its_length_and_a_longer_resume_says_so(tmp_path, capsys):
+    """The CLI hands the chunks the run's length: the learning rate logged per chunk is ``lr`` times the mean of
+    ``1 - u/U`` over the chunk's updates, for the total the run was started with and, continued to twice
+    that, for the new total (with a note that this is not the longer run done in one go)."""
+    base = TINY + ["lr_anneal=true", "eval_episodes=0"]
+    cfg = train.load_config(None, base + ["total_env_steps=1024"])
+    assert cfg.num_chunks == 1 and cfg.num_updates == 4
+    train.run(cfg, tmp_path / "run", progress=False)
+    longer = train.load_config(None, base + ["total_env_steps=2048"])
+    train.run(longer, tmp_path / "run", resume=True, progress=False)
+    assert "note: lr_anneal" in capsys.readouterr().out
+    lrs = [float(r["lr"]) for r in csv.DictReader(open(tmp_path / "run" / "metrics.csv"))]
+    np.testing.assert_allclose(lrs, [cfg.lr * (1 - 1.5 / 4), cfg.lr * (1 - 5.5 / 8)], rtol=1e-6)
+
+
 @pytest.mark.parametrize(
     "sets, match",
     [
@@ -499,16 +514,60 @@ def test_new_checkpoints_hold_the_params_as_their_own_item(tiny_run):
     assert jax.tree.structure(abstract) == jax.tree.structure(runner.train_state.params)
 
 
+def test_lr_anneal_steps_with_the_scheduled_learning_rate():
+    """``lr_anneal``: update ``u`` of ``T`` steps Adam with ``lr · (1 - u/T)``. Adam's step is linear in its
+    learning rate, and its moments do not depend on it, so from the same state the annealed update moves every
+    parameter by ``1 - u/T`` times the constant-lr update's move, and leaves the same moments; the
+    schedule's length is traced (one compile for every ``T``)."""
+    base = TINY + ["algorithm=a2c", "total_env_steps=256"]
+    const = train.load_config(None, base)
+    anneal = train.load_config(None, base + ["lr_anneal=true"])
+    init, update_const = actor_critic.make_update(const)
+    _, update_anneal = actor_critic.make_update(anneal)
+    step_const = jax.jit(lambda r: update_const(r, None))
+    step_anneal = jax.jit(lambda r, t: update_anneal(r, None, total_updates=t))
+    runner = jax.jit(init)(jax.random.PRNGKey(3))
+    for u, total in ((0, 10), (3, 10), (9, 10), (7, 40)):
+        r = runner.replace(update=jnp.asarray(u, jnp.int32))
+        after_c, m_c = step_const(r)
+        after_a, m_a = step_anneal(r, total)
+        scale = 1.0 - u / total
+        np.testing.assert_allclose(float(m_a["lr"]), const.lr * scale, rtol=1e-6)
+        np.testing.assert_allclose(float(m_c["lr"]), const.lr, rtol=1e-6)
+        moved = 0.0
+        for p0, pc, pa in zip(*(jax.tree.leaves(x.train_state.params) for x in (r, after_c, after_a)), strict=True):
+            dc, da = np.asarray(pc, np.float64) - np.asarray(p0), np.asarray(pa, np.float64) - np.asarray(p0)
+            np.testing.assert_allclose(da, scale * dc, rtol=2e-3, atol=1e-9)
+            moved = max(moved, float(np.abs(dc).max()))
+        assert moved > 0.1 * const.lr  # the constant-lr update did move the parameters
+        moments = (jax.tree.leaves(x.train_state.opt_state) for x in (after_a, after_c))
+        for a, c in zip(*moments, strict=True):  # two programs: equal up to float32 round-off
+            a, c = np.asarray(a), np.asarray(c)
+            np.testing.assert_allclose(a, c, rtol=1e-5, atol=1e-5 * float(np.abs(c).max()))
+    assert step_anneal._cache_size() == 1
+    with pytest.raises(ValueError, match="lr_anneal"):
+        update_anneal(runner, None)
+    with pytest.raises(ValueError, match="lr_anneal"):
+        train.load_config(None, base + ["lr_anneal=sometimes"])
+
+
 @pytest.mark.slow
-def test_make_train_in_one_jit_equals_the_chunked_path():
-    """``jax.jit(make_train(cfg))(key)`` (the PureJaxRL entry point) and the CLI's chunks scan the same update."""
-    cfg = train.load_config(None, TINY + ["total_env_steps=768", "algorithm=ppo", "ppo_minibatches=2"])
+@pytest.mark.parametrize("anneal", [False, True])
+def test_make_train_in_one_jit_equals_the_chunked_path(anneal):
+    """``jax.jit(make_train(cfg))(key)`` (the PureJaxRL entry point) and the CLI's chunks scan the same update
+    (with ``lr_anneal`` too: the chunks get the run's length as an argument, ``make_train`` as a constant)."""
+    cfg = train.load_config(
+        None, TINY + ["total_env_steps=768", "algorithm=ppo", "ppo_minibatches=2", f"lr_anneal={anneal}"]
+    )
     assert cfg.num_chunks == 1 and cfg.num_updates == 4
     whole, m = jax.jit(actor_critic.make_train(cfg))(jax.random.PRNGKey(5))
     init, update_chunk = actor_critic.make_chunks(cfg)
     runner = init(jax.random.PRNGKey(5))
     for _ in range(cfg.num_chunks):
-        runner, summary = update_chunk(runner)
+        runner, summary = update_chunk(runner, cfg.num_updates)
+    np.testing.assert_allclose(
+        np.asarray(m["lr"]), cfg.lr * (1 - np.arange(4) / 4 if anneal else np.ones(4)), rtol=1e-6
+    )
     assert int(whole.update) == int(runner.update) == cfg.num_updates
     # Two programs, float32: their round-off differs. Adam's step is ~lr·m/√v, so for a parameter whose
     # gradient is near zero a rounding difference moves it by a fraction of lr (3e-4): one of 19 200 differed
