@@ -207,6 +207,7 @@ def test_resume_equals_an_uninterrupted_run(tiny_run, tmp_path):
     assert all(np.isfinite(float(r["eval_E_source"])) for r in rows)  # the running evaluation
 
 
+@pytest.mark.slow
 def test_an_annealed_run_gets_its_length_and_a_longer_resume_says_so(tmp_path, capsys):
     """The CLI hands the chunks the run's length: the learning rate logged per chunk is ``lr`` times the mean of
     ``1 - u/U`` over the chunk's updates, for the total the run was started with and, continued to twice
@@ -516,37 +517,33 @@ def test_new_checkpoints_hold_the_params_as_their_own_item(tiny_run):
 
 def test_lr_anneal_steps_with_the_scheduled_learning_rate():
     """``lr_anneal``: update ``u`` of ``T`` steps Adam with ``lr · (1 - u/T)``. Adam's step is linear in its
-    learning rate, and its moments do not depend on it, so from the same state the annealed update moves every
-    parameter by ``1 - u/T`` times the constant-lr update's move, and leaves the same moments; the
-    schedule's length is traced (one compile for every ``T``)."""
+    learning rate, and its moments do not depend on it, so from the same state the annealed update ``u`` moves
+    every parameter by ``1 - u/T`` times the move of update 0 (the full ``lr``, ``1 - 0/T = 1`` exactly), and
+    leaves the same moments; the schedule's length is traced (one compile for every ``u`` and ``T``)."""
     base = TINY + ["algorithm=a2c", "total_env_steps=256"]
-    const = train.load_config(None, base)
     anneal = train.load_config(None, base + ["lr_anneal=true"])
-    init, update_const = actor_critic.make_update(const)
-    _, update_anneal = actor_critic.make_update(anneal)
-    step_const = jax.jit(lambda r: update_const(r, None))
-    step_anneal = jax.jit(lambda r, t: update_anneal(r, None, total_updates=t))
+    init, update = actor_critic.make_update(anneal)
+    step = jax.jit(lambda r, t: update(r, None, total_updates=t))
     runner = jax.jit(init)(jax.random.PRNGKey(3))
-    for u, total in ((0, 10), (3, 10), (9, 10), (7, 40)):
-        r = runner.replace(update=jnp.asarray(u, jnp.int32))
-        after_c, m_c = step_const(r)
-        after_a, m_a = step_anneal(r, total)
+    at = lambda u: runner.replace(update=jnp.asarray(u, jnp.int32))  # noqa: E731
+    full, m_full = step(at(0), 10)
+    np.testing.assert_allclose(float(m_full["lr"]), anneal.lr, rtol=1e-6)
+    for u, total in ((3, 10), (9, 10), (7, 40)):
+        after, m = step(at(u), total)
         scale = 1.0 - u / total
-        np.testing.assert_allclose(float(m_a["lr"]), const.lr * scale, rtol=1e-6)
-        np.testing.assert_allclose(float(m_c["lr"]), const.lr, rtol=1e-6)
+        np.testing.assert_allclose(float(m["lr"]), anneal.lr * scale, rtol=1e-6)
         moved = 0.0
-        for p0, pc, pa in zip(*(jax.tree.leaves(x.train_state.params) for x in (r, after_c, after_a)), strict=True):
-            dc, da = np.asarray(pc, np.float64) - np.asarray(p0), np.asarray(pa, np.float64) - np.asarray(p0)
-            np.testing.assert_allclose(da, scale * dc, rtol=2e-3, atol=1e-9)
-            moved = max(moved, float(np.abs(dc).max()))
-        assert moved > 0.1 * const.lr  # the constant-lr update did move the parameters
-        moments = (jax.tree.leaves(x.train_state.opt_state) for x in (after_a, after_c))
-        for a, c in zip(*moments, strict=True):  # two programs: equal up to float32 round-off
-            a, c = np.asarray(a), np.asarray(c)
-            np.testing.assert_allclose(a, c, rtol=1e-5, atol=1e-5 * float(np.abs(c).max()))
-    assert step_anneal._cache_size() == 1
+        for p0, pf, pa in zip(*(jax.tree.leaves(x.train_state.params) for x in (runner, full, after)), strict=True):
+            df, da = np.asarray(pf, np.float64) - np.asarray(p0), np.asarray(pa, np.float64) - np.asarray(p0)
+            np.testing.assert_allclose(da, scale * df, rtol=2e-3, atol=1e-9)
+            moved = max(moved, float(np.abs(df).max()))
+        assert moved > 0.1 * anneal.lr  # the full-lr update did move the parameters
+        moments = (jax.tree.leaves(x.train_state.opt_state) for x in (after, full))
+        for a, c in zip(*moments, strict=True):  # the same program: equal
+            np.testing.assert_array_equal(np.asarray(a), np.asarray(c))
+    assert step._cache_size() == 1
     with pytest.raises(ValueError, match="lr_anneal"):
-        update_anneal(runner, None)
+        update(runner, None)
     with pytest.raises(ValueError, match="lr_anneal"):
         train.load_config(None, base + ["lr_anneal=sometimes"])
 
