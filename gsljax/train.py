@@ -134,8 +134,8 @@ def run(
         before = (yaml.safe_load((out / "config.yaml").read_text()) or {}).get("total_env_steps")
         if before is not None and int(before) != config.total_env_steps:
             print(
-                f"note: lr_anneal: the learning rate now falls to 0 over {config.num_updates} updates instead of the "
-                f"{int(before)} env steps the run was started for; the continued run is not the one this total "
+                f"note: lr_anneal: the learning rate now falls to 0 over {config.total_env_steps} env steps instead "
+                f"of the {int(before)} the run was started for; the continued run is not the one this total "
                 "gives in one go"
             )
     if primary:  # only now: a resume that failed above leaves the run's config as it was
