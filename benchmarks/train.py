@@ -2,9 +2,10 @@
 
 gsljax: one jitted chunk of ``--updates`` A2C/PPO updates (``num_envs × num_steps`` env steps each),
 compile excluded. Baseline: the plain NumPy/SciPy environment loop of ``benchmarks/env.py`` (env steps
-alone, no learning), run in the same process. ``--seeds N`` times the trainer's ``--seeds`` path (N seeds
-side by side, vmapped; env steps of all seeds counted), ``--devices`` the CPU devices the batch is split over
-(the trainer uses one per core).
+alone, no learning), run in the same process. ``--seeds N`` times the trainer's ``--seeds`` path (on CPU
+seed after seed through the one-seed program, ``--vmap-seeds`` side by side in one vmapped program; env
+steps of all seeds counted), ``--devices`` the CPU devices the batch is split over (the trainer uses one
+per core).
 """
 
 import argparse
@@ -15,7 +16,7 @@ import jax.numpy as jnp
 from env import numpy_rate
 
 from _common import machine, report
-from gsljax import actor_critic, devices, train
+from gsljax import train
 
 
 def main():
@@ -30,7 +31,8 @@ def main():
     ap.add_argument("--algorithm", default="a2c")
     ap.add_argument("--updates", type=int, default=5)
     ap.add_argument("--ppo", default=None, help="EPOCHSxMINIBATCHES for --algorithm ppo (default: TrainConfig's)")
-    ap.add_argument("--seeds", type=int, default=1, help="seeds side by side (vmapped), as train --seeds")
+    ap.add_argument("--seeds", type=int, default=1, help="seeds, as train --seeds")
+    ap.add_argument("--vmap-seeds", action="store_true", help="the seeds in one vmapped program, as train --vmap-seeds")
     ap.add_argument("--devices", type=int, default=1, help="CPU devices to split the environments over")
     args = ap.parse_args()
     ppo = []
@@ -56,16 +58,13 @@ def main():
                     "lr=1e-4",
                     "normalize_advantages=false",
                     "eval_episodes=0",
+                    f"seeds={args.seeds}",
                 ]
                 + ppo,
             )
-            init, update_chunk = actor_critic.make_chunks(cfg)
-            if args.seeds > 1:  # as train.run: the same update vmapped over the seeds' keys
-                init, update_chunk = jax.jit(jax.vmap(init)), jax.jit(jax.vmap(update_chunk, in_axes=(0, None)))
-                keys = jnp.stack([jax.random.PRNGKey(i) for i in range(args.seeds)])
-                runner = jax.block_until_ready(init(keys))
-            else:
-                runner = jax.block_until_ready(devices.shard(init(jax.random.PRNGKey(0)), n))
+            init, update_chunk = train.make_seed_chunks(cfg, vmap_seeds=True if args.vmap_seeds else None)
+            keys = jnp.stack([jax.random.PRNGKey(i) for i in range(args.seeds)])
+            runner = jax.block_until_ready(init(keys))
             t0 = time.perf_counter()
             runner, m = jax.block_until_ready(update_chunk(runner, cfg.num_updates))
             comp = time.perf_counter() - t0
@@ -76,7 +75,8 @@ def main():
                 best = min(best, time.perf_counter() - t0)
             rate = cfg.steps_per_update * cfg.updates_per_chunk * args.seeds / best
             report(
-                f"train {args.algorithm} {spec}, {n} envs" + (f" x {args.seeds} seeds" if args.seeds > 1 else ""),
+                f"train {args.algorithm} {spec}, {n} envs"
+                + (f" x {args.seeds} seeds" + (" (vmapped)" if args.vmap_seeds else "") if args.seeds > 1 else ""),
                 rate,
                 base,
                 "steps/s",

@@ -71,9 +71,11 @@ class TrainConfig:
         eval_episodes: episodes of the running ``E_source`` (0 disables it).
         eval_every: chunks between running evaluations (the last chunk is always evaluated); 5 by
             default: one evaluation of 64 episodes costs about a quarter of a chunk's training here.
-        seed: training seed; with ``seeds > 1`` the seeds ``seed, seed + 1, …`` train side by side (vmapped).
-        seeds: independent runs in one program (``jax.vmap`` over the whole update; with several devices its
-            per-device regions still split each seed's environments and minibatches over them).
+        seed: training seed; with ``seeds > 1`` the seeds ``seed, seed + 1, …`` train in one run.
+        seeds: independent runs in one run directory (one checkpoint, one CSV of their means and spreads):
+            on CPU one after another through the one-seed program, so seed ``seed + i`` is exactly the run
+            of that seed alone; on an accelerator (or ``--vmap-seeds``) side by side in one program
+            (``jax.vmap`` over the whole update). See :func:`gsljax.train.make_seed_chunks`.
     """
 
     env: EnvConfig = EnvConfig()

@@ -80,6 +80,48 @@ def _write_csv(path: Path, rows: list[dict]) -> None:
     _write_atomic(path, buf.getvalue())
 
 
+def _stack(trees):
+    """Per-seed runners -> one runner with the seeds on a leading axis (the layout of a vmapped run)."""
+    return jax.tree.map(lambda *xs: jnp.stack(xs), *trees)
+
+
+def _in_turn(update_chunk, num_envs: int):
+    """``update_chunk`` for a runner whose leaves lead with the seeds: each seed's chunk in turn through the
+    one-seed program, placed on every device as a one-seed run's (so no second compile), results stacked.
+    The chunks are dispatched one after another without waiting, so the devices never idle between seeds."""
+
+    def run_all(runner, total_updates):
+        seeds = jax.tree.leaves(runner)[0].shape[0]
+        outs = [
+            update_chunk(devices.shard(jax.tree.map(lambda x, i=i: x[i], runner), num_envs), total_updates)
+            for i in range(seeds)
+        ]
+        return _stack([r for r, _ in outs]), _stack([m for _, m in outs])
+
+    return run_all
+
+
+def make_seed_chunks(config: TrainConfig, vmap_seeds: bool | None = None):
+    """``(init, update_chunk)`` of the CLI's runs: ``init(keys)`` (one key per seed) -> the runner, then
+    ``update_chunk(runner, total_updates) -> (runner, metrics)`` per chunk (:func:`make_chunks`).
+
+    One seed: the runner placed on every device. ``seeds > 1``: the runner and the metrics lead with the
+    seeds either way (the checkpoints' layout). ``vmap_seeds=True`` runs them side by side in one vmapped
+    program; ``False`` one after another through the one-seed program, each chunk of each seed on every
+    device, so that its ``i``-th seed is exactly the run of ``seed + i`` alone (the vmapped seeds are that to
+    round-off); ``None``: one after another on CPU in one process (1.2-1.4x faster than vmapped on 2 cores,
+    RESULTS.md "Seeds in turn"), vmapped on an accelerator or over several processes.
+    """
+    init, update_chunk = make_chunks(config)
+    if config.seeds == 1:
+        return (lambda keys: devices.shard(init(keys[0]), config.num_envs)), update_chunk
+    if vmap_seeds is None:
+        vmap_seeds = jax.default_backend() != "cpu" or jax.process_count() > 1
+    if not vmap_seeds:
+        return (lambda keys: _stack([init(k) for k in keys])), _in_turn(update_chunk, config.num_envs)
+    return jax.jit(jax.vmap(init)), jax.jit(jax.vmap(update_chunk, in_axes=(0, None)))
+
+
 def run(
     config: TrainConfig,
     out: Path,
@@ -88,11 +130,13 @@ def run(
     progress: bool = True,
     stop_after: int | None = None,
     tensorboard: bool = False,
+    vmap_seeds: bool | None = None,
 ) -> RunnerState:
     """Trains with checkpoints and a CSV log in ``out``; ``resume`` continues from the latest checkpoint.
 
     ``stop_after`` ends after that many chunks of this call (to test resuming). ``tensorboard`` also writes
     every ``metrics.csv`` column as a scalar (step = env steps) under ``out / "tensorboard"``.
+    ``vmap_seeds``: how ``seeds > 1`` train (:func:`make_seed_chunks`).
     """
     from tqdm.auto import tqdm
 
@@ -108,13 +152,8 @@ def run(
         raise ValueError(f"--out: {out} already holds a run; continue it with --resume {out} or pick another --out")
     if not resume and (out / "config.yaml").exists():
         print(f"note: {out} holds a run stopped before its first checkpoint; starting it afresh")
-    init, update_chunk = make_chunks(config)
-    keys = jnp.stack([jax.random.PRNGKey(config.seed + i) for i in range(config.seeds)])
-    if config.seeds > 1:  # seeds side by side: the same update, vmapped
-        init, update_chunk = jax.jit(jax.vmap(init)), jax.jit(jax.vmap(update_chunk, in_axes=(0, None)))
-        runner = init(keys)
-    else:
-        runner = devices.shard(init(keys[0]), config.num_envs)
+    init, update_chunk = make_seed_chunks(config, vmap_seeds)
+    runner = init(jnp.stack([jax.random.PRNGKey(config.seed + i) for i in range(config.seeds)]))
     start = 0
     rows = []
     csv_path = out / "metrics.csv"
@@ -234,7 +273,17 @@ def main(argv=None):
         default=1000,
         help="held-out episodes for the final agent/Greedy/Random evaluation (0 skips it)",
     )
-    ap.add_argument("--seeds", type=int, help="train this many seeds side by side (vmapped); sets `seeds`")
+    ap.add_argument(
+        "--seeds",
+        type=int,
+        help="train this many seeds (seed, seed + 1, ...; on CPU one after another, each exactly its one-seed run); "
+        "sets `seeds`",
+    )
+    ap.add_argument(
+        "--vmap-seeds",
+        action="store_true",
+        help="with --seeds: run the seeds side by side in one vmapped program (the default on an accelerator)",
+    )
     ap.add_argument(
         "--distributed",
         action="store_true",
@@ -311,7 +360,14 @@ def main(argv=None):
         )
     t0 = time.perf_counter()
     try:
-        runner = run(cfg, out, resume=bool(args.resume), progress=not args.quiet, tensorboard=args.tensorboard)
+        runner = run(
+            cfg,
+            out,
+            resume=bool(args.resume),
+            progress=not args.quiet,
+            tensorboard=args.tensorboard,
+            vmap_seeds=True if args.vmap_seeds else None,
+        )
     except ValueError as err:
         ap.error(str(err))
     print(f"trained in {time.perf_counter() - t0:.0f} s")

@@ -354,6 +354,43 @@ def test_two_simulated_devices_match_one(tmp_path, overrides):
     assert not np.allclose(out[1], 0)
 
 
+_SEEDS_SCRIPT = """
+import sys, jax
+jax.config.update("jax_num_cpu_devices", 2)
+import numpy as np
+from pathlib import Path
+from gsljax import agent, train
+from tests.conftest import TINY
+cfg = train.load_config(None, TINY + ["total_env_steps=2000"] + sys.argv[3:])
+runner = train.run(cfg, Path(sys.argv[1]), progress=False)
+params = agent.seed_params(runner.train_state.params, cfg.seeds)[-1]  # the last seed
+np.save(sys.argv[2], np.concatenate([np.ravel(x) for x in jax.tree.leaves(params)]))
+"""
+
+
+@pytest.mark.slow
+def test_seeds_in_turn_on_two_devices_are_their_one_seed_runs(tmp_path):
+    """The CLI's layout on 2 cores: each seed of a ``--seeds`` run steps on both devices, and seed 4 of
+    ``seed=3 seeds=2`` is bit for bit the two-device run of seed 4 alone (PPO minibatches drawn per device)."""
+    import subprocess
+    import sys
+
+    out = {}
+    for name, sets in (("two", ["seed=3", "seeds=2"]), ("one", ["seed=4"])):
+        path = tmp_path / f"{name}.npy"
+        subprocess.run(
+            [sys.executable, "-c", _SEEDS_SCRIPT, str(tmp_path / name), str(path), *sets],
+            check=True,
+            cwd=ROOT,
+            env=subprocess_env(),
+            capture_output=True,
+            timeout=600,
+        )
+        out[name] = np.load(path)
+    np.testing.assert_array_equal(out["two"], out["one"])
+    assert not np.allclose(out["one"], 0)
+
+
 @pytest.mark.slow
 def test_two_processes_match_one(tmp_path):
     """``--distributed`` for real: two processes on this machine (one CPU device each, gloo collectives)
@@ -400,10 +437,37 @@ def test_two_processes_match_one(tmp_path):
     assert not np.allclose(flat[0], 0)
 
 
+def test_seeds_in_turn_are_their_one_seed_runs_bit_for_bit(tmp_path):
+    """On CPU a ``--seeds`` run trains seed after seed through the one-seed program: seed ``i`` is exactly
+    the run of ``seed + i`` alone, also across a resume (the vmapped program of the seeds, ``vmap_seeds``,
+    is the same training to round-off: the slow test below)."""
+    sets = TINY + ["total_env_steps=2048"]
+    two = train.load_config(None, sets + ["seed=3", "seeds=2"])
+    train.run(two, tmp_path / "two", progress=False, stop_after=1)
+    both = train.run(two, tmp_path / "two", resume=True, progress=False)
+    rows = list(csv.DictReader(open(tmp_path / "two" / "metrics.csv")))
+    assert [int(r["chunk"]) for r in rows] == [0, 1]
+    returns = []
+    for i in range(2):
+        one = train.run(train.load_config(None, sets + [f"seed={3 + i}"]), tmp_path / f"s{i}", progress=False)
+        returns.append(float(list(csv.DictReader(open(tmp_path / f"s{i}" / "metrics.csv")))[-1]["mean_return"]))
+        mine = agent.seed_params(both.train_state.params, 2)[i]
+        for a, b in zip(jax.tree.leaves(mine), jax.tree.leaves(one.train_state.params), strict=True):
+            np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+        np.testing.assert_array_equal(jax.tree.leaves(both.env_state)[0][i], jax.tree.leaves(one.env_state)[0])
+    assert int(np.max(both.update)) == two.num_updates and both.update.shape == (2,)
+    np.testing.assert_allclose(float(rows[-1]["mean_return"]), np.mean(returns), rtol=1e-6)
+    a0, a1 = (jax.tree.leaves(p)[0] for p in agent.seed_params(both.train_state.params, 2))
+    assert not np.allclose(a0, a1)
+
+
 @pytest.mark.slow
 def test_vmapped_seeds_equal_separate_runs(tmp_path):
+    """The seeds of one vmapped program (``vmap_seeds``, the default on an accelerator) train as their
+    separate runs do, to round-off; the CSV, the running and the final evaluation of a two-seed run."""
     sets = TINY + ["total_env_steps=1000", "seed=3"]
-    both = train.run(train.load_config(None, sets + ["seeds=2", "eval_episodes=4"]), tmp_path / "both", progress=False)
+    cfg = train.load_config(None, sets + ["seeds=2", "eval_episodes=4"])
+    both = train.run(cfg, tmp_path / "both", progress=False, vmap_seeds=True)
     returns = []
     for i in range(2):
         one = train.run(
