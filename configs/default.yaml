@@ -10,6 +10,7 @@ algorithm: ppo                 # clip 0.2
 ppo_epochs: 4                  # 4 x 4 (Table 1's runs): over seeds 0-2 (2026-12-19) 0.836 +- 0.009 x Greedy, where
 ppo_minibatches: 4             # 2 x 8 (half the gradient flops, 10-40 % less training) gave 0.864 +- 0.007
 lr: 3.0e-4
+lr_anneal: true                # falling linearly to 0: seeds 0-5 0.818 ± 0.004 x Greedy, constant 0.833 ± 0.012
 normalize_advantages: true
 num_envs: 256
 num_steps: 20                  # the paper's forward steps

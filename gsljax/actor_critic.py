@@ -45,8 +45,10 @@ class TrainConfig:
 
     ``TrainConfig()`` is the main job, what ``python -m gsljax.train`` runs (``configs/default.yaml``):
     PPO on the agent-centred window of the model's maps with the concentration reward, 5.12 M env steps,
-    4 epochs x 4 minibatches (2 x 8, as many gradient steps with half the gradient flops, trained 10-40 % faster
-    on the two CPUs of 2026-12-19 and scored 0.864 ± 0.007 x Greedy over seeds 0-2 against 4 x 4's 0.836 ± 0.009;
+    the learning rate 3e-4 annealed linearly to 0 (``lr_anneal``: over seeds 0-5 0.818 ± 0.004 x Greedy,
+    against the constant rate's 0.833 ± 0.012 with three times the spread), 4 epochs x 4 minibatches (2 x 8,
+    as many gradient steps with half the gradient flops, trained 10-40 % faster on the two CPUs of
+    2026-12-19 and scored 0.864 ± 0.007 x Greedy over seeds 0-2 against 4 x 4's 0.836 ± 0.009;
     README "Results so far"). The other loss settings are the paper's A3C ones (Sec. V:
     discount 0.95, entropy 0.01, value 0.5, GAE τ = 1, 20 forward steps, max gradient norm 50); its lr 1e-4
     A2C recipe is in ``configs/agents/``.
@@ -85,7 +87,7 @@ class TrainConfig:
     total_env_steps: int = 5_120_000
     updates_per_chunk: int = 20
     lr: float = 3e-4
-    lr_anneal: bool = False
+    lr_anneal: bool = True
     gamma: float = 0.95
     gae_lambda: float = 1.0
     ent_coef: float = 0.01

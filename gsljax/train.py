@@ -109,7 +109,7 @@ def make_seed_chunks(config: TrainConfig, vmap_seeds: bool | None = None):
     seeds either way (the checkpoints' layout). ``vmap_seeds=True`` runs them side by side in one vmapped
     program; ``False`` one after another through the one-seed program, each chunk of each seed on every
     device, so that its ``i``-th seed is exactly the run of ``seed + i`` alone (the vmapped seeds are that to
-    round-off); ``None``: one after another on CPU in one process (1.2-1.4x faster than vmapped on 2 cores,
+    round-off); ``None``: one after another on CPU in one process (~1.2x, 1.1-1.4x, faster than vmapped on 2 cores,
     RESULTS.md "Seeds in turn"), vmapped on an accelerator or over several processes.
     """
     init, update_chunk = make_chunks(config)

@@ -153,6 +153,7 @@ def test_the_randomised_config_is_the_main_job_in_randomised_worlds():
     cfg = train.load_config(str(ROOT / "configs" / "robust" / "randomised.yaml"))
     assert cfg.env.truth.randomize and not cfg.env.truth.matched
     assert (cfg.ppo_epochs, cfg.ppo_minibatches) == (4, 4)  # the main job's PPO when the recorded run trained
+    assert not cfg.lr_anneal  # and its constant learning rate
     default = train.TrainConfig()
     env = dataclasses.replace(cfg.env, truth=default.env.truth)
-    assert dataclasses.replace(cfg, env=env) == default
+    assert dataclasses.replace(cfg, env=env, lr_anneal=default.lr_anneal) == default

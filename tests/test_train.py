@@ -272,7 +272,8 @@ def test_shipped_agent_configs_load():
         assert (cfg.env.reward, cfg.env.observation) == paper[p.stem] and cfg.total_env_steps == 1_536_000
         assert cfg.env.shape == ((20, 20) if p.stem.endswith("20x20") else (14, 14))
         assert (cfg.ppo_epochs, cfg.ppo_minibatches) == (4, 4)  # as Table 1 was trained (pinned)
-        same = {"env": default.env, "total_env_steps": default.total_env_steps}
+        assert not cfg.lr_anneal  # Table 1 was trained with a constant learning rate (pinned)
+        same = {"env": default.env, "total_env_steps": default.total_env_steps, "lr_anneal": default.lr_anneal}
         assert dataclasses.replace(cfg, **same) == default
 
 

@@ -18,3 +18,4 @@ normalize_advantages: false
 num_envs: 256
 num_steps: 20
 total_env_steps: 20000000
+lr_anneal: false               # a constant learning rate, as these runs were recorded (the default until 2026-12-21)

@@ -15,3 +15,4 @@ num_envs: 256
 num_steps: 20
 total_env_steps: 1536000
 updates_per_chunk: 20
+lr_anneal: false               # a constant learning rate, as these runs were recorded (the default until 2026-12-21)

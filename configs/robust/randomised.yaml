@@ -18,3 +18,4 @@ env:
     lag: 1.0               # sensor time constant up to 1 time unit (a move)
 ppo_epochs: 4        # the main job's PPO (2 x 8 for a day, 2026-12-19): pinned so the recorded run
 ppo_minibatches: 4   # reproduces
+lr_anneal: false               # a constant learning rate, as these runs were recorded (the default until 2026-12-21)
