@@ -514,6 +514,10 @@ def test_vmapped_seeds_equal_separate_runs(tmp_path):
         np.testing.assert_allclose(
             res["agent"]["vs_greedy"][key]["ratio"]["mean"], s["agent"]["vs_greedy"][key]["ratio"]["mean"], rtol=1e-5
         )
+    # A vmapped run continues in turn (the checkpoint's layout is the same): one more chunk for each seed.
+    more = train.run(dataclasses.replace(cfg, total_env_steps=2000), tmp_path / "both", resume=True, progress=False)
+    assert more.update.shape == (2,) and list(np.asarray(more.update)) == [2 * cfg.updates_per_chunk] * 2
+    assert [int(r["chunk"]) for r in csv.DictReader(open(tmp_path / "both" / "metrics.csv"))] == [0, 1]
 
 
 def _read_events(path: Path):
