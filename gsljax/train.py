@@ -92,10 +92,7 @@ def _in_turn(update_chunk, num_envs: int):
 
     def run_all(runner, total_updates):
         seeds = jax.tree.leaves(runner)[0].shape[0]
-        outs = [
-            update_chunk(devices.shard(jax.tree.map(lambda x, i=i: x[i], runner), num_envs), total_updates)
-            for i in range(seeds)
-        ]
+        outs = [update_chunk(devices.shard(r, num_envs), total_updates) for r in agent.seed_params(runner, seeds)]
         return _stack([r for r, _ in outs]), _stack([m for _, m in outs])
 
     return run_all

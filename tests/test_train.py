@@ -307,6 +307,21 @@ def test_cli_end_to_end(tmp_path):
     assert res["policy"] == "agent" and np.isfinite(res["E_source"]["mean"])
 
 
+def _run_script(script: str, *args: str) -> None:
+    """``python -c script args...`` from the repository root with this session's compilation cache."""
+    import subprocess
+    import sys
+
+    subprocess.run(
+        [sys.executable, "-c", script, *args],
+        check=True,
+        cwd=ROOT,
+        env=subprocess_env(),
+        capture_output=True,
+        timeout=600,
+    )
+
+
 _SHARD_SCRIPT = """
 import sys, jax
 jax.config.update("jax_num_cpu_devices", int(sys.argv[1]))
@@ -336,20 +351,11 @@ def test_two_simulated_devices_match_one(tmp_path, overrides):
     device's, as any reshuffle would); with the whole batch as the minibatch the two must agree.
 
     Slow (~50 s each): ``test_two_processes_match_one`` checks the multi-process update."""
-    import subprocess
-    import sys
 
     out = {}
     for n in (1, 2):
         path = tmp_path / f"p{n}.npy"
-        subprocess.run(
-            [sys.executable, "-c", _SHARD_SCRIPT, str(n), str(tmp_path / f"run{n}"), str(path), *overrides],
-            check=True,
-            cwd=ROOT,
-            env=subprocess_env(),
-            capture_output=True,
-            timeout=600,
-        )
+        _run_script(_SHARD_SCRIPT, str(n), str(tmp_path / f"run{n}"), str(path), *overrides)
         out[n] = np.load(path)
     np.testing.assert_allclose(out[2], out[1], rtol=2e-4, atol=2e-5)
     assert not np.allclose(out[1], 0)
@@ -373,20 +379,11 @@ np.save(sys.argv[2], np.concatenate([np.ravel(x) for x in jax.tree.leaves(params
 def test_seeds_in_turn_on_two_devices_are_their_one_seed_runs(tmp_path):
     """The CLI's layout on 2 cores: each seed of a ``--seeds`` run steps on both devices, and seed 4 of
     ``seed=3 seeds=2`` is bit for bit the two-device run of seed 4 alone (PPO minibatches drawn per device)."""
-    import subprocess
-    import sys
 
     out = {}
     for name, sets in (("two", ["seed=3", "seeds=2"]), ("one", ["seed=4"])):
         path = tmp_path / f"{name}.npy"
-        subprocess.run(
-            [sys.executable, "-c", _SEEDS_SCRIPT, str(tmp_path / name), str(path), *sets],
-            check=True,
-            cwd=ROOT,
-            env=subprocess_env(),
-            capture_output=True,
-            timeout=600,
-        )
+        _run_script(_SEEDS_SCRIPT, str(tmp_path / name), str(path), *sets)
         out[name] = np.load(path)
     np.testing.assert_array_equal(out["two"], out["one"])
     assert not np.allclose(out["one"], 0)
