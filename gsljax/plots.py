@@ -1,5 +1,6 @@
 """Matplotlib figures: the paper's per-step error curves (Fig. 2c/2d), one example episode, and the
-comparison of training runs (Fig. 2; ``python -m gsljax.plots --run LABEL=DIR ... --out FIG.png``)."""
+comparison of training runs (Fig. 2; ``python -m gsljax.plots --run LABEL=DIR ... --out FIG.png``, with
+``--table FILE.md`` their scores as Table 1)."""
 
 from __future__ import annotations
 
@@ -269,6 +270,47 @@ def _agent_curves(summary: dict, key: str) -> np.ndarray:
     return np.array([summary[n]["per_step"][key] for n in names], dtype=float)
 
 
+def runs_table(runs: dict[str, dict]) -> str:
+    """Table 1 as Markdown from finished training runs: each run's ``E_source`` and ``E_con`` (± the standard
+    error over seeds for ``--seeds`` runs, over episodes for one seed), its per-seed ``E_source``, and its
+    ratio to Greedy on the same episodes (the mean of the per-seed paired ratios, docs/model.md §7), then
+    Greedy and Random of the first run.
+
+    Args:
+        runs: label -> an ``eval.json`` summary of :func:`gsljax.evaluate.score_run`.
+    """
+    if not runs:
+        raise ValueError("runs_table: no runs given")
+    first = next(iter(runs.values()))
+
+    def pm(r):
+        return f"{r['mean']:.2f} ± {r['se']:.2f}"
+
+    def ratio(r):
+        return f"{r['mean']:.3f} ± {r['se']:.3f}"
+
+    lines = [
+        "| run | seeds | `E_source` | `E_con` | `E_source` per seed | × Greedy (`E_source`) | × Greedy (`E_con`) |",
+        "|---|---|---|---|---|---|---|",
+    ]
+    for label, s in runs.items():
+        row, names = s["agent"], s["agent"].get("seeds", ["agent"])
+        vs = row.get("vs_greedy") or {}
+        per_seed = ", ".join(f"{s[n]['E_source']['mean']:.2f}" for n in names)
+        ratios = [ratio(vs[k]["ratio"]) if k in vs else "—" for k in ("E_source", "E_con")]
+        cells = [label, str(len(names)), pm(row["E_source"]), pm(row["E_con"]), per_seed, *ratios]
+        lines.append("| " + " | ".join(cells) + " |")
+    for label, name in (("Greedy", "greedy"), ("Random", "random")):
+        r = first[name]
+        lines.append(f"| {label} | — | {pm(r['E_source'])} | {pm(r['E_con'])} | — | — | — |")
+    lines.append(
+        f"\n{first.get('episodes')} evaluation episodes (seed {first.get('seed')}); ± over seeds for runs of "
+        "several seeds, over episodes otherwise; × Greedy: the ratio paired on the same episodes, ± over seeds (over "
+        "episodes for one seed)."
+    )
+    return "\n".join(lines) + "\n"
+
+
 def compare_runs(runs: dict[str, dict], path: str | Path) -> None:
     """Paper Fig. 2 for several training runs: ``E_source`` / ``E_con`` bars (± standard error; over seeds
     for ``--seeds`` runs) and the mean per-step ``e_source[t]``, with Greedy and Random of the first run.
@@ -297,10 +339,16 @@ def compare_runs(runs: dict[str, dict], path: str | Path) -> None:
         ses = [r[score]["se"] for _, r in rows]
         colors = ["tab:blue"] * len(runs) + ["tab:gray", "tab:red"]
         ax.barh(y, means, xerr=ses, color=colors, alpha=0.85, capsize=3)
+        for yi, (_, s) in zip(y, runs.items(), strict=False):  # each seed's score of a --seeds run
+            names = s["agent"].get("seeds", [])
+            if len(names) > 1:
+                seeds = [s[n][score]["mean"] for n in names]
+                ax.plot(seeds, [yi] * len(names), "o", ms=3.5, mfc="white", mec="k", mew=0.8)
         ax.set_yticks(y, [label for label, _ in rows])
         for yi, m, se in zip(y, means, ses, strict=True):
             ax.text(m + se, yi, f"  {m:.1f}", va="center", fontsize=8)
-        ax.set_title(f"{score} (lower is better)")
+        several = any(len(s["agent"].get("seeds", [])) > 1 for s in runs.values())
+        ax.set_title(f"{score} (lower is better{'; ○ each seed' if several else ''})")
         ax.grid(axis="x", alpha=0.3)
     for label, s in runs.items():
         axes[2].plot(_agent_curves(s, "e_source").mean(0), label=label)
@@ -317,8 +365,8 @@ def compare_runs(runs: dict[str, dict], path: str | Path) -> None:
 
 def main(argv=None) -> None:
     """``python -m gsljax.plots --run LABEL=DIR ... --out FIG.png``: :func:`compare_runs` of training runs
-    (their final ``eval.json``); with ``--convergence``, :func:`convergence` (their ``metrics.csv``; the
-    paper's Fig. 5)."""
+    (their final ``eval.json``), with ``--table FILE.md`` also :func:`runs_table` (Table 1); with
+    ``--convergence``, :func:`convergence` (their ``metrics.csv``; the paper's Fig. 5)."""
     import argparse
     import json
 
@@ -331,7 +379,15 @@ def main(argv=None) -> None:
         help="learning curves from each run's metrics.csv, each finished run's final score from its eval.json "
         "(Greedy's beside them from the first run's), and Greedy scored on the running evaluation's episodes",
     )
+    ap.add_argument(
+        "--table",
+        metavar="FILE.md",
+        help="also write the runs' final scores as a Markdown table (Table 1: ± over seeds, per-seed scores, the "
+        "ratio to Greedy); not with --convergence",
+    )
     args = ap.parse_args(argv)
+    if args.table and args.convergence:
+        ap.error("--table: the table is of the runs' final scores; draw it without --convergence")
     dirs = {}
     for item in args.run:
         label, sep, directory = item.partition("=")
@@ -351,7 +407,13 @@ def main(argv=None) -> None:
             running = _running_references(dirs)
             convergence({label: d / "metrics.csv" for label, d in dirs.items()}, args.out, reference, finals, running)
         else:
-            compare_runs({label: json.loads((d / "eval.json").read_text()) for label, d in dirs.items()}, args.out)
+            summaries = {label: json.loads((d / "eval.json").read_text()) for label, d in dirs.items()}
+            compare_runs(summaries, args.out)
+            if args.table:
+                table = runs_table(summaries)
+                Path(args.table).write_text(table)
+                print(table, end="")
+                print(f"wrote {args.table}")
     except ValueError as err:
         ap.error(str(err))
     print(f"wrote {args.out}")

@@ -143,3 +143,42 @@ def test_convergence_greedy_on_the_running_episodes(tmp_path):
     out = tmp_path / "fig5.png"
     plots.main(["--convergence", *(f"--run={k}={d}" for k, d in runs.items()), "--out", str(out)])
     assert out.stat().st_size > 10_000
+
+
+def test_runs_table_from_the_runs_eval_json(tmp_path, capsys):
+    """Table 1 from finished runs: a --seeds run's row is the mean ± SE over its seeds' scores and of their
+    paired ratios to Greedy (computed here by hand), with each seed's score; a one-seed run's row is its
+    score ± over episodes; Greedy and Random come from the first run; --table is refused with --convergence."""
+    from gsljax import evaluate
+
+    def vs(ratio):
+        one = {"difference": {"mean": 0.0, "se": 0.1}, "ratio": {"mean": ratio, "se": 0.01}}
+        return {"E_source": one, "E_con": one}
+
+    multi = _summary(20.0, seeds=3)  # seeds score 20, 21, 22 (E_con 21, 22, 23)
+    for i, r in enumerate((0.8, 0.9, 1.3)):
+        multi[f"agent_seed{i}"]["vs_greedy"] = vs(r)
+    multi["agent"] = evaluate.over_seeds({n: multi[n] for n in multi["agent"]["seeds"]}, "greedy")
+    single = _summary(27.0)
+    single["agent"]["vs_greedy"] = vs(0.9)
+    table = plots.runs_table({"Three seeds": multi, "One seed": single})
+    cells = [[c.strip() for c in line.split("|")[1:-1]] for line in table.splitlines() if line.startswith("| ")]
+    rows = {c[0]: c[1:] for c in cells}
+    se = 1 / np.sqrt(3)  # the standard error of (20, 21, 22) and of (21, 22, 23)
+    r_se = np.std([0.8, 0.9, 1.3], ddof=1) / np.sqrt(3)  # of the ratios, whose mean is 1
+    three = ["3", f"21.00 ± {se:.2f}", f"22.00 ± {se:.2f}", "20.00, 21.00, 22.00", f"1.000 ± {r_se:.3f}"]
+    assert rows["Three seeds"] == three + [f"1.000 ± {r_se:.3f}"]
+    assert rows["One seed"] == ["1", "27.00 ± 0.50", "28.00 ± 0.40", "27.00", "0.900 ± 0.010", "0.900 ± 0.010"]
+    assert rows["Greedy"][1:3] == ["30.00 ± 0.50", "31.00 ± 0.40"] and rows["Random"][1] == "75.00 ± 0.50"
+    for name, s in (("a", multi), ("b", single)):
+        (tmp_path / name).mkdir()
+        (tmp_path / name / "eval.json").write_text(json.dumps(s))
+    md = tmp_path / "table1.md"
+    args = ["--run", f"A={tmp_path / 'a'}", "--run", f"B={tmp_path / 'b'}", "--out", str(tmp_path / "f.png")]
+    plots.main(args + ["--table", str(md)])
+    assert md.read_text() == plots.runs_table({"A": multi, "B": single}) and "wrote" in capsys.readouterr().out
+    with pytest.raises(SystemExit):
+        plots.main(args + ["--table", str(md), "--convergence"])
+    assert "without --convergence" in capsys.readouterr().err
+    with pytest.raises(ValueError, match="no runs"):
+        plots.runs_table({})
