@@ -264,9 +264,14 @@ def robustness(payload: dict, path: str | Path) -> None:
     plt.close(fig)
 
 
+def _seed_names(summary: dict) -> list[str]:
+    """The entries of an ``eval.json`` summary that hold the agent's seeds (``["agent"]`` for one seed)."""
+    return summary["agent"].get("seeds", ["agent"])
+
+
 def _agent_curves(summary: dict, key: str) -> np.ndarray:
     """``(seeds, T + 1)`` per-step curves of a run's agent (one row per seed of a ``--seeds`` run)."""
-    names = summary["agent"].get("seeds", ["agent"])
+    names = _seed_names(summary)
     return np.array([summary[n]["per_step"][key] for n in names], dtype=float)
 
 
@@ -283,21 +288,18 @@ def runs_table(runs: dict[str, dict]) -> str:
         raise ValueError("runs_table: no runs given")
     first = next(iter(runs.values()))
 
-    def pm(r):
-        return f"{r['mean']:.2f} ± {r['se']:.2f}"
-
-    def ratio(r):
-        return f"{r['mean']:.3f} ± {r['se']:.3f}"
+    def pm(r, digits=2):
+        return f"{r['mean']:.{digits}f} ± {r['se']:.{digits}f}"
 
     lines = [
         "| run | seeds | `E_source` | `E_con` | `E_source` per seed | × Greedy (`E_source`) | × Greedy (`E_con`) |",
         "|---|---|---|---|---|---|---|",
     ]
     for label, s in runs.items():
-        row, names = s["agent"], s["agent"].get("seeds", ["agent"])
+        row, names = s["agent"], _seed_names(s)
         vs = row.get("vs_greedy") or {}
         per_seed = ", ".join(f"{s[n]['E_source']['mean']:.2f}" for n in names)
-        ratios = [ratio(vs[k]["ratio"]) if k in vs else "—" for k in ("E_source", "E_con")]
+        ratios = [pm(vs[k]["ratio"], 3) if k in vs else "—" for k in ("E_source", "E_con")]
         cells = [label, str(len(names)), pm(row["E_source"]), pm(row["E_con"]), per_seed, *ratios]
         lines.append("| " + " | ".join(cells) + " |")
     for label, name in (("Greedy", "greedy"), ("Random", "random")):
@@ -334,20 +336,20 @@ def compare_runs(runs: dict[str, dict], path: str | Path) -> None:
     plt = _plt()
     fig, axes = plt.subplots(1, 3, figsize=(15, 4.2), constrained_layout=True)
     y = np.arange(len(rows))[::-1]
+    several = any(len(_seed_names(s)) > 1 for s in runs.values())  # then each seed's score is marked
     for ax, score in ((axes[0], "E_source"), (axes[1], "E_con")):
         means = [r[score]["mean"] for _, r in rows]
         ses = [r[score]["se"] for _, r in rows]
         colors = ["tab:blue"] * len(runs) + ["tab:gray", "tab:red"]
         ax.barh(y, means, xerr=ses, color=colors, alpha=0.85, capsize=3)
         for yi, (_, s) in zip(y, runs.items(), strict=False):  # each seed's score of a --seeds run
-            names = s["agent"].get("seeds", [])
+            names = _seed_names(s)
             if len(names) > 1:
                 seeds = [s[n][score]["mean"] for n in names]
                 ax.plot(seeds, [yi] * len(names), "o", ms=3.5, mfc="white", mec="k", mew=0.8)
         ax.set_yticks(y, [label for label, _ in rows])
         for yi, m, se in zip(y, means, ses, strict=True):
             ax.text(m + se, yi, f"  {m:.1f}", va="center", fontsize=8)
-        several = any(len(s["agent"].get("seeds", [])) > 1 for s in runs.values())
         ax.set_title(f"{score} (lower is better{'; ○ each seed' if several else ''})")
         ax.grid(axis="x", alpha=0.3)
     for label, s in runs.items():
