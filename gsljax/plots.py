@@ -390,6 +390,9 @@ def main(argv=None) -> None:
     args = ap.parse_args(argv)
     if args.table and args.convergence:
         ap.error("--table: the table is of the runs' final scores; draw it without --convergence")
+    for flag, path in (("--out", args.out), ("--table", args.table)):
+        if path and not Path(path).parent.is_dir():
+            ap.error(f"{flag} {path}: the directory {Path(path).parent} does not exist")
     dirs = {}
     for item in args.run:
         label, sep, directory = item.partition("=")

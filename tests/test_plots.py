@@ -180,5 +180,9 @@ def test_runs_table_from_the_runs_eval_json(tmp_path, capsys):
     with pytest.raises(SystemExit):
         plots.main(args + ["--table", str(md), "--convergence"])
     assert "without --convergence" in capsys.readouterr().err
+    for bad in (["--table", str(tmp_path / "no" / "t.md")], ["--out", str(tmp_path / "no" / "f.png")]):
+        with pytest.raises(SystemExit) as exit_:
+            plots.main(args + bad)
+        assert exit_.value.code == 2 and "does not exist" in capsys.readouterr().err
     with pytest.raises(ValueError, match="no runs"):
         plots.runs_table({})
