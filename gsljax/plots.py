@@ -342,14 +342,16 @@ def compare_runs(runs: dict[str, dict], path: str | Path) -> None:
         ses = [r[score]["se"] for _, r in rows]
         colors = ["tab:blue"] * len(runs) + ["tab:gray", "tab:red"]
         ax.barh(y, means, xerr=ses, color=colors, alpha=0.85, capsize=3)
-        for yi, (_, s) in zip(y, runs.items(), strict=False):  # each seed's score of a --seeds run
+        right = [m + se for m, se in zip(means, ses, strict=True)]  # where each row's label may start
+        for i, (yi, (_, s)) in enumerate(zip(y, runs.items(), strict=False)):  # each seed of a --seeds run
             names = _seed_names(s)
             if len(names) > 1:
                 seeds = [s[n][score]["mean"] for n in names]
                 ax.plot(seeds, [yi] * len(names), "o", ms=3.5, mfc="white", mec="k", mew=0.8)
+                right[i] = max(right[i], *seeds)
         ax.set_yticks(y, [label for label, _ in rows])
-        for yi, m, se in zip(y, means, ses, strict=True):
-            ax.text(m + se, yi, f"  {m:.1f}", va="center", fontsize=8)
+        for yi, m, x in zip(y, means, right, strict=True):
+            ax.text(x, yi, f"  {m:.1f}", va="center", fontsize=8)
         ax.set_title(f"{score} (lower is better{'; ○ each seed' if several else ''})")
         ax.grid(axis="x", alpha=0.3)
     for label, s in runs.items():
