@@ -343,11 +343,11 @@ def compare_runs(runs: dict[str, dict], path: str | Path) -> None:
         colors = ["tab:blue"] * len(runs) + ["tab:gray", "tab:red"]
         ax.barh(y, means, xerr=ses, color=colors, alpha=0.85, capsize=3)
         right = [m + se for m, se in zip(means, ses, strict=True)]  # where each row's label may start
-        for i, (yi, (_, s)) in enumerate(zip(y, runs.items(), strict=False)):  # each seed of a --seeds run
+        for i, s in enumerate(runs.values()):  # each seed of a --seeds run, on the run's row y[i]
             names = _seed_names(s)
             if len(names) > 1:
                 seeds = [s[n][score]["mean"] for n in names]
-                ax.plot(seeds, [yi] * len(names), "o", ms=3.5, mfc="white", mec="k", mew=0.8)
+                ax.plot(seeds, [y[i]] * len(names), "o", ms=3.5, mfc="white", mec="k", mew=0.8)
                 right[i] = max(right[i], *seeds)
         ax.set_yticks(y, [label for label, _ in rows])
         for yi, m, x in zip(y, means, right, strict=True):
