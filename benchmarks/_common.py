@@ -93,7 +93,7 @@ def sparse_operator(wind, shape, **kwargs):
     ``(C, C)`` matrix in flat order ``c = x * ny + y`` (the benchmarks' SciPy baselines)."""
     import scipy.sparse
 
-    from gsljax import forward
+    from gsljax.physics import forward
 
     rows, cols, vals = forward.operator_coo(wind, shape, **kwargs)
     c = shape[0] * shape[1]

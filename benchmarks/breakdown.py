@@ -21,8 +21,12 @@ import jax
 import jax.numpy as jnp
 
 from _common import machine, random_steps, time_jax
-from gsljax import actor_critic, agent, evaluate, incremental, scenario, train
 from gsljax.env import EnvConfig, GasSourceEnv
+from gsljax.evaluation import rollout
+from gsljax.inverse import incremental
+from gsljax.physics import scenario
+from gsljax.rl import actor_critic, agent
+from gsljax.training import run as train
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
@@ -172,7 +176,7 @@ def env_parts(rows, cfg: EnvConfig, batch: int):
 
 
 def _column(pending, cells):
-    from gsljax.sbl import sigma_column
+    from gsljax.inverse.banded import sigma_column
 
     ny = pending.counts.shape[-1]
     nx = pending.counts.shape[-2]
@@ -187,7 +191,7 @@ def train_parts(rows, overrides=()):
     runner = jax.block_until_ready(jax.jit(init)(jax.random.PRNGKey(0)))
     n_env, n_steps = cfg.num_envs, cfg.num_steps
     params = runner.train_state.params
-    from gsljax import networks
+    from gsljax.rl import networks
 
     def apply(p, obs):
         return net.apply(p, networks.add_channel(obs, obs_ndim))
@@ -211,15 +215,15 @@ def train_parts(rows, overrides=()):
     part(rows, f"whole update ({cfg.algorithm}, {n_env} x {n_steps} env steps)", lambda s: update(s, None)[1],
          (runner,), n_env * n_steps, repeats=3)  # fmt: skip
     # The running evaluation of every chunk (eval_episodes, Sinkhorn scores) and a final scoring of one policy.
-    env = evaluate.scoring_env(cfg.env)
+    env = rollout.scoring_env(cfg.env)
     pol = agent.policy(cfg)
     host = agent.host_params(params)
     for episodes, label in ((cfg.eval_episodes, "running evaluation of a chunk"), (1000, "final scoring, one policy")):
         if FLOPS_ONLY:
             break
-        evaluate.rollout(env, pol, episodes, progress=False, policy_params=host)  # compile
+        rollout.rollout(env, pol, episodes, progress=False, policy_params=host)  # compile
         t0 = time.perf_counter()
-        evaluate.rollout(env, pol, episodes, progress=False, policy_params=host)
+        rollout.rollout(env, pol, episodes, progress=False, policy_params=host)
         t = time.perf_counter() - t0
         rows.append({"part": f"{label} ({episodes} episodes x {cfg.env.t_max} steps)", "s": t,
                      "us_per_item": 1e6 * t / (episodes * cfg.env.t_max)})  # fmt: skip

@@ -14,7 +14,8 @@ import numpy as np
 import ot
 
 from _common import machine, report, time_jax, time_py
-from gsljax import inverse, metrics, scenario
+from gsljax import inverse, metrics
+from gsljax.physics import scenario
 
 
 def synthetic(n, b, rng):

@@ -8,7 +8,7 @@ import numpy as np
 import scipy.sparse.linalg as spla
 
 from _common import machine, report, sparse_operator, time_jax, time_py
-from gsljax import forward
+from gsljax.physics import forward
 
 
 def main():

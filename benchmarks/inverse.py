@@ -17,7 +17,8 @@ import jax.numpy as jnp
 import numpy as np
 
 from _common import banded_posterior, machine, report, sparse_operator, time_jax, time_py
-from gsljax import inverse, scenario
+from gsljax import inverse
+from gsljax.physics import scenario
 
 sys.path.insert(0, str(__import__("pathlib").Path(__file__).resolve().parents[1]))
 from tests.helpers import dense_posterior  # noqa: E402  (the §5a oracle doubles as the baseline)

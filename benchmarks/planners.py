@@ -12,9 +12,10 @@ import jax
 import numpy as np
 
 from _common import machine, time_jax, time_py
-from gsljax import devices, forward, policies
+from gsljax import devices, policies
 from gsljax.env import EnvConfig, GasSourceEnv
 from gsljax.grid import MOVES
+from gsljax.physics import forward
 
 
 def states(env, batch, steps=23):
@@ -79,10 +80,10 @@ def main():
         label = name + (f" H={opts['horizon']}" if opts else "")
         print(f"| {label} | {args.batch / sec:,.0f} | {sec / args.batch * 1e6:.1f} | {compile_s:.1f} |")
     if args.agent:
-        from gsljax import agent
+        from gsljax.rl import agent
 
         tcfg, params = agent.load(args.agent)
-        params = devices.replicate(agent.seed_params(params, tcfg.seeds)[0], args.batch)
+        params = devices.replicate(agent.Seeds.of(tcfg).split(params)[0], args.batch)
         a_env = GasSourceEnv(tcfg.env)
         a_obs, a_state = states(a_env, args.batch)
         act = agent.policy(tcfg)

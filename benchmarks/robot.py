@@ -1,8 +1,8 @@
 """The robot's costs: one 800 s mission, many missions, ``observe`` + ``next_waypoint``, a 10 000-row replay.
 
-gsljax: ``gsljax.robot.run_mission`` with ``gsljax.mission.Mission`` (one jitted incremental SBL update per
+gsljax: ``gsljax.field.robot.run_mission`` with ``gsljax.field.mission.Mission`` (one jitted incremental SBL update per
 reading, one jitted policy call per waypoint), after a first mission has compiled everything. Baseline: the
-same mission loop (same planner, follower and measurements) with a plain NumPy mission: the environment's
+same mission loop (same path search, follower and measurements) with a plain NumPy mission: the environment's
 model schedule with a dense posterior per reading (``np.linalg.inv`` of the 196 × 196 precision, γ every 5th
 reading) and Greedy's windowed uncertainty in NumPy.
 """
@@ -15,13 +15,15 @@ from pathlib import Path
 import numpy as np
 
 from _common import dense_posterior, machine
-from gsljax import cache, forward, inverse, replay, robot
-from gsljax.mission import Mission
-from gsljax.world import Area
+from gsljax import cache, inverse
+from gsljax.field import replay, robot
+from gsljax.field.mission import Mission
+from gsljax.physics import forward
+from gsljax.physics.world import Area
 
 
 class NumpyMission:
-    """Greedy on the SBL model in plain NumPy, with :class:`gsljax.mission.Mission`'s interface."""
+    """Greedy on the SBL model in plain NumPy, with :class:`gsljax.field.mission.Mission`'s interface."""
 
     def __init__(self, area, grid, wind, diffusivity, policy="greedy", *, blocked=(), start=None, max_rate=None,
                  seed=0, config=None):  # fmt: skip

@@ -13,7 +13,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from gsljax import inverse, metrics, scenario
+from gsljax import inverse, metrics
+from gsljax.physics import scenario
 
 
 def main():

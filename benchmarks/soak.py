@@ -22,8 +22,8 @@ import jax.numpy as jnp  # noqa: E402
 from _common import machine  # noqa: E402
 from gsljax import policies  # noqa: E402
 from gsljax.env import EnvConfig, EnvParams, GasSourceEnv  # noqa: E402
-from gsljax.sbl import SBLConfig  # noqa: E402
-from gsljax.scenario import ScenarioConfig  # noqa: E402
+from gsljax.inverse.banded import SBLConfig  # noqa: E402
+from gsljax.physics.scenario import ScenarioConfig  # noqa: E402
 
 S, I = ScenarioConfig, SBLConfig  # noqa: E741
 R = SBLConfig.RANGES

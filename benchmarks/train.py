@@ -16,7 +16,7 @@ import jax.numpy as jnp
 from env import numpy_rate
 
 from _common import machine, report
-from gsljax import train
+from gsljax.training import run as train
 
 
 def main():

@@ -10,8 +10,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from gsljax import cache, devices, inverse, metrics, scenario
+from gsljax import cache, devices, inverse, metrics
 from gsljax import config as config_lib
+from gsljax.physics import scenario
 
 
 def _demo(keys_s, keys_w, *, sc_cfg, sbl_cfg, steps):

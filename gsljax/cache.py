@@ -1,6 +1,6 @@
 """Start-up speed for the command-line tools: JAX's persistent compilation cache and a store of exported programs.
 
-The CLIs (``python -m gsljax``, ``gsljax.train``, ``gsljax.evaluate``, ``gsljax.plots``) call
+The CLIs (``python -m gsljax``, ``gsljax.training.run``, ``gsljax.evaluation.evaluate``, ``gsljax.figures``) call
 :func:`enable` before they compile anything. The cache lives in ``$XDG_CACHE_HOME/gsljax/xla``
 (``~/.cache/gsljax/xla`` by default); ``GSLJAX_CACHE_DIR=/some/dir`` moves it and ``GSLJAX_CACHE_DIR=off``
 disables it. A cache directory already set for JAX (``JAX_COMPILATION_CACHE_DIR`` or
@@ -28,7 +28,7 @@ from pathlib import Path
 ENV_VAR = "GSLJAX_CACHE_DIR"
 _OFF = ("", "0", "off", "none", "false", "no")
 # Every program is cached (XLA's default skips those compiling in under 1 s; ours take 0.05-30 s here, and
-# a second `gsljax.evaluate` run measured 16.6 s with a 0.3 s threshold, 15.4 s with none).
+# a second `gsljax.evaluation.evaluate` run measured 16.6 s with a 0.3 s threshold, 15.4 s with none).
 MIN_COMPILE_SECS = 0.0
 PROGRAMS = "gsljax-programs"  # beside XLA's entries (JAX's cache only reads its own `*-cache` files)
 _state = {"programs": None}

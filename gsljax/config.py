@@ -23,6 +23,8 @@ from pathlib import Path
 
 import yaml
 
+from gsljax.grid import Boundary, check_positive
+
 
 @functools.cache
 def _hints(cls) -> dict:
@@ -112,11 +114,18 @@ def convert(value, tp):
     return value
 
 
-def convert_fields(instance) -> None:
-    """Converts every field of the frozen dataclass ``instance`` to its declared type, in place.
+def convert_fields(instance, *, positive=(), non_negative=(), at_least: Mapping[str, int] | None = None) -> None:
+    """Converts every field of the frozen dataclass ``instance`` to its declared type, in place, then checks
+    the fields' ranges: the one prologue of every config class's ``__post_init__``.
 
-    Call it first in ``__post_init__``. Nested config dataclasses are left to their own checks; a value
-    that does not convert raises ``ValueError("Class.field: expected ..., got ...")``.
+    Nested config dataclasses are left to their own checks; a value that does not convert raises
+    ``ValueError("Class.field: expected ..., got ...")``, and one out of its range names its field too.
+
+    Args:
+        instance: the frozen dataclass.
+        positive: names of fields that must be finite numbers ``> 0``.
+        non_negative: names of fields that must be finite numbers ``>= 0``.
+        at_least: integer fields and their smallest allowed value (``{"t_max": 1}``).
     """
     cls = type(instance)
     hints = _hints(cls)
@@ -129,6 +138,15 @@ def convert_fields(instance) -> None:
             raise ValueError(f"{cls.__name__}.{f.name}: expected {_describe(tp)}, got {value!r}") from None
         if new is not value:
             object.__setattr__(instance, f.name, new)
+    for name in positive:
+        check_positive(f"{cls.__name__}.{name}", getattr(instance, name))
+    for name in non_negative:
+        v = getattr(instance, name)
+        if not (math.isfinite(v) and v >= 0):
+            raise ValueError(f"{cls.__name__}.{name}: must be a finite number >= 0, got {v!r}")
+    for name, lo in (at_least or {}).items():
+        if getattr(instance, name) < lo:  # an int: the conversion refused anything else
+            raise ValueError(f"{cls.__name__}.{name}: must be an integer >= {lo}, got {getattr(instance, name)!r}")
 
 
 def from_dict(cls, data: Mapping | None, *, where: str = ""):
@@ -188,7 +206,6 @@ def _shallow(instance) -> dict:
 def to_dict(instance) -> dict:
     """A config dataclass as plain YAML/JSON data that :func:`from_dict` reads back (tuples as lists,
     a :class:`gsljax.grid.Boundary` as ``"dirichlet"`` or its mapping of wall sides)."""
-    from gsljax.grid import Boundary
 
     def conv(x):
         if isinstance(x, Boundary):

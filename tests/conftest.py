@@ -59,7 +59,7 @@ def small_config():
     """The 7 x 6 environment the environment, network and policy tests share (three sources at most, 50-step
     episodes, the concentration reward, the compact grid with the model's maps)."""
     from gsljax.env import EnvConfig
-    from gsljax.scenario import ScenarioConfig
+    from gsljax.physics.scenario import ScenarioConfig
 
     return EnvConfig(
         scenario=ScenarioConfig(shape=(7, 6), border=1, max_sources=3),
@@ -93,7 +93,7 @@ def subprocess_env() -> dict:
 def tiny_run(tmp_path_factory):
     """``(config, runner, out)``: a tiny run of three chunks trained once (``train.run``, a running
     evaluation of 4 episodes), with its checkpoints and CSV in ``out``."""
-    from gsljax import train
+    from gsljax.training import run as train
 
     cfg = train.load_config(None, TINY + ["total_env_steps=3072", "eval_episodes=4"])
     out = tmp_path_factory.mktemp("tiny") / "run"

@@ -4,9 +4,9 @@ scripted walk."""
 import jax
 import numpy as np
 
-from gsljax import forward
 from gsljax.env import EnvConfig
-from gsljax.scenario import ScenarioConfig
+from gsljax.physics import forward
+from gsljax.physics.scenario import ScenarioConfig
 
 
 def dense_posterior(cells, values, wind, shape, gamma, tau_s, tau_m, *, boundary="dirichlet", mask=None):

@@ -10,7 +10,8 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from gsljax import cache, devices, evaluate, policies
+from gsljax import cache, devices, policies
+from gsljax.evaluation import rollout
 from tests.conftest import small_config, subprocess_env
 
 
@@ -67,7 +68,7 @@ def test_nothing_is_stored_without_a_static_key_or_with_the_store_off(store):
 def test_user_policies_carry_no_program_key():
     cfg = small_config()
     assert "greedy" in policies.make("greedy", cfg).program_key
-    assert getattr(evaluate._ignore_params(lambda k, o, s: 0), "program_key", None) is None
+    assert getattr(rollout._ignore_params(lambda k, o, s: 0), "program_key", None) is None
 
 
 def test_devices_vmap_on_one_device_is_jax_vmap_and_refuses_other_axes():
@@ -92,26 +93,27 @@ import jax
 jax.config.update("jax_num_cpu_devices", 2)
 import jax.numpy as jnp
 import numpy as np
-from gsljax import cache, devices, evaluate, policies
+from gsljax import cache, devices, policies
+from gsljax.evaluation import evaluate, rollout, scores
 from gsljax.env import EnvConfig
-from gsljax.scenario import ScenarioConfig
+from gsljax.physics.scenario import ScenarioConfig
 cfg = EnvConfig(ScenarioConfig(shape=(7, 6), border=1, max_sources=3), t_max=9, observation="compact_model")
-env = evaluate.scoring_env(cfg)
+env = rollout.scoring_env(cfg)
 out = {}
 store = __import__("pathlib").Path(sys.argv[1])
 for name in ("plain", "stored", "loaded", "partial"):
-    evaluate.make_rollout.cache_clear()
+    rollout.make_rollout.cache_clear()
     if name != "plain":
         cache._state["programs"] = store
     if name == "partial":  # start loaded, advance traced (it needs the carry's tree: from start's trace)
         out["files"] = len(list(store.glob("rollout_*.jaxexport")))
         for f in store.glob("rollout_advance-*"):
             f.unlink()
-    roll = evaluate.rollout(env, policies.make("greedy", cfg), 6, seed=4, progress=False, chunk=4)
+    roll = rollout.rollout(env, policies.make("greedy", cfg), 6, seed=4, progress=False, chunk=4)
     out[name] = {k: np.asarray(roll[k]).tolist() for k in ("e_source", "e_con", "t_end", "pos")}
 cache._state["programs"] = None
 # several policies in one program over both devices, 5 episodes (odd: each device's share padded)
-both = evaluate.rollouts(env, [(policies.make("random", cfg), None), (policies.make("greedy", cfg), None)], 5,
+both = rollout.rollouts(env, [(policies.make("random", cfg), None), (policies.make("greedy", cfg), None)], 5,
                          seed=4, progress=False, chunk=4)  # fmt: skip
 out["stacked"] = [{k: np.asarray(r[k]).tolist() for k in ("e_source", "t_end", "pos")} for r in both]
 keys = devices.shard_batch(jax.random.split(jax.random.PRNGKey(0), 6))
@@ -130,8 +132,8 @@ def test_rollout_over_two_devices_and_from_the_store_equals_one_device(tmp_path)
     """The evaluator's rollout split over two CPU devices, then stored and loaded, gives the one-device
     rollout of this process (an independent compile of the same steps); so do two policies in one rollout
     over two devices, each on its own rows of each device."""
-    env = evaluate.scoring_env(dataclasses.replace(small_config(), t_max=9))
-    ref = evaluate.rollout(env, policies.make("greedy", env.config), 6, seed=4, progress=False, chunk=4)
+    env = rollout.scoring_env(dataclasses.replace(small_config(), t_max=9))
+    ref = rollout.rollout(env, policies.make("greedy", env.config), 6, seed=4, progress=False, chunk=4)
     res = subprocess.run(
         [sys.executable, "-c", _TWO_DEVICES, str(tmp_path / "store")],
         env=subprocess_env(), capture_output=True, text=True, timeout=600,
@@ -148,7 +150,7 @@ def test_rollout_over_two_devices_and_from_the_store_equals_one_device(tmp_path)
             np.testing.assert_allclose(got[name][k], ref[k], rtol=2e-5, atol=1e-6)
     np.testing.assert_array_equal(got["stored"]["e_source"], got["loaded"]["e_source"])
     for name, r in zip(("random", "greedy"), got["stacked"], strict=True):  # each as alone, on one device here
-        alone = evaluate.rollout(env, policies.make(name, env.config), 5, seed=4, progress=False, chunk=4)
+        alone = rollout.rollout(env, policies.make(name, env.config), 5, seed=4, progress=False, chunk=4)
         for k in ("t_end", "pos"):
             np.testing.assert_array_equal(r[k], alone[k])
         np.testing.assert_allclose(r["e_source"], alone["e_source"], rtol=1e-4, atol=1e-5)

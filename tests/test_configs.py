@@ -7,7 +7,8 @@ import pytest
 import yaml
 
 from gsljax import __main__ as demo
-from gsljax import config, inverse, scenario
+from gsljax import config, inverse
+from gsljax.physics import scenario
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -35,14 +36,14 @@ def test_demo_cli_end_to_end(capsys):
 
 
 def test_env_yaml_equals_defaults():
-    from gsljax import evaluate
     from gsljax.env import EnvConfig
+    from gsljax.evaluation import evaluate
 
     assert evaluate.load_env_config(str(ROOT / "configs" / "env.yaml")) == EnvConfig()
 
 
 def test_default_yaml_is_the_cli_default():
-    from gsljax import train
+    from gsljax.training import run as train
 
     assert train.load_config(str(ROOT / "configs" / "default.yaml")) == train.TrainConfig()
 
@@ -53,7 +54,7 @@ def test_default_yaml_is_the_cli_default():
 
 def test_yaml_numbers_without_a_dot_are_numbers(tmp_path):
     """PyYAML reads ``1e-4`` (no dot) as the string '1e-4'; the config must still hold the float."""
-    from gsljax import train
+    from gsljax.training import run as train
 
     path = tmp_path / "run.yaml"
     path.write_text("lr: 1e-4\ntotal_env_steps: 2e6\nnormalize_advantages: 'false'\nenv:\n  inverse:\n    tau_s: 1e3\n")
@@ -98,7 +99,7 @@ def test_conversions_by_type():
 
 
 def test_bad_yaml_and_set_values_are_clear(tmp_path):
-    from gsljax import train
+    from gsljax.training import run as train
 
     path = tmp_path / "run.yaml"
     path.write_text("env:\n  inverse:\n    tau_s: abc\n")
@@ -137,7 +138,7 @@ def test_emd_options_validate_and_resolve():
 
 
 def test_sections_loader_with_overrides(tmp_path):
-    from gsljax import evaluate
+    from gsljax.evaluation import evaluate
 
     cfg = evaluate.load_env_config(
         str(ROOT / "configs" / "env.yaml"), overrides=["env.t_max=50", "env.emd.solver=sinkhorn"]
@@ -148,7 +149,7 @@ def test_sections_loader_with_overrides(tmp_path):
 
 
 def test_the_randomised_config_is_the_main_job_in_randomised_worlds():
-    from gsljax import train
+    from gsljax.training import run as train
 
     cfg = train.load_config(str(ROOT / "configs" / "robust" / "randomised.yaml"))
     assert cfg.env.truth.randomize and not cfg.env.truth.matched

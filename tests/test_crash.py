@@ -1,6 +1,6 @@
 """Crash-safe runs: real ``python -m gsljax.train`` processes killed (SIGKILL) at each step of a chunk's
 bookkeeping, then resumed; the result must equal the uninterrupted tiny run bit for bit, with every
-``metrics.csv`` row once. (``gsljax.checkpoints.crash_point`` kills the process where
+``metrics.csv`` row once. (``gsljax.rl.checkpoints.crash_point`` kills the process where
 ``$GSLJAX_CRASH_AT`` names the point.)"""
 
 import csv
@@ -13,7 +13,7 @@ import jax
 import numpy as np
 import pytest
 
-from gsljax import agent
+from gsljax.rl import agent
 from tests.conftest import TINY, subprocess_env
 
 pytestmark = pytest.mark.slow

@@ -45,7 +45,7 @@ def test_every_model_doc_citation_points_at_a_section():
 
 
 def _imported_gsljax_modules(path: Path) -> set[str]:
-    """The ``gsljax.X`` modules a file imports anywhere (top level or inside functions)."""
+    """The ``gsljax.X`` packages and flat modules a file imports anywhere (top level or inside functions)."""
     import ast
 
     found = set()
@@ -60,25 +60,49 @@ def _imported_gsljax_modules(path: Path) -> set[str]:
     return found
 
 
-def test_modules_import_only_those_above_them_in_the_readme_table():
-    """README "What is here": data flows one way; each module imports only modules above it in the table
-    (those of one row may import each other), lazily or not."""
-    readme = (ROOT / "README.md").read_text()
-    lines = readme[readme.index("| module | what it does |") :].splitlines()[2:]
-    rows = [re.findall(r"`(gsljax\.\w+)`", line.split("|")[1]) for line in lines if line.startswith("|")]
-    rank = {m: i for i, row in enumerate(rows) for m in row}
+def _layers() -> dict[str, int]:
+    """docs/architecture.md's layer table: ``gsljax.X`` -> its row."""
+    text = (ROOT / "docs" / "architecture.md").read_text()
+    lines = text[text.index("| layer | modules |") :].splitlines()[2:]
+    rows = [re.findall(r"`(gsljax\.\w+)`", line.split("|")[2]) for line in lines if line.startswith("|")]
+    return {m: i for i, row in enumerate(rows) for m in row}
+
+
+def test_modules_import_only_those_above_them_in_the_architecture_table():
+    """docs/architecture.md: data flows one way; each package or flat module imports only those of its own
+    row or above it in the layer table, lazily or not, and every one of them is in the table."""
+    rank = _layers()
+    top = {".".join(p.relative_to(ROOT).with_suffix("").parts[:2]) for p in (ROOT / "gsljax").rglob("*.py")}
+    top -= {"gsljax.__init__", "gsljax.__main__"}
+    assert top == set(rank), f"in gsljax/ but not in the table: {top - set(rank)}; in the table only: {set(rank) - top}"
     checked = 0
     for path in sorted((ROOT / "gsljax").rglob("*.py")):
-        parts = path.relative_to(ROOT).with_suffix("").parts
-        module = ".".join(parts[:2])
+        module = ".".join(path.relative_to(ROOT).with_suffix("").parts[:2])
         if module in ("gsljax.__init__", "gsljax.__main__"):
             continue
-        assert module in rank, f"{module} is missing from the README's module table"
         for other in _imported_gsljax_modules(path) - {module}:
-            assert other in rank, f"{path.name} imports {other}, which is missing from the README's module table"
-            assert rank[other] <= rank[module], f"{module} imports {other}, listed below it in the README's table"
+            assert other in rank, f"{path} imports {other}, which is missing from docs/architecture.md's table"
+            assert rank[other] <= rank[module], f"{path} imports {other}, a layer above {module}"
             checked += 1
     assert checked >= 30
+
+
+def test_entries_are_thin():
+    """The names users type (the table's last row) are thin modules over the package that does the work: they
+    import from it and define nothing of their own."""
+    import ast
+
+    rank = _layers()
+    entries = [m for m, r in rank.items() if r == max(rank.values())]
+    assert {"gsljax.train", "gsljax.evaluate", "gsljax.mission", "gsljax.gym"} <= set(entries)
+    for name in entries:
+        tree = ast.parse((ROOT / "gsljax" / f"{name.split('.')[1]}.py").read_text())
+        defined = [n for n in tree.body if isinstance(n, (ast.FunctionDef, ast.ClassDef))]
+        assert not defined, f"{name} defines {[n.name for n in defined]}: an entry only imports its package's names"
+        module = importlib.import_module(name)
+        for public in module.__all__:  # each a name of the package below (a constant such as ENV_ID aside)
+            value = getattr(module, public)
+            assert isinstance(value, str) or value.__module__ != name, f"{name}.{public} is the entry's own"
 
 
 @pytest.mark.slow

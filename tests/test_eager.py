@@ -10,8 +10,9 @@ import numpy as np
 import ot
 import pytest
 
-from gsljax import forward, inverse, metrics
+from gsljax import inverse, metrics
 from gsljax.env import GasSourceEnv
+from gsljax.physics import forward
 from tests.helpers import SNAKE, dense_incremental, dense_sbl, rel_err, snake
 
 FIELDS = ("f_mean", "f_var", "u_mean", "u_var", "gamma")

@@ -12,7 +12,7 @@ from gsljax import metrics
 from gsljax.env import OBSERVATIONS, REWARDS, EnvConfig, EnvParams, GasSourceEnv
 from gsljax.env.rewards import StepInfo
 from gsljax.grid import MOVES
-from gsljax.scenario import ScenarioConfig
+from gsljax.physics.scenario import ScenarioConfig
 from tests.conftest import small_config
 from tests.helpers import dense_incremental
 

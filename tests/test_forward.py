@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 from scipy import special
 
-from gsljax import forward
+from gsljax.physics import forward
 
 RNG = np.random.default_rng(0)
 WALLS = [

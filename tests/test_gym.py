@@ -12,9 +12,8 @@ from gymnasium.utils.env_checker import check_env
 from gymnasium.vector import AutoresetMode
 
 import gsljax.gym  # noqa: F401  (registers gsljax/GasSource-v0)
-from gsljax import spaces
-from gsljax.env import EnvConfig, GasSourceEnv
-from gsljax.scenario import ScenarioConfig
+from gsljax.env import EnvConfig, GasSourceEnv, spaces
+from gsljax.physics.scenario import ScenarioConfig
 
 KW = dict(scenario={"shape": [7, 6], "border": 1, "max_sources": 2}, t_max=6, observation="egocentric")
 CFG = EnvConfig(ScenarioConfig(shape=(7, 6), border=1, max_sources=2), t_max=6, observation="egocentric")

@@ -7,7 +7,9 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from gsljax import forward, inverse, sbl, scenario
+from gsljax import inverse
+from gsljax.inverse import banded
+from gsljax.physics import forward, scenario
 from tests.helpers import dense_incremental, dense_sbl, rel_err
 
 FIELDS = ("f_mean", "f_var", "u_mean", "u_var", "gamma")
@@ -127,7 +129,7 @@ def test_variances_are_never_negative_and_respect_their_floor():
         var_u = p.u_var / unit[:, None, None] ** 2
         return float(p.f_var.min()) > 0 and bool(jnp.all(var_u >= 0.999 * g / (1 + tau_s * g)))
 
-    assert floors_hold(inverse.estimate(walks, vals, scen.wind, shape), jax.vmap(sbl.data_scale)(vals))
+    assert floors_hold(inverse.estimate(walks, vals, scen.wind, shape), jax.vmap(banded.data_scale)(vals))
     state = inverse.init(scen.wind, shape, scale=1.0)
     step = jax.jit(jax.vmap(inverse.update_unchecked))
     for t in range(steps):
@@ -146,7 +148,7 @@ def test_measurements_the_dtype_cannot_carry_are_refused(value):
     if value > 1:
         with pytest.raises(ValueError, match="outside what float32 can carry"):
             inverse.update(inverse.init(jnp.zeros(2), SHAPE), jnp.array([1, 1]), value)
-    lo, hi = sbl.scale_range(jnp.float32)
+    lo, hi = banded.scale_range(jnp.float32)
     assert lo < 1e-15 and hi > 1e15  # the documented range covers 1e-6 .. 1e6 with room
 
 
@@ -160,8 +162,8 @@ def test_a_reading_of_almost_nothing_sets_no_unit():
         state = inverse.update(state, jnp.array([3, t]), v)
     assert float(state.scale) == pytest.approx(0.7) and float(state.post.f_var.min()) > 0
     # The one-shot unit likewise: the largest value that can be a unit.
-    assert float(sbl.data_scale(jnp.array([2e-20, 0.3, 0.7, 0.5]))) == pytest.approx(0.7)
-    assert float(sbl.data_scale(jnp.array([2e-20, 0.0]))) == 1.0
+    assert float(banded.data_scale(jnp.array([2e-20, 0.3, 0.7, 0.5]))) == pytest.approx(0.7)
+    assert float(banded.data_scale(jnp.array([2e-20, 0.0]))) == 1.0
 
 
 def test_a_bad_scale_is_refused():
@@ -252,15 +254,15 @@ def test_episode_score_validates_its_inputs():
 
 
 def test_scores_count_non_finite_episodes_and_never_average_them_in():
-    from gsljax import evaluate
     from gsljax.env import EnvConfig
+    from gsljax.evaluation import scores
 
     rng = np.random.default_rng(0)
     e = rng.uniform(0.5, 2.0, (6, 5))
     roll = {"e_source": e.copy(), "e_con": e.copy(), "t_end": np.full(6, 4), "left_grid": np.zeros(6, bool),
             "nonfinite": np.array([False, True, False, False, False, False])}  # fmt: skip
     roll["e_source"][1, 3] = np.nan
-    res = evaluate.summarise("x", roll, 4, 0, EnvConfig())
+    res = scores.summarise("x", roll, 4, 0, EnvConfig())
     assert res["nonfinite_episodes"] == 1
     assert np.isnan(res["E_source"]["mean"]) and np.isnan(res["E_con"]["mean"])
     ok = np.array([0, 2, 3, 4, 5])
@@ -327,7 +329,8 @@ def test_the_environment_is_equivariant_to_the_strength_unit():
 
 
 def test_cli_user_mistakes_are_one_line_errors(tmp_path, capsys):
-    from gsljax import evaluate, train
+    from gsljax.evaluation import evaluate
+    from gsljax.training import run as train
 
     bad_yaml = tmp_path / "bad.yaml"
     bad_yaml.write_text("lr: [1, 2\n")

@@ -7,7 +7,9 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from gsljax import forward, inverse, sbl
+from gsljax import inverse
+from gsljax.inverse import banded
+from gsljax.physics import forward
 from tests.helpers import dense_incremental, dense_posterior, dense_sbl, rel_err
 
 FIELDS = ("f_mean", "f_var", "u_mean", "u_var", "gamma")
@@ -23,11 +25,12 @@ def _log(rng, shape, t, revisits=True):
 
 @functools.partial(jax.jit, static_argnames="shape")
 def _gaussian_posterior(cells, vals, wind, gamma, tau_s, tau_m, shape):
-    """The banded Gaussian posterior (gsljax.sbl) for fixed γ with traced precisions: one compile per grid."""
+    """The banded Gaussian posterior (gsljax.inverse.banded) for fixed γ with traced precisions: one compile per
+    grid."""
     coef = forward.stencil(wind, shape)
     hit = jax.nn.one_hot(cells[:, 0] * shape[1] + cells[:, 1], shape[0] * shape[1])
     counts, sums = hit.sum(0).reshape(shape), (hit * vals[:, None]).sum(0).reshape(shape)
-    return sbl.sbl_iteration(coef, counts, sums, gamma, tau_s, tau_m)
+    return banded.sbl_iteration(coef, counts, sums, gamma, tau_s, tau_m)
 
 
 @pytest.mark.parametrize("shape", [(5, 4), (1, 3), (2, 2), (3, 1), (6, 7)])

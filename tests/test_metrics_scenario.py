@@ -8,7 +8,8 @@ import numpy as np
 import ot
 import pytest
 
-from gsljax import forward, inverse, metrics, scenario
+from gsljax import inverse, metrics
+from gsljax.physics import forward, scenario
 
 RNG = np.random.default_rng(0)
 SHAPE = (14, 14)

@@ -1,4 +1,4 @@
-"""The world-frame mission API (gsljax.mission) with the baseline policies."""
+"""The world-frame mission API (gsljax.field.mission) with the baseline policies."""
 
 import jax
 import jax.numpy as jnp
@@ -7,8 +7,8 @@ import pytest
 
 from gsljax import policies
 from gsljax.env import GasSourceEnv
-from gsljax.mission import Mission
-from gsljax.world import Area
+from gsljax.field.mission import Mission
+from gsljax.physics.world import Area
 from tests.conftest import small_config
 
 H, K = 2.5, 1.5  # metres per cell, m^2/s

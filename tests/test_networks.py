@@ -9,8 +9,9 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from gsljax import grid, networks
+from gsljax import grid
 from gsljax.env import OBSERVATIONS, GasSourceEnv
+from gsljax.rl import networks
 
 
 @pytest.mark.parametrize("shape", [(58, 58, 1), (57, 62, 2), (3, 5, 1)])  # the paper's, ragged edges, tiny

@@ -7,8 +7,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from gsljax import forward, inverse, policies, scenario, truth
+from gsljax import inverse, policies, truth
 from gsljax.env import EnvConfig, GasSourceEnv
+from gsljax.physics import forward, scenario
 from tests.helpers import dense_incremental, dense_sbl, rel_err
 
 FIELDS = ("f_mean", "f_var", "u_mean", "u_var", "gamma")

@@ -7,8 +7,9 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from gsljax import planners, policies
+from gsljax import policies
 from gsljax.grid import MOVES
+from gsljax.policies import planners
 from tests.helpers import dense_posterior
 
 TOL = dict(rtol=2e-3, atol=1e-6)
@@ -59,7 +60,7 @@ def _dense(env, state, extra_cells=(), extra_values=None):
 
 
 def _dense_cov(env, state):
-    from gsljax import forward
+    from gsljax.physics import forward
 
     sbl = state.sbl
     nx, ny = env.config.shape
@@ -221,7 +222,7 @@ def test_planner_options_are_checked(small_env, name, options, match):
 
 @pytest.mark.parametrize("flag,value", [("--horizon", "0"), ("--beam", "2")])
 def test_evaluate_cli_refuses_bad_planner_options(tmp_path, capsys, flag, value):
-    from gsljax import evaluate
+    from gsljax.evaluation import evaluate
 
     with pytest.raises(SystemExit) as err:
         evaluate.main(["--policy", "lookahead", flag, value, "--episodes", "2", "--out", str(tmp_path / "x.json")])

@@ -5,7 +5,8 @@ import json
 import numpy as np
 import pytest
 
-from gsljax import plots
+from gsljax import figures
+from gsljax.evaluation import compare
 
 
 def _summary(mean, seeds=1, episodes=10, seed=0, t=8):
@@ -27,8 +28,8 @@ def _summary(mean, seeds=1, episodes=10, seed=0, t=8):
 
 
 def test_agent_curves_one_row_per_seed():
-    assert plots._agent_curves(_summary(20.0), "e_source").shape == (1, 9)
-    assert plots._agent_curves(_summary(20.0, seeds=3), "e_source").shape == (3, 9)
+    assert figures._agent_curves(_summary(20.0), "e_source").shape == (1, 9)
+    assert figures._agent_curves(_summary(20.0, seeds=3), "e_source").shape == (3, 9)
 
 
 def test_compare_runs_cli(tmp_path, capsys):
@@ -36,7 +37,7 @@ def test_compare_runs_cli(tmp_path, capsys):
         (tmp_path / name).mkdir()
         (tmp_path / name / "eval.json").write_text(json.dumps(s))
     out = tmp_path / "fig.png"
-    plots.main(["--run", f"A={tmp_path / 'a'}", "--run", f"B={tmp_path / 'b'}", "--out", str(out)])
+    compare.main(["--run", f"A={tmp_path / 'a'}", "--run", f"B={tmp_path / 'b'}", "--out", str(out)])
     assert out.stat().st_size > 10_000
     bad = [
         (["--run", f"A={tmp_path / 'a'}", "--run", f"C={tmp_path / 'c'}"], "scores would not compare"),
@@ -45,10 +46,10 @@ def test_compare_runs_cli(tmp_path, capsys):
     ]
     for args, msg in bad:
         with pytest.raises(SystemExit):
-            plots.main(args + ["--out", str(out)])
+            compare.main(args + ["--out", str(out)])
         assert msg in capsys.readouterr().err
     with pytest.raises(ValueError, match="no runs"):
-        plots.compare_runs({}, out)
+        figures.compare_runs({}, out)
 
 
 def _metrics(path, chunks=6, every=2, start=8.0):
@@ -66,10 +67,10 @@ def test_convergence_figure_from_metrics_csv(tmp_path, capsys):
     _metrics(tmp_path / "a")
     _metrics(tmp_path / "b", start=5.0)
     (tmp_path / "a" / "eval.json").write_text(json.dumps(_summary(20.0)))
-    cols = plots._read_metrics(tmp_path / "a" / "metrics.csv")
+    cols = figures._read_metrics(tmp_path / "a" / "metrics.csv")
     assert cols["env_steps"][-1] == 6 * 102400 and int(np.isfinite(cols["eval_E_source"]).sum()) == 3
     out = tmp_path / "fig5.png"
-    plots.main(["--convergence", "--run", f"A={tmp_path / 'a'}", "--run", f"B={tmp_path / 'b'}", "--out", str(out)])
+    compare.main(["--convergence", "--run", f"A={tmp_path / 'a'}", "--run", f"B={tmp_path / 'b'}", "--out", str(out)])
     assert out.stat().st_size > 10_000 and "wrote" in capsys.readouterr().out
     (tmp_path / "c").mkdir()
     (tmp_path / "c" / "metrics.csv").write_text("chunk,loss\n0,1.0\n")
@@ -78,10 +79,10 @@ def test_convergence_figure_from_metrics_csv(tmp_path, capsys):
         (["--run", f"C={tmp_path / 'c'}"], "expected rows with columns"),
     ):
         with pytest.raises(SystemExit):
-            plots.main(["--convergence", *args, "--out", str(out)])
+            compare.main(["--convergence", *args, "--out", str(out)])
         assert msg in capsys.readouterr().err
     with pytest.raises(ValueError, match="no runs"):
-        plots.convergence({}, out)
+        figures.convergence({}, out)
 
 
 def test_convergence_draws_seed_bands_and_final_scores(tmp_path):
@@ -94,7 +95,7 @@ def test_convergence_draws_seed_bands_and_final_scores(tmp_path):
     (tmp_path / "a" / "metrics.csv").write_text("\n".join(rows) + "\n")
     _metrics(tmp_path / "b")
     final = _summary(36.0, seeds=3)  # agent over seeds: 37.0 +- 0.5
-    drawn = plots.convergence(
+    drawn = figures.convergence(
         {"A": tmp_path / "a" / "metrics.csv", "B": tmp_path / "b" / "metrics.csv"},
         tmp_path / "f.png",
         reference=final,
@@ -106,7 +107,7 @@ def test_convergence_draws_seed_bands_and_final_scores(tmp_path):
     np.testing.assert_array_equal(a["E_source_se"], [np.nan, 1.5])
     assert a["final"] == (307200.0, 37.0, 0.5)
     assert drawn["B"]["final"] is None and np.isnan(drawn["B"]["E_source_se"]).all()
-    old = plots._read_metrics("tests/data/run_2026_12_15/metrics.csv")  # logged before the SE columns
+    old = figures._read_metrics("tests/data/run_2026_12_15/metrics.csv")  # logged before the SE columns
     assert np.isnan(old["eval_E_source_se"]).all() and np.isfinite(old["mean_return"]).all()
 
 
@@ -120,7 +121,8 @@ def test_convergence_greedy_on_the_running_episodes(tmp_path):
     import yaml
 
     from gsljax import config as config_lib
-    from gsljax import evaluate, train
+    from gsljax.evaluation import evaluate, rollout
+    from gsljax.training import run as train
     from tests.conftest import TINY
 
     cfg = train.load_config(None, TINY + ["eval_episodes=4"])
@@ -132,16 +134,16 @@ def test_convergence_greedy_on_the_running_episodes(tmp_path):
         (runs[label] / "config.yaml").write_text(yaml.safe_dump(config_lib.to_dict(c), sort_keys=False))
     runs["C"] = tmp_path / "c"
     _metrics(runs["C"])
-    ((text, g),) = plots._running_references(runs).items()
+    ((text, g),) = compare.running_references(runs).items()
     assert text == "Greedy, running-evaluation episodes (4)"
     (tmp_path / "env.yaml").write_text(yaml.safe_dump({"env": config_lib.to_dict(cfg.env)}))
     argv = ["--policy", "greedy", "--episodes", "4", "--config", str(tmp_path / "env.yaml"), "--no-figures", "--quiet"]
-    on = evaluate.main(argv + ["--seed", str(evaluate.RUNNING_SEED), "--out", str(tmp_path / "g.json")])
+    on = evaluate.main(argv + ["--seed", str(rollout.RUNNING_SEED), "--out", str(tmp_path / "g.json")])
     np.testing.assert_allclose([g["mean"], g["se"]], [on["E_source"]["mean"], on["E_source"]["se"]], rtol=1e-6)
-    off = evaluate.main(argv + ["--seed", str(evaluate.DEFAULT_SEED), "--out", str(tmp_path / "f.json")])
+    off = evaluate.main(argv + ["--seed", str(rollout.DEFAULT_SEED), "--out", str(tmp_path / "f.json")])
     assert off["E_source"]["mean"] != g["mean"]  # the final evaluation's episodes are others
     out = tmp_path / "fig5.png"
-    plots.main(["--convergence", *(f"--run={k}={d}" for k, d in runs.items()), "--out", str(out)])
+    compare.main(["--convergence", *(f"--run={k}={d}" for k, d in runs.items()), "--out", str(out)])
     assert out.stat().st_size > 10_000
 
 
@@ -149,7 +151,7 @@ def test_runs_table_from_the_runs_eval_json(tmp_path, capsys):
     """Table 1 from finished runs: a --seeds run's row is the mean ± SE over its seeds' scores and of their
     paired ratios to Greedy (computed here by hand), with each seed's score; a one-seed run's row is its
     score ± over episodes; Greedy and Random come from the first run; --table is refused with --convergence."""
-    from gsljax import evaluate
+    from gsljax.evaluation import scores
 
     def vs(ratio):
         one = {"difference": {"mean": 0.0, "se": 0.1}, "ratio": {"mean": ratio, "se": 0.01}}
@@ -158,10 +160,10 @@ def test_runs_table_from_the_runs_eval_json(tmp_path, capsys):
     multi = _summary(20.0, seeds=3)  # seeds score 20, 21, 22 (E_con 21, 22, 23)
     for i, r in enumerate((0.8, 0.9, 1.3)):
         multi[f"agent_seed{i}"]["vs_greedy"] = vs(r)
-    multi["agent"] = evaluate.over_seeds({n: multi[n] for n in multi["agent"]["seeds"]}, "greedy")
+    multi["agent"] = scores.over_seeds({n: multi[n] for n in multi["agent"]["seeds"]}, "greedy")
     single = _summary(27.0)
     single["agent"]["vs_greedy"] = vs(0.9)
-    table = plots.runs_table({"Three seeds": multi, "One seed": single})
+    table = compare.runs_table({"Three seeds": multi, "One seed": single})
     cells = [[c.strip() for c in line.split("|")[1:-1]] for line in table.splitlines() if line.startswith("| ")]
     rows = {c[0]: c[1:] for c in cells}
     se = 1 / np.sqrt(3)  # the standard error of (20, 21, 22) and of (21, 22, 23)
@@ -175,14 +177,14 @@ def test_runs_table_from_the_runs_eval_json(tmp_path, capsys):
         (tmp_path / name / "eval.json").write_text(json.dumps(s))
     md = tmp_path / "table1.md"
     args = ["--run", f"A={tmp_path / 'a'}", "--run", f"B={tmp_path / 'b'}", "--out", str(tmp_path / "f.png")]
-    plots.main(args + ["--table", str(md)])
-    assert md.read_text() == plots.runs_table({"A": multi, "B": single}) and "wrote" in capsys.readouterr().out
+    compare.main(args + ["--table", str(md)])
+    assert md.read_text() == compare.runs_table({"A": multi, "B": single}) and "wrote" in capsys.readouterr().out
     with pytest.raises(SystemExit):
-        plots.main(args + ["--table", str(md), "--convergence"])
+        compare.main(args + ["--table", str(md), "--convergence"])
     assert "without --convergence" in capsys.readouterr().err
     for bad in (["--table", str(tmp_path / "no" / "t.md")], ["--out", str(tmp_path / "no" / "f.png")]):
         with pytest.raises(SystemExit) as exit_:
-            plots.main(args + bad)
+            compare.main(args + bad)
         assert exit_.value.code == 2 and "does not exist" in capsys.readouterr().err
     with pytest.raises(ValueError, match="no runs"):
-        plots.runs_table({})
+        compare.runs_table({})

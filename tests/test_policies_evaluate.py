@@ -10,8 +10,9 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from gsljax import evaluate, metrics, policies
+from gsljax import metrics, policies
 from gsljax.env import EnvConfig, GasSourceEnv
+from gsljax.evaluation import evaluate, rollout, scores
 from tests.conftest import small_config, subprocess_env
 
 SMALL = small_config()  # 7 x 6, shared with the environment tests (tests/conftest.py)
@@ -104,14 +105,14 @@ def _plus_x(key, obs, state):  # walks off the +x border: every episode ends ear
 
 
 def test_rollout_bookkeeping_and_scores_by_hand():
-    env = evaluate.scoring_env(SMALL)  # the reward the evaluator runs with (scores do not depend on it)
+    env = rollout.scoring_env(SMALL)  # the reward the evaluator runs with (scores do not depend on it)
 
     n = 5
-    roll = evaluate.rollout(env, _plus_x, n, seed=5, progress=False, chunk=3)
+    roll = rollout.rollout(env, _plus_x, n, seed=5, progress=False, chunk=3)
     t_max = SMALL.t_max
     assert roll["e_source"].shape == (n, t_max + 1) and roll["pos"].shape == (n, t_max + 1, 2)
-    keys = jax.random.split(evaluate.episode_keys(5), n)
-    root = jax.random.fold_in(keys[0], 1)  # the rollout's per-step keys (scoring.rollouts)
+    keys = jax.random.split(rollout.episode_keys(5), n)
+    root = jax.random.fold_in(keys[0], 1)  # the rollout's per-step keys (rollout.rollouts)
     step = jax.jit(env.step)
     assert roll["t_end"].min() < roll["t_end"].max()  # rows end at different steps
     for i in range(n):
@@ -135,7 +136,7 @@ def test_rollout_bookkeeping_and_scores_by_hand():
             state = info["final_state"]
             e = float(metrics.emd(state.sbl.post.u_mean, state.scenario.u, truth_support=3))
             np.testing.assert_allclose(roll["e_source"][i, t], e, rtol=1e-4, err_msg=f"episode {i} step {t}")
-    res = evaluate.summarise("plus_x", roll, t_max, 5, SMALL)
+    res = scores.summarise("plus_x", roll, t_max, 5, SMALL)
     for key, err in (("E_source", "e_source"), ("E_con", "e_con")):
         e = roll[err].astype(np.float64)
         hand = [
@@ -148,24 +149,24 @@ def test_rollout_bookkeeping_and_scores_by_hand():
 
 
 def test_rollouts_of_several_policies_equal_each_alone(monkeypatch):
-    """Several policies in one batched rollout program (``scoring.rollouts``) give each the rollout it gets
+    """Several policies in one batched rollout program (``rollout.rollouts``) give each the rollout it gets
     alone (in one batch): the same episodes, the same per-step keys (Random's moves), each row its own
     policy's action — a user's policy without a program key, and one with traced parameters (twice, with
     other values: its paths follow from its rule) — with the episodes cut into pieces (8 rows: pieces of 2
     of the 5 episodes, the last one short)."""
-    from gsljax import scoring
+    from gsljax.evaluation import rollout
     from gsljax.grid import MOVES
 
     def turn(key, obs, state, pp):  # a "trained" policy: its action depends on its parameters
         return (state.pos[0] + state.pos[1] + pp) % 4
 
-    monkeypatch.setattr(scoring, "PIECE_ROWS", 8)
-    env = evaluate.scoring_env(SMALL)
+    monkeypatch.setattr(rollout, "PIECE_ROWS", 8)
+    env = rollout.scoring_env(SMALL)
     runs = [(policies.make("random", SMALL), None), (turn, jnp.int32(1)), (_plus_x, None), (turn, jnp.int32(2))]
     n = 5
-    together = evaluate.rollouts(env, runs, n, seed=7, progress=False, chunk=3)
+    together = rollout.rollouts(env, runs, n, seed=7, progress=False, chunk=3)
     assert len(together) == len(runs)
-    monkeypatch.setattr(scoring, "PIECE_ROWS", 256)
+    monkeypatch.setattr(rollout, "PIECE_ROWS", 256)
     for (pol, pp), got in zip(runs, together, strict=True):
         if pol is turn:  # each step the move its rule gives, from the same start as every other policy's
             pos, t_end = got["pos"], got["t_end"]
@@ -175,7 +176,7 @@ def test_rollouts_of_several_policies_equal_each_alone(monkeypatch):
                     step = MOVES[(pos[i, t, 0] + pos[i, t, 1] + int(pp)) % 4]
                     np.testing.assert_array_equal(pos[i, t + 1], pos[i, t] + step)
             continue
-        alone = evaluate.rollout(env, pol, n, seed=7, progress=False, chunk=3, policy_params=pp)
+        alone = rollout.rollout(env, pol, n, seed=7, progress=False, chunk=3, policy_params=pp)
         for k in ("pos", "t_end", "left_grid", "nonfinite"):
             np.testing.assert_array_equal(got[k], alone[k], err_msg=k)
         for k in ("e_source", "e_con"):
@@ -186,7 +187,7 @@ def test_rollouts_of_several_policies_equal_each_alone(monkeypatch):
     # the policies really differ (else the test could not fail on a mix-up of rows)
     assert len({tuple(r["pos"][:, 1:3].ravel()) for r in together}) == len(runs)
     with pytest.raises(ValueError, match="at least one"):
-        evaluate.rollouts(env, [], n)
+        rollout.rollouts(env, [], n)
 
 
 @pytest.mark.slow
@@ -195,8 +196,8 @@ def test_greedy_beats_random():
     env = GasSourceEnv(cfg)
     scores = {}
     for name in ("greedy", "random"):
-        roll = evaluate.rollout(env, policies.make(name, cfg), 48, seed=3, progress=False)
-        scores[name] = evaluate.summarise(name, roll, cfg.t_max, 3, cfg)["E_source"]["mean"]
+        roll = rollout.rollout(env, policies.make(name, cfg), 48, seed=3, progress=False)
+        scores[name] = scores.summarise(name, roll, cfg.t_max, 3, cfg)["E_source"]["mean"]
     assert scores["greedy"] < 0.8 * scores["random"]
 
 

@@ -1,11 +1,11 @@
-"""The simulated robot (gsljax.robot): planner, follower, missions and the CLI."""
+"""The simulated robot (gsljax.field.robot): path search, follower, missions and the CLI."""
 
 import json
 
 import numpy as np
 import pytest
 
-from gsljax import robot
+from gsljax.field import robot
 
 CFG = robot.RobotConfig()
 
@@ -16,18 +16,18 @@ def _clearance(points, trees):
     return float((np.hypot(*(p - trees[None, :, :2]).transpose(2, 0, 1)) - trees[None, :, 2]).min())
 
 
-def test_planner_paths_go_around_trees_and_refuse_the_impossible():
+def test_path_search_paths_go_around_trees_and_refuse_the_impossible():
     trees = np.array([[25.0, 25.0, 5.0]])
-    planner = robot.Planner(50.0, trees, CFG)
-    path = planner.path(np.array([10.0, 25.0]), np.array([40.0, 25.0]))
+    search = robot.PathSearch(50.0, trees, CFG)
+    path = search.path(np.array([10.0, 25.0]), np.array([40.0, 25.0]))
     assert np.allclose(path[0], [10, 25]) and np.allclose(path[-1], [40, 25])
-    assert _clearance(path, trees) >= CFG.robot_radius_m + CFG.margin_m - planner.res  # inflated, to a cell
+    assert _clearance(path, trees) >= CFG.robot_radius_m + CFG.margin_m - search.res  # inflated, to a cell
     length = np.hypot(*np.diff(path, axis=0).T).sum()
     straight_around = 2 * np.hypot(15.0, 5.0 + CFG.robot_radius_m + CFG.margin_m)
     assert 30.0 < length < straight_around + 2.0  # around the tree, not a detour
     ring = np.array([[40 + 4 * np.cos(a), 40 + 4 * np.sin(a), 1.2] for a in np.linspace(0, 2 * np.pi, 16)])
-    assert robot.Planner(50.0, ring, CFG).path(np.array([5.0, 5.0]), np.array([40.0, 40.0])) is None
-    assert planner.path(np.array([5.0, 5.0]), np.array([25.0, 25.0])) is None  # inside the tree
+    assert robot.PathSearch(50.0, ring, CFG).path(np.array([5.0, 5.0]), np.array([40.0, 40.0])) is None
+    assert search.path(np.array([5.0, 5.0]), np.array([25.0, 25.0])) is None  # inside the tree
 
 
 def test_a_mission_keeps_clear_of_trees_within_the_robots_limits(tmp_path):
@@ -60,7 +60,7 @@ def test_emd_at_takes_the_latest_estimate():
 
 
 def test_bad_input_is_refused(tmp_path, capsys):
-    _, trees, _ = robot.world(0, CFG)
+    _, trees, _ = robot.forest(0, CFG)
     x, y, _ = trees[0]
     for args, match in (
         (["--start", str(x), str(y)], "lies inside the tree"),

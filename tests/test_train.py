@@ -10,8 +10,10 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from gsljax import actor_critic, agent, evaluate, train
-from gsljax.actor_critic import TrainConfig
+from gsljax.evaluation import evaluate, rollout
+from gsljax.rl import actor_critic, agent
+from gsljax.rl.actor_critic import TrainConfig
+from gsljax.training import run as train
 from tests.conftest import TINY, subprocess_env
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -157,9 +159,9 @@ def test_clis_switch_to_float64_where_float32_cannot_solve(tmp_path, monkeypatch
     """Grids above ``FLOAT32_MAX_SIDE`` cells a side (20 x 20: the paper's Fig. 3) run in float64, which both
     CLIs switch on themselves; here a 5 x 5 grid stands in. In float64 the rollout's rewards once broke the
     GAE scan's float32 carry, the egocentric window failed to trace, and ``evaluate --checkpoint`` refused."""
-    from gsljax import sbl
+    from gsljax.inverse import checks
 
-    monkeypatch.setattr(sbl, "FLOAT32_MAX_SIDE", 4)
+    monkeypatch.setattr(checks, "FLOAT32_MAX_SIDE", 4)
     out = tmp_path / "run"
     sets = TINY + ["env.reward=concentration", "env.observation=egocentric", "total_env_steps=1024"]
     try:
@@ -187,9 +189,9 @@ def test_the_running_evaluation_runs_every_eval_every_chunks_and_at_the_end(tmp_
     train.run(cfg, tmp_path / "run", progress=False)
     rows = list(csv.DictReader(open(tmp_path / "run" / "metrics.csv")))
     assert [np.isfinite(float(r["eval_E_source"])) for r in rows] == [False, True, True]  # chunk 1, and the last
-    from gsljax import plots
+    from gsljax import figures
 
-    plots.learning_curve(tmp_path / "run" / "metrics.csv", tmp_path / "curve.png")  # NaN rows skipped
+    figures.learning_curve(tmp_path / "run" / "metrics.csv", tmp_path / "curve.png")  # NaN rows skipped
     assert (tmp_path / "curve.png").stat().st_size > 1000
     with pytest.raises(ValueError, match="eval_every"):
         train.load_config(None, ["eval_every=0"])
@@ -327,7 +329,7 @@ import sys, jax
 jax.config.update("jax_num_cpu_devices", int(sys.argv[1]))
 import numpy as np
 from pathlib import Path
-from gsljax import train
+from gsljax.training import run as train
 from tests.conftest import TINY
 assert len(jax.devices()) == int(sys.argv[1])
 cfg = train.load_config(None, TINY + ["total_env_steps=2000"] + sys.argv[4:])
@@ -366,11 +368,12 @@ import sys, jax
 jax.config.update("jax_num_cpu_devices", 2)
 import numpy as np
 from pathlib import Path
-from gsljax import agent, train
+from gsljax.rl import agent
+from gsljax.training import run as train
 from tests.conftest import TINY
 cfg = train.load_config(None, TINY + ["total_env_steps=2000"] + sys.argv[3:])
 runner = train.run(cfg, Path(sys.argv[1]), progress=False)
-params = agent.seed_params(runner.train_state.params, cfg.seeds)[-1]  # the last seed
+params = agent.Seeds.of(cfg).split(runner.train_state.params)[-1]  # the last seed
 np.save(sys.argv[2], np.concatenate([np.ravel(x) for x in jax.tree.leaves(params)]))
 """
 
@@ -449,13 +452,13 @@ def test_seeds_in_turn_are_their_one_seed_runs_bit_for_bit(tmp_path):
     for i in range(2):
         one = train.run(train.load_config(None, sets + [f"seed={3 + i}"]), tmp_path / f"s{i}", progress=False)
         returns.append(float(list(csv.DictReader(open(tmp_path / f"s{i}" / "metrics.csv")))[-1]["mean_return"]))
-        mine = agent.seed_params(both.train_state.params, 2)[i]
+        mine = agent.Seeds(0, 2).split(both.train_state.params)[i]
         for a, b in zip(jax.tree.leaves(mine), jax.tree.leaves(one.train_state.params), strict=True):
             np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
         np.testing.assert_array_equal(jax.tree.leaves(both.env_state)[0][i], jax.tree.leaves(one.env_state)[0])
     assert int(np.max(both.update)) == two.num_updates and both.update.shape == (2,)
     np.testing.assert_allclose(float(rows[-1]["mean_return"]), np.mean(returns), rtol=1e-6)
-    a0, a1 = (jax.tree.leaves(p)[0] for p in agent.seed_params(both.train_state.params, 2))
+    a0, a1 = (jax.tree.leaves(p)[0] for p in agent.Seeds(0, 2).split(both.train_state.params))
     assert not np.allclose(a0, a1)
 
 
@@ -474,17 +477,17 @@ def test_vmapped_seeds_equal_separate_runs(tmp_path):
             progress=False,
         )
         returns.append(float(list(csv.DictReader(open(tmp_path / f"s{i}" / "metrics.csv")))[-1]["mean_return"]))
-        mine = agent.seed_params(both.train_state.params, 2)[i]
+        mine = agent.Seeds(0, 2).split(both.train_state.params)[i]
         for a, b in zip(jax.tree.leaves(mine), jax.tree.leaves(one.train_state.params), strict=True):
             np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-4, atol=1e-6)
-    a0, a1 = (jax.tree.leaves(p)[0] for p in agent.seed_params(both.train_state.params, 2))
+    a0, a1 = (jax.tree.leaves(p)[0] for p in agent.Seeds(0, 2).split(both.train_state.params))
     assert not np.allclose(a0, a1)
     # The CSV's spread over seeds: the return's from the two separate runs, the running evaluation's from
     # the evaluator scoring each seed of the saved run on the running evaluation's episodes.
     (row,) = list(csv.DictReader(open(tmp_path / "both" / "metrics.csv")))
     np.testing.assert_allclose(float(row["mean_return"]), np.mean(returns), rtol=1e-4)
     np.testing.assert_allclose(float(row["mean_return_se"]), abs(returns[0] - returns[1]) / 2, rtol=1e-3, atol=1e-6)
-    argv = ["--checkpoint", str(tmp_path / "both"), "--episodes", "4", "--seed", str(evaluate.DEFAULT_SEED + 1)]
+    argv = ["--checkpoint", str(tmp_path / "both"), "--episodes", "4", "--seed", str(rollout.DEFAULT_SEED + 1)]
     res = evaluate.main(argv + ["--no-figures", "--out", str(tmp_path / "r.json"), "--quiet"])
     seeds = [r["E_source"]["mean"] for r in res["runs"]]
     assert [r["policy"] for r in res["runs"]] == ["agent_seed3", "agent_seed4"]
@@ -652,7 +655,7 @@ def test_the_evaluator_scores_a_saved_run_as_the_run_did(tiny_run, tmp_path, cap
     out = tmp_path / "run"
     shutil.copytree(src, out)
     res = evaluate.main(
-        ["--checkpoint", str(out), "--episodes", str(cfg.eval_episodes), "--seed", str(evaluate.DEFAULT_SEED + 1)]
+        ["--checkpoint", str(out), "--episodes", str(cfg.eval_episodes), "--seed", str(rollout.DEFAULT_SEED + 1)]
         + ["--out", str(tmp_path / "a.json"), "--quiet"]
     )
     assert res["policy"] == "agent"
@@ -678,11 +681,11 @@ def test_the_evaluator_scores_a_saved_run_as_the_run_did(tiny_run, tmp_path, cap
 
 
 def test_a_trained_run_drives_a_mission_with_its_logits_masked(tiny_run):
-    """gsljax.mission with a run directory: the waypoint is the allowed move of largest logit (the network
+    """gsljax.field.mission with a run directory: the waypoint is the allowed move of largest logit (the network
     applied to the mission's observation); blocking it gives the next best; bad pairings are refused."""
     from gsljax.env import GasSourceEnv
+    from gsljax.field.mission import Mission
     from gsljax.grid import MOVES
-    from gsljax.mission import Mission
 
     cfg, _, out = tiny_run
     m = Mission(area=(5, 5), grid=(5, 5), wind=(0.2, 0.0), diffusivity=1.0, policy=str(out), max_rate=1.0)

@@ -10,9 +10,10 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from gsljax import forward, scenario, truth
+from gsljax import truth
 from gsljax.env import EnvConfig, GasSourceEnv
 from gsljax.grid import Boundary
+from gsljax.physics import forward, scenario
 from tests.helpers import rel_err
 
 SHAPE = (6, 5)
@@ -159,7 +160,7 @@ def _plume_mean(cfg, walls, steps, seed=0, boundary=None):
     grid = [(x, y) for x in range(SHAPE[0]) for y in range(SHAPE[1])]
 
     def one(p, key):
-        p = truth._hop(key, p, m, cfg, (SHAPE[0] * k, SHAPE[1] * k))
+        p = truth.plume._hop(key, p, m, cfg, (SHAPE[0] * k, SHAPE[1] * k))
         return p, jnp.stack([truth.concentration(p, jnp.array(c), k) for c in grid])
 
     run = jax.jit(lambda p, ks: jax.lax.scan(one, p, ks)[1])
@@ -261,9 +262,9 @@ def test_the_environment_in_a_mismatched_world():
     key = jax.random.PRNGKey(4)
     _, s = env.reset(key)
     _, p = plain.reset(key)
-    assert p.world is None and s.world is not None
+    assert p.truth is None and s.truth is not None
     np.testing.assert_array_equal(np.asarray(s.scenario.u), np.asarray(p.scenario.u))  # the same episode's sources
-    m = s.world.mismatch
+    m = s.truth.mismatch
     np.testing.assert_allclose(np.asarray(s.scenario.wind), np.asarray(truth.told_wind(p.scenario.wind, m)), rtol=1e-6)
     ref = _dense(np.asarray(p.scenario.u) / float(m.ratio), np.asarray(p.scenario.wind) / float(m.ratio), SHAPE)
     assert rel_err(s.scenario.f, ref) < 1e-4
@@ -285,13 +286,14 @@ def test_the_environment_in_a_mismatched_world():
 
 
 def test_robustness_cli_strength_zero_is_the_matched_evaluation(tmp_path, capsys):
-    """Every axis's strength 0 is one evaluation, equal to gsljax.evaluate's of the matched world on the same
+    """Every axis's strength 0 is one evaluation, equal to gsljax.evaluation.evaluate's of the matched world on the same
     episodes; the JSON holds a row per (axis, strength, policy) and the figure is written."""
     import json
 
     import yaml
 
-    from gsljax import evaluate, policies, robustness
+    from gsljax import policies
+    from gsljax.evaluation import evaluate, robustness, rollout, scores
 
     env_yaml = {
         "env": {"scenario": {"shape": [5, 5], "border": 1, "max_sources": 1}, "t_max": 6, "observation": "compact"}
@@ -319,9 +321,9 @@ def test_robustness_cli_strength_zero_is_the_matched_evaluation(tmp_path, capsys
     assert rows["noise", 0.0, "greedy"]["E_source"] == rows["wind_direction", 0.0, "greedy"]["E_source"]
     assert rows["noise", 0.2, "greedy"]["truth"] == {"noise": 0.2}
     cfg = evaluate.load_env_config(str(tmp_path / "env.yaml"))
-    env = evaluate.scoring_env(cfg)
-    res = evaluate.summarise(
-        "greedy", evaluate.rollout(env, policies.make("greedy", cfg), 4, 0, progress=False), 6, 0, cfg
+    env = rollout.scoring_env(cfg)
+    res = scores.summarise(
+        "greedy", rollout.rollout(env, policies.make("greedy", cfg), 4, 0, progress=False), 6, 0, cfg
     )
     # the study rolls Greedy out beside Random in one program: the same rollout to float32 round-off
     for k in ("mean", "se"):

@@ -4,9 +4,10 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from gsljax import forward, inverse, metrics, scenario
+from gsljax import inverse, metrics
 from gsljax.config import from_dict
 from gsljax.grid import Boundary
+from gsljax.physics import forward, scenario
 
 CELLS = jnp.array([[0, 0], [1, 2]])
 VALS = jnp.array([0.1, 0.2])

@@ -1,4 +1,4 @@
-"""World units (gsljax.world) and the replay of a measurement log (gsljax.replay)."""
+"""World units (gsljax.physics.world) and the replay of a measurement log (gsljax.field.replay)."""
 
 import json
 
@@ -6,8 +6,10 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from gsljax import forward, inverse, replay
-from gsljax.world import Area
+from gsljax import inverse
+from gsljax.field import replay
+from gsljax.physics import forward
+from gsljax.physics.world import Area
 from tests.helpers import dense_sbl, rel_err
 
 AREA = Area(45.0, 30.0, (9, 6))  # 5 m square cells on a non-square grid

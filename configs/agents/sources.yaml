@@ -6,7 +6,7 @@
 env:
   reward: sources
   observation: image
-network: image_centred    # per-cell features re-centred on the agent (gsljax.networks; the paper names no network)
+network: image_centred    # per-cell features re-centred on the agent (gsljax.rl.networks; the paper names no network)
 algorithm: a2c
 lr: 1.0e-4
 gamma: 0.95

@@ -28,12 +28,14 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from gsljax import forward, inverse, metrics, scenario, spaces, truth
+from gsljax import inverse, metrics, truth
 from gsljax.batching import where_apply
 from gsljax.config import convert_fields
+from gsljax.env import spaces
 from gsljax.env.observations import OBSERVATIONS
 from gsljax.env.rewards import REWARDS, StepInfo
 from gsljax.grid import MOVES, cell_mask, check_positive, is_concrete
+from gsljax.physics import forward, scenario
 
 # Actions (the paper's four moves): 0 = +x, 1 = -x, 2 = +y, 3 = -y (gsljax.grid.MOVES).
 NUM_ACTIONS = 4
@@ -76,15 +78,11 @@ class EnvConfig:
     truth: truth.TruthConfig = truth.TruthConfig()
 
     def __post_init__(self):
-        convert_fields(self)
+        convert_fields(self, at_least={"t_max": 1, "pixels_per_cell": 1})
         if not isinstance(self.scenario, scenario.ScenarioConfig):
             raise ValueError(f"EnvConfig.scenario: expected a ScenarioConfig, got {type(self.scenario).__name__}")
         if not isinstance(self.inverse, inverse.SBLConfig):
             raise ValueError(f"EnvConfig.inverse: expected an SBLConfig, got {type(self.inverse).__name__}")
-        for name in ("t_max", "pixels_per_cell"):
-            v = getattr(self, name)
-            if v < 1:  # an int: convert_fields refused anything else
-                raise ValueError(f"EnvConfig.{name}: must be an integer >= 1, got {v!r}")
         if self.reward not in REWARDS:
             raise ValueError(f"EnvConfig.reward: unknown reward {self.reward!r}; choose one of {sorted(REWARDS)}")
         if self.observation not in OBSERVATIONS:
@@ -168,7 +166,7 @@ class EnvState:
     """One environment's state (a batch along leading dims under ``vmap``).
 
     Attributes:
-        scenario: the episode's :class:`gsljax.scenario.Scenario` (sources, wind, ``f``).
+        scenario: the episode's :class:`gsljax.physics.scenario.Scenario` (sources, wind, ``f``).
         pos: ``(2,)`` int32 robot cell ``(x, y)``.
         visited: ``(nx, ny)`` bool, cells measured at least once.
         measured: ``(nx, ny)`` last value measured in each cell (0 where unvisited).
@@ -176,8 +174,8 @@ class EnvState:
         error: the reward's tracked error after the latest measurement (0 if it tracks none).
         t: int32 moves taken in this episode (index of the latest measurement).
         ep_return: float, reward summed over this episode so far.
-        world: the truth's state (:class:`gsljax.truth.World`: a filament plume, the sensor's lag) where the
-            world is not the model (``EnvConfig.truth``); ``None`` in the matched world.
+        truth: the truth's state (:class:`gsljax.truth.TruthState`: a filament plume, the sensor's lag) where
+            the world is not the model (``EnvConfig.truth``); ``None`` in the matched world.
     """
 
     scenario: scenario.Scenario
@@ -188,7 +186,7 @@ class EnvState:
     error: jax.Array
     t: jax.Array
     ep_return: jax.Array
-    world: truth.World | None = None
+    truth: truth.TruthState | None = None
 
 
 def _noisy(key, value, params: EnvParams):
@@ -214,7 +212,7 @@ class GasSourceEnv:
     Example:
         >>> import jax
         >>> from gsljax.env import GasSourceEnv, EnvConfig
-        >>> from gsljax.scenario import ScenarioConfig
+        >>> from gsljax.physics.scenario import ScenarioConfig
         >>> env = GasSourceEnv(EnvConfig(ScenarioConfig(shape=(6, 5), border=1), observation="compact"))
         >>> obs, state = env.reset(jax.random.PRNGKey(0))
         >>> obs, state, reward, terminated, truncated, info = env.step(jax.random.PRNGKey(1), state, 0)
@@ -267,28 +265,28 @@ class GasSourceEnv:
         return self.config.conc_scale * self.config.scenario.max_strength
 
     def _measure(self, key, state, pos, params):
-        """``(world, value)``: the reading at ``pos`` after a move (the truth's, with the params' noise)."""
+        """``(truth state, value)``: the reading at ``pos`` after a move (the truth's, with the params' noise)."""
         # (the noise keeps the key it had before the truth existed: matched episodes are unchanged)
-        k_noise, k_world = key, jax.random.fold_in(key, 1)
-        scen, world = state.scenario, state.world
-        if world is None:
+        k_noise, k_truth = key, jax.random.fold_in(key, 1)
+        scen, ts = state.scenario, state.truth
+        if ts is None:
             value = scen.f[pos[0], pos[1]]
         else:
-            world, value = truth.measure(k_world, world, scen, pos, self.config.truth, self._unit)
-        return world, _noisy(k_noise, value, params)
+            ts, value = truth.measure(k_truth, ts, scen, pos, self.config.truth, self._unit)
+        return ts, _noisy(k_noise, value, params)
 
     def _new_episode(self, key, params):
         """A new scenario, the truth's state and the SBL state holding the start measurement (posterior not
         yet computed). The scenario holds the wind the robot is told and the truth's mean field."""
         k_scen, k_noise = jax.random.split(key)
-        k_world = jax.random.fold_in(key, 1)
+        k_truth = jax.random.fold_in(key, 1)
         cfg = self.config
         scen = scenario.sample_unchecked(k_scen, cfg.scenario)
-        world = None
+        ts = None
         if cfg.truth.matched:
             value = scen.f[scen.start[0], scen.start[1]]
         else:
-            scen, world, value = truth.episode(k_world, scen, cfg.truth, cfg.scenario.boundary, self._unit)
+            scen, ts, value = truth.episode(k_truth, scen, cfg.truth, cfg.scenario.boundary, self._unit)
         value = _noisy(k_noise, value, params)
         coef = forward.stencil(scen.wind, cfg.shape, cfg.scenario.boundary)
         gamma = jnp.full(cfg.shape, cfg.inverse.gamma0, scen.f.dtype)
@@ -296,7 +294,7 @@ class GasSourceEnv:
         # setting at the default strengths (max 1), and the same episodes, scaled, at any other.
         empty = inverse.empty_unchecked(coef, gamma, cfg.inverse, scale=cfg.scenario.max_strength)
         sbl = inverse.record_unchecked(empty, scen.start, value)
-        return scen, value, sbl, world
+        return scen, value, sbl, ts
 
     def reset(self, key: jax.Array, params: EnvParams | None = None):
         """Draws a scenario and measures the start cell (``t = 0``).
@@ -318,7 +316,7 @@ class GasSourceEnv:
     def _first(self, key, params):
         """``(obs, state)`` of a new episode (unjitted: also the auto-reset inside :meth:`step`)."""
         cfg = self.config
-        scen, value, sbl, world = self._new_episode(key, params)
+        scen, value, sbl, ts = self._new_episode(key, params)
         sbl = inverse.recompute_unchecked(sbl, full=True)  # a new model: always a factorisation
         hit = cell_mask(scen.start, cfg.shape)
         state = EnvState(
@@ -330,7 +328,7 @@ class GasSourceEnv:
             error=self._error(scen, sbl.post),
             t=jnp.zeros((), jnp.int32),
             ep_return=jnp.zeros((), scen.f.dtype),
-            world=world,
+            truth=ts,
         )
         return self.get_obs(state), state
 
@@ -371,7 +369,7 @@ class GasSourceEnv:
         pos = jnp.where(left, state.pos, target)
 
         # The move and its measurement (none where the robot left): the one posterior of every step.
-        world, value = self._measure(k_meas, state, pos, params)
+        ts, value = self._measure(k_meas, state, pos, params)
         hit = cell_mask(pos, cfg.shape) & ~left
         fresh = ~jnp.any(state.visited & hit)
         sbl = inverse.recompute_unchecked(inverse.record_unchecked(state.sbl, pos, value, valid=~left))
@@ -391,7 +389,7 @@ class GasSourceEnv:
             error=error,
             t=t.astype(jnp.int32),
             ep_return=state.ep_return + reward,
-            world=world,
+            truth=ts,
         )
         final_obs = self.get_obs(final)
 
@@ -418,7 +416,7 @@ class GasSourceEnv:
         return "GasSource-v0"
 
     def action_space(self, params: EnvParams | None = None):
-        """The four moves, ``Discrete(4)`` (gymnax's class where gymnax is installed; gsljax.spaces)."""
+        """The four moves, ``Discrete(4)`` (gymnax's class where gymnax is installed; gsljax.env.spaces)."""
         del params
         return spaces.discrete(NUM_ACTIONS)
 

@@ -1,11 +1,11 @@
 """The non-learned policies: Random and Greedy (the paper's baselines), two planners on the robot's own
-model (``lookahead``, ``infotaxis``; :mod:`gsljax.planners`) and a source-knowing oracle.
+model (``lookahead``, ``infotaxis``; :mod:`gsljax.policies.planners`) and a source-knowing oracle.
 
 A policy is a pure function ``policy(key, obs, state) -> action`` of one environment (``jax.vmap`` it
 for a batch), with actions as in :mod:`gsljax.env` (0 = +x, 1 = -x, 2 = +y, 3 = -y). Build one with
 :func:`make` (a name in :data:`POLICIES` and its options). Random, Greedy and the planners also
 carry ``policy.scores(key, obs, state) -> (4,)``, their preference for each move (the action is the best
-allowed one, ties broken at random: :func:`pick`), so that a caller can mask moves (:mod:`gsljax.mission`:
+allowed one, ties broken at random: :func:`pick`), so that a caller can mask moves (:mod:`gsljax.field.mission`:
 blocked cells).
 """
 
@@ -17,9 +17,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from gsljax import planners
 from gsljax.env.core import EnvConfig
 from gsljax.grid import MOVES
+from gsljax.policies import planners
 
 
 def neighbours(pos, shape):
@@ -143,7 +143,7 @@ def lookahead_policy(
     """Receding-horizon planning on the robot's model: the first move of the best ``horizon``-move sequence.
 
     Each sequence is scored exactly for the current ``γ`` by rank-one downdates of the posterior covariance
-    (:func:`gsljax.planners.tree_scores`; docs/model.md §5g): the sum over its measurements of ``criterion``
+    (:func:`gsljax.policies.planners.tree_scores`; docs/model.md §5g): the sum over its measurements of ``criterion``
     — ``"var_f"`` the drop of total ``Var(f)``, ``"window"`` Greedy's windowed uncertainty of each cell
     entered (``horizon=1`` is Greedy), ``"var_u"`` the drop of ``Var(u)`` weighted by the source belief.
     Every sequence is scored while ``4^horizon ≤ beam`` (exhaustive), otherwise a beam of ``beam`` partial
@@ -153,7 +153,7 @@ def lookahead_policy(
     Args:
         config: the environment's :class:`EnvConfig`.
         horizon: moves per planned sequence, 1 … 8.
-        criterion: a name in :data:`gsljax.planners.CRITERIA`.
+        criterion: a name in :data:`gsljax.policies.planners.CRITERIA`.
         beam: most partial sequences kept per level, ≥ 4.
         length: the ``window`` criterion's region length in cells (Greedy's ``ℓ``), > 0.
     """
@@ -175,7 +175,7 @@ def lookahead_policy(
 
 def infotaxis_policy(config: EnvConfig, quadrature: int = 5):
     """Infotaxis on the SBL posterior: the move whose measurement most lowers the expected entropy of the
-    source belief ``π ∝ E[max(u, 0)]`` (:func:`gsljax.planners.expected_entropy_drop`; docs/model.md §5g).
+    source belief ``π ∝ E[max(u, 0)]`` (:func:`gsljax.policies.planners.expected_entropy_drop`; docs/model.md §5g).
 
     One step ahead, as Vergassola et al.'s infotaxis: for each neighbour cell the reading is predicted by the
     posterior, ``y ~ N(f̂_c, h_c + 1/τm)``, and ``E_y[H(π | y)]`` is Gauss–Hermite quadrature with
@@ -209,7 +209,7 @@ def make(name: str, config: EnvConfig, **options):
         >>> import jax
         >>> from gsljax import policies
         >>> from gsljax.env import EnvConfig, GasSourceEnv
-        >>> from gsljax.scenario import ScenarioConfig
+        >>> from gsljax.physics.scenario import ScenarioConfig
         >>> env = GasSourceEnv(EnvConfig(ScenarioConfig(shape=(6, 5), border=1), observation="compact"))
         >>> obs, state = env.reset(jax.random.PRNGKey(0))
         >>> int(policies.make("greedy", env.config)(jax.random.PRNGKey(1), obs, state)) in range(4)

@@ -8,7 +8,7 @@ model's equation in cells, so the model's wind is ``v = w·h/K`` and its source 
 emission rate of a cell, ``q = s·h² = u·K``, is in the sensor's unit times m²/s.
 
 Example:
-    >>> from gsljax.world import Area
+    >>> from gsljax.physics.world import Area
     >>> area = Area(50.0, 50.0, (14, 14))
     >>> round(area.cell_size, 4)
     3.5714

@@ -5,7 +5,7 @@ The model (docs/model.md §5): ``p(f | u) ∝ exp(-τs/2 ‖A f - u‖²)``, ``p
 ``Q = Aᵀ D⁻¹ A + τm N`` is block pentadiagonal over x-lines. A block LDLᵀ sweep over the lines and the
 Takahashi selected-inversion sweep back give the mean and every entry of ``Σ_f = Q⁻¹`` within two lines of
 the diagonal, which is all that ``Var(f)`` and ``Var(u)`` need. Cost ``O(nx · ny³)`` per posterior,
-independent of the number of measurements. :mod:`gsljax.inverse` (one-shot) and :mod:`gsljax.incremental`
+independent of the number of measurements. :mod:`gsljax.inverse` (one-shot) and :mod:`gsljax.inverse.incremental`
 (one measurement at a time) are built on it.
 """
 
@@ -17,18 +17,15 @@ import functools
 import flax.struct
 import jax
 import jax.numpy as jnp
-import numpy as np
 
 from gsljax.config import convert_fields
-from gsljax.forward import apply_stencil
 from gsljax.grid import (
     OFFSETS,
-    check_field,
     check_positive,
-    is_concrete,
     shift,
 )
 from gsljax.linalg import inverse_no_pivot
+from gsljax.physics.forward import apply_stencil
 
 # Offsets δ = (dx, dy) with Q[j, j+δ] possibly non-zero and δ "upper" (dx > 0, or dx = 0 and dy >= 0).
 # AᵀA couples cells up to two steps apart; the lower half follows by symmetry.
@@ -319,6 +316,14 @@ def in_units(post: Posterior, scale) -> Posterior:
     return Posterior(post.f_mean * s, post.f_var * s**2, post.u_mean * s, post.u_var * s**2, post.gamma * s**2, tau)
 
 
+def scale_range(dtype) -> tuple[float, float]:
+    """The measurement units ``dtype`` can carry: ``(tiny^0.4, max^0.4)`` of its range, about
+    ``(5e-16, 1.5e15)`` in float32. Variances are the normalised model's times ``scale²``; the bounds leave
+    them a factor ``max^0.2`` (5e7 in float32) of headroom each way."""
+    fi = jnp.finfo(dtype)
+    return float(fi.tiny) ** 0.4, float(fi.max) ** 0.4
+
+
 def data_scale(values, mask=None) -> jax.Array:
     """The measurement scale of a log: the largest ``|o|`` over the (unmasked) measurements, over the last
     axis; 1 where there is none or all are zero (docs/model.md §5f); values below the dtype's smallest unit
@@ -357,88 +362,3 @@ def learnt_tau_m(counts, sums, sumsq, f_mean, f_var, cap: float) -> jax.Array:
     expected = jnp.sum(residual + counts * f_var, (-2, -1))
     tiny = jnp.finfo(f_mean.dtype).tiny
     return jnp.where(n > 0, jnp.clip(n / jnp.maximum(expected, tiny), TAU_M_FLOOR, cap), cap).astype(f_mean.dtype)
-
-
-# Largest grid side the float32 posterior is accurate on. The banded form factorises Q = Aᵀ D⁻¹ A + M,
-# whose condition number grows like side⁴ · max(d)/min(d); measured against float64 on one-shot estimates
-# from random walks (30 SBL iterations): worst-case-of-90 % relative error of f_mean 1e-4 at 14 × 14, 8e-3 at
-# 16 × 16, 0.12 at 18 × 18, NaN posteriors at 20 × 20 (README "Model choices").
-FLOAT32_MAX_SIDE = 15
-
-
-def check_precision(shape: tuple[int, int], dtype) -> None:
-    """Raises ``ValueError`` when ``dtype`` is too coarse for an accurate posterior on ``shape``."""
-    if jnp.dtype(dtype) != jnp.float64 and max(shape) > FLOAT32_MAX_SIDE:
-        raise ValueError(
-            f"shape {tuple(shape)}: the {jnp.dtype(dtype).name} inverse model is ill-conditioned beyond "
-            f"{FLOAT32_MAX_SIDE} cells a side (its posterior goes wrong, then NaN, at 18-20); run in float64: "
-            "set JAX_ENABLE_X64=1 in the environment (or jax.config.update('jax_enable_x64', True) before "
-            "creating arrays) and pass float64 inputs"
-        )
-
-
-def enable_float64_if_needed(shape: tuple[int, int]) -> bool:
-    """For command-line entry points: turns on float64 (``jax_enable_x64``) when float32 cannot solve ``shape``.
-
-    Call before creating arrays; returns whether it switched. Library code instead raises (see
-    :func:`check_precision`), leaving the choice to the caller.
-    """
-    if max(shape) > FLOAT32_MAX_SIDE and not jax.config.read("jax_enable_x64"):
-        jax.config.update("jax_enable_x64", True)
-        return True
-    return False
-
-
-def check_gamma(gamma, shape, dtype, batch):
-    if gamma is None:
-        return None
-    g = check_field("gamma", gamma, shape)
-    if is_concrete(g) and bool(jnp.any(g <= 0)):
-        raise ValueError("gamma: prior variances must be > 0 everywhere")
-    try:
-        return jnp.broadcast_to(g.astype(dtype), batch + shape)
-    except ValueError:
-        raise ValueError(f"gamma: shape {g.shape} does not broadcast to the batch {batch + tuple(shape)}") from None
-
-
-def scale_range(dtype) -> tuple[float, float]:
-    """The measurement units ``dtype`` can carry: ``(tiny^0.4, max^0.4)`` of its range, about
-    ``(5e-16, 1.5e15)`` in float32. Variances are the normalised model's times ``scale²``; the bounds leave
-    them a factor ``max^0.2`` (5e7 in float32) of headroom each way."""
-    fi = jnp.finfo(dtype)
-    return float(fi.tiny) ** 0.4, float(fi.max) ** 0.4
-
-
-def check_measurement_scale(name: str, magnitude, dtype, lower: bool = True) -> None:
-    """Raises ``ValueError`` when a concrete measurement scale (largest ``|o|``, 0 for none) is one
-    ``dtype`` cannot carry: its variances would overflow or (``lower``) underflow."""
-    if not is_concrete(magnitude):
-        return
-    m = np.asarray(magnitude, np.float64)
-    lo, hi = scale_range(dtype)
-    bad = (m > hi) | ((m > 0) & (m < lo) & lower)
-    if m.size and bad.any():
-        worst = float(m[bad].flat[0])
-        raise ValueError(
-            f"{name}: measurements of magnitude {worst:.3g} are outside what {jnp.dtype(dtype).name} can carry "
-            f"({lo:.1e} to {hi:.1e}; their variances, ~value², would {'overflow' if worst > hi else 'underflow'}): "
-            "express them in another unit, or run in float64 (JAX_ENABLE_X64=1)"
-        )
-
-
-def check_scale(scale, batch: tuple[int, ...], dtype):
-    """``None`` (the data's own scale) or a finite ``> 0`` unit broadcast to ``batch``, within
-    :func:`scale_range`."""
-    if scale is None:
-        return None
-    s = jnp.asarray(scale)
-    if not (jnp.issubdtype(s.dtype, jnp.floating) or jnp.issubdtype(s.dtype, jnp.integer)):
-        raise ValueError(f"scale: expected a number or an array of numbers, got {s.dtype}")
-    try:
-        s = jnp.broadcast_to(s.astype(dtype), batch)
-    except ValueError:
-        raise ValueError(f"scale: shape {s.shape} does not broadcast to the batch shape {batch}") from None
-    if is_concrete(s) and not bool(jnp.all(jnp.isfinite(s) & (s > 0))):
-        raise ValueError("scale: the measurement unit must be finite and > 0")
-    check_measurement_scale("scale", s, dtype)
-    return s

@@ -1,7 +1,7 @@
 """Orbax checkpoints of a training run: the whole runner state, and the network parameters as their own item.
 
 A checkpoint directory holds one step per chunk (``OUT/checkpoints/<chunk>/``) with two items:
-``runner`` (the :class:`gsljax.actor_critic.RunnerState`, for ``--resume``: bit-identical continuation) and
+``runner`` (the :class:`gsljax.rl.actor_critic.RunnerState`, for ``--resume``: bit-identical continuation) and
 ``params`` (the parameters alone, so that an agent is restored without building the trainer or an
 environment batch). Runs saved before the split (one ``default`` item, the runner state) still restore:
 their parameters are read from inside it.

@@ -1,10 +1,6 @@
-"""Sparse Bayesian learning inverse model: source maps with uncertainty from measurements (eqs. 4-7).
-
-One-shot :func:`estimate` for a log of measurements (``config.iterations`` full SBL iterations, each a
-Gaussian posterior for fixed γ then ``γ <- E[u²]``; docs/model.md §5), and, re-exported from
-:mod:`gsljax.incremental`, the incremental model ``init`` / ``update`` / ``posterior`` that the environment
-and the Greedy policy run. The Gaussian posterior itself is :mod:`gsljax.sbl` (banded, ``O(nx · ny³)``).
-"""
+"""The one-shot SBL model for a log of measurements (eqs. 4-7): :func:`estimate` runs ``config.iterations``
+full SBL iterations, each the Gaussian posterior for fixed γ (:mod:`gsljax.inverse.banded`) then
+``γ <- E[u²]`` (docs/model.md §5), with all measurements at once."""
 
 from __future__ import annotations
 
@@ -13,64 +9,16 @@ import functools
 import jax
 import jax.numpy as jnp
 
-from gsljax.forward import stencil
-from gsljax.grid import (
-    Boundary,
-    broadcast_batch,
-    check_cells,
-    check_finite,
-    check_shape,
-    check_wind,
-    flat_index,
-)
-from gsljax.incremental import (
-    SBLState,
-    empty_unchecked,
-    init,
-    posterior,
-    recompute_unchecked,
-    record_unchecked,
-    update,
-    update_unchecked,
-)
-from gsljax.sbl import (
-    FLOAT32_MAX_SIDE,
-    Posterior,
-    SBLConfig,
-    check_gamma,
-    check_measurement_scale,
-    check_precision,
-    check_scale,
-    data_scale,
-    enable_float64_if_needed,
-    in_units,
-    learnt_tau_m,
-    sbl_iteration,
-)
-
-__all__ = [
-    "FLOAT32_MAX_SIDE",
-    "Posterior",
-    "SBLConfig",
-    "SBLState",
-    "check_precision",
-    "data_scale",
-    "empty_unchecked",
-    "enable_float64_if_needed",
-    "estimate",
-    "init",
-    "posterior",
-    "record_unchecked",
-    "recompute_unchecked",
-    "update",
-    "update_unchecked",
-]
+from gsljax.grid import broadcast_batch, check_cells, check_finite, flat_index
+from gsljax.inverse.banded import Posterior, SBLConfig, data_scale, in_units, learnt_tau_m, sbl_iteration
+from gsljax.inverse.checks import check_measurement_scale, check_model, check_prior
+from gsljax.physics.forward import stencil
 
 
 @functools.partial(jax.jit, static_argnames=("shape", "boundary", "config"))
 def _estimate(cells, values, mask, wind, gamma, scale, shape, boundary, config):
     """``gamma``: in the measurements' units, or ``None`` for ``gamma0`` (in units of ``scale²``);
-    ``scale``: the unit, or ``None`` for the data's own (:func:`gsljax.sbl.data_scale`)."""
+    ``scale``: the unit, or ``None`` for the data's own (:func:`gsljax.inverse.banded.data_scale`)."""
     nx, ny = shape
     if scale is None:
         scale = data_scale(values, mask)
@@ -153,7 +101,7 @@ def estimate(
         scale: the measurement unit: ``None`` for the data's own (the largest ``|o|``, 1 for a log of
             zeros), or a fixed finite ``> 0`` value, scalar or ``(...)`` (``1.0``: the hyperparameters are in
             the measurements' units, as in the paper).
-        boundary: ``"dirichlet"`` or a mapping of sides to ``"neumann"``, as in :func:`gsljax.forward.solve`.
+        boundary: ``"dirichlet"`` or a mapping of sides to ``"neumann"``, as in :func:`gsljax.physics.forward.solve`.
 
     Returns:
         :class:`Posterior` with fields of shape ``(..., nx, ny)`` (``tau_m``: ``(...)``, the measurement
@@ -170,12 +118,8 @@ def estimate(
         >>> tuple(int(i) for i in jnp.unravel_index(post.u_mean.argmax(), (6, 6)))
         (2, 3)
     """
-    if not isinstance(config, SBLConfig):
-        raise ValueError(f"config: expected an SBLConfig, got {type(config).__name__}")
-    shape = check_shape(shape)
-    b = Boundary.parse(boundary)
+    w, shape, b = check_model(wind, shape, config, boundary)
     cells, values, mask = _check_measurements(cells, values, mask, shape)
-    w = check_wind(wind, b)
     batch = broadcast_batch(("cells", cells.shape, 2), ("wind", w.shape, 1))
     dtype = jnp.result_type(values.dtype, w.dtype)
     t = cells.shape[-2]
@@ -183,7 +127,6 @@ def estimate(
     values = jnp.broadcast_to(values, batch + (t,)).astype(dtype)
     mask = jnp.broadcast_to(mask, batch + (t,))
     w = jnp.broadcast_to(w, batch + (2,)).astype(dtype)
-    check_precision(shape, dtype)
+    g, s = check_prior(gamma, scale, shape, dtype, batch)
     check_measurement_scale("values", jnp.max(jnp.abs(values), axis=-1, initial=0.0), dtype)
-    g = check_gamma(gamma, shape, dtype, batch)
-    return _estimate(cells, values, mask, w, g, check_scale(scale, batch, dtype), shape, b, config)
+    return _estimate(cells, values, mask, w, g, s, shape, b, config)

@@ -2,12 +2,13 @@
 
 ``make_train(config)`` returns ``train(key)``: the whole run as ``lax.scan``s under one ``jax.jit``
 (collect ``num_steps`` steps of ``num_envs`` environments -> GAE -> update). ``jax.vmap(train)(keys)``
-trains several seeds. The CLI (:mod:`gsljax.train`) runs the very same ``update`` in chunks
+trains several seeds. The CLI (:mod:`gsljax.training.run`) runs the very same ``update`` in chunks
 (:func:`make_chunks`) for progress, logs and checkpoints; the two paths are tested equal.
 
 Example (``jax.eval_shape`` traces the whole run without computing it; ``jax.jit(train)(key)`` runs it):
     >>> import jax
-    >>> from gsljax import actor_critic, config
+    >>> from gsljax import config
+    >>> from gsljax.rl import actor_critic
     >>> cfg = config.load(actor_critic.TrainConfig, overrides=["env.scenario.shape=[5, 5]",
     ...     "env.scenario.border=1", "env.scenario.max_sources=1", "env.t_max=4", "num_envs=4",
     ...     "num_steps=4", "ppo_minibatches=2", "updates_per_chunk=2", "total_env_steps=32"])
@@ -30,13 +31,13 @@ import jax.numpy as jnp
 import optax
 from flax.training.train_state import TrainState
 
-from gsljax import devices, networks
+from gsljax import devices
 from gsljax.batching import where_apply
 from gsljax.config import convert_fields
 from gsljax.env import EnvConfig, GasSourceEnv
-from gsljax.grid import check_positive
+from gsljax.rl import networks
 
-TRAIN_STREAM = 0x7A1  # fold_in tag of training randomness (evaluation uses gsljax.evaluate.EVAL_STREAM)
+TRAIN_STREAM = 0x7A1  # fold_in tag of training randomness (evaluation uses gsljax.evaluation.rollout.EVAL_STREAM)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -69,7 +70,7 @@ class TrainConfig:
         ppo_epochs, ppo_minibatches, ppo_clip: PPO only.
         normalize_advantages: standardise advantages per update.
         network: ``"auto"`` (``image`` for image observations, else ``grid``), ``"grid"``, ``"image"`` or
-            ``"image_centred"`` (the image network re-centred on the agent; :mod:`gsljax.networks`).
+            ``"image_centred"`` (the image network re-centred on the agent; :mod:`gsljax.rl.networks`).
         eval_episodes: episodes of the running ``E_source`` (0 disables it).
         eval_every: chunks between running evaluations (the last chunk is always evaluated); 5 by
             default: one evaluation of 64 episodes costs about a quarter of a chunk's training here.
@@ -77,7 +78,7 @@ class TrainConfig:
         seeds: independent runs in one run directory (one checkpoint, one CSV of their means and spreads):
             on CPU one after another through the one-seed program, so seed ``seed + i`` is exactly the run
             of that seed alone; on an accelerator (or ``--vmap-seeds``) side by side in one program
-            (``jax.vmap`` over the whole update). See :func:`gsljax.train.make_seed_chunks`.
+            (``jax.vmap`` over the whole update). See :func:`gsljax.training.run.make_seed_chunks`.
     """
 
     env: EnvConfig = EnvConfig()
@@ -104,29 +105,16 @@ class TrainConfig:
     seeds: int = 1
 
     def __post_init__(self):
-        convert_fields(self)
+        ints = ("num_envs", "num_steps", "total_env_steps", "updates_per_chunk", "ppo_epochs", "ppo_minibatches")
+        convert_fields(
+            self,
+            positive=("lr", "max_grad_norm", "ppo_clip"),
+            at_least={**dict.fromkeys((*ints, "seeds", "eval_every"), 1), "eval_episodes": 0, "seed": 0},
+        )
         if not isinstance(self.env, EnvConfig):
             raise ValueError(f"TrainConfig.env: expected an EnvConfig, got {type(self.env).__name__}")
         if self.algorithm not in ("a2c", "ppo"):
             raise ValueError(f"TrainConfig.algorithm: must be 'a2c' or 'ppo', got {self.algorithm!r}")
-        for name in (
-            "num_envs",
-            "num_steps",
-            "total_env_steps",
-            "updates_per_chunk",
-            "ppo_epochs",
-            "seeds",
-            "eval_every",
-        ):
-            if getattr(self, name) < 1:
-                raise ValueError(f"TrainConfig.{name}: must be an integer >= 1, got {getattr(self, name)!r}")
-        if self.ppo_minibatches < 1:
-            raise ValueError(f"TrainConfig.ppo_minibatches: must be an integer >= 1, got {self.ppo_minibatches!r}")
-        for name in ("eval_episodes", "seed"):
-            if getattr(self, name) < 0:
-                raise ValueError(f"TrainConfig.{name}: must be an integer >= 0, got {getattr(self, name)!r}")
-        for name in ("lr", "max_grad_norm", "ppo_clip"):
-            check_positive(f"TrainConfig.{name}", getattr(self, name))
         for name in ("gamma", "gae_lambda"):
             if not 0.0 <= getattr(self, name) <= 1.0:
                 raise ValueError(f"TrainConfig.{name}: must be in [0, 1], got {getattr(self, name)!r}")

@@ -2,7 +2,7 @@
 
 For a fixed ``γ`` the Gaussian posterior covariance after measuring cells ``c1 … cH`` does not depend on the
 values measured: each measurement is the rank-one downdate ``Σ ← Σ − β w wᵀ`` with ``w = Σ e_c`` and
-``β = τm / (1 + τm w_c)`` (the Sherman–Morrison step of :mod:`gsljax.incremental`). So a planner can score
+``β = τm / (1 + τm w_c)`` (the Sherman–Morrison step of :mod:`gsljax.inverse.incremental`). So a planner can score
 a move sequence exactly, without sampling hypothetical measurements, from the columns of ``Σ_f`` at the
 cells the sequence can reach. This module holds that arithmetic, for one environment (``vmap`` it):
 
@@ -23,9 +23,9 @@ import jax.numpy as jnp
 import numpy as np
 from jax.scipy.special import ndtr
 
-from gsljax.forward import apply_stencil
 from gsljax.grid import MOVES
-from gsljax.sbl import sigma_column
+from gsljax.inverse.banded import sigma_column
+from gsljax.physics.forward import apply_stencil
 
 #: Scores of one planned measurement (docs/model.md §5g): ``var_f`` the drop of ``Σ_c Var(f_c)``;
 #: ``window`` Greedy's criterion — the uncertainty of the measured cell's Gaussian window before the

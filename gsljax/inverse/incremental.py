@@ -2,7 +2,7 @@
 
 ``init`` -> ``update`` (or, inside jitted code, ``record_unchecked`` then ``recompute_unchecked``) ->
 ``posterior``. Between two γ refreshes each measurement is a Sherman-Morrison update of the last
-factorisation; after a refresh the next posterior is a full factorisation (:mod:`gsljax.sbl`).
+factorisation; after a refresh the next posterior is a full factorisation (:mod:`gsljax.inverse.banded`).
 """
 
 from __future__ import annotations
@@ -14,22 +14,14 @@ import jax
 import jax.numpy as jnp
 
 from gsljax.batching import where_apply
-from gsljax.forward import apply_stencil, stencil
 from gsljax.grid import (
-    Boundary,
     check_cells,
     check_finite,
-    check_shape,
-    check_wind,
     flat_index,
 )
-from gsljax.sbl import (
+from gsljax.inverse.banded import (
     Posterior,
     SBLConfig,
-    check_gamma,
-    check_measurement_scale,
-    check_precision,
-    check_scale,
     factor_posterior,
     in_units,
     learnt_tau_m,
@@ -38,6 +30,8 @@ from gsljax.sbl import (
     sigma_column,
     source_marginals,
 )
+from gsljax.inverse.checks import check_measurement_scale, check_model, check_prior
+from gsljax.physics.forward import apply_stencil, stencil
 
 # Most rank-one updates kept before refactorising (bounds the chain's memory when prior_every is large).
 _MAX_CHAIN = 8
@@ -245,7 +239,7 @@ def init(wind, shape, *, config: SBLConfig = SBLConfig(), gamma=None, scale=None
         scale: the measurement unit: ``None`` (default) follows the data — the largest ``|o|`` so far,
             which makes the model free of the measurements' unit —, or a fixed ``> 0`` value (scalar or
             ``(...)``); the environment uses its scenarios' strongest source.
-        boundary: as in :func:`gsljax.forward.solve`.
+        boundary: as in :func:`gsljax.physics.forward.solve`.
 
     Returns:
         :class:`SBLState` with batch shape ``wind.shape[:-1]``.
@@ -258,15 +252,9 @@ def init(wind, shape, *, config: SBLConfig = SBLConfig(), gamma=None, scale=None
         >>> inverse.posterior(state).f_mean.shape
         (5, 5)
     """
-    if not isinstance(config, SBLConfig):
-        raise ValueError(f"config: expected an SBLConfig, got {type(config).__name__}")
-    shape = check_shape(shape)
-    b = Boundary.parse(boundary)
-    w = check_wind(wind, b)
-    check_precision(shape, w.dtype)
+    w, shape, b = check_model(wind, shape, config, boundary)
     batch = w.shape[:-1]
-    s = check_scale(scale, batch, w.dtype)
-    g = check_gamma(gamma, shape, w.dtype, batch)
+    g, s = check_prior(gamma, scale, shape, w.dtype, batch)
     if g is None:
         g = jnp.full(batch + shape, config.gamma0, w.dtype)
     elif s is None:

@@ -10,12 +10,12 @@ import flax.struct
 import jax
 import jax.numpy as jnp
 
-from gsljax import forward
 from gsljax.config import convert_fields
 from gsljax.grid import MAX_WIND, MOVES, Boundary, check_shape
+from gsljax.physics import forward
 
 # The largest source strength a scenario may have: the environment's model measures in units of it, and
-# float32 carries units up to ~2.6e15 (gsljax.sbl.scale_range) with the concentrations a few times larger.
+# float32 carries units up to ~2.6e15 (gsljax.inverse.banded.scale_range) with the concentrations a few times larger.
 MAX_STRENGTH = 1e12
 
 
@@ -63,14 +63,10 @@ class ScenarioConfig:
     boundary: object = "dirichlet"
 
     def __post_init__(self):
-        convert_fields(self)
+        convert_fields(self, at_least={"min_sources": 0, "max_sources": 0, "border": 0})
         object.__setattr__(self, "shape", check_shape(self.shape))
         object.__setattr__(self, "boundary", Boundary.parse(self.boundary))
         nx, ny = self.shape
-        for name in ("min_sources", "max_sources", "border"):
-            v = getattr(self, name)
-            if v < 0:  # an int: convert_fields refused anything else
-                raise ValueError(f"ScenarioConfig.{name}: must be an integer >= 0, got {v!r}")
         if not 1 <= self.min_sources <= self.max_sources:
             raise ValueError(
                 f"ScenarioConfig: need 1 <= min_sources <= max_sources, got {self.min_sources}, {self.max_sources}"

@@ -5,10 +5,11 @@ shapes come from ``jax.eval_shape`` of the network's ``init``, so neither the tr
 batch is built.
 
 Example:
-    >>> from gsljax import agent, evaluate                            # doctest: +SKIP
+    >>> from gsljax.evaluation import rollout                          # doctest: +SKIP
+    >>> from gsljax.rl import agent                                   # doctest: +SKIP
     >>> config, params = agent.load("runs/default")                   # doctest: +SKIP
-    >>> env = evaluate.scoring_env(config.env)                        # doctest: +SKIP
-    >>> roll = evaluate.rollout(env, agent.policy(config), 100, policy_params=params)  # doctest: +SKIP
+    >>> env = rollout.scoring_env(config.env)                        # doctest: +SKIP
+    >>> roll = rollout.rollout(env, agent.policy(config), 100, policy_params=params)  # doctest: +SKIP
 """
 
 from __future__ import annotations
@@ -21,14 +22,14 @@ import jax
 import jax.numpy as jnp
 
 from gsljax import config as config_lib
-from gsljax import networks
-from gsljax.actor_critic import TrainConfig, network
-from gsljax.checkpoints import Checkpoints
 from gsljax.env import GasSourceEnv
+from gsljax.rl import networks
+from gsljax.rl.actor_critic import TrainConfig, network
+from gsljax.rl.checkpoints import Checkpoints
 
 
 def policy(config: TrainConfig, deterministic: bool = True):
-    """``policy(key, obs, state, params) -> action`` of the trained network (for :mod:`gsljax.evaluate`).
+    """``policy(key, obs, state, params) -> action`` of the trained network (for :mod:`gsljax.evaluation.evaluate`).
 
     ``deterministic`` (default, as A3C's usual test loop) takes the most probable action; ``False`` samples.
     Measured on a PPO agent (1000 episodes): argmax 38.1 ± 0.6 ``E_source`` and 7 % of episodes leaving the
@@ -45,7 +46,7 @@ def policy(config: TrainConfig, deterministic: bool = True):
 def _policy(config: TrainConfig, deterministic: bool):
     net, obs_ndim = network(config)
 
-    def scores(key, obs, state, params):  # the logits: gsljax.mission masks them to the allowed moves
+    def scores(key, obs, state, params):  # the logits: gsljax.field.mission masks them to the allowed moves
         del key, state
         return net.apply(params, networks.add_channel(obs, obs_ndim))[0]
 
@@ -72,18 +73,38 @@ def abstract_params(config: TrainConfig):
     return jax.tree.map(lambda x: jax.ShapeDtypeStruct((config.seeds,) + x.shape, x.dtype), one)
 
 
-def seed_params(params, seeds: int) -> list:
-    """The per-seed parameter trees of a (possibly seed-stacked) parameter tree."""
-    if seeds == 1:
-        return [params]
-    return [jax.tree.map(lambda x, i=i: x[i], params) for i in range(seeds)]
+@dataclasses.dataclass(frozen=True)
+class Seeds:
+    """A run's seeds, built once from its config (:meth:`of`) and used by everything that walks them: the
+    trainer's seeds in turn and its running evaluation, the evaluator, the robustness study and the mission.
 
+    ``count`` seeds from ``first``: a run of ``seeds > 1`` keeps their parameters (and runner) stacked on a
+    leading axis; :meth:`split` slices such a tree, :attr:`names` are their entries in ``eval.json``."""
 
-def seed_names(config: TrainConfig) -> list[str]:
-    """``["agent"]`` for one seed, else ``["agent_seed<seed>", ...]`` (the names in ``eval.json``)."""
-    if config.seeds == 1:
-        return ["agent"]
-    return [f"agent_seed{config.seed + i}" for i in range(config.seeds)]
+    first: int = 0
+    count: int = 1
+
+    @classmethod
+    def of(cls, config: TrainConfig) -> Seeds:
+        return cls(config.seed, config.seeds)
+
+    @property
+    def names(self) -> list[str]:
+        """``["agent"]`` for one seed, else ``["agent_seed<seed>", ...]`` (the names in ``eval.json``)."""
+        if self.count == 1:
+            return ["agent"]
+        return [f"agent_seed{self.first + i}" for i in range(self.count)]
+
+    def split(self, tree) -> list:
+        """The per-seed trees of a tree stacked over the seeds (the tree itself for one seed)."""
+        if self.count == 1:
+            return [tree]
+        return [jax.tree.map(lambda x, i=i: x[i], tree) for i in range(self.count)]
+
+    def runs(self, config: TrainConfig, params, deterministic: bool = True) -> dict[str, tuple]:
+        """``name -> (policy, params)`` of each seed: what the rollout engine scores."""
+        act = policy(config, deterministic)
+        return dict(zip(self.names, ((act, p) for p in self.split(params)), strict=True))
 
 
 def host_params(params):
@@ -102,7 +123,7 @@ def load_config(run_dir: str | Path) -> TrainConfig:
 
 def load_params(run_dir: str | Path, config: TrainConfig):
     """The parameters of the latest checkpoint of the run in ``run_dir`` trained with ``config`` (its
-    :func:`load_config`), seed-stacked when the run trained several seeds (see :func:`seed_params`)."""
+    :func:`load_config`), seed-stacked when the run trained several seeds (see :class:`Seeds`)."""
     if not (Path(run_dir) / "checkpoints").is_dir():
         raise ValueError(f"checkpoint: no checkpoint in {Path(run_dir) / 'checkpoints'}")
     ckpt = Checkpoints(Path(run_dir) / "checkpoints")

@@ -1,11 +1,11 @@
-"""Scores policies the way the paper does (eqs. 17-18): one jitted, batched rollout over many episodes.
+"""The rollout engine: policies played on many held-out episodes in one jitted, batched program.
 
 :func:`rollout` runs the episodes batched (``vmap`` over episodes in cache-sized pieces of ~``PIECE_ROWS``
 rows per device, ``lax.scan`` over time, a Python loop over chunks of steps for the progress bar) and
 records ``e_source[t] = EMD(û[t], u)`` and ``e_con[t] = ‖f̂[t] - f‖₂`` for ``t = 0 … T_max`` (the last value
 repeated after the episode ends); :func:`rollouts` does so for several policies on the same episodes in one
-program; :func:`summarise` turns them into the scores with standard errors and the per-step curves. The CLIs on top:
-``python -m gsljax.evaluate`` (:mod:`gsljax.evaluate`) and ``python -m gsljax.robustness``.
+program. :func:`gsljax.evaluation.scores.summarise` turns them into the scores; the CLIs on top are
+``python -m gsljax.evaluate`` (:mod:`gsljax.evaluation.evaluate`) and ``python -m gsljax.robustness``.
 
 Evaluation episodes are drawn from ``fold_in(PRNGKey(seed), EVAL_STREAM)``; the trainer draws from other
 streams, so evaluation scenarios are never trained on.
@@ -22,9 +22,9 @@ import jax.numpy as jnp
 import numpy as np
 
 from gsljax import cache, devices, metrics, policies
-from gsljax import config as config_lib
 from gsljax.batching import where_apply
 from gsljax.env import EnvConfig, EnvParams, GasSourceEnv
+from gsljax.evaluation.scores import summarise
 
 EVAL_STREAM = 0x0E7A1  # fold_in tag of the evaluation episodes
 DEFAULT_SEED = 0
@@ -367,7 +367,7 @@ def _ignore_params(policy):
 def release_programs() -> None:
     """Drops every memoised rollout program (they go with their last reference; no global JAX cache clear).
 
-    For a process that scores many worlds in turn (``gsljax.robustness``): XLA:CPU maps ~1 400 memory regions
+    For a process that scores many worlds in turn (``gsljax.evaluation.robustness``): XLA:CPU maps ~1 400 memory regions
     per rollout program here and Linux allows 65 530 per process, so a study holding every world's programs
     crashed in its 23rd world."""
     import gc
@@ -381,38 +381,6 @@ def _progress(total, enabled, desc):
     from tqdm.auto import tqdm
 
     return tqdm(total=total, desc=desc, unit="step", disable=not enabled, leave=False)
-
-
-def summarise(name: str, roll: dict, t_max: int, seed: int, config: EnvConfig, **extra) -> dict:
-    """Episode scores (eqs. 17-18) with standard errors, each episode's scores (``scores``: ``{"E_source":
-    [...], "E_con": [...]}``, in episode order, for :func:`versus`) and the mean normalised per-step curves.
-
-    Episodes whose model state went non-finite are counted (``nonfinite_episodes``), never averaged in:
-    then each score's ``mean`` is NaN and ``finite_mean``/``finite_se`` summarise the other episodes."""
-    t_end = jnp.asarray(roll["t_end"])
-    broken = np.asarray(roll["nonfinite"])
-    result = {"policy": name, "episodes": int(roll["t_end"].size), "seed": seed}
-    result["nonfinite_episodes"] = int(broken.sum())
-    per_step, result["scores"] = {}, {}
-    for key, err in (("E_source", "e_source"), ("E_con", "e_con")):
-        e = np.asarray(roll[err])
-        bad = broken | ~np.all(np.isfinite(e), axis=-1)
-        scores = np.asarray(metrics.episode_score(jnp.asarray(np.where(bad[:, None], 1.0, e)), t_end, t_max))
-        scores = np.where(bad, np.nan, scores).astype(np.float64)  # means and paired comparisons in float64
-        ok = scores[~bad]
-        result[key] = {"mean": float(scores.mean()), "se": metrics.standard_error(scores)}
-        result["scores"][key] = scores.tolist()  # per episode (NaN where broken), for paired comparisons
-        if bad.any():
-            result[key].update(finite_mean=float(ok.mean()) if ok.size else float("nan"),
-                               finite_se=metrics.standard_error(ok))  # fmt: skip
-        # Per-step curve: e[t] / e[0] with the last error held after t', so the curve sums to E.
-        per_step[err] = (e[~bad] / e[~bad][:, :1]).mean(0).tolist()
-    result["per_step"] = per_step
-    result["mean_episode_length"] = float(roll["t_end"].mean())
-    result["left_grid_fraction"] = float(roll["left_grid"].mean())
-    result.update(extra)
-    result["config"] = config_lib.to_dict(config)
-    return result
 
 
 def greedy_config(env_config: EnvConfig) -> EnvConfig:
@@ -432,26 +400,3 @@ def running_greedy(env_config: EnvConfig, episodes: int) -> dict:
     roll = rollout(env, policies.make("greedy", env.config), episodes, RUNNING_SEED, progress=False)
     res = summarise("greedy", roll, env.config.t_max, RUNNING_SEED, env.config)
     return {k: res[k] for k in ("E_source", "E_con")}
-
-
-def reference(names, requested: str | None = None) -> str | None:
-    """The policy the others are compared with (:func:`versus`): ``requested``, which must be one of two or
-    more ``names`` (``ValueError`` naming ``--versus``), else Greedy when it is one of two or more, else None."""
-    names = list(names)
-    if requested is not None:
-        if requested not in names or len(names) < 2:
-            raise ValueError(f"--versus: {requested!r} must be one of two or more scored policies, got {names}")
-        return requested
-    return "greedy" if "greedy" in names and len(names) > 1 else None
-
-
-def versus(result: dict, reference: dict) -> dict:
-    """``{"E_source": paired, "E_con": paired}``: :func:`gsljax.metrics.paired` of two :func:`summarise`
-    results on the same episodes (``ValueError`` if their episodes or seeds differ)."""
-    for k in ("episodes", "seed"):
-        if result[k] != reference[k]:
-            raise ValueError(
-                f"versus: {result['policy']!r} and {reference['policy']!r} were not scored on the same episodes "
-                f"({k} {result[k]} vs {reference[k]})"
-            )
-    return {key: metrics.paired(result["scores"][key], reference["scores"][key]) for key in ("E_source", "E_con")}

@@ -1,0 +1,323 @@
+"""A mission in world units: a robot's readings in, the next waypoint and the source map out.
+
+>>> from gsljax.field.mission import Mission
+>>> m = Mission(area=(50, 50), grid=(14, 14), wind=(0.4, 0.2), diffusivity=2.0, policy="greedy", start=(3, 3))
+>>> m.observe(3.0, 3.0, 0.01)          # a reading at (3 m, 3 m), in the sensor's unit
+>>> x, y = m.next_waypoint()           # the centre of the neighbour cell the policy picks, in metres
+>>> m.estimate().f_mean.shape          # concentration, its variance, emission rates, their variance
+(14, 14)
+
+The robot's model is the environment's: each :meth:`Mission.observe` is one incremental SBL update
+(:func:`gsljax.inverse.update`, the same numbers as :class:`gsljax.env.GasSourceEnv` for the same
+measurements), any number of times and anywhere in the area (a robot sampling while it drives). The robot's
+cell is that of its latest reading (or of ``start`` before the first). :meth:`Mission.next_waypoint` asks
+the policy for one of the four moves and returns the centre of that neighbour cell; moves off the area,
+into a ``blocked`` cell or into a cell marked by :meth:`Mission.mark_unreachable` are masked: a baseline's
+preference (``policy.scores``) and a trained agent's logits are maximised over the allowed moves only (a
+sampling agent samples its softmax restricted to them).
+
+Units (docs/model.md §9): points in metres from the area's lower-left corner, wind in m/s, diffusivity in
+m²/s, readings in the sensor's unit; :meth:`Mission.estimate` gives ``f`` in that unit and the emission
+rate ``q = u·K`` of each cell in unit·m²/s. A trained agent sees its maps divided by the strength it was
+trained on, so it needs ``max_rate``, the strongest emission rate the mission expects (unit·m²/s); the
+baselines do not (without it the model runs in the data's own unit, §5f).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import math
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from gsljax import inverse, policies
+from gsljax.env import EnvConfig, GasSourceEnv
+from gsljax.env.core import EnvState
+from gsljax.grid import MOVES, Boundary, cell_mask
+from gsljax.physics import forward
+from gsljax.physics.scenario import Scenario, ScenarioConfig
+from gsljax.physics.world import Area, Estimate
+
+
+class _Core:
+    """The jitted pieces of a mission (hashable by their configuration, so equal missions share programs)."""
+
+    def __init__(self, env_config: EnvConfig, policy, kind: str, sample: bool):
+        self.env_config, self.policy, self.kind, self.sample = env_config, policy, kind, sample
+        self.env = GasSourceEnv(env_config)
+        self._key = (env_config, policy, kind, sample)
+
+    def __hash__(self):
+        return hash(self._key)
+
+    def __eq__(self, other):
+        return isinstance(other, _Core) and self._key == other._key
+
+    @functools.partial(jax.jit, static_argnums=0)
+    def observe(self, state: EnvState, cell, value):
+        sbl = inverse.update_unchecked(state.sbl, cell, value)
+        hit = cell_mask(cell, self.env_config.shape)
+        return state.replace(
+            sbl=sbl,
+            pos=cell,
+            visited=state.visited | hit,
+            measured=jnp.where(hit, value, state.measured),
+            t=state.t + 1,
+        )
+
+    @functools.partial(jax.jit, static_argnums=0)
+    def choose(self, key, state: EnvState, free, params):
+        """``(action, allowed)``: the policy's best move among the allowed ones (``allowed`` ``(4,)``)."""
+        k_score, k_pick = jax.random.split(key)
+        obs = self.env.get_obs(state)
+        if self.kind == "agent":
+            scores = self.policy.scores(k_score, obs, state, params)
+        else:
+            scores = self.policy.scores(k_score, obs, state)
+        cells, inside = policies.neighbours(state.pos, self.env_config.shape)
+        allowed = inside & free[cells[:, 0], cells[:, 1]]
+        if self.sample:
+            action = jax.random.categorical(k_pick, jnp.where(allowed, scores, -jnp.inf)).astype(jnp.int32)
+        else:
+            action = policies.pick(k_pick, allowed, scores)
+        return action, allowed
+
+
+class _Scored:
+    """A policy without ``scores``, given one: 1 for the move it takes, 0 for the others."""
+
+    def __init__(self, policy, scores):
+        self.policy, self.scores = policy, scores
+
+    def __hash__(self):
+        return hash(self.policy)
+
+    def __eq__(self, other):
+        return isinstance(other, _Scored) and other.policy is self.policy
+
+
+class Mission:
+    """Source localisation by a robot in metres (see the module docs).
+
+    Args:
+        area: ``(W, H)`` metres.
+        grid: ``(NX, NY)`` cells (square: ``W/NX = H/NY``).
+        wind: ``(WX, WY)`` m/s, known to the model.
+        diffusivity: ``K``, m²/s.
+        policy: ``"greedy"``, ``"random"``, another policy of :data:`gsljax.policies.POLICIES` (one without
+            ``scores`` moves as it chooses when that move is allowed, else uniformly at random among the
+            allowed), or a trained run's directory (``python -m gsljax.train --out``).
+        policy_options: options of a named policy, e.g. ``{"horizon": 3}`` for ``"lookahead"``.
+        blocked: points ``[(x, y), ...]`` (m) whose cells the robot must never be sent to (obstacles).
+        start: optional ``(x, y)``: the robot's position before its first reading.
+        max_rate: the strongest emission rate expected (unit·m²/s); needed by a trained agent.
+        config: the :class:`gsljax.inverse.SBLConfig` of the model (a trained run's own by default).
+        boundary: the model's boundary (``"dirichlet"`` or a mapping of sides to ``"neumann"``).
+        seed: seeds the policy's tie-breaking (and sampling).
+        sample_actions: a trained agent samples its (masked) softmax instead of taking the argmax.
+        agent_seed: which seed of a run trained with several.
+
+    Raises:
+        ValueError: anything the mission cannot use, naming it (a point outside the area, a wind the grid
+            cannot carry, a run trained on another grid or observing the truth, an unknown policy).
+    """
+
+    def __init__(
+        self,
+        area,
+        grid,
+        wind,
+        diffusivity: float,
+        policy="greedy",
+        *,
+        policy_options=None,
+        blocked=(),
+        start=None,
+        max_rate: float | None = None,
+        config: inverse.SBLConfig | None = None,
+        boundary="dirichlet",
+        seed: int = 0,
+        sample_actions: bool = False,
+        agent_seed: int = 0,
+    ):
+        try:
+            w, h = (float(a) for a in area)
+        except (TypeError, ValueError):
+            raise ValueError(f"area: expected (W, H) in metres, got {area!r}") from None
+        self.area = Area(w, h, tuple(grid))
+        self.diffusivity = float(diffusivity)
+        self.wind_model = self.area.model_wind(wind, self.diffusivity)
+        self.wind = tuple(float(a) for a in wind)
+        boundary = Boundary.parse(boundary)
+        if max_rate is not None and not (np.isfinite(max_rate) and max_rate > 0):
+            raise ValueError(f"max_rate: must be a finite number > 0 (unit·m²/s), got {max_rate!r}")
+        self.max_rate = max_rate
+        strength = 1.0 if max_rate is None else self.area.model_strength(max_rate, self.diffusivity).item()
+        sc = ScenarioConfig(
+            shape=self.area.shape,
+            max_sources=1,
+            border=0,
+            min_strength=strength / 10,
+            max_strength=strength,
+            boundary=boundary,
+        )
+        self._params = None
+        if isinstance(policy, str | Path) and str(policy) not in policies.POLICIES:
+            if policy_options:
+                raise ValueError("policy_options: only a named policy takes options, not a trained run")
+            env_cfg, pol, self._params, sample = self._agent(Path(policy), sc, config, sample_actions, agent_seed)
+            kind = "agent"
+        else:
+            env_cfg = EnvConfig(scenario=sc, inverse=config or inverse.SBLConfig(), observation="compact")
+            pol, kind, sample = self._baseline(policy, env_cfg, policy_options or {}), "baseline", False
+        self.policy_name = str(policy)
+        inverse.enable_float64_if_needed(self.area.shape)
+        self._core = _Core(env_cfg, pol, kind, sample)
+        self._key = jax.random.PRNGKey(seed)
+        self._free = np.ones(self.area.shape, bool)
+        for p in np.asarray(blocked, np.float64).reshape(-1, 2):
+            self._free[tuple(self.area.cell_of(p))] = False
+        start_cell = None if start is None else self.area.cell_of(start)
+        if start_cell is not None and not self._free[tuple(start_cell)]:
+            raise ValueError(f"start: {tuple(start)} m lies in a blocked cell {tuple(start_cell.tolist())}")
+        self._state = self._empty(env_cfg, start_cell)
+        self._positioned = start is not None
+        self.readings = 0
+
+    @staticmethod
+    def _baseline(policy, env_cfg, options):
+        if callable(policy):
+            raise ValueError("policy: give a name in gsljax.policies.POLICIES or a trained run's directory")
+        if policy == "oracle":
+            raise ValueError("policy: 'oracle' knows the true sources; a mission does not")
+        pol = policies.make(policy, env_cfg, **options)
+        if not hasattr(pol, "scores"):  # a registered policy that only acts: its move if allowed, else random
+            act = pol
+
+            def scores(key, obs, state):
+                return jax.nn.one_hot(act(key, obs, state), 4)
+
+            pol = _Scored(act, scores)
+        return pol
+
+    def _agent(self, run: Path, sc, config, sample_actions, agent_seed):
+        from gsljax.rl import agent
+
+        if not run.is_dir():
+            raise ValueError(
+                f"policy: {run} is neither a policy ({', '.join(sorted(policies.POLICIES))}) nor a run directory"
+            )
+        tcfg = agent.load_config(run)
+        if tuple(tcfg.env.shape) != self.area.shape:
+            raise ValueError(
+                f"policy: {run} was trained on a {tcfg.env.shape[0]} x {tcfg.env.shape[1]} grid; this mission's "
+                f"grid is {self.area.shape[0]} x {self.area.shape[1]}"
+            )
+        if "ground_truth" in tcfg.env.observation:
+            raise ValueError(f"policy: {run} observes the true field ({tcfg.env.observation}); a mission cannot")
+        if self.max_rate is None:
+            raise ValueError(
+                "max_rate: a trained agent sees its maps in units of the strongest source it was trained on; "
+                "give the strongest emission rate you expect (sensor unit·m²/s)"
+            )
+        if not 0 <= agent_seed < tcfg.seeds:
+            raise ValueError(f"agent_seed: {run} trained {tcfg.seeds} seed(s), got {agent_seed}")
+        env_cfg = dataclasses.replace(tcfg.env, scenario=sc, inverse=config or tcfg.env.inverse)
+        params = agent.Seeds.of(tcfg).split(agent.load_params(run, tcfg))[agent_seed]
+        return env_cfg, agent.policy(tcfg, deterministic=not sample_actions), params, bool(sample_actions)
+
+    def _empty(self, env_cfg: EnvConfig, start):
+        shape = env_cfg.shape
+        dtype = jnp.result_type(float)
+        v = jnp.asarray(self.wind_model, dtype)
+        coef = forward.stencil(v, shape, env_cfg.scenario.boundary)
+        gamma = jnp.full(shape, env_cfg.inverse.gamma0, dtype)
+        scale = None if self.max_rate is None else env_cfg.scenario.max_strength
+        sbl = inverse.empty_unchecked(coef, gamma, env_cfg.inverse, scale=scale)
+        zeros = jnp.zeros(shape, dtype)
+        pos = jnp.zeros(2, jnp.int32) if start is None else jnp.asarray(start, jnp.int32)
+        unknown = Scenario(zeros, zeros, v, pos, jnp.zeros((1, 2), jnp.int32), jnp.zeros((), jnp.int32))
+        return EnvState(
+            scenario=unknown,  # the truth is unknown: only the ground-truth observations read it (refused)
+            pos=pos,
+            visited=jnp.zeros(shape, bool),
+            measured=zeros,
+            sbl=sbl,
+            error=jnp.zeros((), dtype),
+            t=jnp.zeros((), jnp.int32),
+            ep_return=jnp.zeros((), dtype),
+        )
+
+    def observe(self, x: float, y: float, value: float) -> None:
+        """Adds the reading ``value`` (sensor unit) taken at ``(x, y)`` metres; the robot is now in that cell.
+
+        Raises:
+            ValueError: a point outside the area or not finite, a NaN/inf value, or one float32 cannot carry
+                squared (above ~2.6e15).
+        """
+        cell = self.area.cell_of([x, y])
+        try:
+            v = float(value)
+        except (TypeError, ValueError):
+            raise ValueError(f"value: expected a number, got {value!r}") from None
+        if not np.isfinite(v):
+            raise ValueError(f"value at ({x:g}, {y:g}) m: must be finite, got {value!r}")
+        dtype = jnp.result_type(float)
+        inverse.check_measurement_scale("value", abs(v), dtype, lower=False)
+        self._state = self._core.observe(self._state, np.asarray(cell, np.int32), np.asarray(v, dtype))
+        self._positioned = True
+        self.readings += 1
+
+    def next_waypoint(self) -> tuple[float, float]:
+        """The centre (m) of the neighbour cell of the robot's cell that the policy picks among the allowed ones.
+
+        Raises:
+            ValueError: no reading and no ``start`` yet (the robot's cell is unknown).
+            RuntimeError: every neighbour is off the area, blocked or unreachable.
+        """
+        if not self._positioned:
+            raise ValueError("next_waypoint: the robot's cell is unknown; observe() a reading or give start=")
+        self._key, key = jax.random.split(self._key)
+        action, allowed = self._core.choose(key, self._state, self._free, self._params)
+        action, allowed = jax.device_get((action, allowed))
+        if not allowed.any():
+            raise RuntimeError(
+                f"next_waypoint: from cell {self.cell} every neighbour is off the area, blocked or unreachable"
+            )
+        target = np.asarray(self._state.pos) + MOVES[int(action)]
+        return self.area.centre(target)
+
+    def mark_unreachable(self, x: float, y: float) -> None:
+        """The cell of ``(x, y)`` (a waypoint the planner could not reach) is never chosen again."""
+        self._free[tuple(self.area.cell_of([x, y]))] = False
+
+    @property
+    def cell(self) -> tuple[int, int]:
+        """The robot's current cell ``(i, j)``."""
+        return tuple(int(c) for c in np.asarray(self._state.pos))
+
+    @property
+    def state(self) -> EnvState:
+        """The model's state as the environment holds it (the truth fields are zeros)."""
+        return self._state
+
+    def rates(self) -> np.ndarray:
+        """``E[q]``, the latest emission-rate map (unit·m²/s) ``(NX, NY)``, without the rest of :meth:`estimate`."""
+        return np.asarray(self._state.sbl.post.u_mean, np.float64) * self.diffusivity
+
+    def estimate(self, min_relative: float = 0.1) -> Estimate:
+        """The latest posterior in world units: ``f_mean``, ``f_var`` (sensor unit), ``u_mean``, ``u_var``
+        (emission rate per cell, unit·m²/s), all ``(NX, NY)``, cell centres ``x``, ``y`` and the candidate
+        sources in metres (:meth:`gsljax.physics.world.Area.candidates`). All zeros before the first reading."""
+        post = self._state.sbl.post
+        f_mean, f_var = np.asarray(post.f_mean, np.float64), np.asarray(post.f_var, np.float64)
+        u_mean, u_var = self.rates(), np.asarray(post.u_var, np.float64) * self.diffusivity**2
+        xs, ys = self.area.centres()
+        noise_sd = 1.0 / math.sqrt(float(post.tau_m))
+        return Estimate(
+            f_mean, f_var, u_mean, u_var, xs, ys, self.area.candidates(u_mean, u_var, min_relative), noise_sd
+        )

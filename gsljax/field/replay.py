@@ -1,0 +1,204 @@
+"""Replay of a measurement log: source and concentration maps, with uncertainty, in metres.
+
+``python -m gsljax.replay LOG.csv --area W H --grid NX NY --wind WX WY --diffusivity K --out DIR`` reads a
+log with the header ``t,x,y,value`` (seconds, metres, metres, the sensor's unit; other columns are
+ignored), puts every reading in the cell that contains its point (docs/model.md §9), runs the one-shot SBL
+inverse model of :func:`gsljax.inverse.estimate` on all of them (revisits add up; the model runs in the data's
+own unit, §5f) and writes
+
+- ``DIR/estimate.npz``: ``f_mean``, ``f_var`` (sensor unit, its square), ``u_mean``, ``u_var`` (the emission
+  rate of each cell, ``q = u·K`` in sensor unit · m²/s, and its variance), all ``(NX, NY)`` indexed
+  ``[x, y]``, with the cell centres ``x`` ``(NX,)``, ``y`` ``(NY,)`` in metres;
+- ``DIR/sources.json``: the candidate sources (local maxima of ``E[q]`` of at least ``--min-relative`` of the
+  largest) with position, cell, rate and its standard deviation, what was read and skipped, and
+  ``noise_sd``, the sensor noise std the model assumed (``--set inverse.learn_tau_m=true``: learnt from the
+  readings, docs/model.md §5h);
+- ``DIR/map.png``: the concentration estimate with the measured points, its standard deviation, and the
+  source map with the candidates.
+
+A row outside the area, a malformed row or a non-finite number is refused with its line number; with
+``--skip-bad`` it is skipped and counted instead.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import dataclasses
+import json
+import math
+import sys
+from pathlib import Path
+
+import numpy as np
+
+from gsljax import figures
+from gsljax.physics.world import Area, Estimate
+
+COLUMNS = ("t", "x", "y", "value")
+
+
+@dataclasses.dataclass(frozen=True)
+class Log:
+    """Measurements read from a log: ``t``, ``x``, ``y``, ``value`` ``(T,)`` (float64; s, m, m, sensor unit),
+    ``lines`` ``(T,)`` their line numbers in the file, and ``skipped``: ``(line, reason)`` of every row left
+    out by ``skip_bad``."""
+
+    t: np.ndarray
+    x: np.ndarray
+    y: np.ndarray
+    value: np.ndarray
+    lines: np.ndarray
+    skipped: tuple[tuple[int, str], ...] = ()
+
+    @property
+    def points(self) -> np.ndarray:
+        """``(T, 2)`` points in metres."""
+        return np.stack([self.x, self.y], -1)
+
+
+def read_log(path, area: Area, skip_bad: bool = False) -> Log:
+    """Reads a ``t,x,y,value`` CSV log (a header line, then one reading per row; blank lines ignored).
+
+    Raises:
+        ValueError: no such file, a missing column, a row with too few fields, a field that is not a
+            number, a non-finite number, a point outside ``area`` (each naming the file and line; with
+            ``skip_bad`` such rows are skipped and listed in :attr:`Log.skipped` instead), or no reading.
+    """
+    path = Path(path)
+    try:
+        with open(path, newline="", encoding="utf-8") as fh:
+            text = fh.read()
+    except OSError as err:
+        raise ValueError(f"{path}: cannot read the log ({err.strerror})") from None
+    except UnicodeDecodeError as err:
+        raise ValueError(f"{path}: not a UTF-8 text file ({err.reason} at byte {err.start})") from None
+    reader = csv.reader(text.splitlines())
+    header, header_line = None, 0
+    for n, row in enumerate(reader, 1):
+        if any(c.strip() for c in row):
+            header, header_line = [c.strip().lower() for c in row], n
+            break
+    if header is None:
+        raise ValueError(f"{path}: empty log; expected a header line {','.join(COLUMNS)}")
+    missing = [c for c in COLUMNS if c not in header]
+    if missing:
+        raise ValueError(
+            f"{path} line {header_line}: the header {','.join(header)} lacks {missing}; expected {','.join(COLUMNS)}"
+        )
+    index = [header.index(c) for c in COLUMNS]
+    rows, lines, skipped = [], [], []
+    for line, row in enumerate(reader, header_line + 1):
+        if not any(c.strip() for c in row):
+            continue
+        try:
+            if len(row) < len(header):
+                raise ValueError(f"{len(row)} fields where the header has {len(header)}")
+            vals = []
+            for name, k in zip(COLUMNS, index, strict=True):
+                try:
+                    v = float(row[k])
+                except ValueError:
+                    raise ValueError(f"{name} = {row[k].strip()!r} is not a number") from None
+                if not math.isfinite(v):
+                    raise ValueError(f"{name} = {row[k].strip()} is not finite")
+                vals.append(v)
+            area.check_points([vals[1], vals[2]])
+        except ValueError as err:
+            if not skip_bad:
+                raise ValueError(f"{path} line {line}: {err} (--skip-bad skips such rows)") from None
+            skipped.append((line, str(err)))
+            continue
+        rows.append(vals)
+        lines.append(line)
+    if not rows:
+        raise ValueError(f"{path}: no valid reading" + (f" ({len(skipped)} rows skipped)" if skipped else ""))
+    a = np.asarray(rows, np.float64)
+    return Log(a[:, 0], a[:, 1], a[:, 2], a[:, 3], np.asarray(lines), tuple(skipped))
+
+
+def estimate(log: Log, area: Area, wind, diffusivity: float, config=None, min_relative: float = 0.1) -> Estimate:
+    """The one-shot SBL estimate of ``log``'s readings (:func:`gsljax.inverse.estimate`) in world units."""
+    import jax.numpy as jnp
+
+    from gsljax import inverse
+
+    config = inverse.SBLConfig() if config is None else config
+    v = area.model_wind(wind, diffusivity)
+    inverse.enable_float64_if_needed(area.shape)
+    cells = area.cell_of(log.points)
+    post = inverse.estimate(jnp.asarray(cells), jnp.asarray(log.value), jnp.asarray(v), area.shape, config=config)
+    k = float(diffusivity)
+    f_mean, f_var = np.asarray(post.f_mean, np.float64), np.asarray(post.f_var, np.float64)
+    u_mean, u_var = area.rate(np.asarray(post.u_mean, np.float64), k), np.asarray(post.u_var, np.float64) * k**2
+    xs, ys = area.centres()
+    noise_sd = 1.0 / math.sqrt(float(post.tau_m))
+    return Estimate(f_mean, f_var, u_mean, u_var, xs, ys, area.candidates(u_mean, u_var, min_relative), noise_sd)
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(prog="python -m gsljax.replay", description=__doc__.split("\n\n")[0])
+    ap.add_argument("log", help="CSV with the header t,x,y,value (s, m, m, sensor unit)")
+    ap.add_argument("--area", nargs=2, type=float, required=True, metavar=("W", "H"), help="area in metres")
+    ap.add_argument("--grid", nargs=2, type=int, required=True, metavar=("NX", "NY"), help="cells (square)")
+    ap.add_argument("--wind", nargs=2, type=float, required=True, metavar=("WX", "WY"), help="wind in m/s")
+    ap.add_argument("--diffusivity", type=float, required=True, metavar="K", help="diffusivity in m^2/s")
+    ap.add_argument("--out", required=True, metavar="DIR")
+    ap.add_argument("--skip-bad", action="store_true", help="skip (and count) bad rows instead of stopping")
+    ap.add_argument("--min-relative", type=float, default=0.1, help="candidate sources: fraction of the largest")
+    ap.add_argument("--config", help="YAML with an optional 'inverse:' section (configs/core.yaml)")
+    ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="e.g. inverse.tau_s=100")
+    ap.add_argument("--no-figure", action="store_true")
+    args = ap.parse_args(argv)
+    from gsljax import cache, inverse
+    from gsljax import config as config_lib
+
+    try:
+        cache.enable()
+        sbl_cfg = config_lib.load_sections({"inverse": inverse.SBLConfig}, args.config, args.set)["inverse"]
+        area = Area(args.area[0], args.area[1], tuple(args.grid))
+        wind_cells = area.model_wind(args.wind, args.diffusivity)  # refuse a wind the grid cannot carry first
+        if not 0.0 <= args.min_relative <= 1.0:
+            raise ValueError(f"--min-relative: must be in [0, 1], got {args.min_relative}")
+        out = config_lib.check_output_dir(args.out, "--out")
+        log = read_log(args.log, area, skip_bad=args.skip_bad)
+    except ValueError as err:
+        ap.error(str(err))
+    est = estimate(log, area, args.wind, args.diffusivity, sbl_cfg, args.min_relative)
+    out.mkdir(parents=True, exist_ok=True)
+    np.savez(
+        out / "estimate.npz", f_mean=est.f_mean, f_var=est.f_var, u_mean=est.u_mean, u_var=est.u_var, x=est.x, y=est.y
+    )
+    summary = {
+        "log": str(args.log),
+        "readings": int(log.value.size),
+        "cells_visited": int(len({tuple(c) for c in area.cell_of(log.points).tolist()})),
+        "skipped": [{"line": line, "reason": why} for line, why in log.skipped],
+        "area_m": [area.width, area.height],
+        "grid": list(area.shape),
+        "cell_size_m": area.cell_size,
+        "wind_mps": list(args.wind),
+        "diffusivity_m2ps": args.diffusivity,
+        "model_wind_cells": wind_cells.tolist(),
+        "units": {"f": "sensor unit", "rate": "sensor unit * m^2/s (emission rate of a cell, u*K)", "x, y": "m"},
+        "inverse": dataclasses.asdict(sbl_cfg),
+        "min_relative": args.min_relative,
+        "noise_sd": est.noise_sd,
+        "sources": est.sources,
+    }
+    (out / "sources.json").write_text(json.dumps(summary, indent=1))
+    print(
+        f"{log.value.size} readings in {summary['cells_visited']} of {area.shape[0] * area.shape[1]} cells"
+        + (f" ({len(log.skipped)} bad rows skipped)" if log.skipped else "")
+        + f"; sensor noise sd {'learnt' if sbl_cfg.learn_tau_m else 'assumed'} {est.noise_sd:.3g}"
+    )
+    for s in est.sources[:5]:
+        print(f"  source at ({s['x']:.2f}, {s['y']:.2f}) m: rate {s['rate']:.4g} ± {s['rate_sd']:.2g}")
+    if not args.no_figure:
+        figures.replay_map(est, log, area, out / "map.png")
+    print(f"wrote {out / 'estimate.npz'}, {out / 'sources.json'}" + ("" if args.no_figure else " and map.png"))
+    return summary
+
+
+if __name__ == "__main__":
+    sys.exit(main() and 0)

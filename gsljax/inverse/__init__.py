@@ -1,0 +1,46 @@
+"""Sparse Bayesian learning inverse model: source maps with uncertainty from measurements (eqs. 4-7).
+
+The façade of the inverse model. One-shot :func:`estimate` for a log of measurements
+(:mod:`gsljax.inverse.oneshot`), and the incremental model ``init`` / ``update`` / ``posterior`` that the
+environment and the Greedy policy run (:mod:`gsljax.inverse.incremental`). Both are built on the Gaussian
+posterior for fixed γ in the banded form (:mod:`gsljax.inverse.banded`, ``O(nx · ny³)``) and check their
+inputs with one prologue (:mod:`gsljax.inverse.checks`).
+"""
+
+from gsljax.inverse.banded import Posterior, SBLConfig, data_scale
+from gsljax.inverse.checks import (
+    FLOAT32_MAX_SIDE,
+    check_measurement_scale,
+    check_precision,
+    enable_float64_if_needed,
+)
+from gsljax.inverse.incremental import (
+    SBLState,
+    empty_unchecked,
+    init,
+    posterior,
+    recompute_unchecked,
+    record_unchecked,
+    update,
+    update_unchecked,
+)
+from gsljax.inverse.oneshot import estimate
+
+__all__ = [
+    "FLOAT32_MAX_SIDE",
+    "Posterior",
+    "SBLConfig",
+    "SBLState",
+    "check_measurement_scale",
+    "check_precision",
+    "data_scale",
+    "empty_unchecked",
+    "enable_float64_if_needed",
+    "estimate",
+    "init",
+    "posterior",
+    "record_unchecked",
+    "recompute_unchecked",
+    "update",
+    "update_unchecked",
+]
