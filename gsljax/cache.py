@@ -1,19 +1,22 @@
-"""Start-up speed for the command-line tools: JAX's persistent compilation cache and a store of exported programs.
+"""Start-up speed: JAX's persistent compilation cache and a store of exported programs.
 
-The CLIs (``python -m gsljax``, ``gsljax.training.run``, ``gsljax.evaluation.evaluate``, ``gsljax.figures``) call
-:func:`enable` before they compile anything. The cache lives in ``$XDG_CACHE_HOME/gsljax/xla``
+**On by default.** ``import gsljax`` turns on JAX's persistent compilation cache
+(:func:`enable_compilation_cache`), so a second process that builds the same programs — the README's examples, a
+script run again, a test — skips XLA's compiles. The cache lives in ``$XDG_CACHE_HOME/gsljax/xla``
 (``~/.cache/gsljax/xla`` by default); ``GSLJAX_CACHE_DIR=/some/dir`` moves it and ``GSLJAX_CACHE_DIR=off``
-disables it. A cache directory already set for JAX (``JAX_COMPILATION_CACHE_DIR`` or
-``jax.config.update("jax_compilation_cache_dir", ...)``) is left as it is. Library code never turns it on
-by itself: call :func:`enable` in your own scripts to get the same speed-up.
+turns it off (set it before importing gsljax). A cache directory already set for JAX (``JAX_COMPILATION_CACHE_DIR``
+or ``jax.config.update("jax_compilation_cache_dir", ...)`` before the import) is left as it is, and so is JAX's
+threshold then. gsljax caches every program it compiles (``MIN_COMPILE_SECS``); a directory that cannot be made
+is a warning at import, never an error. Delete the directory to drop everything cached.
 
 XLA's cache skips the compile, not the tracing and lowering before it (and not the imports that tracing
-needs, OTT's ~1.2 s among them). So the CLIs' big programs also go through :func:`program`: once the cache
-is enabled, the first run stores the program exported by :mod:`jax.export` (StableHLO, in
-``<cache>/gsljax-programs``) and later runs load it instead of tracing. A stored program is keyed by its
+needs, OTT's ~1.2 s among them). So the CLIs (``python -m gsljax``, ``gsljax.train``, ``gsljax.evaluate``,
+``gsljax.plots``) also call :func:`enable`, which adds the program store: their big programs go through
+:func:`program`, and the first run stores each exported by :mod:`jax.export` (StableHLO, in
+``<cache>/gsljax-programs``) so that later runs load it instead of tracing. A stored program is keyed by its
 name, its static settings, its arguments' shapes, dtypes and placement, the installed versions of JAX,
 jaxlib, OTT, Flax, optax and chex, JAX's precision flags and a digest of gsljax's own source, so a change
-to any of them traces afresh. Delete the directory to drop every stored program.
+to any of them traces afresh.
 """
 
 from __future__ import annotations
@@ -22,6 +25,7 @@ import functools
 import hashlib
 import os
 import sys
+import warnings
 from collections.abc import Callable
 from pathlib import Path
 
@@ -40,29 +44,48 @@ def default_dir() -> Path:
     return Path(base) / "gsljax" / "xla"
 
 
-def enable() -> Path | None:
-    """Turns on the persistent compilation cache and the program store; returns the cache's directory
-    (``None`` when disabled).
+def enable_compilation_cache(strict: bool = False) -> Path | None:
+    """Turns on JAX's persistent compilation cache in the gsljax cache directory; returns it (``None`` when
+    ``GSLJAX_CACHE_DIR`` turns it off). A directory already set for JAX is used as it is.
+
+    Args:
+        strict: raise on a directory that cannot be made (the CLIs), rather than warn and run without (import).
 
     Raises:
-        ValueError: ``GSLJAX_CACHE_DIR`` names a path that cannot be made a directory.
+        ValueError: with ``strict``, ``GSLJAX_CACHE_DIR`` names a path that cannot be made a directory.
     """
     import jax
 
     current = jax.config.jax_compilation_cache_dir
     if current:
-        path = Path(current)
-    else:
-        value = os.environ.get(ENV_VAR)
-        if value is not None and value.strip().lower() in _OFF:
-            return None
-        path = Path(value).expanduser() if value else default_dir()
-        try:
-            path.mkdir(parents=True, exist_ok=True)
-        except OSError as err:
-            raise ValueError(f"${ENV_VAR}: cannot use {path} as the compilation cache ({err.strerror})") from None
-        jax.config.update("jax_compilation_cache_dir", str(path))
-        jax.config.update("jax_persistent_cache_min_compile_time_secs", MIN_COMPILE_SECS)
+        return Path(current)
+    value = os.environ.get(ENV_VAR)
+    if value is not None and value.strip().lower() in _OFF:
+        return None
+    path = Path(value).expanduser() if value else default_dir()
+    try:
+        path.mkdir(parents=True, exist_ok=True)
+    except OSError as err:
+        msg = f"${ENV_VAR}: cannot use {path} as the compilation cache ({err.strerror})"
+        if strict:
+            raise ValueError(msg) from None
+        warnings.warn(f"{msg}; running without it ({ENV_VAR}=off silences this)", stacklevel=2)
+        return None
+    jax.config.update("jax_compilation_cache_dir", str(path))
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", MIN_COMPILE_SECS)
+    return path
+
+
+def enable() -> Path | None:
+    """Turns on the persistent compilation cache and the program store (the CLIs); returns the cache's
+    directory (``None`` when disabled).
+
+    Raises:
+        ValueError: ``GSLJAX_CACHE_DIR`` names a path that cannot be made a directory.
+    """
+    path = enable_compilation_cache(strict=True)
+    if path is None:
+        return None
     _state["programs"] = path / PROGRAMS
     return path
 

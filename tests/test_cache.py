@@ -178,3 +178,39 @@ def test_the_demo_warm_run_neither_traces_nor_imports_ott(tmp_path):
         line for line in warm if "EMD" in line or "||" in line
     ]
     assert len(list((tmp_path / "cache" / cache.PROGRAMS).glob("demo-*.jaxexport"))) == 1
+
+
+_IMPORT = """
+import warnings
+warnings.simplefilter("error")  # a warning here is a failure, but for the one the unwritable case expects
+import sys, jax
+try:
+    import gsljax
+except UserWarning as w:
+    print("warned:", w)
+    sys.exit(0)
+print("dir:", jax.config.jax_compilation_cache_dir)
+jax.jit(lambda x: x * 2.0 + 1.0)(jax.numpy.ones(3)).block_until_ready()
+"""
+
+
+def test_import_turns_the_compilation_cache_on_with_an_opt_out(tmp_path):
+    """Library use caches its compiles by default in $XDG_CACHE_HOME/gsljax/xla (a second process skips XLA's
+    compile); GSLJAX_CACHE_DIR moves it, =off turns it off, a directory already set for JAX is kept, and an
+    unusable directory is a warning at import, not an error."""
+    base = {k: v for k, v in subprocess_env().items() if not k.startswith(("JAX_", "GSLJAX_"))}
+    blocker = tmp_path / "file"
+    blocker.write_text("not a directory")
+    cases = {
+        "default": ({"XDG_CACHE_HOME": str(tmp_path / "home")}, f"dir: {tmp_path / 'home' / 'gsljax' / 'xla'}"),
+        "moved": ({"GSLJAX_CACHE_DIR": str(tmp_path / "moved")}, f"dir: {tmp_path / 'moved'}"),
+        "off": ({"GSLJAX_CACHE_DIR": "off", "XDG_CACHE_HOME": str(tmp_path / "h2")}, "dir: None"),
+        "jax's own": ({"JAX_COMPILATION_CACHE_DIR": str(tmp_path / "jax")}, f"dir: {tmp_path / 'jax'}"),
+        "unusable": ({"GSLJAX_CACHE_DIR": str(blocker / "sub")}, "warned: $GSLJAX_CACHE_DIR: cannot use"),
+    }
+    for name, (extra, want) in cases.items():
+        r = subprocess.run([sys.executable, "-c", _IMPORT], env={**base, **extra}, capture_output=True, text=True)
+        assert r.returncode == 0, (name, r.stderr[-2000:])
+        assert r.stdout.splitlines()[0].startswith(want), (name, r.stdout)
+    assert any((tmp_path / "home" / "gsljax" / "xla").iterdir())  # the compile was stored
+    assert not (tmp_path / "h2").exists()
