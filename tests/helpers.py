@@ -135,3 +135,23 @@ def snake(env, key, steps=None):
         obs, state, r, term, trunc, info = env.step(jax.random.PRNGKey(a), state, a)
         out.append((obs, state, r, term, trunc, info))
     return moves, out
+
+
+def assert_same_training(got, want, start) -> None:
+    """Two programs' float32 runs of the same training (parameter trees ``got``, ``want`` from ``start``) agree as
+    far as round-off lets them, on any CPU.
+
+    Adam's step is ~lr·m̂/√v̂ in every coordinate whatever the gradient's scale, so a rounding difference in a
+    near-zero gradient moves that coordinate by a fraction of lr, and such differences compound update by update:
+    no elementwise tolerance tuned on one machine holds on another. A different update (another key, batch, seed
+    or loss) instead moves most coordinates by ~lr. So the check is on what round-off cannot grow: the runs differ
+    by at most 1 % of how far training moved the parameters, and at most 1 % of the coordinates differ by more
+    than float32 round-off (1e-5 relative)."""
+    g, w, s = (
+        np.concatenate([np.ravel(np.asarray(x, np.float64)) for x in jax.tree.leaves(t)]) for t in (got, want, start)
+    )
+    moved, diff = np.linalg.norm(w - s), np.linalg.norm(g - w)
+    assert moved > 0, "the training did not move the parameters"
+    assert diff <= 1e-2 * moved, f"the runs differ by {diff:.3g}, {diff / moved:.2%} of training's move {moved:.3g}"
+    off = np.abs(g - w) > 1e-5 * np.abs(w) + 1e-6
+    assert off.mean() <= 1e-2, f"{off.sum()} of {off.size} parameters differ beyond round-off"

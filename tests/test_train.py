@@ -15,6 +15,7 @@ from gsljax.rl import actor_critic, agent
 from gsljax.rl.actor_critic import TrainConfig
 from gsljax.training import run as train
 from tests.conftest import TINY, subprocess_env
+from tests.helpers import assert_same_training
 
 ROOT = Path(__file__).resolve().parents[1]
 LEGACY_RUN = ROOT / "tests" / "data" / "run_2026_12_15"  # written by the trainer of 2026-12-15
@@ -432,10 +433,10 @@ def test_two_processes_match_one(tmp_path):
     assert len(rows) == train.load_config(None, sets).num_chunks
     _, two = agent.load(out)
 
-    one = train.run(train.load_config(None, sets), tmp_path / "one", progress=False)
-    flat = [np.concatenate([np.ravel(x) for x in jax.tree.leaves(p)]) for p in (one.train_state.params, two)]
-    np.testing.assert_allclose(flat[1], flat[0], rtol=2e-4, atol=2e-5)
-    assert not np.allclose(flat[0], 0)
+    cfg = train.load_config(None, sets)
+    one = train.run(cfg, tmp_path / "one", progress=False)
+    start = actor_critic.make_chunks(cfg)[0](jax.random.PRNGKey(cfg.seed)).train_state.params
+    assert_same_training(two, one.train_state.params, start)
 
 
 def test_seeds_in_turn_are_their_one_seed_runs_bit_for_bit(tmp_path):
@@ -469,19 +470,17 @@ def test_vmapped_seeds_equal_separate_runs(tmp_path):
     sets = TINY + ["total_env_steps=1000", "seed=3"]
     cfg = train.load_config(None, sets + ["seeds=2", "eval_episodes=4"])
     both = train.run(cfg, tmp_path / "both", progress=False, vmap_seeds=True)
-    returns = []
+    returns, ones, starts = [], [], []
+    mine = agent.Seeds(0, 2).split(both.train_state.params)
     for i in range(2):
-        one = train.run(
-            train.load_config(None, TINY + ["total_env_steps=1000", f"seed={3 + i}"]),
-            tmp_path / f"s{i}",
-            progress=False,
-        )
+        one_cfg = train.load_config(None, TINY + ["total_env_steps=1000", f"seed={3 + i}"])
+        one = train.run(one_cfg, tmp_path / f"s{i}", progress=False)
         returns.append(float(list(csv.DictReader(open(tmp_path / f"s{i}" / "metrics.csv")))[-1]["mean_return"]))
-        mine = agent.Seeds(0, 2).split(both.train_state.params)[i]
-        for a, b in zip(jax.tree.leaves(mine), jax.tree.leaves(one.train_state.params), strict=True):
-            np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-4, atol=1e-6)
-    a0, a1 = (jax.tree.leaves(p)[0] for p in agent.Seeds(0, 2).split(both.train_state.params))
-    assert not np.allclose(a0, a1)
+        ones.append(one.train_state.params)
+        starts.append(actor_critic.make_chunks(one_cfg)[0](jax.random.PRNGKey(3 + i)).train_state.params)
+        assert_same_training(mine[i], ones[i], starts[i])
+    with pytest.raises(AssertionError):  # the other seed is another training: the check tells them apart
+        assert_same_training(mine[1], ones[0], starts[0])
     # The CSV's spread over seeds: the return's from the two separate runs, the running evaluation's from
     # the evaluator scoring each seed of the saved run on the running evaluation's episodes.
     (row,) = list(csv.DictReader(open(tmp_path / "both" / "metrics.csv")))
@@ -629,17 +628,15 @@ def test_make_train_in_one_jit_equals_the_chunked_path(anneal):
     whole, m = jax.jit(actor_critic.make_train(cfg))(jax.random.PRNGKey(5))
     init, update_chunk = actor_critic.make_chunks(cfg)
     runner = init(jax.random.PRNGKey(5))
+    start = runner.train_state.params
     for _ in range(cfg.num_chunks):
         runner, summary = update_chunk(runner, cfg.num_updates)
     np.testing.assert_allclose(
         np.asarray(m["lr"]), cfg.lr * (1 - np.arange(4) / 4 if anneal else np.ones(4)), rtol=1e-6
     )
     assert int(whole.update) == int(runner.update) == cfg.num_updates
-    # Two programs, float32: their round-off differs. Adam's step is ~lr·m/√v, so for a parameter whose
-    # gradient is near zero a rounding difference moves it by a fraction of lr (3e-4): one of 19 200 differed
-    # by 6e-7 (2026-12-18, AVX-512 CPU). A different update would differ by ~lr in most parameters.
-    for a, b in zip(jax.tree.leaves(whole.train_state.params), jax.tree.leaves(runner.train_state.params), strict=True):
-        np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-5, atol=1e-5)
+    # Two programs, float32: their round-off differs, and Adam grows it (tests/helpers.py).
+    assert_same_training(whole.train_state.params, runner.train_state.params, start)
     assert m["loss"].shape == (cfg.num_updates,)
     np.testing.assert_allclose(float(actor_critic.reduce_metrics(m)["loss"]), float(summary["loss"]), rtol=1e-5)
     assert not np.allclose(np.asarray(jax.tree.leaves(whole.train_state.params)[1]), 0)
