@@ -105,12 +105,64 @@ def test_entries_are_thin():
             assert isinstance(value, str) or value.__module__ != name, f"{name}.{public} is the entry's own"
 
 
+GUIDES = [ROOT / "README.md"] + sorted((ROOT / "docs").glob("*.md"))
+
+
+def _python_blocks(path: Path) -> list[str]:
+    return re.findall(r"```python\n(.*?)```", path.read_text(), re.S)
+
+
+def _commands(path: Path) -> list[list[str]]:
+    """The shell commands of a Markdown file's bash blocks, as argument lists (continuations joined, comments
+    dropped, ``&&`` and ``;`` split)."""
+    import shlex
+
+    out = []
+    for block in re.findall(r"```bash\n(.*?)```", path.read_text(), re.S):
+        for line in block.replace("\\\n", " ").splitlines():
+            tokens = shlex.split(line, comments=True)
+            cmd = []
+            for tok in tokens + ["&&"]:
+                if tok in ("&&", ";"):
+                    if cmd:
+                        out.append(cmd)
+                    cmd = []
+                else:
+                    cmd.append(tok)
+    return out
+
+
+def test_every_documented_command_names_a_real_cli_and_its_options(capsys):
+    """Each ``python -m gsljax...`` command in the README and the guides names a module with a CLI, and every
+    ``--option`` it uses is one that CLI's ``--help`` lists; each ``python benchmarks/X.py`` exists."""
+    checked = 0
+    helps: dict[str, str] = {}
+    for path in GUIDES:
+        for cmd in _commands(path):
+            if cmd[:2] == ["python", "-m"] and cmd[2].startswith("gsljax"):
+                name = cmd[2]
+                if name not in helps:
+                    module = importlib.import_module(name if name != "gsljax" else "gsljax.__main__")
+                    with pytest.raises(SystemExit):
+                        module.main(["--help"])
+                    helps[name] = capsys.readouterr().out
+                for opt in (tok.split("=")[0] for tok in cmd[3:] if tok.startswith("--")):
+                    assert re.search(rf"(^|[\s,\[]){re.escape(opt)}\b", helps[name]), (
+                        f"{path.name}: {name} has no {opt}"
+                    )
+                checked += 1
+            elif cmd[:1] == ["python"] and cmd[1].startswith("benchmarks/"):
+                assert (ROOT / cmd[1]).exists(), f"{path.name}: {cmd[1]} does not exist"
+    assert checked >= 15
+
+
 @pytest.mark.slow
-def test_readme_examples_run(capsys):
-    """The README's Python blocks run as written (on the paper's 14 x 14 grid, so in the slow tier)."""
-    blocks = re.findall(r"```python\n(.*?)```", (ROOT / "README.md").read_text(), re.S)
-    assert len(blocks) >= 2
-    for code in blocks:
-        exec(compile(code, "README.md", "exec"), {})
+@pytest.mark.parametrize("path", [p for p in GUIDES if _python_blocks(p)], ids=lambda p: p.name)
+def test_the_guides_examples_run(path, capsys):
+    """The README's and the guides' Python blocks run as written, each file's in one namespace (on the paper's
+    14 x 14 grid, so in the slow tier)."""
+    for code in _python_blocks(path):
+        exec(compile(code, path.name, "exec"), {})
     out = capsys.readouterr().out.split()
-    assert len(out) >= 2 and all(float(v) == float(v) for v in out[:2])  # the first block's two numbers, not NaN
+    if path.name == "README.md":
+        assert len(out) >= 2 and all(float(v) == float(v) for v in out[:2])  # the first block's numbers, not NaN
