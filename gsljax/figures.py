@@ -1,9 +1,9 @@
 """Every figure gsljax draws, by one rule: a function takes results already computed (a summary dict, a
 ``metrics.csv``, an estimate) and an output path, draws with Matplotlib's Agg backend and computes nothing of
 the model. The per-step error curves (Fig. 2c/2d), an example episode, learning and convergence curves (Fig. 5),
-the comparison of training runs (Fig. 2), the robustness study, a replayed log's maps and a robot's mission
-(Fig. 6). The CLIs that produce the results call these; ``python -m gsljax.plots`` is
-:mod:`gsljax.evaluation.compare`."""
+the comparison of training runs (Fig. 2), the robustness study, a replayed log's maps, a robot's mission
+(Fig. 6) and an environment state as an RGB array (Gymnasium's render). The CLIs that produce the results call
+these; ``python -m gsljax.plots`` is :mod:`gsljax.evaluation.compare`."""
 
 from __future__ import annotations
 
@@ -359,3 +359,28 @@ def robot_mission(res: dict, path: str | Path) -> None:
     axes[1].grid(alpha=0.3)
     fig.savefig(path, dpi=100)
     plt.close(fig)
+
+
+def state_rgb(u_hat, f, sources, path, t: int) -> np.ndarray:
+    """An ``(H, W, 3)`` uint8 picture of one environment state (Gymnasium's ``render_mode="rgb_array"``): the
+    model's source estimate ``u_hat`` ``(nx, ny)`` with the true ``sources`` ``(n, 2)`` (×) and the robot's
+    ``path`` ``(k, 2)`` (the robot a dot), beside the true concentration ``f``, at step ``t``."""
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
+
+    src = np.asarray(sources).reshape(-1, 2)
+    p = np.asarray(path, float).reshape(-1, 2)
+    fig = Figure(figsize=(6.4, 3.2), dpi=80)
+    FigureCanvasAgg(fig)
+    titles = ("source estimate û", "true concentration f")
+    for ax, field, title in zip(fig.subplots(1, 2), (np.asarray(u_hat), np.asarray(f)), titles, strict=True):
+        ax.imshow(field.T, origin="lower", cmap="viridis")  # x to the right, y up
+        ax.plot(src[:, 0], src[:, 1], "x", color="red", ms=8, mew=2)
+        ax.plot(p[:, 0], p[:, 1], "-", color="white", lw=1.2)
+        ax.plot(p[-1:, 0], p[-1:, 1], "o", color="white", ms=6)
+        ax.set_title(f"{title}, t = {t}", fontsize=9)
+        ax.set_xticks([])
+        ax.set_yticks([])
+    fig.tight_layout()
+    fig.canvas.draw()
+    return np.asarray(fig.canvas.buffer_rgba())[..., :3].copy()

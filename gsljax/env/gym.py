@@ -37,6 +37,7 @@ from gymnasium.vector import AutoresetMode, VectorEnv
 from gymnasium.vector.utils import batch_space
 
 from gsljax import config as config_lib
+from gsljax import figures
 from gsljax.env import NUM_ACTIONS, EnvConfig, EnvParams, GasSourceEnv
 from gsljax.env.core import check_action
 
@@ -164,30 +165,11 @@ class GasSourceGymEnv(gymnasium.Env):
 
 
 def render_rgb(state, path) -> np.ndarray:
-    """An ``(H, W, 3)`` uint8 picture of one state: the model's ``û`` with the true sources (×) and the
-    robot's path (the robot a dot), and the true concentration ``f`` with the measured cells."""
-    from matplotlib.backends.backend_agg import FigureCanvasAgg
-    from matplotlib.figure import Figure
-
+    """An ``(H, W, 3)`` uint8 picture of one state (:func:`gsljax.figures.state_rgb`): the model's ``û`` with
+    the true sources and the robot's path, beside the true concentration ``f``."""
     scen = state.scenario
-    u_hat, f = np.asarray(state.sbl.post.u_mean), np.asarray(scen.f)
-    n = int(scen.n_sources)
-    src = np.asarray(scen.source_cells)[:n]
-    p = np.asarray(path, float).reshape(-1, 2)
-    fig = Figure(figsize=(6.4, 3.2), dpi=80)
-    FigureCanvasAgg(fig)
-    titles = ("source estimate û", "true concentration f")
-    for ax, field, title in zip(fig.subplots(1, 2), (u_hat, f), titles, strict=True):
-        ax.imshow(field.T, origin="lower", cmap="viridis")  # x to the right, y up
-        ax.plot(src[:, 0], src[:, 1], "x", color="red", ms=8, mew=2)
-        ax.plot(p[:, 0], p[:, 1], "-", color="white", lw=1.2)
-        ax.plot(p[-1:, 0], p[-1:, 1], "o", color="white", ms=6)
-        ax.set_title(f"{title}, t = {int(state.t)}", fontsize=9)
-        ax.set_xticks([])
-        ax.set_yticks([])
-    fig.tight_layout()
-    fig.canvas.draw()
-    return np.asarray(fig.canvas.buffer_rgba())[..., :3].copy()
+    sources = np.asarray(scen.source_cells)[: int(scen.n_sources)]
+    return figures.state_rgb(np.asarray(state.sbl.post.u_mean), np.asarray(scen.f), sources, path, int(state.t))
 
 
 @functools.cache
