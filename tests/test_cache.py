@@ -181,36 +181,46 @@ def test_the_demo_warm_run_neither_traces_nor_imports_ott(tmp_path):
 
 
 _IMPORT = """
-import warnings
-warnings.simplefilter("error")  # a warning here is a failure, but for the one the unwritable case expects
-import sys, jax
-try:
-    import gsljax
-except UserWarning as w:
-    print("warned:", w)
-    sys.exit(0)
-print("dir:", jax.config.jax_compilation_cache_dir)
+import os, sys, warnings
+warnings.simplefilter("error")
+import jax
+import gsljax  # with XDG_CACHE_HOME set and nothing else: the import turns the cache on
+print("import:", jax.config.jax_compilation_cache_dir)
 jax.jit(lambda x: x * 2.0 + 1.0)(jax.numpy.ones(3)).block_until_ready()
+from gsljax import cache
+for case in sys.argv[1:]:
+    name, var, value = case.split("|")
+    jax.config.update("jax_compilation_cache_dir", value if var == "JAX" else None)
+    os.environ.pop("GSLJAX_CACHE_DIR", None)
+    if var == "GSLJAX":
+        os.environ["GSLJAX_CACHE_DIR"] = value
+    try:
+        print(f"{name}:", cache.enable_compilation_cache())
+    except UserWarning as w:
+        print(f"{name}: warned:", w)
 """
 
 
 def test_import_turns_the_compilation_cache_on_with_an_opt_out(tmp_path):
-    """Library use caches its compiles by default in $XDG_CACHE_HOME/gsljax/xla (a second process skips XLA's
-    compile); GSLJAX_CACHE_DIR moves it, =off turns it off, a directory already set for JAX is kept, and an
-    unusable directory is a warning at import, not an error."""
-    base = {k: v for k, v in subprocess_env().items() if not k.startswith(("JAX_", "GSLJAX_"))}
+    """Library use caches its compiles by default in $XDG_CACHE_HOME/gsljax/xla (the compile is stored for the
+    next process); GSLJAX_CACHE_DIR moves it, =off turns it off, a directory already set for JAX is kept, and an
+    unusable directory is a warning, not an error."""
+    env = {k: v for k, v in subprocess_env().items() if not k.startswith(("JAX_", "GSLJAX_"))}
+    env["XDG_CACHE_HOME"] = str(tmp_path / "home")
     blocker = tmp_path / "file"
     blocker.write_text("not a directory")
     cases = {
-        "default": ({"XDG_CACHE_HOME": str(tmp_path / "home")}, f"dir: {tmp_path / 'home' / 'gsljax' / 'xla'}"),
-        "moved": ({"GSLJAX_CACHE_DIR": str(tmp_path / "moved")}, f"dir: {tmp_path / 'moved'}"),
-        "off": ({"GSLJAX_CACHE_DIR": "off", "XDG_CACHE_HOME": str(tmp_path / "h2")}, "dir: None"),
-        "jax's own": ({"JAX_COMPILATION_CACHE_DIR": str(tmp_path / "jax")}, f"dir: {tmp_path / 'jax'}"),
-        "unusable": ({"GSLJAX_CACHE_DIR": str(blocker / "sub")}, "warned: $GSLJAX_CACHE_DIR: cannot use"),
+        "moved": ("GSLJAX", tmp_path / "moved", f"moved: {tmp_path / 'moved'}"),
+        "off": ("GSLJAX", "off", "off: None"),
+        "jax": ("JAX", tmp_path / "jax", f"jax: {tmp_path / 'jax'}"),
+        "unusable": ("GSLJAX", blocker / "sub", "unusable: warned: $GSLJAX_CACHE_DIR: cannot use"),
     }
-    for name, (extra, want) in cases.items():
-        r = subprocess.run([sys.executable, "-c", _IMPORT], env={**base, **extra}, capture_output=True, text=True)
-        assert r.returncode == 0, (name, r.stderr[-2000:])
-        assert r.stdout.splitlines()[0].startswith(want), (name, r.stdout)
+    argv = [f"{name}|{var}|{value}" for name, (var, value, _) in cases.items()]
+    r = subprocess.run([sys.executable, "-c", _IMPORT, *argv], env=env, capture_output=True, text=True)
+    assert r.returncode == 0, r.stderr[-2000:]
+    lines = r.stdout.splitlines()
+    assert lines[0] == f"import: {tmp_path / 'home' / 'gsljax' / 'xla'}"
+    for line, (_, _, want) in zip(lines[1:], cases.values(), strict=True):
+        assert line.startswith(want), (line, want)
     assert any((tmp_path / "home" / "gsljax" / "xla").iterdir())  # the compile was stored
-    assert not (tmp_path / "h2").exists()
+    assert (tmp_path / "moved").is_dir() and not (tmp_path / "jax").exists()

@@ -166,3 +166,16 @@ def test_the_guides_examples_run(path, capsys):
     out = capsys.readouterr().out.split()
     if path.name == "README.md":
         assert len(out) >= 2 and all(float(v) == float(v) for v in out[:2])  # the first block's numbers, not NaN
+
+
+def test_the_public_paths_and_clis_users_type_stay():
+    """The paths users import and the CLIs they type, whatever the packages below them (docs/architecture.md)."""
+    from gsljax import Area, estimate, forward, inverse, metrics, scenario  # noqa: F401
+    from gsljax.env import GasSourceEnv  # noqa: F401
+    from gsljax.mission import Mission  # noqa: F401
+    from gsljax.policies import make  # noqa: F401
+    from gsljax.replay import estimate as replay_estimate  # noqa: F401
+
+    for cli in ("train", "evaluate", "replay", "robot", "robustness", "plots"):
+        assert callable(importlib.import_module(f"gsljax.{cli}").main), cli
+    assert forward.solve and inverse.init and scenario.sample and metrics.emd

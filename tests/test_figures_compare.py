@@ -111,6 +111,7 @@ def test_convergence_draws_seed_bands_and_final_scores(tmp_path):
     assert np.isnan(old["eval_E_source_se"]).all() and np.isfinite(old["mean_return"]).all()
 
 
+@pytest.mark.slow  # a CLI end to end (training, evaluation, the study): the slow tier's kind
 def test_convergence_greedy_on_the_running_episodes(tmp_path):
     """The running curves' reference: Greedy scored on the trainer's running-evaluation episodes, equal to the
     evaluator's Greedy on those episodes (``--seed RUNNING_SEED --episodes eval_episodes``) and not to the final

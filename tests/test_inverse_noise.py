@@ -7,7 +7,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from gsljax import inverse, policies, truth
+from gsljax import inverse, policies
 from gsljax.env import EnvConfig, GasSourceEnv
 from gsljax.physics import forward, scenario
 from tests.helpers import dense_incremental, dense_sbl, rel_err
@@ -102,17 +102,15 @@ def test_incremental_learnt_precision_matches_the_dense_schedule_and_vmaps():
 
 
 def test_the_environment_learns_its_sensors_noise():
-    """In a world whose sensor has noise of std σ, the environment's model (learn_tau_m) ends its episodes
-    believing a noise std near σ (in the model's unit, the strongest source's: σ = noise·conc_scale);
-    with a noise-free sensor it stays near the cap."""
+    """With measurement noise of std σ, the environment's model (learn_tau_m) ends its episodes believing a
+    noise std near σ (in the model's unit, the strongest source's: σ = 0.05·conc_scale); with noise-free
+    readings it stays near the cap. The noise is the params' (traced), so both runs share one program; the
+    truth's sensor adds the same noise (test_truth.py)."""
     base = EnvConfig(scenario.ScenarioConfig(shape=(8, 8), border=1, max_sources=2), t_max=60, observation="compact")
-    learn = dataclasses.replace(base.inverse, learn_tau_m=True)
-    noisy = dataclasses.replace(base, inverse=learn, truth=truth.TruthConfig(noise=0.05))
+    env = GasSourceEnv(dataclasses.replace(base, inverse=dataclasses.replace(base.inverse, learn_tau_m=True)))
 
-    def final_tau(cfg):
-        env = GasSourceEnv(cfg)
-        params = env.default_params
-
+    @jax.jit
+    def final_tau(params):
         def episode(key):
             obs, state = env.reset(key, params)
 
@@ -120,16 +118,17 @@ def test_the_environment_learns_its_sensors_noise():
                 state = carry
                 # a random walk kept inside the grid: moves off it are replaced by their opposite
                 a = jax.random.randint(k, (), 0, 4)
-                a = jnp.where(policies.neighbours(state.pos, cfg.scenario.shape)[1][a], a, a ^ 1)
+                a = jnp.where(policies.neighbours(state.pos, env.config.scenario.shape)[1][a], a, a ^ 1)
                 _, state, _, _, _, _ = env.step(k, state, a, params)
                 return state, None
 
             state, _ = jax.lax.scan(step, state, jax.random.split(key, 59))
             return state.sbl.tau
 
-        return np.asarray(jax.jit(jax.vmap(episode))(jax.random.split(jax.random.PRNGKey(0), 16)))
+        return jax.vmap(episode)(jax.random.split(jax.random.PRNGKey(0), 16))
 
     sigma = 0.05 * base.conc_scale
-    std = 1.0 / np.sqrt(final_tau(noisy))
+    params = env.default_params
+    std = 1.0 / np.sqrt(np.asarray(final_tau(params.replace(noise_std=jnp.float32(sigma)))))
     np.testing.assert_allclose(np.median(std), sigma, rtol=0.25)
-    assert np.all(final_tau(dataclasses.replace(noisy, truth=truth.TruthConfig())) > 100)  # no noise: ~1e4
+    assert np.all(np.asarray(final_tau(params.replace(noise_std=jnp.float32(0.0)))) > 100)  # no noise: ~1e4

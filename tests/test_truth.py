@@ -285,6 +285,7 @@ def test_the_environment_in_a_mismatched_world():
             np.testing.assert_allclose(float(rb[i]), float(r), rtol=1e-3, atol=1e-6)
 
 
+@pytest.mark.slow  # a CLI end to end (training, evaluation, the study): the slow tier's kind
 def test_robustness_cli_strength_zero_is_the_matched_evaluation(tmp_path, capsys):
     """Every axis's strength 0 is one evaluation, equal to gsljax.evaluation.evaluate's of the matched world on the same
     episodes; the JSON holds a row per (axis, strength, policy) and the figure is written."""
