@@ -139,3 +139,25 @@ if _COMPILES:
         with open(_COMPILES, "a") as f:
             d = {k: _spent[k] - before[k] for k in _spent}
             f.write(f"{item.nodeid}\t{d['trace']:.2f}\t{d['lower']:.2f}\t{d['compile']:.2f}\t{d['n']}\n")
+
+
+# The files whose tests take longest (summed over their tests on 2026-12-22, ~30-70 s each): run first. The
+# workers take whole files (`--dist loadfile`) in collection order, so a long file taken last would leave the
+# other worker idle at the end; taking these first leaves the short files to fill the tail.
+_LONG_FIRST = (
+    "test_training.py",
+    "test_truth.py",
+    "test_inverse.py",
+    "test_eager.py",
+    "test_evaluation.py",
+    "test_env.py",
+    "test_hostile.py",
+    "test_env_gym.py",
+    "test_inverse_noise.py",
+    "test_planners.py",
+)
+
+
+def pytest_collection_modifyitems(config, items):
+    rank = {name: i for i, name in enumerate(_LONG_FIRST)}
+    items.sort(key=lambda item: rank.get(item.path.name, len(rank)))  # stable: order within a file kept

@@ -158,3 +158,36 @@ def test_the_randomised_config_is_the_main_job_in_randomised_worlds():
     default = train.TrainConfig()
     env = dataclasses.replace(cfg.env, truth=default.env.truth)
     assert dataclasses.replace(cfg, env=env, lr_anneal=default.lr_anneal) == default
+
+
+@pytest.mark.parametrize(
+    "make, match",
+    [
+        (
+            lambda: _cls("rl.actor_critic", "TrainConfig")(lr=0.0),
+            r"TrainConfig\.lr: must be a finite number > 0, got 0\.0",
+        ),
+        (
+            lambda: _cls("rl.actor_critic", "TrainConfig")(seed=-1),
+            r"TrainConfig\.seed: must be an integer >= 0, got -1",
+        ),
+        (lambda: _cls("rl.actor_critic", "TrainConfig")(ppo_minibatches=0), r"TrainConfig\.ppo_minibatches: .*>= 1"),
+        (lambda: _cls("env", "EnvConfig")(t_max=0), r"EnvConfig\.t_max: must be an integer >= 1, got 0"),
+        (lambda: _cls("physics.scenario", "ScenarioConfig")(border=-1), r"ScenarioConfig\.border: .*>= 0, got -1"),
+        (lambda: _cls("truth", "TruthConfig")(lag=float("nan")), r"TruthConfig\.lag: must be a finite number >= 0"),
+        (lambda: _cls("truth", "TruthConfig")(noise=-0.1), r"TruthConfig\.noise: must be a finite number >= 0"),
+        (lambda: _cls("field.robot", "RobotConfig")(dt_s="inf"), r"RobotConfig\.dt_s: must be a finite number > 0"),
+        (lambda: _cls("field.robot", "RobotConfig")(margin_m=-1), r"RobotConfig\.margin_m: .*>= 0, got -1\.0"),
+    ],
+)
+def test_every_config_names_the_field_out_of_its_range(make, match):
+    """One prologue (config.convert_fields with its ranges) in every config class: a value of the right type
+    but out of range is refused with the class, the field, the range and the value."""
+    with pytest.raises(ValueError, match=match):
+        make()
+
+
+def _cls(module: str, name: str):
+    import importlib
+
+    return getattr(importlib.import_module(f"gsljax.{module}"), name)

@@ -112,11 +112,11 @@ def test_rollouts_of_several_policies_equal_each_alone(monkeypatch):
 def test_greedy_beats_random():
     cfg = dataclasses.replace(EnvConfig(), t_max=60, reward="model_free")
     env = GasSourceEnv(cfg)
-    scores = {}
+    e_source = {}
     for name in ("greedy", "random"):
         roll = rollout.rollout(env, policies.make(name, cfg), 48, seed=3, progress=False)
-        scores[name] = scores.summarise(name, roll, cfg.t_max, 3, cfg)["E_source"]["mean"]
-    assert scores["greedy"] < 0.8 * scores["random"]
+        e_source[name] = scores.summarise(name, roll, cfg.t_max, 3, cfg)["E_source"]["mean"]
+    assert e_source["greedy"] < 0.8 * e_source["random"]
 
 
 @pytest.mark.slow
