@@ -1,4 +1,4 @@
-# The README's main job: `python -m gsljax.train` with no --config runs exactly this: TrainConfig()
+# The main job: `python -m gsljax.train` with no --config runs exactly this: TrainConfig()
 # (gsljax.rl.actor_critic; tests/test_configs.py keeps them equal). The best agent we have trained in about 11 minutes on
 # the 2-core CPU: PPO on the egocentric observation (the inverse model's f_hat, u_hat and h with the measurements, in a
 # window centred on the agent). Fields not given here keep the TrainConfig defaults (the paper's A3C

@@ -19,7 +19,7 @@ env:
     learn_tau_m: false # true: tau_m learnt from the residuals (EM, at most tau_m; docs/model.md §5h)
   # T_max: moves per episode. 200 (the paper's magnitudes suggest it): Greedy's mean normalised source error
   # is down to 1.1 % by t = 200, so longer episodes add almost nothing to E_source; Greedy/Random then comes out
-  # at the paper's ratios (README "Model choices").
+  # at the paper's ratios (docs/inverse.md "Model choices").
   t_max: 200
   reward: concentration      # one of model_free, concentration, sources, uncertainty, ground_truth
   observation: egocentric_model  # the main job's; or measurements, image, image_sources, image_concentration,

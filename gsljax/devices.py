@@ -143,7 +143,8 @@ def vmap(fn, in_axes=0):
     Where :func:`shard_batch` would split the batch (several local devices dividing it), the vmapped
     ``fn`` runs under ``jax.shard_map`` (:func:`per_device`). XLA's automatic partitioning of the plain
     ``vmap`` instead gathers whole batches for the environment's batch-wide steps (``batching.where_apply``
-    sorts the rows that need a branch), which made two devices slower than one (RESULTS.md "Devices").
+    sorts the rows that need a branch), which made two devices slower than one
+    (benchmarks/history/2026-12-22-results-log.md "Devices").
     Results equal ``jax.vmap(fn, in_axes)`` row for row. One device: ``jax.vmap`` itself.
 
     Args:

@@ -13,7 +13,7 @@ from gsljax.config import convert_fields
 from gsljax.grid import broadcast_batch, check_field, check_positive, is_concrete
 from gsljax.linalg import solve_spd_unrolled
 
-# Sinkhorn settings, chosen against POT's exact solver (benchmarks/emd.py, README "Model choices"):
+# Sinkhorn settings, chosen against POT's exact solver (benchmarks/emd.py, docs/inverse.md "Model choices"):
 # ε-scaling from 100 ε down to ε, over-relaxation (momentum 1.5) from the first iteration, and 100
 # iterations reach p99 relative error < 3 %; without momentum 80 iterations left 5 %.
 # ε is in cell units of the Euclidean cost; a fixed iteration count keeps Sinkhorn a scan under vmap.

@@ -1,4 +1,4 @@
-# README Table 1 (ours): ours: reward eq. (11), observation O + f_hat + u_hat + h (the default run's).
+# docs/reproduction.md Table 1 (ours): ours: reward eq. (11), observation O + f_hat + u_hat + h (the default run's).
 # The default run's PPO settings as Table 1 was trained (4 epochs x 4 minibatches) on the agent-centred
 # window of that observation
 # (gsljax.env.observations.egocentric_model), 1.54 M env steps. The table's rows are 3 seeds:

@@ -1,4 +1,4 @@
-# README Table 1 (ours): the paper's Sources agent: reward eq. (13) (EMD, the exact dual), observation O.
+# docs/reproduction.md Table 1 (ours): the paper's Sources agent: reward eq. (13) (EMD, the exact dual), observation O.
 # The default run's PPO settings as Table 1 was trained (4 epochs x 4 minibatches) on the agent-centred
 # window of that observation
 # (gsljax.env.observations.egocentric), 1.54 M env steps. The table's rows are 3 seeds:

@@ -1,4 +1,4 @@
-# Domain randomisation (issue 18, README "When the world is not the model"): the main job's agent
+# Domain randomisation (issue 18, docs/reproduction.md "When the world is not the model"): the main job's agent
 # (TrainConfig(), configs/default.yaml: PPO 4 epochs x 4 minibatches) trained in
 # worlds drawn per episode, each mismatch uniformly up to the strength below (gsljax.truth.TruthConfig,
 # docs/model.md §10). The filament plume and a finer truth grid are left out of training (3.9x and 1.5x

@@ -48,7 +48,7 @@ class EnvConfig:
     Attributes:
         scenario: the scenario distribution (paper Sec. V-A).
         inverse: the SBL inverse model the robot runs.
-        t_max: ``T_max``, moves per episode (eqs. 17-18). 200, see README "Model choices".
+        t_max: ``T_max``, moves per episode (eqs. 17-18). 200, see docs/inverse.md "Model choices".
         reward: a name in :data:`gsljax.env.rewards.REWARDS`.
         observation: a name in :data:`gsljax.env.observations.OBSERVATIONS`.
         pixels_per_cell: image resolution ``p`` (image observations).

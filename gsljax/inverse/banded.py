@@ -49,7 +49,7 @@ class SBLConfig:
             each γ update ``τm ← N / Σ_t E[(o_t − f_{c_t})²]``, kept in ``[10, tau_m]`` — ``tau_m`` is then
             the most the readings are trusted (the sensor's best case). Off by default (the paper's model).
 
-    The defaults were chosen by recovery error on held-out simulated episodes; see README "Model choices"
+    The defaults were chosen by recovery error on held-out simulated episodes; see docs/inverse.md "Model choices"
     and ``benchmarks/RESULTS.md``.
     """
 
@@ -61,9 +61,9 @@ class SBLConfig:
     learn_tau_m: bool = False
 
     # What float32 solves (measured against float64 on 64 random walks of 100 steps, every other setting at
-    # its default; benchmarks/RESULTS.md "Hyperparameter ranges"): no non-finite value anywhere, errors of
-    # the order of the defaults'. tau_m below 10 (noise above 30 % of the largest reading) or above 1e8
-    # loses float32 accuracy (incremental f̂ off by 10-60 %; 22 % at 1e9).
+    # its default; benchmarks/history/2026-12-22-results-log.md "Hyperparameter ranges"): no non-finite value
+    # anywhere, errors of the order of the defaults'. tau_m below 10 (noise above 30 % of the largest reading) or
+    # above 1e8 loses float32 accuracy (incremental f̂ off by 10-60 %; 22 % at 1e9).
     RANGES = {"tau_s": (1e-2, 1e7), "tau_m": (1e1, 1e8), "gamma0": (1e-6, 1e3)}
 
     def __post_init__(self):

@@ -38,7 +38,7 @@ def check_prior(gamma, scale, shape, dtype, batch):
 # Largest grid side the float32 posterior is accurate on. The banded form factorises Q = Aᵀ D⁻¹ A + M,
 # whose condition number grows like side⁴ · max(d)/min(d); measured against float64 on one-shot estimates
 # from random walks (30 SBL iterations): worst-case-of-90 % relative error of f_mean 1e-4 at 14 × 14, 8e-3 at
-# 16 × 16, 0.12 at 18 × 18, NaN posteriors at 20 × 20 (README "Model choices").
+# 16 × 16, 0.12 at 18 × 18, NaN posteriors at 20 × 20 (docs/inverse.md "Model choices").
 FLOAT32_MAX_SIDE = 15
 
 

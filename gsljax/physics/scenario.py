@@ -22,7 +22,8 @@ MAX_STRENGTH = 1e12
 # The most a uniform unit source may be amplified, max_c (A⁻¹ 1)_c, for any wind the scenarios draw. All
 # Dirichlet sides: 16 on 14 x 14 at any wind; two walls: 336 at wind 2. Three walls trap the gas against
 # the wind (1e5 at wind 0.5, 6e8 at wind 1 on 14 x 14): the forward solve itself goes wrong in float32
-# there, and the inverse model turns non-finite in float32 and float64 alike (benchmarks/RESULTS.md).
+# there, and the inverse model turns non-finite in float32 and float64 alike
+# (benchmarks/history/2026-12-22-results-log.md, "Walls").
 MAX_AMPLIFICATION = 1e3
 
 

@@ -45,7 +45,7 @@ def random_policy(config: EnvConfig, fallback: str = "any"):
     Otherwise (every in-grid neighbour visited) it picks a uniformly random move among ``fallback``:
     ``"any"`` (default) all four, so at the border it may leave the grid and end the episode, or
     ``"inside"``, the in-grid neighbours only. ``"any"`` was chosen by measurement: with it the
-    Greedy/Random ratios on 1000 evaluation episodes come out at the paper's (README "Model choices").
+    Greedy/Random ratios on 1000 evaluation episodes come out at the paper's (docs/inverse.md "Model choices").
     """
     if fallback not in ("any", "inside"):
         raise ValueError(f"fallback: must be 'any' or 'inside', got {fallback!r}")
@@ -78,7 +78,7 @@ def greedy_policy(config: EnvConfig, length: float = 1.0):
 
     Args:
         config: the environment's :class:`EnvConfig`.
-        length: window length ``ℓ`` in cells, > 0 (1 chosen by measurement; see README "Model choices").
+        length: window length ``ℓ`` in cells, > 0 (1 chosen by measurement; see docs/inverse.md "Model choices").
     """
     if not float(length) > 0:
         raise ValueError(f"length: must be > 0, got {length!r}")

@@ -50,7 +50,7 @@ class TrainConfig:
     against the constant rate's 0.833 ± 0.012 with three times the spread), 4 epochs x 4 minibatches (2 x 8,
     as many gradient steps with half the gradient flops, trained 10-40 % faster on the two CPUs of
     2026-12-19 and scored 0.864 ± 0.007 x Greedy over seeds 0-2 against 4 x 4's 0.836 ± 0.009;
-    README "Results so far"). The other loss settings are the paper's A3C ones (Sec. V:
+    docs/training.md "What the default agent scores"). The other loss settings are the paper's A3C ones (Sec. V:
     discount 0.95, entropy 0.01, value 0.5, GAE τ = 1, 20 forward steps, max gradient norm 50); its lr 1e-4
     A2C recipe is in ``configs/agents/``.
 
@@ -259,7 +259,7 @@ def make_update(config: TrainConfig):
 
     # Several devices: the gradient steps run per device under shard_map (XLA's automatic partitioning
     # gathered every shuffled minibatch onto each device: PPO trained 7 330 env-steps/s on two devices
-    # against 10 550 on one; per device 13 750, RESULTS.md "Devices").
+    # against 10 550 on one; per device 13 750, benchmarks/history/2026-12-22-results-log.md "Devices").
     mesh = devices.batch_mesh(n_env)
     grad_fn = jax.value_and_grad(actor_critic_loss, has_aux=True)
 

@@ -108,7 +108,7 @@ def make_seed_chunks(config: TrainConfig, vmap_seeds: bool | None = None):
     program; ``False`` one after another through the one-seed program, each chunk of each seed on every
     device, so that its ``i``-th seed is exactly the run of ``seed + i`` alone (the vmapped seeds are that to
     round-off); ``None``: one after another on CPU in one process (~1.2x, 1.1-1.4x, faster than vmapped on 2 cores,
-    RESULTS.md "Seeds in turn"), vmapped on an accelerator or over several processes.
+    benchmarks/history/2026-12-22-results-log.md "Seeds in turn"), vmapped on an accelerator or over several processes.
     """
     init, update_chunk = make_chunks(config)
     if config.seeds == 1:
@@ -287,7 +287,7 @@ def main(argv=None):
     ap.add_argument(
         "--distributed",
         action="store_true",
-        help="call jax.distributed.initialize() first (one process per host; see README)",
+        help="call jax.distributed.initialize() first (one process per host; see docs/training.md)",
     )
     ap.add_argument(
         "--coordinator",
@@ -339,7 +339,7 @@ def main(argv=None):
             cfg = load_config(args.config, args.set + ([f"seeds={args.seeds}"] if args.seeds is not None else []))
         # One CPU device per core (before anything touches a device; $GSLJAX_CPU_DEVICES sets the count):
         # each device steps its own environments and minibatch rows (devices.vmap, shard_map), which trained
-        # 1.3x faster than one device on 2 cores (RESULTS.md "Devices").
+        # 1.3x faster than one device on 2 cores (benchmarks/history/2026-12-22-results-log.md "Devices").
         if not args.distributed:
             devices.use_cpu_cores(batch=cfg.num_envs)
         if jax.process_index() == 0:  # before anything compiles
