@@ -254,7 +254,7 @@ def test_shipped_agent_configs_load():
     for p in paths:
         cfg = train.load_config(str(p))
         assert cfg.total_env_steps > 0
-    # The Table 1 agents of the README: the default run with another reward (and, for GT, observation).
+    # The Table 1 agents (docs/reproduction.md): the default run with another reward (and, for GT, observation).
     default = TrainConfig()
     ego = sorted((ROOT / "configs" / "egocentric").glob("*.yaml"))
     # The paper's agents (Sec. IV-C, V-C): reward and observation, on the agent-centred window.
