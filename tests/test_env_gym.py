@@ -133,32 +133,37 @@ def test_bad_input_is_refused(env):
 
 
 def test_vector_env_equals_the_pure_env_step_for_step():
+    """The vector env's one vmapped program against the pure environment stepped one row at a time (the
+    jitted single-environment programs the other tests here compile already), with the same keys."""
     n, steps, seed = 4, 14, 7
     venv = gymnasium.make_vec(gsljax.gym.ENV_ID, num_envs=n, vectorization_mode="vector_entry_point", **KW)
     assert venv.metadata["autoreset_mode"] == AutoresetMode.SAME_STEP
     assert venv.observation_space.shape == (n, *GasSourceEnv(CFG).observation_shape())
     pure = GasSourceEnv(CFG)
+    params = pure.default_params
     obs_v, _ = venv.reset(seed=seed)
     k_reset, key = jax.random.split(jax.random.PRNGKey(seed))
-    obs_p, state = jax.jit(jax.vmap(pure.reset))(jax.random.split(k_reset, n))  # jitted: eager vmap is op by op
-    np.testing.assert_allclose(obs_v, np.asarray(obs_p), rtol=1e-6, atol=1e-6)
+    rows = [pure.reset(k, params) for k in jax.random.split(k_reset, n)]
+    states = [s for _, s in rows]
+    np.testing.assert_allclose(obs_v, np.stack([np.asarray(o) for o, _ in rows]), rtol=1e-6, atol=1e-6)
     rng, ended = np.random.default_rng(0), 0
-    step = jax.jit(jax.vmap(pure.step))
     for _ in range(steps):
         a = rng.integers(0, 4, n)
         obs_v, r_v, term_v, trunc_v, info = venv.step(a)
         key, k = jax.random.split(key)
-        obs_p, state, r_p, term_p, trunc_p, info_p = step(jax.random.split(k, n), state, jnp.asarray(a))
-        np.testing.assert_allclose(obs_v, np.asarray(obs_p), rtol=1e-6, atol=1e-6)
-        np.testing.assert_allclose(r_v, np.asarray(r_p), rtol=1e-6, atol=1e-6)
-        np.testing.assert_array_equal(term_v, np.asarray(term_p))
-        np.testing.assert_array_equal(trunc_v, np.asarray(trunc_p))
-        done = np.asarray(term_p | trunc_p)
+        out = [pure.step(ki, s, int(ai), params) for ki, s, ai in zip(jax.random.split(k, n), states, a, strict=True)]
+        states = [o[1] for o in out]
+        obs_p, r_p, term_p, trunc_p = (np.stack([np.asarray(o[j]) for o in out]) for j in (0, 2, 3, 4))
+        np.testing.assert_allclose(obs_v, obs_p, rtol=1e-6, atol=1e-6)
+        np.testing.assert_allclose(r_v, r_p, rtol=1e-6, atol=1e-6)
+        np.testing.assert_array_equal(term_v, term_p)
+        np.testing.assert_array_equal(trunc_v, trunc_p)
+        done = term_p | trunc_p
         if done.any():
             ended += int(done.sum())
             np.testing.assert_array_equal(info["_final_obs"], done)
             for i in np.flatnonzero(done):
-                np.testing.assert_allclose(info["final_obs"][i], np.asarray(info_p["final_observation"][i]), atol=1e-6)
+                np.testing.assert_allclose(info["final_obs"][i], np.asarray(out[i][5]["final_observation"]), atol=1e-6)
             assert all(info["final_obs"][i] is None for i in np.flatnonzero(~done))
             np.testing.assert_array_equal(info["final_info"]["_episode_length"], done)
         else:

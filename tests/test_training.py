@@ -642,6 +642,7 @@ def test_make_train_in_one_jit_equals_the_chunked_path(anneal):
     assert not np.allclose(np.asarray(jax.tree.leaves(whole.train_state.params)[1]), 0)
 
 
+@pytest.mark.slow  # the evaluator's CLI end to end on a saved run: the slow tier's kind
 def test_the_evaluator_scores_a_saved_run_as_the_run_did(tiny_run, tmp_path, capsys):
     """``python -m gsljax.evaluate --checkpoint`` on the saved run scores its agent exactly as the run's own
     running evaluation scored the same parameters (same episodes: seed ``DEFAULT_SEED + 1``); the finished
