@@ -114,7 +114,6 @@ def running_references(dirs: dict[str, Path]) -> dict[str, dict]:
     """Greedy on each distinct set of running-evaluation episodes among the runs (same environment but for
     the observation, same ``eval_episodes``): legend text -> its ``E_source``. Runs without a saved config or
     without a running evaluation get none."""
-
     groups: dict[tuple, list[str]] = {}  # (Greedy's env config, eval_episodes) -> labels
     for label, d in dirs.items():
         if not (d / "config.yaml").exists():

@@ -56,7 +56,6 @@ def score_run(
     """A trained agent (every seed), Greedy and Random on the same held-out evaluation episodes ->
     ``out/eval.json``, ``out/eval_per_step.png`` and ``out/learning_curve.png`` (the trainer's final
     evaluation; ``params`` as :func:`gsljax.rl.agent.load` returns them)."""
-
     env = scoring_env(config.env)
     seeds = agent.Seeds.of(config)
     runs = seeds.runs(config, params, deterministic)
