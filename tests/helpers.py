@@ -57,19 +57,31 @@ def dense_tau(cells, values, post, mask=None):
     return keep.sum() / np.sum(((np.asarray(values, np.float64) - mu) ** 2 + h)[keep])
 
 
-def dense_sbl(cells, values, wind, shape, gamma0, tau_s, tau_m, iterations, *, scale=1.0, learn_tau_m=False, **kw):
+def dense_gamma(gamma, post, overrelax=1.0):
+    """The γ update of docs/model.md §5d by hand from the posterior for ``gamma``: ``E[u²] = û² + Var(u)``
+    (EM), over-relaxed ``γ (E[u²]/γ)^ω`` with the extra factor ``(E[u²]/γ)^(ω-1)`` kept in ``[1e-2, 1e2]``."""
+    em = post["u_mean"] ** 2 + post["u_var"]
+    if overrelax == 1.0:
+        return em
+    return em * np.clip((em / gamma) ** (overrelax - 1.0), 1e-2, 1e2)
+
+
+def dense_sbl(
+    cells, values, wind, shape, gamma0, tau_s, tau_m, iterations, *, scale=1.0, learn_tau_m=False, overrelax=1.0, **kw
+):
     """``iterations`` SBL iterations with the dense oracle; returns the last posterior dict (with
     ``tau_m``, the precision after the last update, in the measurements' units).
 
     ``scale``: the unit the hyperparameters are in (``"auto"``: :func:`data_scale`). A model normalised
     by ``s`` is the model in the measurements' units with ``τs/s²``, ``τm/s²`` and ``γ0·s²``.
-    ``learn_tau_m``: with each γ update, τm's EM update (:func:`dense_tau`), in ``[10, τm]`` normalised."""
+    ``learn_tau_m``: with each γ update, τm's EM update (:func:`dense_tau`), in ``[10, τm]`` normalised;
+    ``overrelax``: the γ update's ω (:func:`dense_gamma`)."""
     s = data_scale(values, kw.get("mask")) if scale == "auto" else float(scale)
     g = np.broadcast_to(np.asarray(gamma0, np.float64), shape) * s**2
     tau = tau_m / s**2
     for _ in range(iterations):
         post = dense_posterior(cells, values, wind, shape, g, tau_s / s**2, tau, **kw)
-        g = post["gamma"]
+        g = post["gamma"] = dense_gamma(g, post, overrelax)
         if learn_tau_m:
             tau = float(np.clip(dense_tau(cells, values, post, kw.get("mask")), 10.0 / s**2, tau_m / s**2))
     post["tau_m"] = tau
@@ -95,9 +107,14 @@ def dense_incremental(
     scale=1.0,
     boundary="dirichlet",
     learn_tau_m=False,
+    refresh_iterations=1,
+    overrelax=1.0,
 ):
     """The environment's inverse-model schedule with the dense oracle: after each measurement the
     Gaussian posterior for the current γ, then γ <- E[u²] on every ``prior_every``-th measurement.
+    ``refresh_iterations`` k: at a refresh k SBL iterations in all — the posterior of each refreshed γ
+    (and τm) and the EM step from it, k - 1 times, before the last refresh (the step's posterior is the
+    last of them). ``overrelax``: the γ update's ω (:func:`dense_gamma`).
 
     ``scale="auto"``: the unit is the largest |o| so far (docs/model.md §5f) and γ is held in units of
     it: the posterior after measurement t is that of ``τs/s_t²``, ``τm/s_t²``, ``γ'·s_t²``.
@@ -108,13 +125,16 @@ def dense_incremental(
     posts = []
     for t in range(len(cells)):
         s = data_scale(values[: t + 1]) if scale == "auto" else float(scale)
-        post = dense_posterior(
-            cells[: t + 1], values[: t + 1], wind, shape, g * s**2, tau_s / s**2, tau / s**2, boundary=boundary
-        )
+        c, v = cells[: t + 1], values[: t + 1]
+        post = dense_posterior(c, v, wind, shape, g * s**2, tau_s / s**2, tau / s**2, boundary=boundary)
         if (t + 1) % prior_every == 0:
-            g = post["gamma"] / s**2
-            if learn_tau_m:
-                tau = float(np.clip(dense_tau(cells[: t + 1], values[: t + 1], post) * s**2, 10.0, tau_m))
+            for i in range(refresh_iterations):
+                if i:
+                    post = dense_posterior(c, v, wind, shape, g * s**2, tau_s / s**2, tau / s**2, boundary=boundary)
+                post["gamma"] = dense_gamma(g * s**2, post, overrelax)
+                g = post["gamma"] / s**2
+                if learn_tau_m:
+                    tau = float(np.clip(dense_tau(c, v, post) * s**2, 10.0, tau_m))
         post["tau_m"] = tau / s**2
         posts.append(post)
     return posts

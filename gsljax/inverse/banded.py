@@ -27,6 +27,10 @@ from gsljax.grid import (
 from gsljax.linalg import inverse_no_pivot
 from gsljax.physics.forward import apply_stencil
 
+# The largest over-relaxation of the γ update (SBLConfig.overrelax): at 2 a cell EM settles in one iteration
+# oscillates without decay; beyond it, grows (measured: 3 ruins the matched world's E_source, docs/model.md §5d).
+OVERRELAX_MAX = 2.0
+
 # Offsets δ = (dx, dy) with Q[j, j+δ] possibly non-zero and δ "upper" (dx > 0, or dx = 0 and dy >= 0).
 # AᵀA couples cells up to two steps apart; the lower half follows by symmetry.
 _UPPER = ((0, 0), (0, 1), (0, 2), (1, -1), (1, 0), (1, 1), (2, 0))
@@ -48,6 +52,11 @@ class SBLConfig:
         learn_tau_m: also learn the measurement precision from the residuals (EM, docs/model.md §5h): with
             each γ update ``τm ← N / Σ_t E[(o_t − f_{c_t})²]``, kept in ``[10, tau_m]`` — ``tau_m`` is then
             the most the readings are trusted (the sensor's best case). Off by default (the paper's model).
+        refresh_iterations: SBL iterations at each of :func:`update`'s γ refreshes (docs/model.md §5d): the
+            posterior of each refreshed γ and the update from it, ``refresh_iterations`` times (1: the paper's
+            one; more converge γ faster at one extra factorisation each per refresh).
+        overrelax: the γ update's step ``ω`` in log space, ``γ ← γ (E[u²] / γ)^ω`` (:func:`gamma_update`;
+            1: EM, the paper's; up to 2, over-relaxed, same fixed points, faster), in both routes.
 
     The defaults were chosen by recovery error on held-out simulated episodes; see docs/inverse.md "Model choices"
     and ``benchmarks/RESULTS.md``.
@@ -59,6 +68,8 @@ class SBLConfig:
     iterations: int = 30
     prior_every: int = 5
     learn_tau_m: bool = False
+    refresh_iterations: int = 1
+    overrelax: float = 1.0
 
     # What float32 solves (measured against float64 on 64 random walks of 100 steps, every other setting at
     # its default; benchmarks/history/2026-12-22-results-log.md "Hyperparameter ranges"): no non-finite value
@@ -76,10 +87,15 @@ class SBLConfig:
                     f"SBLConfig.{name}: must be in [{lo:g}, {hi:g}] (in units of the measurement scale, "
                     f"docs/model.md §5f; outside it the float32 model loses accuracy), got {v!r}"
                 )
-        for name in ("iterations", "prior_every"):
+        for name in ("iterations", "prior_every", "refresh_iterations"):
             v = getattr(self, name)
             if v < 1:  # an int: convert_fields refused anything else
                 raise ValueError(f"SBLConfig.{name}: must be an integer >= 1, got {v!r}")
+        if not 1.0 <= self.overrelax <= OVERRELAX_MAX:
+            raise ValueError(
+                f"SBLConfig.overrelax: must be in [1, {OVERRELAX_MAX:g}] (1: EM; larger steps oscillate, "
+                f"docs/model.md §5d), got {self.overrelax!r}"
+            )
 
 
 @flax.struct.dataclass
@@ -337,12 +353,30 @@ def data_scale(values, mask=None) -> jax.Array:
     return jnp.where(m > 0, m, 1.0)
 
 
-def sbl_iteration(coef, counts, sums, gamma, tau_s, tau_m):
+def sbl_iteration(coef, counts, sums, gamma, tau_s, tau_m, overrelax: float = 1.0):
     """One SBL iteration: the Gaussian posterior for ``gamma`` (and ``tau_m``: a number, or ``(...)``),
-    then ``γ <- E[u²]``."""
+    then the γ update (:func:`gamma_update`: ``γ <- E[u²]`` with ``overrelax`` 1)."""
     tau = tau_m if isinstance(tau_m, float) else jnp.asarray(tau_m)[..., None, None]
     f_mean, f_var, u_mean, u_var = gaussian_posterior(coef, counts, sums, gamma, tau_s, tau)
-    return Posterior(f_mean, f_var, u_mean, u_var, u_mean**2 + u_var)
+    return Posterior(f_mean, f_var, u_mean, u_var, gamma_update(gamma, u_mean, u_var, overrelax))
+
+
+def gamma_update(gamma, u_mean, u_var, overrelax: float = 1.0):
+    """The prior variances' update from a posterior for ``gamma`` (docs/model.md §5d).
+
+    EM (``overrelax`` 1, eq. 7's M-step): ``γ ← E[u²] = û² + Var(u)``. Over-relaxed (``ω = overrelax`` > 1,
+    static): the same step taken ``ω`` times as far in ``log γ``, ``γ ← γ (E[u²] / γ)^ω`` — the same fixed
+    points (``γ = E[u²]``), and where EM creeps (a cell pruned or grown by a few per cent per iteration) ``ω``
+    times the progress. The extra factor ``(E[u²]/γ)^(ω-1)`` is kept within a hundredfold either way and the
+    result above the float's ``tiny^½``, so no γ underflows to 0 or overflows.
+    """
+    em = u_mean**2 + u_var
+    if overrelax == 1.0:
+        return em
+    tiny = jnp.sqrt(jnp.finfo(em.dtype).tiny)
+    ratio = em / jnp.maximum(gamma, tiny)
+    extra = jnp.clip(ratio ** (overrelax - 1.0), 1e-2, 1e2)
+    return jnp.maximum(em * extra, tiny)
 
 
 # The least measurement precision learnt (SBLConfig.RANGES' floor: below it float32 loses accuracy).

@@ -23,6 +23,7 @@ from gsljax.inverse.banded import (
     Posterior,
     SBLConfig,
     factor_posterior,
+    gamma_update,
     in_units,
     learnt_tau_m,
     precision_diag,
@@ -71,7 +72,8 @@ class SBLState:
         stale: ``(...)`` bool, the next posterior needs a full factorisation.
         pending_cell, pending_value, pending: the measurement recorded by :func:`record_unchecked`
             and not yet folded into the posterior.
-        tau_s, tau_m, prior_every, learn_tau_m: static hyperparameters copied from the :class:`SBLConfig`.
+        tau_s, tau_m, prior_every, learn_tau_m, refresh_iterations, overrelax: static hyperparameters copied
+            from the :class:`SBLConfig`.
         auto_scale: static; ``scale`` follows the data (``True``) or is fixed.
     """
 
@@ -98,6 +100,8 @@ class SBLState:
     prior_every: int = flax.struct.field(pytree_node=False, default=SBLConfig.prior_every)
     auto_scale: bool = flax.struct.field(pytree_node=False, default=True)
     learn_tau_m: bool = flax.struct.field(pytree_node=False, default=False)
+    refresh_iterations: int = flax.struct.field(pytree_node=False, default=SBLConfig.refresh_iterations)
+    overrelax: float = flax.struct.field(pytree_node=False, default=SBLConfig.overrelax)
 
     @property
     def precision(self):
@@ -148,6 +152,8 @@ def _blank(coef, gamma, config: SBLConfig, stale: bool, scale=None) -> SBLState:
         prior_every=config.prior_every,
         auto_scale=scale is None,
         learn_tau_m=config.learn_tau_m,
+        refresh_iterations=config.refresh_iterations,
+        overrelax=config.overrelax,
     )
 
 
@@ -323,12 +329,18 @@ def recompute_unchecked(state: SBLState, *, full: bool = False) -> SBLState:
     # factors, which would copy them on every step).
     new = _refactor(state) if full else _fold(state)
     due = state.pending & (state.n_updates % state.prior_every == 0)
-    gamma = jnp.where(due, new.norm.u_mean**2 + new.norm.u_var, state.gamma)
-    tau = state.tau
-    if state.learn_tau_m:  # §5h: the precision's EM update beside γ's, from the same posterior
-        u = new.unit
-        learnt = learnt_tau_m(new.counts, new.sums / u, new.sumsq / u**2, new.norm.f_mean, new.norm.f_var, state.tau_m)
-        tau = jnp.where(due, learnt, state.tau)
+    if state.refresh_iterations > 1:
+        # §5d: a refresh runs refresh_iterations SBL iterations — the posterior of each refreshed γ (and τ) and
+        # the update from it; the step's posterior is the last of them. Under vmap only the scenarios due pay.
+        def more(st):
+            for _ in range(st.refresh_iterations - 1):
+                gamma, tau = _em(st)
+                st = _refactor(st.replace(gamma=gamma, tau=tau))
+            return st
+
+        new = where_apply(due, more, (new,), new, chunk=1 / 16)
+    gamma, tau = _em(new)
+    gamma, tau = jnp.where(due, gamma, state.gamma), jnp.where(due, tau, state.tau)
     return new.replace(
         gamma=gamma,
         tau=tau,
@@ -336,6 +348,19 @@ def recompute_unchecked(state: SBLState, *, full: bool = False) -> SBLState:
         stale=jnp.where(state.pending, due, state.stale),
         pending=jnp.zeros_like(state.pending),
     )
+
+
+def _em(state: SBLState):
+    """``(γ, τ)`` of the SBL iteration's update from the state's latest posterior: ``γ <- E[u²]`` (over-relaxed
+    by ``overrelax``, :func:`gsljax.inverse.banded.gamma_update`); with ``learn_tau_m`` the precision's EM
+    update beside it (§5h), else the state's own ``τ``."""
+    post = state.norm
+    gamma = gamma_update(state.gamma, post.u_mean, post.u_var, state.overrelax)
+    if not state.learn_tau_m:
+        return gamma, state.tau
+    u = state.unit
+    tau = learnt_tau_m(state.counts, state.sums / u, state.sumsq / u**2, post.f_mean, post.f_var, state.tau_m)
+    return gamma, tau
 
 
 def update_unchecked(state: SBLState, cell: jax.Array, value: jax.Array, valid=True) -> SBLState:

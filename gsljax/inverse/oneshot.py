@@ -38,7 +38,8 @@ def _estimate(cells, values, mask, wind, gamma, scale, shape, boundary, config):
 
     def body(carry, _):
         post, tau = carry
-        post = sbl_iteration(coef, counts, sums, post.gamma, config.tau_s, tau if config.learn_tau_m else config.tau_m)
+        tau_m = tau if config.learn_tau_m else config.tau_m
+        post = sbl_iteration(coef, counts, sums, post.gamma, config.tau_s, tau_m, config.overrelax)
         if config.learn_tau_m:  # §5h: the precision's EM update beside γ's, from the same posterior
             tau = learnt_tau_m(counts, sums, sumsq, post.f_mean, post.f_var, config.tau_m)
         return (post, tau), None
