@@ -35,6 +35,7 @@ from gsljax.env import spaces
 from gsljax.env.observations import OBSERVATIONS
 from gsljax.env.rewards import REWARDS, StepInfo
 from gsljax.grid import MOVES, cell_mask, check_positive, is_concrete
+from gsljax.inverse import sensor
 from gsljax.physics import forward, scenario
 
 # Actions (the paper's four moves): 0 = +x, 1 = -x, 2 = +y, 3 = -y (gsljax.grid.MOVES).
@@ -59,6 +60,10 @@ class EnvConfig:
             exact dual (~25-30 µs a step; Sinkhorn, the scores' convention, ~170 µs with ~0.1 cell of blur).
         truth: the world the robot measures in, a :class:`gsljax.truth.TruthConfig` (docs/model.md §10);
             the default is the matched world (the truth is the model's own steady field).
+        sensor_lag: the time constant of the robot's sensor as the robot knows it (a MOX sensor's, from its
+            datasheet), in the truth's time unit (a move takes ``truth.move_time`` plus ``truth.dwell``);
+            each reading's first-order response is undone before the inverse model sees it
+            (:func:`gsljax.inverse.sensor.undo_lag`, docs/model.md §5i). 0 (default): readings used as read.
 
     The defaults are the main job's environment (``python -m gsljax.train``): the concentration reward
     and the agent-centred window of the model's maps. (Runs saved with the retired keys ``emd_solver``,
@@ -76,9 +81,11 @@ class EnvConfig:
     conc_scale: float = 0.6
     emd: metrics.EMDOptions = metrics.EMDOptions("dual")
     truth: truth.TruthConfig = truth.TruthConfig()
+    sensor_lag: float = 0.0
 
     def __post_init__(self):
         convert_fields(self, at_least={"t_max": 1, "pixels_per_cell": 1})
+        sensor.check_lag("EnvConfig.sensor_lag", self.sensor_lag)
         if not isinstance(self.scenario, scenario.ScenarioConfig):
             raise ValueError(f"EnvConfig.scenario: expected a ScenarioConfig, got {type(self.scenario).__name__}")
         if not isinstance(self.inverse, inverse.SBLConfig):
@@ -169,7 +176,9 @@ class EnvState:
         scenario: the episode's :class:`gsljax.physics.scenario.Scenario` (sources, wind, ``f``).
         pos: ``(2,)`` int32 robot cell ``(x, y)``.
         visited: ``(nx, ny)`` bool, cells measured at least once.
-        measured: ``(nx, ny)`` last value measured in each cell (0 where unvisited).
+        measured: ``(nx, ny)`` last value measured in each cell (0 where unvisited), as the inverse model
+            took it (a known sensor lag undone, ``EnvConfig.sensor_lag``).
+        reading: the sensor's latest reading as read (before a known lag is undone).
         sbl: the robot's :class:`gsljax.inverse.SBLState` after the latest measurement.
         error: the reward's tracked error after the latest measurement (0 if it tracks none).
         t: int32 moves taken in this episode (index of the latest measurement).
@@ -182,6 +191,7 @@ class EnvState:
     pos: jax.Array
     visited: jax.Array
     measured: jax.Array
+    reading: jax.Array
     sbl: inverse.SBLState
     error: jax.Array
     t: jax.Array
@@ -275,6 +285,16 @@ class GasSourceEnv:
             ts, value = truth.measure(k_truth, ts, scen, pos, self.config.truth, self._unit)
         return ts, _noisy(k_noise, value, params)
 
+    def _model_value(self, reading, previous):
+        """The value the inverse model takes for ``reading`` after ``previous``: with a known sensor lag the
+        concentration behind it (docs/model.md §5i), else the reading itself."""
+        lag = self.config.sensor_lag
+        if not lag:
+            return reading
+        t = self.config.truth
+        keep = sensor.lag_keep(t.move_time + t.dwell, lag)
+        return sensor.undo_lag(reading, previous, keep).astype(reading.dtype)
+
     def _new_episode(self, key, params):
         """A new scenario, the truth's state and the SBL state holding the start measurement (posterior not
         yet computed). The scenario holds the wind the robot is told and the truth's mean field."""
@@ -324,6 +344,7 @@ class GasSourceEnv:
             pos=scen.start,
             visited=hit,
             measured=jnp.where(hit, value, 0.0),
+            reading=value,  # the sensor has settled at the start: the reading is the concentration
             sbl=sbl,
             error=self._error(scen, sbl.post),
             t=jnp.zeros((), jnp.int32),
@@ -369,7 +390,8 @@ class GasSourceEnv:
         pos = jnp.where(left, state.pos, target)
 
         # The move and its measurement (none where the robot left): the one posterior of every step.
-        ts, value = self._measure(k_meas, state, pos, params)
+        ts, reading = self._measure(k_meas, state, pos, params)
+        value = self._model_value(reading, state.reading)
         hit = cell_mask(pos, cfg.shape) & ~left
         fresh = ~jnp.any(state.visited & hit)
         sbl = inverse.recompute_unchecked(inverse.record_unchecked(state.sbl, pos, value, valid=~left))
@@ -385,6 +407,7 @@ class GasSourceEnv:
             pos=pos,
             visited=visited,
             measured=jnp.where(hit, value, state.measured),
+            reading=jnp.where(left, state.reading, reading),
             sbl=sbl,
             error=error,
             t=t.astype(jnp.int32),

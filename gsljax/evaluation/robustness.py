@@ -50,7 +50,8 @@ AXES = {
         (0, 0.05, 0.1, 0.2),
     ),
     "gain": ("gain sigma (log-normal)", lambda s: TruthConfig(gain_noise=s), (0, 0.1, 0.3, 0.5)),
-    "lag": ("sensor time constant (move times)", lambda s: TruthConfig(lag=s), (0, 0.5, 1, 2)),
+    "lag": ("sensor time constant (move times), not told", lambda s: TruthConfig(lag=s), (0, 0.5, 1, 2)),
+    "known_lag": ("sensor time constant (move times), told", lambda s: TruthConfig(lag=s), (0, 0.5, 1, 2)),
     "plume": (
         "1 / dwell (filaments; 0: steady)",
         lambda s: TruthConfig(plume="filaments", dwell=1.0 / s) if s else TruthConfig(),
@@ -58,6 +59,13 @@ AXES = {
     ),
 }
 DEFAULT_AXES = ("wind_direction", "diffusivity", "noise", "plume")
+# axis -> what the robot is told of the world at strength s (EnvConfig fields): a known sensor lag is undone.
+TOLD = {"known_lag": lambda s: {"sensor_lag": float(s)}}
+
+
+def told_at(axis: str, strength: float) -> dict:
+    """The :class:`gsljax.env.EnvConfig` fields the robot is given in the world of ``axis`` at ``strength``."""
+    return TOLD[axis](strength) if axis in TOLD else {}
 
 
 def truth_at(axis: str, strength: float) -> TruthConfig:
@@ -102,12 +110,13 @@ def run(
     rows = []
     for axis, values in strengths.items():
         for s in values:
-            world = truth_at(axis, s)
+            world, told = truth_at(axis, s), told_at(axis, s)
+            key = (world, tuple(sorted(told.items())))
             # Policies scored in the same environment share one rollout program (rollout.rollouts).
             batches: dict = {}
             for name, (_, _, cfg) in pols.items():
-                if (name, world) not in matched:
-                    env = rollout.scoring_env(dataclasses.replace(cfg, truth=world))
+                if (name, key) not in matched:
+                    env = rollout.scoring_env(dataclasses.replace(cfg, truth=world, **told))
                     batches.setdefault(env, []).append(name)
             for env, names in batches.items():
                 t0 = time.perf_counter()
@@ -116,7 +125,7 @@ def run(
                 wall = time.perf_counter() - t0
                 for name, roll in zip(names, rolls, strict=True):
                     res = scores.summarise(name, roll, env.config.t_max, seed, env.config)
-                    matched[name, world] = r = {
+                    matched[name, key] = r = {
                         "E_source": res["E_source"],
                         "E_con": res["E_con"],
                         "nonfinite_episodes": res["nonfinite_episodes"],
@@ -135,7 +144,9 @@ def run(
                     )
                 rollout.release_programs()  # a study compiles programs per world: hold none past it
             for name in pols:
-                row = {"axis": axis, "strength": s, "policy": name, **matched[name, world], "truth": _changed(world)}
+                row = {"axis": axis, "strength": s, "policy": name, **matched[name, key], "truth": _changed(world)}
+                if told:
+                    row["told"] = told
                 rows.append(row)
     if versus is not None:
         ref = {(r["axis"], r["strength"]): r for r in rows if r["policy"] == versus}

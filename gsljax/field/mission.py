@@ -38,6 +38,8 @@ from gsljax import inverse, policies
 from gsljax.env import EnvConfig, GasSourceEnv
 from gsljax.env.core import EnvState
 from gsljax.grid import MOVES, Boundary, cell_mask
+from gsljax.inverse import sensor
+from gsljax.inverse.sensor import check_lag
 from gsljax.physics import forward
 from gsljax.physics.scenario import Scenario, ScenarioConfig
 from gsljax.physics.world import Area, Estimate
@@ -120,6 +122,9 @@ class Mission:
         seed: seeds the policy's tie-breaking (and sampling).
         sample_actions: a trained agent samples its (masked) softmax instead of taking the argmax.
         agent_seed: which seed of a run trained with several.
+        sensor_lag: the sensor's first-order time constant in seconds (a MOX sensor's), known: each reading's
+            lagged response is undone before the model takes it (docs/model.md §5i), which needs every
+            reading's time (``observe(..., t=)``). 0 (default): readings used as read.
 
     Raises:
         ValueError: anything the mission cannot use, naming it (a point outside the area, a wind the grid
@@ -143,7 +148,10 @@ class Mission:
         seed: int = 0,
         sample_actions: bool = False,
         agent_seed: int = 0,
+        sensor_lag: float = 0.0,
     ):
+        self.sensor_lag = check_lag("sensor_lag", sensor_lag)
+        self._last = None  # (t, reading) of the latest reading, for a known lag
         try:
             w, h = (float(a) for a in area)
         except (TypeError, ValueError):
@@ -246,18 +254,23 @@ class Mission:
             pos=pos,
             visited=jnp.zeros(shape, bool),
             measured=zeros,
+            reading=jnp.zeros((), dtype),
             sbl=sbl,
             error=jnp.zeros((), dtype),
             t=jnp.zeros((), jnp.int32),
             ep_return=jnp.zeros((), dtype),
         )
 
-    def observe(self, x: float, y: float, value: float) -> None:
+    def observe(self, x: float, y: float, value: float, t: float | None = None) -> None:
         """Adds the reading ``value`` (sensor unit) taken at ``(x, y)`` metres; the robot is now in that cell.
+
+        ``t``: the reading's time in seconds, needed with a ``sensor_lag`` (the first reading is taken as
+        settled; each later one's lag is undone over the time since the one before).
 
         Raises:
             ValueError: a point outside the area or not finite, a NaN/inf value, or one float32 cannot carry
-                squared (above ~2.6e15).
+                squared (above ~2.6e15); with a ``sensor_lag``, a missing or non-finite ``t``, or one not
+                after the previous reading's.
         """
         cell = self.area.cell_of([x, y])
         try:
@@ -266,11 +279,32 @@ class Mission:
             raise ValueError(f"value: expected a number, got {value!r}") from None
         if not np.isfinite(v):
             raise ValueError(f"value at ({x:g}, {y:g}) m: must be finite, got {value!r}")
+        if self.sensor_lag:
+            v = self._undo_lag(v, t)
         dtype = jnp.result_type(float)
         inverse.check_measurement_scale("value", abs(v), dtype, lower=False)
         self._state = self._core.observe(self._state, np.asarray(cell, np.int32), np.asarray(v, dtype))
         self._positioned = True
         self.readings += 1
+
+    def _undo_lag(self, reading: float, t) -> float:
+        """The concentration behind ``reading`` at time ``t`` (s) for the known ``sensor_lag``; remembers it."""
+        if t is None:
+            raise ValueError(f"t: a mission with sensor_lag={self.sensor_lag:g} s needs each reading's time (s)")
+        try:
+            now = float(t)
+        except (TypeError, ValueError):
+            raise ValueError(f"t: expected a time in seconds, got {t!r}") from None
+        if not np.isfinite(now):
+            raise ValueError(f"t: must be finite, got {t!r}")
+        if self._last is None:
+            self._last = (now, reading)
+            return reading  # the sensor settled before the first reading
+        before, previous = self._last
+        if not now > before:
+            raise ValueError(f"t: {now:g} s is not after the previous reading's {before:g} s")
+        self._last = (now, reading)
+        return float(sensor.undo_lag(reading, previous, sensor.lag_keep(now - before, self.sensor_lag)))
 
     def next_waypoint(self) -> tuple[float, float]:
         """The centre (m) of the neighbour cell of the robot's cell that the policy picks among the allowed ones.

@@ -12,7 +12,7 @@ own unit, §5f) and writes
 - ``DIR/sources.json``: the candidate sources (local maxima of ``E[q]`` of at least ``--min-relative`` of the
   largest) with position, cell, rate and its standard deviation, what was read and skipped, and
   ``noise_sd``, the sensor noise std the model assumed (``--set inverse.learn_tau_m=true``: learnt from the
-  readings, docs/model.md §5h);
+  readings, docs/model.md §5h) and ``sensor_lag_s``, the sensor time constant undone (``--sensor-lag``, §5i);
 - ``DIR/map.png``: the concentration estimate with the measured points, its standard deviation, and the
   source map with the candidates.
 
@@ -117,17 +117,43 @@ def read_log(path, area: Area, skip_bad: bool = False) -> Log:
     return Log(a[:, 0], a[:, 1], a[:, 2], a[:, 3], np.asarray(lines), tuple(skipped))
 
 
-def estimate(log: Log, area: Area, wind, diffusivity: float, config=None, min_relative: float = 0.1) -> Estimate:
-    """The one-shot SBL estimate of ``log``'s readings (:func:`gsljax.inverse.estimate`) in world units."""
+def undo_lag(log: Log, sensor_lag: float, path="log") -> np.ndarray:
+    """The concentrations behind ``log``'s readings for a sensor of known first-order time constant
+    ``sensor_lag`` (s; docs/model.md §5i): the first reading is taken as settled, each later one's lag is undone
+    over the time since the one before. ``ValueError`` (naming the line) where ``t`` does not increase."""
+    from gsljax.inverse import sensor
+
+    lag = sensor.check_lag("sensor_lag", sensor_lag)
+    if not lag:
+        return log.value
+    bad = np.flatnonzero(np.diff(log.t) <= 0)
+    if bad.size:
+        i = bad[0] + 1
+        raise ValueError(
+            f"{path} line {log.lines[i]}: t = {log.t[i]:g} s is not after the previous reading's "
+            f"{log.t[i - 1]:g} s (a known sensor lag needs the readings in time order)"
+        )
+    out = log.value.copy()
+    keep = sensor.lag_keep(np.diff(log.t), lag)
+    out[1:] = sensor.undo_lag(log.value[1:], log.value[:-1], keep)
+    return out
+
+
+def estimate(
+    log: Log, area: Area, wind, diffusivity: float, config=None, min_relative: float = 0.1, sensor_lag: float = 0.0
+) -> Estimate:
+    """The one-shot SBL estimate of ``log``'s readings (:func:`gsljax.inverse.estimate`) in world units, with a
+    known sensor lag (s) undone first (:func:`undo_lag`)."""
     import jax.numpy as jnp
 
     from gsljax import inverse
 
     config = inverse.SBLConfig() if config is None else config
     v = area.model_wind(wind, diffusivity)
+    values = undo_lag(log, sensor_lag)
     inverse.enable_float64_if_needed(area.shape)
     cells = area.cell_of(log.points)
-    post = inverse.estimate(jnp.asarray(cells), jnp.asarray(log.value), jnp.asarray(v), area.shape, config=config)
+    post = inverse.estimate(jnp.asarray(cells), jnp.asarray(values), jnp.asarray(v), area.shape, config=config)
     k = float(diffusivity)
     f_mean, f_var = np.asarray(post.f_mean, np.float64), np.asarray(post.f_var, np.float64)
     u_mean, u_var = area.rate(np.asarray(post.u_mean, np.float64), k), np.asarray(post.u_var, np.float64) * k**2
@@ -146,6 +172,9 @@ def main(argv=None):
     ap.add_argument("--out", required=True, metavar="DIR")
     ap.add_argument("--skip-bad", action="store_true", help="skip (and count) bad rows instead of stopping")
     ap.add_argument("--min-relative", type=float, default=0.1, help="candidate sources: fraction of the largest")
+    ap.add_argument(
+        "--sensor-lag", type=float, default=0.0, metavar="SECONDS", help="the sensor's known time constant (s)"
+    )
     ap.add_argument("--config", help="YAML with an optional 'inverse:' section (configs/core.yaml)")
     ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="e.g. inverse.tau_s=100")
     ap.add_argument("--no-figure", action="store_true")
@@ -162,9 +191,10 @@ def main(argv=None):
             raise ValueError(f"--min-relative: must be in [0, 1], got {args.min_relative}")
         out = config_lib.check_output_dir(args.out, "--out")
         log = read_log(args.log, area, skip_bad=args.skip_bad)
+        undo_lag(log, args.sensor_lag, args.log)  # refuse a log out of time order before the model runs
     except ValueError as err:
         ap.error(str(err))
-    est = estimate(log, area, args.wind, args.diffusivity, sbl_cfg, args.min_relative)
+    est = estimate(log, area, args.wind, args.diffusivity, sbl_cfg, args.min_relative, args.sensor_lag)
     out.mkdir(parents=True, exist_ok=True)
     np.savez(
         out / "estimate.npz", f_mean=est.f_mean, f_var=est.f_var, u_mean=est.u_mean, u_var=est.u_var, x=est.x, y=est.y
@@ -182,6 +212,7 @@ def main(argv=None):
         "model_wind_cells": wind_cells.tolist(),
         "units": {"f": "sensor unit", "rate": "sensor unit * m^2/s (emission rate of a cell, u*K)", "x, y": "m"},
         "inverse": dataclasses.asdict(sbl_cfg),
+        "sensor_lag_s": args.sensor_lag,
         "min_relative": args.min_relative,
         "noise_sd": est.noise_sd,
         "sources": est.sources,
