@@ -6,6 +6,7 @@ posterior with a dense ``Q⁻¹``, ``spsolve`` for the forward model at reset, P
 """
 
 import argparse
+import dataclasses
 import sys
 import time
 from pathlib import Path
@@ -16,14 +17,15 @@ import numpy as np
 from _common import dense_posterior, machine, random_steps, report, sparse_operator, time_jax
 from gsljax import devices
 from gsljax.env import REWARDS, EnvConfig, GasSourceEnv
+from gsljax.evaluation.evaluate import load_env_config
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 
-def gsljax_rate(reward, batch, steps, observation):
+def gsljax_rate(reward, batch, steps, observation, config: EnvConfig = EnvConfig()):
     """env-steps/s and compile seconds of ``steps`` random-move steps scanned in one program, the batch split
     over the CPU devices where there are several (one by default)."""
-    env = GasSourceEnv(EnvConfig(reward=reward, observation=observation))
+    env = GasSourceEnv(dataclasses.replace(config, reward=reward, observation=observation))
     keys = devices.shard_batch(jax.random.split(jax.random.PRNGKey(0), batch))
     _, state = jax.jit(jax.vmap(env.reset))(keys)
     comp, t = time_jax(random_steps(env, batch, steps), state, jax.random.PRNGKey(1), repeats=3)
@@ -73,6 +75,11 @@ class NumpyEnv:
         self.n += 1
         sig, mu, u_mean, u_var = dense_posterior(self.a, self.gamma, self.counts, self.sums, inv.tau_s, inv.tau_m)
         if self.n % inv.prior_every == 0:
+            for _ in range(inv.refresh_iterations - 1):  # more SBL iterations at a refresh (docs/model.md §5d)
+                self.gamma = u_mean**2 + u_var
+                sig, mu, u_mean, u_var = dense_posterior(
+                    self.a, self.gamma, self.counts, self.sums, inv.tau_s, inv.tau_m
+                )
             self.gamma = u_mean**2 + u_var
         if self.reward == "sources":
             a = np.maximum(u_mean, 0)
@@ -127,9 +134,9 @@ def vector_rate(reward, batch, observation, steps=20):
     return batch * steps / best, comp
 
 
-def numpy_rate(reward, n_envs=8, budget_s=4.0):
+def numpy_rate(reward, n_envs=8, budget_s=4.0, config: EnvConfig = EnvConfig()):
     rng = np.random.default_rng(0)
-    envs = [NumpyEnv(EnvConfig(), reward, rng) for _ in range(n_envs)]
+    envs = [NumpyEnv(config, reward, rng) for _ in range(n_envs)]
     t0, steps = time.perf_counter(), 0
     while time.perf_counter() - t0 < budget_s:
         for e in envs:
@@ -148,13 +155,15 @@ def main():
     ap.add_argument(
         "--devices", type=int, default=1, help="CPU devices to split the batch over (the trainer uses one per core)"
     )
+    ap.add_argument("--set", nargs="*", default=[], metavar="KEY=VALUE", help="config overrides, env.KEY=VALUE")
     args = ap.parse_args()
     jax.config.update("jax_num_cpu_devices", args.devices)  # before anything touches a device
-    print("machine:", machine(), f"({args.devices} CPU devices)")
+    config = load_env_config(overrides=args.set)
+    print("machine:", machine(), f"({args.devices} CPU devices)", " ".join(args.set))
     for reward in args.rewards:
-        base = numpy_rate(reward)
+        base = numpy_rate(reward, config=config)
         for b in args.batch:
-            rate, comp = gsljax_rate(reward, b, args.steps, args.observation)
+            rate, comp = gsljax_rate(reward, b, args.steps, args.observation, config)
             report(
                 f"env step, reward {reward}, batch {b}",
                 rate,
