@@ -88,6 +88,25 @@ def dense_posterior(a, gamma, counts, sums, tau_s: float, tau_m: float):
     return sig, mu, u_mean, u_var
 
 
+def gamma_update(gamma, u_mean, u_var, overrelax: float = 1.0):
+    """The γ update of docs/model.md §5d in NumPy: ``E[u²]`` (EM), over-relaxed ``γ (E[u²]/γ)^ω`` with the
+    extra factor kept within a hundredfold (``gsljax.inverse.banded.gamma_update``)."""
+    em = u_mean**2 + u_var
+    if overrelax == 1.0:
+        return em
+    return em * np.clip((em / gamma) ** (overrelax - 1.0), 1e-2, 1e2)
+
+
+def refresh(a, gamma, counts, sums, tau_s: float, tau_m: float, post, cfg):
+    """A γ refresh of the incremental route (docs/model.md §5d) in NumPy: from ``post`` (``dense_posterior``'s
+    tuple for ``gamma``), ``cfg.refresh_iterations`` SBL iterations; returns ``(γ, the last posterior)``."""
+    for i in range(cfg.refresh_iterations):
+        if i:
+            post = dense_posterior(a, gamma, counts, sums, tau_s, tau_m)
+        gamma = gamma_update(gamma, post[2], post[3], cfg.overrelax)
+    return gamma, post
+
+
 def sparse_operator(wind, shape, **kwargs):
     """The operator ``A`` of ``forward.operator_coo(wind, shape, **kwargs)`` as a ``scipy.sparse`` CSR
     ``(C, C)`` matrix in flat order ``c = x * ny + y`` (the benchmarks' SciPy baselines)."""

@@ -1,10 +1,10 @@
-"""Where a real sensor's error comes from (issue 40, docs/model.md §5i): the environment's estimate against
-what the same readings could support.
+"""Where a real sensor's error comes from (issue 40, docs/model.md §10 "Where the estimate loses"): the
+environment's estimate against what the same readings could support.
 
 Greedy plays ``--episodes`` evaluation episodes (seed ``--seed``) in each world (``AXIS=STRENGTH`` of the
 robustness study; ``matched`` for none) with the environment's defaults. At each checkpoint ``t`` the script
-scores (``E_t``: the mean EMD in cells between the non-negative parts of the estimated and true source maps,
-normalised, the scores' Sinkhorn, ± its standard error over the episodes):
+scores (``E_t``: the mean EMD in cells between the reported source map, docs/model.md §5j, and the true
+sources, both normalised, the scores' Sinkhorn, ± its standard error over the episodes):
 
 - ``env``: the environment's own incremental estimate after ``t`` moves (a γ refresh per ``prior_every``
   readings, ``--set`` options applied); ``env, --versus``: the same with the ``--versus`` options instead
@@ -49,9 +49,11 @@ def play(config: EnvConfig, episodes: int, seed: int, checkpoints):
     keys = jax.random.split(episode_keys(seed), episodes)
     obs, state = jax.vmap(env.reset)(keys)
     support = state.scenario.source_cells.shape[-2]
+    sig = config.inverse.significance  # every row scores the source map its config reports (§5j)
 
     def emd(st):
-        return metrics.emd_unchecked(st.sbl.post.u_mean, st.scenario.u, support)
+        post = st.sbl.post
+        return metrics.emd_unchecked(inverse.source_map(post.u_mean, post.u_var, sig), st.scenario.u, support)
 
     def reading(st):
         return st.measured[st.pos[0], st.pos[1]]
@@ -80,8 +82,8 @@ def play(config: EnvConfig, episodes: int, seed: int, checkpoints):
 
 
 def one_shot(cells, values, wind, shape, config, t, iterations, tau_m=None):
-    """The one-shot estimate's ``u_mean`` from the first ``t + 1`` readings, in float64 (the environment's fixed
-    unit, the strongest source: ``scale = 1``)."""
+    """The one-shot estimate's source map (§5j, ``config.inverse.significance``) from the first ``t + 1``
+    readings, in float64 (the environment's fixed unit, the strongest source: ``scale = 1``)."""
     sbl = dataclasses.replace(config.inverse, iterations=iterations, **({} if tau_m is None else {"tau_m": tau_m}))
     mask = np.arange(cells.shape[1]) <= t
     with jax.enable_x64(True):
@@ -94,7 +96,7 @@ def one_shot(cells, values, wind, shape, config, t, iterations, tau_m=None):
             config=sbl,
             scale=1.0,
         )
-        return np.asarray(post.u_mean, np.float32)
+        return np.asarray(inverse.source_map(post.u_mean, post.u_var, sbl.significance), np.float32)
 
 
 def deconvolved(values, world: TruthConfig):

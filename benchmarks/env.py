@@ -14,7 +14,7 @@ from pathlib import Path
 import jax
 import numpy as np
 
-from _common import dense_posterior, machine, random_steps, report, sparse_operator, time_jax
+from _common import dense_posterior, machine, random_steps, refresh, report, sparse_operator, time_jax
 from gsljax import devices
 from gsljax.env import REWARDS, EnvConfig, GasSourceEnv
 from gsljax.evaluation.evaluate import load_env_config
@@ -75,12 +75,9 @@ class NumpyEnv:
         self.n += 1
         sig, mu, u_mean, u_var = dense_posterior(self.a, self.gamma, self.counts, self.sums, inv.tau_s, inv.tau_m)
         if self.n % inv.prior_every == 0:
-            for _ in range(inv.refresh_iterations - 1):  # more SBL iterations at a refresh (docs/model.md §5d)
-                self.gamma = u_mean**2 + u_var
-                sig, mu, u_mean, u_var = dense_posterior(
-                    self.a, self.gamma, self.counts, self.sums, inv.tau_s, inv.tau_m
-                )
-            self.gamma = u_mean**2 + u_var
+            post = (sig, mu, u_mean, u_var)
+            self.gamma, post = refresh(self.a, self.gamma, self.counts, self.sums, inv.tau_s, inv.tau_m, post, inv)
+            sig, mu, u_mean, u_var = post
         if self.reward == "sources":
             a = np.maximum(u_mean, 0)
             a = a / a.sum() if a.sum() > 0 else np.full(a.size, 1 / a.size)

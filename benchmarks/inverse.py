@@ -16,7 +16,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from _common import banded_posterior, machine, report, sparse_operator, time_jax, time_py
+from _common import banded_posterior, gamma_update, machine, report, sparse_operator, time_jax, time_py
 from gsljax import inverse
 from gsljax.physics import scenario
 
@@ -141,7 +141,11 @@ def sm_updates(a, cells, values, gamma, cfg, ny):
             u_mean = ratio * (a @ mu)
             u_var -= ratio**2 * beta * (a @ w) ** 2
         if (t + 1) % cfg.prior_every == 0:
-            gamma = u_mean**2 + u_var
+            for _ in range(cfg.refresh_iterations - 1):  # the refresh's further SBL iterations
+                gamma = gamma_update(gamma, u_mean, u_var, cfg.overrelax)
+                low, mu, u_mean, u_var = banded_posterior(a, gamma, counts, sums, tau_s, tau_m, ny)
+                sig = low + np.tril(low, -1).T
+            gamma = gamma_update(gamma, u_mean, u_var, cfg.overrelax)
             stale = True
     return mu, np.diagonal(sig)
 

@@ -14,7 +14,7 @@ from pathlib import Path
 
 import numpy as np
 
-from _common import dense_posterior, machine
+from _common import dense_posterior, machine, refresh
 from gsljax import cache, inverse
 from gsljax.field import replay, robot
 from gsljax.field.mission import Mission
@@ -58,7 +58,9 @@ class NumpyMission:
         tau_s, tau_m = self.cfg.tau_s / s2, self.cfg.tau_m / s2
         sig, _, u_mean, u_var = dense_posterior(self.a, self.gamma, self.counts, self.sums, tau_s, tau_m)
         if self.n % self.cfg.prior_every == 0:
-            self.gamma = u_mean**2 + u_var
+            post = (sig, None, u_mean, u_var)
+            self.gamma, post = refresh(self.a, self.gamma, self.counts, self.sums, tau_s, tau_m, post, self.cfg)
+            sig, _, u_mean, u_var = post
         self.f_var, self.u_mean = np.diag(sig).reshape(nx, ny), u_mean.reshape(nx, ny)
 
     def next_waypoint(self):

@@ -17,7 +17,7 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 
-from gsljax import metrics
+from gsljax import inverse, metrics
 
 
 class StepInfo(NamedTuple):
@@ -72,8 +72,10 @@ def concentration_error(scen, post, config) -> jax.Array:
 
 
 def sources_error(scen, post, config) -> jax.Array:
-    """``EMD(û[t], u)`` (eq. 12), with the environment's EMD solver settings."""
-    return metrics.emd_unchecked(post.u_mean, scen.u, config.scenario.max_sources, config.emd)
+    """``EMD(û[t], u)`` (eq. 12) of the reported source map (``config.inverse.significance``, docs/model.md
+    §5j), with the environment's EMD solver settings."""
+    u_map = inverse.source_map(post.u_mean, post.u_var, config.inverse.significance)
+    return metrics.emd_unchecked(u_map, scen.u, config.scenario.max_sources, config.emd)
 
 
 def uncertainty_error(scen, post, config) -> jax.Array:

@@ -21,7 +21,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from gsljax import cache, devices, metrics, policies
+from gsljax import cache, devices, inverse, metrics, policies
 from gsljax.batching import where_apply
 from gsljax.env import EnvConfig, EnvParams, GasSourceEnv
 from gsljax.evaluation.scores import summarise
@@ -42,21 +42,20 @@ def scoring_env(config: EnvConfig) -> GasSourceEnv:
     return GasSourceEnv(dataclasses.replace(config, reward="model_free"))
 
 
-def _errors(state, emd: metrics.EMDOptions, counted=None, held=None):
-    """``(e_source, e_con)`` of one state. With ``counted`` (a boolean scalar) and ``held`` (the episode's
+def _errors(state, emd: metrics.EMDOptions, counted=None, held=None, significance: float = 0.0):
+    """``(e_source, e_con)`` of one state: ``e_source`` the EMD of the reported source map (``significance``,
+    :func:`gsljax.inverse.source_map`). With ``counted`` (a boolean scalar) and ``held`` (the episode's
     last ``e_source``), the EMD is computed only where the step counts (``held`` elsewhere): under ``vmap``
     :func:`gsljax.batching.where_apply` runs it on the counted rows only, so an ended episode's rows (a
     Random walk that left the grid, the rest of its ``T_max`` steps) pay no EMD."""
     post, scen = state.sbl.post, state.scenario
     support = scen.source_cells.shape[-2]
 
-    def source(u_est, u_true):
-        return metrics.emd_unchecked(u_est, u_true, support, emd)
+    def source(u_mean, u_var, u_true):
+        return metrics.emd_unchecked(inverse.source_map(u_mean, u_var, significance), u_true, support, emd)
 
-    if counted is None:
-        e_src = source(post.u_mean, scen.u)
-    else:
-        e_src = where_apply(counted, source, (post.u_mean, scen.u), held)
+    args = (post.u_mean, post.u_var, scen.u)
+    e_src = source(*args) if counted is None else where_apply(counted, source, args, held)
     return e_src, metrics.l2_error(post.f_mean, scen.f)
 
 
@@ -98,8 +97,9 @@ def _rollout_steps(env: GasSourceEnv, policy: Callable, emd: metrics.EMDOptions,
     ``policy`` acts on a device's whole rows (:func:`_stacked`); ``episode`` (a traced ``(n,)`` array) is
     each row's episode among ``episodes``: its rows draw that episode's per-step keys, so each policy's rows
     are the rollout it would have alone, in any batch."""
-    errors = devices.vmap(functools.partial(_errors, emd=emd))
-    counted_errors = devices.vmap(lambda state, counted, held: _errors(state, emd, counted, held))
+    sig = env.config.inverse.significance
+    errors = devices.vmap(functools.partial(_errors, emd=emd, significance=sig))
+    counted_errors = devices.vmap(lambda state, counted, held: _errors(state, emd, counted, held, sig))
     acts = devices.per_device(policy, in_axes=(0, 0, 0, None))
 
     def start(key, episode, root, params):

@@ -343,6 +343,13 @@ class Mission:
         """``E[q]``, the latest emission-rate map (unit·m²/s) ``(NX, NY)``, without the rest of :meth:`estimate`."""
         return np.asarray(self._state.sbl.post.u_mean, np.float64) * self.diffusivity
 
+    def source_map(self) -> np.ndarray:
+        """The source map the estimate reports (unit·m²/s) ``(NX, NY)``: :meth:`rates` where they are
+        ``SBLConfig.significance`` posterior sds above 0, else 0 (docs/model.md §5j)."""
+        post = self._state.sbl.post
+        u_map = inverse.source_map(post.u_mean, post.u_var, self._core.env_config.inverse.significance)
+        return np.asarray(u_map, np.float64) * self.diffusivity
+
     def estimate(self, min_relative: float = 0.1) -> Estimate:
         """The latest posterior in world units: ``f_mean``, ``f_var`` (sensor unit), ``u_mean``, ``u_var``
         (emission rate per cell, unit·m²/s), all ``(NX, NY)``, cell centres ``x``, ``y`` and the candidate
@@ -352,6 +359,6 @@ class Mission:
         u_mean, u_var = self.rates(), np.asarray(post.u_var, np.float64) * self.diffusivity**2
         xs, ys = self.area.centres()
         noise_sd = 1.0 / math.sqrt(float(post.tau_m))
-        return Estimate(
-            f_mean, f_var, u_mean, u_var, xs, ys, self.area.candidates(u_mean, u_var, min_relative), noise_sd
-        )
+        u_map = self.source_map()
+        sources = self.area.candidates(u_map, u_var, min_relative)
+        return Estimate(f_mean, f_var, u_mean, u_var, xs, ys, sources, noise_sd, u_map)

@@ -159,7 +159,9 @@ def estimate(
     u_mean, u_var = area.rate(np.asarray(post.u_mean, np.float64), k), np.asarray(post.u_var, np.float64) * k**2
     xs, ys = area.centres()
     noise_sd = 1.0 / math.sqrt(float(post.tau_m))
-    return Estimate(f_mean, f_var, u_mean, u_var, xs, ys, area.candidates(u_mean, u_var, min_relative), noise_sd)
+    u_map = np.asarray(inverse.source_map(u_mean, u_var, config.significance), np.float64)
+    sources = area.candidates(u_map, u_var, min_relative)
+    return Estimate(f_mean, f_var, u_mean, u_var, xs, ys, sources, noise_sd, u_map)
 
 
 def main(argv=None):
@@ -197,7 +199,14 @@ def main(argv=None):
     est = estimate(log, area, args.wind, args.diffusivity, sbl_cfg, args.min_relative, args.sensor_lag)
     out.mkdir(parents=True, exist_ok=True)
     np.savez(
-        out / "estimate.npz", f_mean=est.f_mean, f_var=est.f_var, u_mean=est.u_mean, u_var=est.u_var, x=est.x, y=est.y
+        out / "estimate.npz",
+        f_mean=est.f_mean,
+        f_var=est.f_var,
+        u_mean=est.u_mean,
+        u_var=est.u_var,
+        source_map=est.source_map,
+        x=est.x,
+        y=est.y,
     )
     summary = {
         "log": str(args.log),

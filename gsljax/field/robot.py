@@ -276,7 +276,7 @@ def run_mission(seed: int, config: RobotConfig, policy: str, duration: float, st
             continue
         mission.observe(*pose[:2], measure(pose[:2]))
         times.append(round(t, 3))
-        estimates.append(mission.rates() / k)
+        estimates.append(mission.source_map() / k)
     # One batched EMD, padded to a multiple of 64 estimates so that missions of any length share a program.
     n = len(estimates)
     est_u = np.stack(estimates + [estimates[-1]] * (-n % 64))
@@ -307,7 +307,7 @@ def run_mission(seed: int, config: RobotConfig, policy: str, duration: float, st
         "estimated_sources": est.sources,
         "config": dataclasses.asdict(config),
         "_u_true": np.asarray(scen.u),
-        "_u_est": est.u_mean / k,
+        "_u_est": est.source_map / k,
     }
 
 

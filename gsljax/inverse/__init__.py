@@ -4,7 +4,8 @@ The façade of the inverse model. One-shot :func:`estimate` for a log of measure
 (:mod:`gsljax.inverse.oneshot`), and the incremental model ``init`` / ``update`` / ``posterior`` that the
 environment and the Greedy policy run (:mod:`gsljax.inverse.incremental`). Both are built on the Gaussian
 posterior for fixed γ in the banded form (:mod:`gsljax.inverse.banded`, ``O(nx · ny³)``) and check their
-inputs with one prologue (:mod:`gsljax.inverse.checks`).
+inputs with one prologue (:mod:`gsljax.inverse.checks`). The map an estimate reports and is scored by:
+:func:`source_map` (:mod:`gsljax.inverse.maps`).
 """
 
 from gsljax.inverse.banded import Posterior, SBLConfig, data_scale
@@ -24,6 +25,7 @@ from gsljax.inverse.incremental import (
     update,
     update_unchecked,
 )
+from gsljax.inverse.maps import source_map
 from gsljax.inverse.oneshot import estimate
 
 __all__ = [
@@ -41,6 +43,7 @@ __all__ = [
     "posterior",
     "record_unchecked",
     "recompute_unchecked",
+    "source_map",
     "update",
     "update_unchecked",
 ]

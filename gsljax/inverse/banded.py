@@ -24,6 +24,7 @@ from gsljax.grid import (
     check_positive,
     shift,
 )
+from gsljax.inverse.maps import check_significance
 from gsljax.linalg import inverse_no_pivot
 from gsljax.physics.forward import apply_stencil
 
@@ -57,6 +58,9 @@ class SBLConfig:
             one; more converge γ faster at one extra factorisation each per refresh).
         overrelax: the γ update's step ``ω`` in log space, ``γ ← γ (E[u²] / γ)^ω`` (:func:`gamma_update`;
             1: EM, the paper's; up to 2, over-relaxed, same fixed points, faster), in both routes.
+        significance: the source map reported and scored (:func:`gsljax.inverse.maps.source_map`,
+            docs/model.md §5j): a cell's rate kept where it is this many posterior standard deviations above 0
+            (0: the mean's non-negative part, the paper's map).
 
     The defaults were chosen by recovery error on held-out simulated episodes; see docs/inverse.md "Model choices"
     and ``benchmarks/RESULTS.md``.
@@ -70,6 +74,7 @@ class SBLConfig:
     learn_tau_m: bool = False
     refresh_iterations: int = 1
     overrelax: float = 1.0
+    significance: float = 0.0
 
     # What float32 solves (measured against float64 on 64 random walks of 100 steps, every other setting at
     # its default; benchmarks/history/2026-12-22-results-log.md "Hyperparameter ranges"): no non-finite value
@@ -96,6 +101,7 @@ class SBLConfig:
                 f"SBLConfig.overrelax: must be in [1, {OVERRELAX_MAX:g}] (1: EM; larger steps oscillate, "
                 f"docs/model.md §5d), got {self.overrelax!r}"
             )
+        check_significance("SBLConfig.significance", self.significance)
 
 
 @flax.struct.dataclass

@@ -175,8 +175,10 @@ class Area:
 class Estimate:
     """The model's maps in world units, each ``(NX, NY)`` indexed ``[x, y]``: ``f_mean``, ``f_var`` (sensor
     unit, its square), ``u_mean``, ``u_var`` (emission rate per cell, sensor unit · m²/s, its square);
-    ``x``, ``y``: cell centres (m); ``sources``: candidate sources (:meth:`Area.candidates`); ``noise_sd``: the
-    sensor noise std the model assumes, ``1/√τm`` (sensor unit; learnt with ``SBLConfig.learn_tau_m``)."""
+    ``x``, ``y``: cell centres (m); ``sources``: candidate sources (:meth:`Area.candidates` of the source map);
+    ``noise_sd``: the sensor noise std the model assumes, ``1/√τm`` (sensor unit; learnt with
+    ``SBLConfig.learn_tau_m``); ``source_map``: the rates the estimate reports, ``u_mean`` where it is
+    ``SBLConfig.significance`` posterior sds above 0, else 0 (docs/model.md §5j; sensor unit · m²/s)."""
 
     f_mean: np.ndarray
     f_var: np.ndarray
@@ -186,3 +188,4 @@ class Estimate:
     y: np.ndarray
     sources: list
     noise_sd: float = math.nan
+    source_map: np.ndarray | None = None
