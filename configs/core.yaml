@@ -18,8 +18,8 @@ inverse:
   tau_m: 10000.0
   gamma0: 0.1
   iterations: 30     # 30 beat 10 (2.01) and 3 (2.23) at T=100; one-shot cost is linear in it
-  prior_every: 5     # paper: gamma refreshed once every 5 steps
+  prior_every: 3     # gamma refreshed every 3 measurements (the paper: 5; docs/model.md §5d, §10)
   learn_tau_m: false # true: tau_m learnt from the residuals by EM with gamma, at most tau_m (docs/model.md §5h)
-  refresh_iterations: 1  # SBL iterations per gamma refresh (docs/model.md §5d; the paper: 1)
-  overrelax: 1.0    # gamma <- gamma (E[u^2]/gamma)^omega, omega in [1, 2] (§5d; 1: EM, the paper's)
-  significance: 0.0 # source map: rates kept where > this many posterior sds (§5j; 0: the paper's)
+  refresh_iterations: 1  # SBL iterations per gamma refresh (§5d; the paper: 1)
+  overrelax: 2.0    # gamma <- gamma (E[u^2]/gamma)^omega, omega in [1, 2] (§5d; the paper: 1, EM)
+  significance: 0.15 # source map: rates kept where > 0.15 posterior sds (§5j; the paper: 0)

@@ -15,11 +15,11 @@ env:
     tau_m: 10000.0
     gamma0: 0.1
     iterations: 30     # only used by one-shot estimate(); the env runs one posterior per step
-    prior_every: 5     # paper: gamma refreshed once every 5 steps
+    prior_every: 3     # gamma refreshed every 3 measurements (the paper: 5; docs/model.md §5d, §10)
     learn_tau_m: false # true: tau_m learnt from the residuals (EM, at most tau_m; docs/model.md §5h)
-    refresh_iterations: 1  # SBL iterations per gamma refresh (docs/model.md §5d; the paper: 1)
-    overrelax: 1.0    # gamma <- gamma (E[u^2]/gamma)^omega, omega in [1, 2] (§5d; 1: EM, the paper's)
-    significance: 0.0 # source map: rates kept where > this many posterior sds (§5j; 0: the paper's)
+    refresh_iterations: 1  # SBL iterations per gamma refresh (§5d; the paper: 1)
+    overrelax: 2.0    # gamma <- gamma (E[u^2]/gamma)^omega, omega in [1, 2] (§5d; the paper: 1, EM)
+    significance: 0.15 # source map: rates kept where > 0.15 posterior sds (§5j; the paper: 0)
   # T_max: moves per episode. 200 (the paper's magnitudes suggest it): Greedy's mean normalised source error
   # is down to 1.1 % by t = 200, so longer episodes add almost nothing to E_source; Greedy/Random then comes out
   # at the paper's ratios (docs/inverse.md "Model choices").

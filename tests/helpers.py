@@ -5,12 +5,16 @@ import jax
 import numpy as np
 
 from gsljax.env import EnvConfig
+from gsljax.inverse import SBLConfig
 from gsljax.physics import forward
 from gsljax.physics.scenario import ScenarioConfig
 
 
-def dense_posterior(cells, values, wind, shape, gamma, tau_s, tau_m, *, boundary="dirichlet", mask=None):
-    """Gaussian posterior over z = [f; u] from the joint precision of docs/model.md §5a (O(C³))."""
+def dense_posterior(
+    cells, values, wind, shape, gamma, tau_s, tau_m, *, boundary="dirichlet", mask=None, overrelax=SBLConfig.overrelax
+):
+    """Gaussian posterior over z = [f; u] from the joint precision of docs/model.md §5a (O(C³)), with ``gamma``
+    the γ update from it (:func:`dense_gamma`, the library's default ``overrelax`` unless told)."""
     nx, ny = shape
     c = nx * ny
     a = forward.operator_dense(wind, shape, boundary=boundary)
@@ -30,13 +34,14 @@ def dense_posterior(cells, values, wind, shape, gamma, tau_s, tau_m, *, boundary
     cov = np.linalg.inv(lam)
     mu = cov @ np.concatenate([tau_m * b, np.zeros(c)])
     var = np.diag(cov)
-    return {
+    post = {
         "f_mean": mu[:c].reshape(shape),
         "u_mean": mu[c:].reshape(shape),
         "f_var": var[:c].reshape(shape),
         "u_var": var[c:].reshape(shape),
-        "gamma": (mu[c:] ** 2 + var[c:]).reshape(shape),
     }
+    post["gamma"] = dense_gamma(g.reshape(shape), post, overrelax)
+    return post
 
 
 def data_scale(values, mask=None):
@@ -67,7 +72,19 @@ def dense_gamma(gamma, post, overrelax=1.0):
 
 
 def dense_sbl(
-    cells, values, wind, shape, gamma0, tau_s, tau_m, iterations, *, scale=1.0, learn_tau_m=False, overrelax=1.0, **kw
+    cells,
+    values,
+    wind,
+    shape,
+    gamma0,
+    tau_s,
+    tau_m,
+    iterations,
+    *,
+    scale=1.0,
+    learn_tau_m=False,
+    overrelax=SBLConfig.overrelax,
+    **kw,
 ):
     """``iterations`` SBL iterations with the dense oracle; returns the last posterior dict (with
     ``tau_m``, the precision after the last update, in the measurements' units).
@@ -107,8 +124,8 @@ def dense_incremental(
     scale=1.0,
     boundary="dirichlet",
     learn_tau_m=False,
-    refresh_iterations=1,
-    overrelax=1.0,
+    refresh_iterations=SBLConfig.refresh_iterations,
+    overrelax=SBLConfig.overrelax,
 ):
     """The environment's inverse-model schedule with the dense oracle: after each measurement the
     Gaussian posterior for the current γ, then γ <- E[u²] on every ``prior_every``-th measurement.

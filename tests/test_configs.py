@@ -95,7 +95,7 @@ def test_conversions_by_type():
         for v, t in zip((cfg.tau_s, cfg.tau_m, cfg.iterations, cfg.prior_every), (float, float, int, int), strict=True)
     )
     assert scenario.ScenarioConfig(shape=[9, "8"]).shape == (9, 8)
-    assert cfg == inverse.SBLConfig(tau_s=1000.0, tau_m=1e4, iterations=12)  # converted configs compare equal
+    assert cfg == inverse.SBLConfig(tau_s=1000.0, tau_m=1e4, iterations=12, prior_every=5)  # converted: equal
 
 
 def test_bad_yaml_and_set_values_are_clear(tmp_path):
@@ -149,14 +149,17 @@ def test_sections_loader_with_overrides(tmp_path):
 
 
 def test_the_randomised_config_is_the_main_job_in_randomised_worlds():
+    from gsljax.evaluation import evaluate
     from gsljax.training import run as train
 
     cfg = train.load_config(str(ROOT / "configs" / "robust" / "randomised.yaml"))
     assert cfg.env.truth.randomize and not cfg.env.truth.matched
     assert (cfg.ppo_epochs, cfg.ppo_minibatches) == (4, 4)  # the main job's PPO when the recorded run trained
     assert not cfg.lr_anneal  # and its constant learning rate
+    # The paper's estimate, as the recorded run was trained (configs/paper.yaml).
+    assert cfg.env.inverse == evaluate.load_env_config(str(ROOT / "configs" / "paper.yaml")).inverse
     default = train.TrainConfig()
-    env = dataclasses.replace(cfg.env, truth=default.env.truth)
+    env = dataclasses.replace(cfg.env, truth=default.env.truth, inverse=default.env.inverse)
     assert dataclasses.replace(cfg, env=env, lr_anneal=default.lr_anneal) == default
 
 

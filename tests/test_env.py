@@ -72,6 +72,12 @@ def _observe(name, state, config=SMALL):
     return np.asarray(fn(state)), jax.eval_shape(fn, state).shape
 
 
+def _source_map(u, var, k):
+    """docs/model.md §5j by hand: ``u`` where ``u > k·sd``, else 0; none kept: ``max(u, 0)``."""
+    kept = np.where(u > k * np.sqrt(np.maximum(var, 0.0)), u, 0.0)
+    return kept if np.any(kept > 0) else np.maximum(u, 0.0)
+
+
 @pytest.mark.parametrize("name", sorted(OBSERVATIONS))
 def test_every_observation_shape_range_finite(name, scripted):
     state = scripted[0][4]  # after four moves inside the grid
@@ -222,7 +228,8 @@ def _expected_rewards(name, states, config=SMALL):
             a = a / a.sum() if a.sum() > 0 else np.full(a.size, 1 / a.size)
             return ot.emd2(a, b / b.sum(), cost)
 
-        err = [emd_exact(p["u_mean"], u) for p in posts]
+        k = config.inverse.significance  # the reported source map (docs/model.md §5j), by hand
+        err = [emd_exact(_source_map(p["u_mean"], p["u_var"], k), u) for p in posts]
     params = EnvParams()
     seen = {tuple(cells[0])}
     out = []
@@ -372,7 +379,9 @@ def test_sources_error_is_the_metric(solver, scripted):
     state = scripted[0][3]
     cfg = dataclasses.replace(SMALL, reward="sources", emd=metrics.EMDOptions(solver))
     got = REWARDS["sources"].error(state.scenario, state.sbl.post, cfg)
-    ref = metrics.emd(state.sbl.post.u_mean, state.scenario.u, truth_support=SMALL.scenario.max_sources, solver=solver)
+    post, k = state.sbl.post, SMALL.inverse.significance
+    u_map = _source_map(np.asarray(post.u_mean), np.asarray(post.u_var), k)
+    ref = metrics.emd(jnp.asarray(u_map), state.scenario.u, truth_support=SMALL.scenario.max_sources, solver=solver)
     np.testing.assert_allclose(float(got), float(ref), rtol=1e-5)
 
 

@@ -22,6 +22,13 @@ def _plus_x(key, obs, state):  # walks off the +x border: every episode ends ear
     return jnp.int32(0)
 
 
+def _reported(state):
+    """The source map the scores compare (docs/model.md §5j), by hand from the state's posterior."""
+    u, var, k = np.asarray(state.sbl.post.u_mean), np.asarray(state.sbl.post.u_var), SMALL.inverse.significance
+    kept = np.where(u > k * np.sqrt(np.maximum(var, 0.0)), u, 0.0)
+    return jnp.asarray(kept if np.any(kept > 0) else np.maximum(u, 0.0))
+
+
 def test_rollout_bookkeeping_and_scores_by_hand():
     env = rollout.scoring_env(SMALL)  # the reward the evaluator runs with (scores do not depend on it)
 
@@ -37,7 +44,7 @@ def test_rollout_bookkeeping_and_scores_by_hand():
         _, s0 = env.reset(keys[i])
         t_end = SMALL.shape[0] - 1 - int(s0.pos[0])
         assert roll["t_end"][i] == min(t_end, t_max) and roll["left_grid"][i] == (t_end < t_max)
-        e0 = float(metrics.emd(s0.sbl.post.u_mean, s0.scenario.u, truth_support=3))
+        e0 = float(metrics.emd(_reported(s0), s0.scenario.u, truth_support=3))
         np.testing.assert_allclose(roll["e_source"][i, 0], e0, rtol=1e-4)
         np.testing.assert_allclose(
             roll["e_con"][i, 0], float(metrics.l2_error(s0.sbl.post.f_mean, s0.scenario.f)), rtol=1e-5
@@ -52,7 +59,7 @@ def test_rollout_bookkeeping_and_scores_by_hand():
             k_env = jax.random.split(jax.random.fold_in(root, t))[1]
             _, _, _, _, _, info = step(jax.random.split(k_env, n)[i], state, jnp.int32(0))
             state = info["final_state"]
-            e = float(metrics.emd(state.sbl.post.u_mean, state.scenario.u, truth_support=3))
+            e = float(metrics.emd(_reported(state), state.scenario.u, truth_support=3))
             np.testing.assert_allclose(roll["e_source"][i, t], e, rtol=1e-4, err_msg=f"episode {i} step {t}")
     res = scores.summarise("plus_x", roll, t_max, 5, SMALL)
     for key, err in (("E_source", "e_source"), ("E_con", "e_con")):

@@ -45,7 +45,7 @@ def test_one_shot_estimate_is_equivariant_to_the_measurement_unit():
         for k in FIELDS:
             # float32 round-off through 30 iterations: up to 1.3e-5 (u_var at c = 1e-6) on some x86 CPUs
             # (2026-12-18), 1.1e-5 with XLA's default flags, below 1e-5 on others
-            assert rel_err(got[k], getattr(ref, k)) < 3e-5, (c, k)
+            assert rel_err(got[k], getattr(ref, k)) < 6e-5, (c, k)  # 3.2e-5 with the over-relaxed γ (§5d)
 
 
 def test_incremental_model_is_equivariant_to_the_measurement_unit():

@@ -30,7 +30,7 @@ def _gaussian_posterior(cells, vals, wind, gamma, tau_s, tau_m, shape):
     coef = forward.stencil(wind, shape)
     hit = jax.nn.one_hot(cells[:, 0] * shape[1] + cells[:, 1], shape[0] * shape[1])
     counts, sums = hit.sum(0).reshape(shape), (hit * vals[:, None]).sum(0).reshape(shape)
-    return banded.sbl_iteration(coef, counts, sums, gamma, tau_s, tau_m)
+    return banded.sbl_iteration(coef, counts, sums, gamma, tau_s, tau_m, inverse.SBLConfig.overrelax)
 
 
 @pytest.mark.parametrize("shape", [(5, 4), (1, 3), (2, 2), (3, 1), (6, 7)])
@@ -236,7 +236,7 @@ def test_rank_one_updates_match_dense_schedule_default_config():
         for k in ("f_mean", "f_var", "u_mean", "u_var"):
             assert rel_err(getattr(state.post, k), refs[t][k]) < 2e-4, (t, k)
     # One refactorisation per γ refresh, rank-one updates in between.
-    assert chain[:7] == [0, 1, 2, 3, 4, 0, 1]
+    assert chain[:7] == [t % cfg.prior_every for t in range(7)]
 
 
 def test_vmapped_updates_with_mixed_phases_equal_loop():

@@ -44,7 +44,9 @@ def test_refresh_schedule_matches_dense_oracle(k, omega, learn):
         for name in FIELDS + ("tau_m",) + (("gamma",) if (t + 1) % 3 == 0 else ()):
             assert rel_err(getattr(state.post, name), refs[t][name]) < 2e-3, (t, name)
     # The schedule matters (the test could fail): the paper's one iteration per refresh ends elsewhere.
-    paper = dense_incremental(cells, vals, wind, SHAPE, cfg.gamma0, cfg.tau_s, cfg.tau_m, 3, scale="auto")
+    paper = dense_incremental(
+        cells, vals, wind, SHAPE, cfg.gamma0, cfg.tau_s, cfg.tau_m, 3, scale="auto", overrelax=1.0
+    )
     assert rel_err(paper[-1]["u_mean"], refs[-1]["u_mean"]) > 0.02
 
 

@@ -49,7 +49,7 @@ class SBLConfig:
     All three are in units of the measurement scale (docs/model.md §5f): the default ``tau_m`` is a noise
     of 1 % of the largest reading.
         iterations: full SBL iterations ``K`` run by :func:`estimate` (each: Gaussian posterior, then γ).
-        prior_every: :func:`update` refreshes ``γ`` on every ``prior_every``-th measurement (paper: 5).
+        prior_every: :func:`update` refreshes ``γ`` on every ``prior_every``-th measurement (3; the paper: 5).
         learn_tau_m: also learn the measurement precision from the residuals (EM, docs/model.md §5h): with
             each γ update ``τm ← N / Σ_t E[(o_t − f_{c_t})²]``, kept in ``[10, tau_m]`` — ``tau_m`` is then
             the most the readings are trusted (the sensor's best case). Off by default (the paper's model).
@@ -57,24 +57,29 @@ class SBLConfig:
             posterior of each refreshed γ and the update from it, ``refresh_iterations`` times (1: the paper's
             one; more converge γ faster at one extra factorisation each per refresh).
         overrelax: the γ update's step ``ω`` in log space, ``γ ← γ (E[u²] / γ)^ω`` (:func:`gamma_update`;
-            1: EM, the paper's; up to 2, over-relaxed, same fixed points, faster), in both routes.
+            1: EM, the paper's; up to 2, over-relaxed, same fixed points, faster; default 2), in both routes.
         significance: the source map reported and scored (:func:`gsljax.inverse.maps.source_map`,
             docs/model.md §5j): a cell's rate kept where it is this many posterior standard deviations above 0
-            (0: the mean's non-negative part, the paper's map).
+            (default 0.15; 0: the mean's non-negative part, the paper's map).
 
     The defaults were chosen by recovery error on held-out simulated episodes; see docs/inverse.md "Model choices"
-    and ``benchmarks/RESULTS.md``.
+    and ``benchmarks/RESULTS.md``. ``configs/paper.yaml`` is the paper's estimate (``prior_every`` 5, EM,
+    the mean's map).
     """
 
     tau_s: float = 1000.0
     tau_m: float = 1.0e4
     gamma0: float = 0.1
     iterations: int = 30
-    prior_every: int = 5
+    prior_every: int = 3
     learn_tau_m: bool = False
     refresh_iterations: int = 1
-    overrelax: float = 1.0
-    significance: float = 0.0
+    overrelax: float = 2.0
+    significance: float = 0.15
+
+    # The values of the keys a saved config predates: what the model did before each key existed (the paper's
+    # schedule and map). Run directories saved before them keep their behaviour (gsljax.rl.agent.saved_config).
+    PREDATED = {"refresh_iterations": 1, "overrelax": 1.0, "significance": 0.0}
 
     # What float32 solves (measured against float64 on 64 random walks of 100 steps, every other setting at
     # its default; benchmarks/history/2026-12-22-results-log.md "Hyperparameter ranges"): no non-finite value

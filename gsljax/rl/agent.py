@@ -23,6 +23,7 @@ import jax.numpy as jnp
 
 from gsljax import config as config_lib
 from gsljax.env import GasSourceEnv
+from gsljax.inverse import SBLConfig
 from gsljax.rl import networks
 from gsljax.rl.actor_critic import TrainConfig, network
 from gsljax.rl.checkpoints import Checkpoints
@@ -114,11 +115,23 @@ def host_params(params):
 
 
 def load_config(run_dir: str | Path) -> TrainConfig:
-    """The :class:`TrainConfig` saved in a run directory (``RUN/config.yaml``)."""
+    """The :class:`TrainConfig` saved in a run directory (``RUN/config.yaml``, :func:`saved_config`)."""
     path = Path(run_dir) / "config.yaml"
     if not path.exists():
         raise ValueError(f"checkpoint: {run_dir} has no config.yaml (expected a `python -m gsljax.train --out` dir)")
-    return config_lib.load(TrainConfig, path)
+    return saved_config(path)
+
+
+def saved_config(path: str | Path, overrides=()) -> TrainConfig:
+    """A run's saved ``config.yaml`` (a full dump of its :class:`TrainConfig`) plus ``KEY=VALUE`` overrides.
+    The inverse model's keys the run predates take the values they had before they existed
+    (``SBLConfig.PREDATED``), not today's defaults: a run keeps the model it was trained with."""
+    data = config_lib.read(path, overrides)
+    env = data.get("env")
+    inv = env.get("inverse") if isinstance(env, dict) else None
+    if isinstance(inv, dict):
+        env["inverse"] = {**SBLConfig.PREDATED, **inv}
+    return config_lib.from_dict(TrainConfig, data, where=str(path))
 
 
 def load_params(run_dir: str | Path, config: TrainConfig):

@@ -333,7 +333,7 @@ def main(argv=None):
             out = Path(args.resume)
             if not (out / "config.yaml").exists():
                 raise ValueError(f"--resume: {out} has no config.yaml")
-            cfg = load_config(str(out / "config.yaml"), args.set)
+            cfg = agent.saved_config(out / "config.yaml", args.set)  # keys the run predates keep their old values
         else:
             out = Path(args.out)
             cfg = load_config(args.config, args.set + ([f"seeds={args.seeds}"] if args.seeds is not None else []))
