@@ -17,6 +17,8 @@ sources, both normalised, the scores' Sinkhorn, ± its standard error over the e
   ``lag``), ``c_t = (y_t - k y_(t-1)) / (1 - k)``, ``k = exp(-move_time / lag)``.
 
     python benchmarks/decomposition.py --worlds matched noise=0.01 noise=0.05 lag=1 gain=0.2 --episodes 32
+
+The last column approximates each row's ``E_source`` from the checkpoints (the trapezoid rule over ``t``).
 """
 
 import argparse
@@ -112,14 +114,14 @@ def main():
     ap.add_argument("--worlds", nargs="+", default=["matched", "noise=0.01", "noise=0.05", "lag=1", "gain=0.2"])
     ap.add_argument("--episodes", type=int, default=32)
     ap.add_argument("--seed", type=int, default=0)
-    ap.add_argument("--checkpoints", type=int, nargs="+", default=[10, 25, 50, 100, 200])
+    ap.add_argument("--checkpoints", type=int, nargs="+", default=[0, 10, 25, 50, 100, 150, 200])
     ap.add_argument("--iterations", type=int, nargs="+", default=[30, 200], help="one-shot SBL iterations")
     ap.add_argument("--set", nargs="*", default=[], metavar="KEY=VALUE", help="overrides, env.KEY=VALUE")
     ap.add_argument("--versus", nargs="*", default=None, metavar="KEY=VALUE", help="a second env row's overrides")
     args = ap.parse_args()
     print(f"# {machine()}; {args.episodes} episodes, seed {args.seed}, Greedy; E_t ± s.e. (cells)")
-    print("| world | estimate | " + " | ".join(f"t = {t}" for t in args.checkpoints) + " |")
-    print("|---|---|" + "---|" * len(args.checkpoints))
+    print("| world | estimate | " + " | ".join(f"t = {t}" for t in args.checkpoints) + " | ≈ E_source |")
+    print("|---|---|" + "---|" * (len(args.checkpoints) + 1))
     for name in args.worlds:
         t0 = time.perf_counter()
         world = TruthConfig() if name == "matched" else truth_at(*_axis(name))
@@ -147,8 +149,19 @@ def main():
             cols = [
                 f"{errs[t].mean():.2f} ± {errs[t].std(ddof=1) / math.sqrt(len(errs[t])):.2f}" for t in args.checkpoints
             ]
-            print(f"| {name} | {label} | " + " | ".join(cols) + " |")
+            print(f"| {name} | {label} | " + " | ".join(cols) + f" | {approx_score(errs, args.checkpoints)} |")
         print(f"# {name}: {time.perf_counter() - t0:.0f} s", file=sys.stderr)
+
+
+def approx_score(errs: dict, checkpoints) -> str:
+    """``E_source`` (eq. 17–18, ``Σ_t e[t] / e[0]``) from the checkpoints by the trapezoid rule, ± over the
+    episodes; needs ``t = 0`` among them (else ``—``)."""
+    ts = sorted(checkpoints)
+    if ts[0] != 0:
+        return "—"
+    r = np.stack([errs[t] / errs[0] for t in ts], 1)  # (E, checkpoints), each episode by its own e[0]
+    score = np.trapezoid(r, ts, axis=1) + (r[:, 0] + r[:, -1]) / 2
+    return f"{score.mean():.1f} ± {score.std(ddof=1) / math.sqrt(len(score)):.1f}"
 
 
 def _axis(item: str):

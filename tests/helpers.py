@@ -192,3 +192,13 @@ def assert_same_training(got, want, start) -> None:
     assert diff <= 1e-2 * moved, f"the runs differ by {diff:.3g}, {diff / moved:.2%} of training's move {moved:.3g}"
     off = np.abs(g - w) > 1e-5 * np.abs(w) + 1e-6
     assert off.mean() <= 1e-2, f"{off.sum()} of {off.size} parameters differ beyond round-off"
+
+
+def random_batch(rng, b, steps, shape):
+    """``b`` scenarios' random logs for vmap-vs-loop checks: winds ``(b, 2)``, cells ``(b, steps, 2)``, values
+    ``(b, steps)`` in [0, 1) and ``valid`` ``(b, steps)`` (70 % of the measurements), so that the scenarios'
+    γ refreshes fall out of phase."""
+    winds = rng.uniform(-1, 1, (b, 2))
+    cells = rng.integers(0, shape, (b, steps, 2))
+    vals = rng.uniform(0, 1, (b, steps))
+    return winds, cells, vals, rng.uniform(size=(b, steps)) < 0.7

@@ -10,7 +10,7 @@ import pytest
 from gsljax import inverse
 from gsljax.inverse import banded
 from gsljax.physics import forward
-from tests.helpers import dense_incremental, dense_posterior, dense_sbl, rel_err
+from tests.helpers import dense_incremental, dense_posterior, dense_sbl, random_batch, rel_err
 
 FIELDS = ("f_mean", "f_var", "u_mean", "u_var", "gamma")
 
@@ -246,10 +246,7 @@ def test_vmapped_updates_with_mixed_phases_equal_loop():
     shape = INC_SHAPE
     b, steps = 7, 14
     cfg = INC
-    winds = rng.uniform(-1, 1, (b, 2))
-    cells = rng.integers(0, shape, (b, steps, 2))
-    vals = rng.uniform(0, 1, (b, steps))
-    valid = rng.uniform(size=(b, steps)) < 0.7
+    winds, cells, vals, valid = random_batch(rng, b, steps, shape)
     states = jax.vmap(lambda w: inverse.init(w, shape, config=cfg))(jnp.asarray(winds))
     upd = jax.jit(jax.vmap(inverse.update_unchecked))
     mixed = 0

@@ -9,7 +9,7 @@ import pytest
 
 from gsljax import inverse
 from gsljax.inverse import banded
-from tests.helpers import dense_gamma, dense_incremental, dense_sbl, rel_err
+from tests.helpers import dense_gamma, dense_incremental, dense_sbl, random_batch, rel_err
 
 FIELDS = ("f_mean", "f_var", "u_mean", "u_var")
 SHAPE = (5, 6)
@@ -71,10 +71,7 @@ def test_refresh_schedule_vmapped_with_mixed_phases_equals_loop():
     rng = np.random.default_rng(9)
     b, steps = 6, 10
     cfg = _config(3, 1.0, False)
-    winds = rng.uniform(-1, 1, (b, 2))
-    cells = rng.integers(0, SHAPE, (b, steps, 2))
-    vals = rng.uniform(0, 1, (b, steps))
-    valid = rng.uniform(size=(b, steps)) < 0.7
+    winds, cells, vals, valid = random_batch(rng, b, steps, SHAPE)
     states = jax.vmap(lambda w: inverse.init(w, SHAPE, config=cfg))(jnp.asarray(winds))
     upd = jax.jit(jax.vmap(inverse.update_unchecked))
     mixed = 0

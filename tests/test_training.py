@@ -11,6 +11,7 @@ import numpy as np
 import pytest
 
 from gsljax.evaluation import evaluate, rollout
+from gsljax.inverse import SBLConfig
 from gsljax.rl import actor_critic, agent
 from gsljax.rl.actor_critic import TrainConfig
 from gsljax.training import run as train
@@ -562,6 +563,13 @@ def test_a_run_saved_before_the_split_restores():
 
     cfg, params = agent.load(LEGACY_RUN)
     assert cfg.env.reward == "sources" and cfg.env.emd.solver == "dual" and cfg.algorithm == "ppo"
+    # It predates the γ schedule's and the source map's keys: it keeps the model it was trained with (the
+    # paper's estimate), not today's defaults; a key it does hold (prior_every 5) and an override stay.
+    inv = cfg.env.inverse
+    assert (inv.prior_every, inv.refresh_iterations, inv.overrelax, inv.significance) == (5, 1, 1.0, 0.0)
+    assert inv != SBLConfig(prior_every=5)  # the defaults differ (the check could fail)
+    over = agent.saved_config(LEGACY_RUN / "config.yaml", ["env.inverse.significance=0.5"]).env.inverse
+    assert (over.overrelax, over.significance) == (1.0, 0.5)
     raw = ocp.StandardCheckpointer().restore((LEGACY_RUN / "checkpoints" / "0" / "default").resolve())
     ref = raw["train_state"]["params"]
     got, want = jax.tree.leaves(params), jax.tree.leaves(ref)
