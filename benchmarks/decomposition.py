@@ -64,16 +64,17 @@ def play(config: EnvConfig, episodes: int, seed: int, checkpoints):
     def step(key, obs, state):
         k_pol, k_env = jax.random.split(key)
         actions = jax.vmap(policy)(jax.random.split(k_pol, episodes), obs, state)
-        obs, state, *_ = jax.vmap(env.step)(jax.random.split(k_env, episodes), state, actions)
-        return obs, state, jax.vmap(reading)(state), jax.vmap(emd)(state)
+        obs, state, *_, info = jax.vmap(env.step)(jax.random.split(k_env, episodes), state, actions)
+        final = info["final_state"]  # the episode's own state: at T_max the returned one is the next episode's
+        return obs, state, final.pos, jax.vmap(reading)(final), jax.vmap(emd)(final)
 
+    u_true, wind = state.scenario.u, state.scenario.wind
     cells, values, errors = [state.pos], [jax.vmap(reading)(state)], {0: jax.vmap(emd)(state)}
     for t in range(1, max(checkpoints) + 1):
-        obs, state, value, e = step(jax.random.fold_in(jax.random.PRNGKey(seed), t), obs, state)
-        cells.append(state.pos)
+        obs, state, pos, value, e = step(jax.random.fold_in(jax.random.PRNGKey(seed), t), obs, state)
+        cells.append(pos)
         values.append(value)
         errors[t] = e
-    u_true, wind = state.scenario.u, state.scenario.wind
     return (
         np.stack(cells, 1),
         np.stack(values, 1),
