@@ -36,6 +36,7 @@ EXTREMES = {
     "gamma0 low": ({"inverse": I(gamma0=R["gamma0"][0])}, {}),
     "gamma0 high": ({"inverse": I(gamma0=R["gamma0"][1])}, {}),
     "gamma every step": ({"inverse": I(prior_every=1)}, {}),
+    "3 iterations per refresh, paper EM": ({"inverse": I(refresh_iterations=3, overrelax=1.0)}, {}),
     "strengths 1e-12..1e12": ({"scenario": S(min_strength=1e-12, max_strength=1e12)}, {}),
     "strengths 1e-6 fixed": ({"scenario": S(min_strength=1e-6, max_strength=1e-6)}, {}),
     "wind 2, Dirichlet": ({"scenario": S(max_wind=2.0)}, {}),

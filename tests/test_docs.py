@@ -29,7 +29,7 @@ def test_every_model_doc_citation_points_at_a_section():
     """Code, configs and docs cite ``docs/model.md §N``; each section they cite exists, and nothing cites the
     retired ``MODEL.md`` outside the repository."""
     text = (ROOT / "docs" / "model.md").read_text()
-    sections = set(re.findall(r"^## (\d+)\.", text, re.M)) | set(re.findall(r"\*\*(\d+[a-e])\.", text))
+    sections = set(re.findall(r"^## (\d+)\.", text, re.M)) | set(re.findall(r"\*\*(\d+[a-z])\.", text))
     files = [p for d in ("gsljax", "configs", "tests", "benchmarks", "docs") for p in (ROOT / d).rglob("*.*")]
     files = [
         p for p in files + [ROOT / "README.md"] if p.suffix in (".py", ".yaml", ".md") and p.name != "test_docs.py"
@@ -38,7 +38,7 @@ def test_every_model_doc_citation_points_at_a_section():
     for path in files:
         body = path.read_text()
         assert "MODEL.md" not in body, f"{path} cites MODEL.md, which is not in the repository"
-        for sec in re.findall(r"docs/model\.md §(\d+[a-e]?)", body):
+        for sec in re.findall(r"docs/model\.md §(\d+[a-z]?)", body):
             assert sec in sections, f"{path}: docs/model.md §{sec} does not exist"
             cited += 1
     assert cited >= 10
