@@ -315,10 +315,11 @@ def record_unchecked(state: SBLState, cell: jax.Array, value: jax.Array, valid=T
 
 
 def recompute_unchecked(state: SBLState, *, full: bool = False) -> SBLState:
-    """Folds the recorded measurement into the Gaussian posterior; then ``γ <- E[u²]`` where due.
+    """Folds the recorded measurement into the Gaussian posterior; then the γ update where due.
 
     A scenario with nothing recorded is returned unchanged. ``γ`` is refreshed on every
-    ``prior_every``-th measurement (paper Sec. V-B: once every 5 steps), after its posterior, which
+    ``prior_every``-th measurement (3 by default; paper Sec. V-B: once every 5 steps; ``refresh_iterations``
+    SBL iterations, the update over-relaxed by ``overrelax``, docs/model.md §5d), after its posterior, which
     makes the next posterior a full refactorisation. Per scenario exactly one of the two posterior
     routes runs under ``vmap`` (see :mod:`gsljax.batching`). ``full=True`` (static) says every scenario
     needs the factorisation (a new episode's first measurement): it runs directly, without the choice.
