@@ -90,11 +90,12 @@ def dense_posterior(a, gamma, counts, sums, tau_s: float, tau_m: float):
 
 def gamma_update(gamma, u_mean, u_var, overrelax: float = 1.0):
     """The γ update of docs/model.md §5d in NumPy: ``E[u²]`` (EM), over-relaxed ``γ (E[u²]/γ)^ω`` with the
-    extra factor kept within a hundredfold (``gsljax.inverse.banded.gamma_update``)."""
+    extra factor kept within a hundredfold and the result at most ``GAMMA_MAX``
+    (``gsljax.inverse.banded.gamma_update``)."""
     em = u_mean**2 + u_var
     if overrelax == 1.0:
         return em
-    return em * np.clip((em / gamma) ** (overrelax - 1.0), 1e-2, 1e2)
+    return np.minimum(em * np.clip((em / gamma) ** (overrelax - 1.0), 1e-2, 1e2), 1e3)
 
 
 def refresh(a, gamma, counts, sums, tau_s: float, tau_m: float, post, cfg):

@@ -62,13 +62,15 @@ def dense_tau(cells, values, post, mask=None):
     return keep.sum() / np.sum(((np.asarray(values, np.float64) - mu) ** 2 + h)[keep])
 
 
-def dense_gamma(gamma, post, overrelax=1.0):
+def dense_gamma(gamma, post, overrelax=1.0, cap=1e3):
     """The γ update of docs/model.md §5d by hand from the posterior for ``gamma``: ``E[u²] = û² + Var(u)``
-    (EM), over-relaxed ``γ (E[u²]/γ)^ω`` with the extra factor ``(E[u²]/γ)^(ω-1)`` kept in ``[1e-2, 1e2]``."""
+    (EM), over-relaxed ``γ (E[u²]/γ)^ω`` with the extra factor ``(E[u²]/γ)^(ω-1)`` kept in ``[1e-2, 1e2]`` and
+    the result at most ``cap`` (GAMMA_MAX, 1e3 in the model's unit: pass ``1e3 s²`` for
+    a ``gamma`` in the measurements' units)."""
     em = post["u_mean"] ** 2 + post["u_var"]
     if overrelax == 1.0:
         return em
-    return em * np.clip((em / gamma) ** (overrelax - 1.0), 1e-2, 1e2)
+    return np.minimum(em * np.clip((em / gamma) ** (overrelax - 1.0), 1e-2, 1e2), cap)
 
 
 def dense_sbl(
@@ -98,7 +100,7 @@ def dense_sbl(
     tau = tau_m / s**2
     for _ in range(iterations):
         post = dense_posterior(cells, values, wind, shape, g, tau_s / s**2, tau, **kw)
-        g = post["gamma"] = dense_gamma(g, post, overrelax)
+        g = post["gamma"] = dense_gamma(g, post, overrelax, cap=1e3 * s**2)
         if learn_tau_m:
             tau = float(np.clip(dense_tau(cells, values, post, kw.get("mask")), 10.0 / s**2, tau_m / s**2))
     post["tau_m"] = tau
@@ -148,7 +150,7 @@ def dense_incremental(
             for i in range(refresh_iterations):
                 if i:
                     post = dense_posterior(c, v, wind, shape, g * s**2, tau_s / s**2, tau / s**2, boundary=boundary)
-                post["gamma"] = dense_gamma(g * s**2, post, overrelax)
+                post["gamma"] = dense_gamma(g * s**2, post, overrelax, cap=1e3 * s**2)
                 g = post["gamma"] / s**2
                 if learn_tau_m:
                     tau = float(np.clip(dense_tau(c, v, post) * s**2, 10.0, tau_m))

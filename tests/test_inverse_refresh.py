@@ -113,6 +113,11 @@ def test_overrelaxed_update_by_hand():
     np.testing.assert_allclose(banded.gamma_update(gamma, u_mean, u_var, 2.0)[-1], 0.5, rtol=1e-6)
     np.testing.assert_allclose(banded.gamma_update(gamma, u_mean, u_var, 2.0)[1], 1.0001 * 1e2, rtol=1e-5)
     assert float(banded.gamma_update(jnp.array([1.0]), jnp.array([0.0]), jnp.array([0.0]), 2.0)[0]) > 0  # no 0
+    # An over-relaxed step is kept at most GAMMA_MAX (E[u²] = 9e4 over γ = 1e4: 8.1e5 unclipped); EM is not.
+    # Without it, benchmarks/soak.py's three walls in still air ran γ to float32's largest value.
+    big = (jnp.array([1e4]), jnp.array([300.0]), jnp.array([0.0]))
+    assert float(banded.gamma_update(*big, 2.0)[0]) == banded.GAMMA_MAX
+    np.testing.assert_allclose(banded.gamma_update(*big, 1.0), 9e4, rtol=1e-6)
 
 
 @pytest.mark.parametrize(

@@ -31,6 +31,12 @@ from gsljax.physics.forward import apply_stencil
 # The largest over-relaxation of the γ update (SBLConfig.overrelax): at 2 a cell EM settles in one iteration
 # oscillates without decay; beyond it, grows (measured: 3 ruins the matched world's E_source, docs/model.md §5d).
 OVERRELAX_MAX = 2.0
+# The most an over-relaxed update may set γ to, in the model's unit (§5f): SBLConfig.RANGES' largest γ0, what
+# float32 solves. Where the data leave a cell unconstrained (three zero-flux walls in still air) E[u²]/γ stays
+# above 1 and the over-relaxed step compounds it: γ reached float32's largest value within ~20 refreshes
+# (benchmarks/soak.py; 1e5 still left non-finite posteriors there). The largest γ of 128 Greedy or Random
+# episodes in each evaluated world was 345 (the plume world), so it changes nothing there.
+GAMMA_MAX = 1e3
 
 # Offsets δ = (dx, dy) with Q[j, j+δ] possibly non-zero and δ "upper" (dx > 0, or dx = 0 and dy >= 0).
 # AᵀA couples cells up to two steps apart; the lower half follows by symmetry.
@@ -379,7 +385,8 @@ def gamma_update(gamma, u_mean, u_var, overrelax: float = 1.0):
     static): the same step taken ``ω`` times as far in ``log γ``, ``γ ← γ (E[u²] / γ)^ω`` — the same fixed
     points (``γ = E[u²]``), and where EM creeps (a cell pruned or grown by a few per cent per iteration) ``ω``
     times the progress. The extra factor ``(E[u²]/γ)^(ω-1)`` is kept within a hundredfold either way and the
-    result above the float's ``tiny^½``, so no γ underflows to 0 or overflows.
+    result within ``[tiny^½, GAMMA_MAX]``, so no γ underflows to 0 or runs away where the data leave a cell
+    unconstrained.
     """
     em = u_mean**2 + u_var
     if overrelax == 1.0:
@@ -387,7 +394,7 @@ def gamma_update(gamma, u_mean, u_var, overrelax: float = 1.0):
     tiny = jnp.sqrt(jnp.finfo(em.dtype).tiny)
     ratio = em / jnp.maximum(gamma, tiny)
     extra = jnp.clip(ratio ** (overrelax - 1.0), 1e-2, 1e2)
-    return jnp.maximum(em * extra, tiny)
+    return jnp.clip(em * extra, tiny, GAMMA_MAX)
 
 
 # The least measurement precision learnt (SBLConfig.RANGES' floor: below it float32 loses accuracy).
