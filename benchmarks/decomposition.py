@@ -40,6 +40,7 @@ from gsljax.env import EnvConfig, GasSourceEnv  # noqa: E402
 from gsljax.evaluation.evaluate import load_env_config  # noqa: E402
 from gsljax.evaluation.robustness import truth_at  # noqa: E402
 from gsljax.evaluation.rollout import episode_keys  # noqa: E402
+from gsljax.inverse import sensor  # noqa: E402
 from gsljax.truth import TruthConfig  # noqa: E402
 
 
@@ -103,10 +104,11 @@ def one_shot(cells, values, wind, shape, config, t, iterations, tau_m=None):
 
 
 def deconvolved(values, world: TruthConfig):
-    """Readings of a first-order sensor turned back into the concentrations it responded to."""
-    keep = math.exp(-(world.move_time + world.dwell) / world.lag)
+    """Readings of a first-order sensor turned back into the concentrations it responded to
+    (:func:`gsljax.inverse.sensor.undo_lag`; the first reading is settled)."""
+    keep = sensor.lag_keep(world.move_time + world.dwell, world.lag)
     out = values.copy()
-    out[:, 1:] = (values[:, 1:] - keep * values[:, :-1]) / (1 - keep)
+    out[:, 1:] = sensor.undo_lag(values[:, 1:], values[:, :-1], keep)
     return out
 
 

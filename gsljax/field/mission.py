@@ -39,7 +39,6 @@ from gsljax.env import EnvConfig, GasSourceEnv
 from gsljax.env.core import EnvState
 from gsljax.grid import MOVES, Boundary, cell_mask
 from gsljax.inverse import sensor
-from gsljax.inverse.sensor import check_lag
 from gsljax.physics import forward
 from gsljax.physics.scenario import Scenario, ScenarioConfig
 from gsljax.physics.world import Area, Estimate
@@ -150,7 +149,7 @@ class Mission:
         agent_seed: int = 0,
         sensor_lag: float = 0.0,
     ):
-        self.sensor_lag = check_lag("sensor_lag", sensor_lag)
+        self.sensor_lag = sensor.check_lag("sensor_lag", sensor_lag)
         self._last = None  # (t, reading) of the latest reading, for a known lag
         try:
             w, h = (float(a) for a in area)
