@@ -23,3 +23,5 @@ inverse:
   refresh_iterations: 1  # SBL iterations per gamma refresh (§5d; the paper: 1)
   overrelax: 2.0    # gamma <- gamma (E[u^2]/gamma)^omega, omega in [1, 2] (§5d; the paper: 1, EM)
   significance: 0.15 # source map: rates kept where > 0.15 posterior sds (§5j; the paper: 0)
+  relative_noise: 0.0  # a reading's noise std as a share of its concentration (§5k): the prior when learnt
+  learn_relative_noise: true  # learnt from the readings' innovations (§5k; the paper: a constant noise)

@@ -25,9 +25,10 @@ def dense_posterior(
             n[x * ny + y] += 1
             b[x * ny + y] += values[t]
     g = np.broadcast_to(np.asarray(gamma, np.float64), shape).ravel()
+    tau_m = np.broadcast_to(np.asarray(tau_m, np.float64), shape).ravel()  # a number, or per cell (§5k)
     lam = np.block(
         [
-            [tau_s * a.T @ a + tau_m * np.diag(n), -tau_s * a.T],
+            [tau_s * a.T @ a + np.diag(tau_m * n), -tau_s * a.T],
             [-tau_s * a, tau_s * np.eye(c) + np.diag(1.0 / g)],
         ]
     )
@@ -86,6 +87,7 @@ def dense_sbl(
     scale=1.0,
     learn_tau_m=False,
     overrelax=SBLConfig.overrelax,
+    relative_noise=0.0,
     **kw,
 ):
     """``iterations`` SBL iterations with the dense oracle; returns the last posterior dict (with
@@ -94,12 +96,16 @@ def dense_sbl(
     ``scale``: the unit the hyperparameters are in (``"auto"``: :func:`data_scale`). A model normalised
     by ``s`` is the model in the measurements' units with ``τs/s²``, ``τm/s²`` and ``γ0·s²``.
     ``learn_tau_m``: with each γ update, τm's EM update (:func:`dense_tau`), in ``[10, τm]`` normalised;
-    ``overrelax``: the γ update's ω (:func:`dense_gamma`)."""
+    ``overrelax``: the γ update's ω (:func:`dense_gamma`); ``relative_noise`` σr: each iteration's readings at
+    cell c have variance ``1/τm + (σr f̂_c)²`` with the previous iteration's ``f̂`` (0 before the first)."""
     s = data_scale(values, kw.get("mask")) if scale == "auto" else float(scale)
     g = np.broadcast_to(np.asarray(gamma0, np.float64), shape) * s**2
     tau = tau_m / s**2
+    f_prev = np.zeros(shape)
     for _ in range(iterations):
-        post = dense_posterior(cells, values, wind, shape, g, tau_s / s**2, tau, **kw)
+        taus = 1.0 / (1.0 / tau + (relative_noise * f_prev) ** 2)
+        post = dense_posterior(cells, values, wind, shape, g, tau_s / s**2, taus, **kw)
+        f_prev = post["f_mean"]
         g = post["gamma"] = dense_gamma(g, post, overrelax, cap=1e3 * s**2)
         if learn_tau_m:
             tau = float(np.clip(dense_tau(cells, values, post, kw.get("mask")), 10.0 / s**2, tau_m / s**2))
@@ -128,6 +134,8 @@ def dense_incremental(
     learn_tau_m=False,
     refresh_iterations=SBLConfig.refresh_iterations,
     overrelax=SBLConfig.overrelax,
+    relative_noise=0.0,
+    learn_relative_noise=False,
 ):
     """The environment's inverse-model schedule with the dense oracle: after each measurement the
     Gaussian posterior for the current γ, then γ <- E[u²] on every ``prior_every``-th measurement.
@@ -138,23 +146,48 @@ def dense_incremental(
     ``scale="auto"``: the unit is the largest |o| so far (docs/model.md §5f) and γ is held in units of
     it: the posterior after measurement t is that of ``τs/s_t²``, ``τm/s_t²``, ``γ'·s_t²``.
     ``learn_tau_m``: τm too is refreshed with γ (:func:`dense_tau`), held normalised like γ; each
-    posterior dict then has ``tau_m`` (after the update, in the measurements' units)."""
+    posterior dict then has ``tau_m`` (after the update, in the measurements' units).
+    ``relative_noise`` σr: a cell's readings have variance ``s²/τm + (σr f̂_c)²`` (in the measurements' units)
+    with ``f̂`` the posterior of the last refresh (0 before the first), §5k. ``learn_relative_noise``: σr refitted
+    at each refresh to the innovations so far — each reading against the previous step's posterior at its cell,
+    in the model's unit: ``x = f̂²``, ``y = (o − f̂)² − h − 1/τm``, weights ``1/(h + 1/τm + σr² x)²``, ``σr² = (Σ w x y
+    + σ0²) / (Σ w x² + 1)`` in ``[0, 100]`` (``σ0 = relative_noise``)."""
     g = np.full(shape, float(gamma0))  # in units of the scale²
     tau = float(tau_m)  # normalised
+    rel = np.zeros(shape)  # (σr f̂)² in the measurements' units
+    sigma, sxy, sxx = float(relative_noise), 0.0, 0.0
     posts = []
+    s_prev = None
     for t in range(len(cells)):
         s = data_scale(values[: t + 1]) if scale == "auto" else float(scale)
         c, v = cells[: t + 1], values[: t + 1]
-        post = dense_posterior(c, v, wind, shape, g * s**2, tau_s / s**2, tau / s**2, boundary=boundary)
+        if learn_relative_noise and posts:
+            x_, y_ = cells[t]
+            f_c = posts[-1]["f_mean"][x_, y_] / s  # the previous posterior's mean, in the new unit
+            h_c = posts[-1]["f_var"][x_, y_] / s_prev**2  # its variance, normalised (held as it is)
+            var = h_c + 1.0 / tau + sigma**2 * f_c**2
+            sxy += f_c**2 * ((values[t] / s - f_c) ** 2 - h_c - 1.0 / tau) / var**2
+            sxx += f_c**4 / var**2
+        s_prev = s
+
+        def solve(g, rel, tau, c=c, v=v, s=s):
+            taus = 1.0 / (s**2 / tau + rel)
+            return dense_posterior(c, v, wind, shape, g * s**2, tau_s / s**2, taus, boundary=boundary)
+
+        post = solve(g, rel, tau)
         if (t + 1) % prior_every == 0:
             for i in range(refresh_iterations):
                 if i:
-                    post = dense_posterior(c, v, wind, shape, g * s**2, tau_s / s**2, tau / s**2, boundary=boundary)
+                    post = solve(g, rel, tau)
                 post["gamma"] = dense_gamma(g * s**2, post, overrelax, cap=1e3 * s**2)
                 g = post["gamma"] / s**2
+                if learn_relative_noise:
+                    sigma = float(np.sqrt(np.clip((sxy + relative_noise**2) / (sxx + 1.0), 0.0, 100.0)))
+                rel = (sigma * post["f_mean"]) ** 2
                 if learn_tau_m:
                     tau = float(np.clip(dense_tau(c, v, post) * s**2, 10.0, tau_m))
         post["tau_m"] = tau / s**2
+        post["relative_noise"] = sigma
         posts.append(post)
     return posts
 

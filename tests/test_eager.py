@@ -57,7 +57,9 @@ def test_inverse_without_jit_tiny_grid(learn):
     shape = (3, 3)
     cells, vals = _log(rng, shape, 4)
     wind = np.array([0.3, -0.4])
-    cfg = inverse.SBLConfig(tau_s=10.0, tau_m=100.0, gamma0=1.0, iterations=2, prior_every=2, learn_tau_m=learn)
+    cfg = inverse.SBLConfig(
+        learn_relative_noise=False, tau_s=10.0, tau_m=100.0, gamma0=1.0, iterations=2, prior_every=2, learn_tau_m=learn
+    )
     eager = []
     with jax.disable_jit():
         post = inverse.estimate(jnp.asarray(cells), jnp.asarray(vals), jnp.asarray(wind), shape, config=cfg)

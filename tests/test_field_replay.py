@@ -99,7 +99,7 @@ def test_headers_and_empty_logs(tmp_path):
 
 
 SMALL = ["--set", "inverse.tau_s=20", "--set", "inverse.tau_m=200", "--set", "inverse.gamma0=1",
-         "--set", "inverse.iterations=6"]  # fmt: skip
+         "--set", "inverse.iterations=6", "--set", "inverse.learn_relative_noise=false"]  # fmt: skip
 
 
 def test_replay_of_a_known_scenario_matches_the_dense_reference_and_estimate(tmp_path):
@@ -125,7 +125,7 @@ def test_replay_of_a_known_scenario_matches_the_dense_reference_and_estimate(tmp
     ref = dense_sbl(cells, values, v, AREA.shape, 1.0, 20.0, 200.0, 6, scale="auto")
     assert rel_err(got["f_mean"], ref["f_mean"]) < 2e-3 and rel_err(got["f_var"], ref["f_var"]) < 2e-3
     assert rel_err(got["u_mean"], k * ref["u_mean"]) < 2e-3 and rel_err(got["u_var"], k**2 * ref["u_var"]) < 2e-3
-    cfg = inverse.SBLConfig(tau_s=20.0, tau_m=200.0, gamma0=1.0, iterations=6)
+    cfg = inverse.SBLConfig(learn_relative_noise=False, tau_s=20.0, tau_m=200.0, gamma0=1.0, iterations=6)
     post = inverse.estimate(jnp.asarray(cells), jnp.asarray(values), jnp.asarray(v), AREA.shape, config=cfg)
     np.testing.assert_allclose(got["f_mean"], post.f_mean, rtol=1e-6)
     np.testing.assert_allclose(got["u_mean"], k * np.asarray(post.u_mean), rtol=1e-6)
@@ -149,6 +149,17 @@ def test_replay_of_a_known_scenario_matches_the_dense_reference_and_estimate(tmp
     learnt = json.loads((tmp_path / "learnt" / "sources.json").read_text())["noise_sd"]
     np.testing.assert_allclose(learnt, 1.0 / np.sqrt(ref["tau_m"]), rtol=2e-3)
     assert learnt > 1.5 * np.abs(noisy).max() / np.sqrt(200.0)  # above the cap's noise level: it was learnt
+    # a gain error (log-normal, σ 0.4) with the defaults: the relative noise learnt (docs/model.md §5k), reported,
+    # and the maps inverse.estimate's with the default config
+    gained = values * np.exp(0.4 * rng.normal(size=values.shape))
+    rows = [f"{0.5 * i},{float(p[0])!r},{float(p[1])!r},{float(gained[i])!r}" for i, p in enumerate(pts)]
+    replay.main([str(_write(tmp_path / "gain.csv", rows)), "--area", "45", "30", "--grid", "9", "6", "--wind",
+                 *map(str, wind), "--diffusivity", str(k), "--out", str(tmp_path / "gain"), "--no-figure"])  # fmt: skip
+    got = np.load(tmp_path / "gain" / "estimate.npz")
+    post = inverse.estimate(jnp.asarray(cells), jnp.asarray(gained), jnp.asarray(v), AREA.shape)
+    np.testing.assert_allclose(got["u_mean"], k * np.asarray(post.u_mean), rtol=1e-5, atol=1e-9)
+    reported = json.loads((tmp_path / "gain" / "sources.json").read_text())["relative_noise"]
+    assert reported == pytest.approx(float(post.relative_noise)) and 0.1 < reported < 1.0
 
 
 def test_replay_cli_refuses_bad_input_with_one_line(tmp_path, capsys):

@@ -12,7 +12,8 @@ own unit, §5f) and writes
 - ``DIR/sources.json``: the candidate sources (local maxima of ``E[q]`` of at least ``--min-relative`` of the
   largest) with position, cell, rate and its standard deviation, what was read and skipped, and
   ``noise_sd``, the sensor noise std the model assumed (``--set inverse.learn_tau_m=true``: learnt from the
-  readings, docs/model.md §5h) and ``sensor_lag_s``, the sensor time constant undone (``--sensor-lag``, §5i);
+  readings, docs/model.md §5h), ``relative_noise``, the share of the concentration the model took as noise besides
+  (learnt from the log by default, §5k) and ``sensor_lag_s``, the sensor time constant undone (``--sensor-lag``, §5i);
 - ``DIR/map.png``: the concentration estimate with the measured points, its standard deviation, and the
   source map with the candidates.
 
@@ -161,7 +162,7 @@ def estimate(
     noise_sd = 1.0 / math.sqrt(float(post.tau_m))
     u_map = np.asarray(inverse.source_map(u_mean, u_var, config.significance), np.float64)
     sources = area.candidates(u_map, u_var, min_relative)
-    return Estimate(f_mean, f_var, u_mean, u_var, xs, ys, sources, noise_sd, u_map)
+    return Estimate(f_mean, f_var, u_mean, u_var, xs, ys, sources, noise_sd, u_map, float(post.relative_noise))
 
 
 def main(argv=None):
@@ -224,6 +225,7 @@ def main(argv=None):
         "sensor_lag_s": args.sensor_lag,
         "min_relative": args.min_relative,
         "noise_sd": est.noise_sd,
+        "relative_noise": est.relative_noise,
         "sources": est.sources,
     }
     (out / "sources.json").write_text(json.dumps(summary, indent=1))
@@ -231,6 +233,8 @@ def main(argv=None):
         f"{log.value.size} readings in {summary['cells_visited']} of {area.shape[0] * area.shape[1]} cells"
         + (f" ({len(log.skipped)} bad rows skipped)" if log.skipped else "")
         + f"; sensor noise sd {'learnt' if sbl_cfg.learn_tau_m else 'assumed'} {est.noise_sd:.3g}"
+        + f" plus {est.relative_noise:.0%} of the concentration"
+        + (" (learnt)" if sbl_cfg.learn_relative_noise else "")
     )
     for s in est.sources[:5]:
         print(f"  source at ({s['x']:.2f}, {s['y']:.2f}) m: rate {s['rate']:.4g} ± {s['rate_sd']:.2g}")

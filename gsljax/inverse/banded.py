@@ -37,6 +37,8 @@ OVERRELAX_MAX = 2.0
 # (benchmarks/soak.py; 1e5 still left non-finite posteriors there). The largest γ of 128 Greedy or Random
 # episodes in each evaluated world was 345 (the plume world), so it changes nothing there.
 GAMMA_MAX = 1e3
+# The largest relative noise (SBLConfig.relative_noise): a reading's noise std ten times its concentration.
+RELATIVE_NOISE_MAX = 10.0
 
 # Offsets δ = (dx, dy) with Q[j, j+δ] possibly non-zero and δ "upper" (dx > 0, or dx = 0 and dy >= 0).
 # AᵀA couples cells up to two steps apart; the lower half follows by symmetry.
@@ -64,13 +66,20 @@ class SBLConfig:
             one; more converge γ faster at one extra factorisation each per refresh).
         overrelax: the γ update's step ``ω`` in log space, ``γ ← γ (E[u²] / γ)^ω`` (:func:`gamma_update`;
             1: EM, the paper's; up to 2, over-relaxed, same fixed points, faster; default 2), in both routes.
+        relative_noise: the noise of a reading as a share of the concentration, ``σr`` (docs/model.md §5k): a
+            cell's readings have variance ``1/τm + σr² f̂²`` (a calibration error, a fluctuating plume), with
+            ``f̂`` the estimate at the last γ update. In ``[0, 10]``; 0 (default): the paper's constant noise.
+            Not with ``learn_tau_m``.
+        learn_relative_noise: learn ``σr`` from the readings' innovations (each against the model's prediction
+            before it), refreshed with γ; ``relative_noise`` is then its prior, counted as one reading (default
+            on; off: the told ``relative_noise``), docs/model.md §5k.
         significance: the source map reported and scored (:func:`gsljax.inverse.maps.source_map`,
             docs/model.md §5j): a cell's rate kept where it is this many posterior standard deviations above 0
             (default 0.15; 0: the mean's non-negative part, the paper's map).
 
     The defaults were chosen by recovery error on held-out simulated episodes; see docs/inverse.md "Model choices"
     and ``benchmarks/RESULTS.md``. ``configs/paper.yaml`` is the paper's estimate (``prior_every`` 5, EM,
-    the mean's map).
+    the mean's map, a constant noise).
     """
 
     tau_s: float = 1000.0
@@ -82,10 +91,18 @@ class SBLConfig:
     refresh_iterations: int = 1
     overrelax: float = 2.0
     significance: float = 0.15
+    relative_noise: float = 0.0
+    learn_relative_noise: bool = True
 
     # The values of the keys a saved config predates: what the model did before each key existed (the paper's
     # schedule and map). Run directories saved before them keep their behaviour (gsljax.rl.agent.saved_config).
-    PREDATED = {"refresh_iterations": 1, "overrelax": 1.0, "significance": 0.0}
+    PREDATED = {
+        "refresh_iterations": 1,
+        "overrelax": 1.0,
+        "significance": 0.0,
+        "relative_noise": 0.0,
+        "learn_relative_noise": False,
+    }
 
     # What float32 solves (measured against float64 on 64 random walks of 100 steps, every other setting at
     # its default; benchmarks/history/2026-12-22-results-log.md "Hyperparameter ranges"): no non-finite value
@@ -113,6 +130,16 @@ class SBLConfig:
                 f"docs/model.md §5d), got {self.overrelax!r}"
             )
         check_significance("SBLConfig.significance", self.significance)
+        if not 0.0 <= self.relative_noise <= RELATIVE_NOISE_MAX:
+            raise ValueError(
+                f"SBLConfig.relative_noise: must be in [0, {RELATIVE_NOISE_MAX:g}] (a reading's noise std as a share "
+                f"of the concentration, docs/model.md §5k), got {self.relative_noise!r}"
+            )
+        if (self.relative_noise or self.learn_relative_noise) and self.learn_tau_m:
+            raise ValueError(
+                "SBLConfig: learn_tau_m learns a constant noise and relative_noise states one that grows with the "
+                "concentration; set one of them (docs/model.md §5h, §5k)"
+            )
 
 
 @flax.struct.dataclass
@@ -128,6 +155,8 @@ class Posterior:
     tau_m: ``(...)`` the measurement precision after this posterior's update, in the measurements'
         units (``1/τm`` is the noise variance the model assumes; learnt with ``SBLConfig.learn_tau_m``);
         ``None`` inside the models, where it is held elsewhere.
+    relative_noise: ``(...)`` the relative noise ``σr`` the posterior used (told, or learnt with
+        ``SBLConfig.learn_relative_noise``; docs/model.md §5k); ``None`` inside the models.
     """
 
     f_mean: jax.Array
@@ -136,6 +165,7 @@ class Posterior:
     u_var: jax.Array
     gamma: jax.Array
     tau_m: jax.Array | None = None
+    relative_noise: jax.Array | None = None
 
 
 def _diag(vals: jax.Array, k: int) -> jax.Array:
@@ -346,7 +376,8 @@ def in_units(post: Posterior, scale) -> Posterior:
     s0 = jnp.asarray(scale)
     s = s0[..., None, None]
     tau = None if post.tau_m is None else post.tau_m / s0**2
-    return Posterior(post.f_mean * s, post.f_var * s**2, post.u_mean * s, post.u_var * s**2, post.gamma * s**2, tau)
+    means = (post.f_mean * s, post.f_var * s**2, post.u_mean * s, post.u_var * s**2, post.gamma * s**2)
+    return Posterior(*means, tau, post.relative_noise)
 
 
 def scale_range(dtype) -> tuple[float, float]:
@@ -371,9 +402,9 @@ def data_scale(values, mask=None) -> jax.Array:
 
 
 def sbl_iteration(coef, counts, sums, gamma, tau_s, tau_m, overrelax: float = 1.0):
-    """One SBL iteration: the Gaussian posterior for ``gamma`` (and ``tau_m``: a number, or ``(...)``),
-    then the γ update (:func:`gamma_update`: ``γ <- E[u²]`` with ``overrelax`` 1)."""
-    tau = tau_m if isinstance(tau_m, float) else jnp.asarray(tau_m)[..., None, None]
+    """One SBL iteration: the Gaussian posterior for ``gamma`` (and ``tau_m``: a number, ``(...)``, or per cell
+    ``(..., nx, ny)``), then the γ update (:func:`gamma_update`: ``γ <- E[u²]`` with ``overrelax`` 1)."""
+    tau = tau_m if isinstance(tau_m, float) or jnp.ndim(tau_m) == gamma.ndim else jnp.asarray(tau_m)[..., None, None]
     f_mean, f_var, u_mean, u_var = gaussian_posterior(coef, counts, sums, gamma, tau_s, tau)
     return Posterior(f_mean, f_var, u_mean, u_var, gamma_update(gamma, u_mean, u_var, overrelax))
 

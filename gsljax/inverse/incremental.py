@@ -20,6 +20,7 @@ from gsljax.grid import (
     flat_index,
 )
 from gsljax.inverse.banded import (
+    RELATIVE_NOISE_MAX,
     Posterior,
     SBLConfig,
     factor_posterior,
@@ -32,6 +33,7 @@ from gsljax.inverse.banded import (
     source_marginals,
 )
 from gsljax.inverse.checks import check_measurement_scale, check_model, check_prior
+from gsljax.inverse.sensor import innovation_moments, learnt_relative_noise, relative_precision, relative_variance
 from gsljax.physics.forward import apply_stencil, stencil
 
 # Most rank-one updates kept before refactorising (bounds the chain's memory when prior_every is large).
@@ -57,6 +59,11 @@ class SBLState:
         counts: ``(..., nx, ny)`` measurements per cell (``N``).
         sums: ``(..., nx, ny)`` sum of measured values per cell (``b``, in the measurements' units).
         sumsq: ``(..., nx, ny)`` sum of their squares (for a learnt ``τm``, §5h).
+        rel_var: ``(..., nx, ny)`` the variance a ``relative_noise`` adds to a cell's readings, normalised
+            (``(σr f̂)²`` of the posterior at the last γ refresh, §5k; zeros without one).
+        rel_noise: ``(...)`` ``σr``: ``relative_noise``, or with ``learn_relative_noise`` its latest estimate.
+        innovations: ``(..., 2)`` the innovations' summed moments for a learnt ``σr``
+            (:func:`gsljax.inverse.sensor.innovation_moments`).
         tau: ``(...)`` the measurement precision of the next posterior, normalised: ``tau_m``, or with
             ``learn_tau_m`` its latest EM estimate (refreshed with ``γ``).
         gamma: ``(..., nx, ny)`` prior variances the next Gaussian posterior uses, in units of ``scale²``.
@@ -72,7 +79,8 @@ class SBLState:
         stale: ``(...)`` bool, the next posterior needs a full factorisation.
         pending_cell, pending_value, pending: the measurement recorded by :func:`record_unchecked`
             and not yet folded into the posterior.
-        tau_s, tau_m, prior_every, learn_tau_m, refresh_iterations, overrelax: static hyperparameters copied
+        tau_s, tau_m, prior_every, learn_tau_m, refresh_iterations, overrelax, relative_noise,
+            learn_relative_noise: static hyperparameters copied
             from the :class:`SBLConfig`.
         auto_scale: static; ``scale`` follows the data (``True``) or is fixed.
     """
@@ -81,6 +89,9 @@ class SBLState:
     counts: jax.Array
     sums: jax.Array
     sumsq: jax.Array
+    rel_var: jax.Array
+    rel_noise: jax.Array
+    innovations: jax.Array
     tau: jax.Array
     gamma: jax.Array
     n_updates: jax.Array
@@ -102,12 +113,28 @@ class SBLState:
     learn_tau_m: bool = flax.struct.field(pytree_node=False, default=False)
     refresh_iterations: int = flax.struct.field(pytree_node=False, default=SBLConfig.refresh_iterations)
     overrelax: float = flax.struct.field(pytree_node=False, default=SBLConfig.overrelax)
+    relative_noise: float = flax.struct.field(pytree_node=False, default=SBLConfig.relative_noise)
+    learn_relative_noise: bool = flax.struct.field(pytree_node=False, default=False)
+
+    @property
+    def relative(self) -> bool:
+        """Static: the readings' noise grows with the concentration (a ``relative_noise``, told or learnt; §5k)."""
+        return bool(self.relative_noise) or self.learn_relative_noise
 
     @property
     def precision(self):
-        """The normalised measurement precision the posterior uses: the static ``tau_m``, or the traced
-        ``tau`` when it is learnt (so the default model's programs are those of a constant)."""
+        """The normalised precision of the constant noise: the static ``tau_m``, or the traced ``tau`` when
+        it is learnt (so the default model's programs are those of a constant)."""
         return self.tau if self.learn_tau_m else self.tau_m
+
+    @property
+    def cell_precision(self):
+        """The normalised precision of a reading at each cell: :attr:`precision`, or with a
+        ``relative_noise`` the ``(..., nx, ny)`` map ``1 / (1/τ + rel_var)`` (§5k)."""
+        if not self.relative:
+            return self.precision
+        tau = self.tau[..., None, None] if self.learn_tau_m else self.tau_m
+        return relative_precision(tau, self.rel_var)
 
     @property
     def unit(self) -> jax.Array:
@@ -118,7 +145,7 @@ class SBLState:
     def post(self) -> Posterior:
         """The latest Gaussian posterior in the measurements' units (``f̂``, ``h``, ``û``, ``Var(u)``, ``γ``,
         ``τm``)."""
-        return in_units(self.norm.replace(tau_m=self.tau), self.unit)
+        return in_units(self.norm.replace(tau_m=self.tau, relative_noise=self.rel_noise), self.unit)
 
 
 def _blank(coef, gamma, config: SBLConfig, stale: bool, scale=None) -> SBLState:
@@ -133,6 +160,9 @@ def _blank(coef, gamma, config: SBLConfig, stale: bool, scale=None) -> SBLState:
         counts=zeros,
         sums=zeros,
         sumsq=zeros,
+        rel_var=zeros,
+        rel_noise=jnp.full(batch, config.relative_noise, gamma.dtype),
+        innovations=jnp.zeros(batch + (2,), gamma.dtype),
         tau=jnp.full(batch, config.tau_m, gamma.dtype),
         gamma=gamma,
         n_updates=jnp.zeros(batch, jnp.int32),
@@ -154,13 +184,18 @@ def _blank(coef, gamma, config: SBLConfig, stale: bool, scale=None) -> SBLState:
         learn_tau_m=config.learn_tau_m,
         refresh_iterations=config.refresh_iterations,
         overrelax=config.overrelax,
+        relative_noise=config.relative_noise,
+        learn_relative_noise=config.learn_relative_noise,
     )
 
 
 def _refactor(state: SBLState) -> SBLState:
     """The posterior by a full factorisation of the current ``Q``, which becomes the new base."""
     sums = state.sums / state.unit[..., None, None]
-    tau = state.tau[..., None, None] if state.learn_tau_m else state.tau_m
+    if state.relative:
+        tau = state.cell_precision
+    else:
+        tau = state.tau[..., None, None] if state.learn_tau_m else state.tau_m
     f_mean, f_var, u_mean, u_var, asa, p_inv, l = factor_posterior(
         state.coef, state.counts, sums, state.gamma, state.tau_s, tau
     )
@@ -186,8 +221,9 @@ def _sherman_morrison(state: SBLState) -> SBLState:
     e = jax.nn.one_hot(cx * ny + cy, nx * ny, dtype=state.gamma.dtype).reshape(nx, ny)
     w = sigma_column(state.p_inv, state.l, e)
     w = w - jnp.einsum("k,kxy->xy", state.chain[:, cx, cy], state.chain)
-    tau = state.precision  # one scenario: a number
-    q_diag = precision_diag(state.coef, state.counts, state.gamma, state.tau_s, tau)  # with this measurement
+    taus = state.cell_precision  # one scenario: a number, or per cell (§5k)
+    q_diag = precision_diag(state.coef, state.counts, state.gamma, state.tau_s, taus)  # with this measurement
+    tau = taus[cx, cy] if state.relative else taus
     # Before this measurement Q_cc was smaller by τm; w_c = Var(f_c) is at least its inverse (round-off
     # must not drive 1 + τm w_c to zero or below).
     w_c = jnp.maximum(w[cx, cy], 1.0 / (q_diag[cx, cy] - tau))
@@ -302,6 +338,17 @@ def record_unchecked(state: SBLState, cell: jax.Array, value: jax.Array, valid=T
         state = state.replace(
             norm=state.norm.replace(f_mean=state.norm.f_mean * shrink, u_mean=state.norm.u_mean * shrink)
         )
+        if state.relative:
+            # (σr f̂)² in the new unit, as the means; the cells' precisions 1/(1/τ + rel_var) are not unit-free
+            # then, so the factors are stale when the unit grows (§5k).
+            grew = state.unit != old
+            state = state.replace(rel_var=state.rel_var * shrink**2, stale=state.stale | grew)
+    if state.learn_relative_noise:
+        # The reading against the prediction of the posterior before it (in the unit it now has, §5k).
+        pick = lambda m: jnp.sum(jnp.where(hit, m, 0.0), (-2, -1))  # noqa: E731
+        o = value / state.unit
+        mom = innovation_moments(pick(state.norm.f_mean), pick(state.norm.f_var), o, state.tau_m, state.rel_noise)
+        state = state.replace(innovations=state.innovations + jnp.where(valid[..., None], mom, 0.0))
     return state.replace(
         counts=counts,
         sums=sums,
@@ -335,16 +382,20 @@ def recompute_unchecked(state: SBLState, *, full: bool = False) -> SBLState:
         # the update from it; the step's posterior is the last of them. Under vmap only the scenarios due pay.
         def more(st):
             for _ in range(st.refresh_iterations - 1):
-                gamma, tau = _em(st)
-                st = _refactor(st.replace(gamma=gamma, tau=tau))
+                gamma, tau, rel_var, rel_noise = _em(st)
+                st = _refactor(st.replace(gamma=gamma, tau=tau, rel_var=rel_var, rel_noise=rel_noise))
             return st
 
         new = where_apply(due, more, (new,), new, chunk=1 / 16)
-    gamma, tau = _em(new)
+    gamma, tau, rel_var, rel_noise = _em(new)
     gamma, tau = jnp.where(due, gamma, state.gamma), jnp.where(due, tau, state.tau)
+    if state.relative:
+        rel_var, rel_noise = jnp.where(due, rel_var, new.rel_var), jnp.where(due, rel_noise, new.rel_noise)
     return new.replace(
         gamma=gamma,
         tau=tau,
+        rel_var=rel_var,
+        rel_noise=rel_noise,
         norm=new.norm.replace(gamma=gamma),
         stale=jnp.where(state.pending, due, state.stale),
         pending=jnp.zeros_like(state.pending),
@@ -352,16 +403,24 @@ def recompute_unchecked(state: SBLState, *, full: bool = False) -> SBLState:
 
 
 def _em(state: SBLState):
-    """``(γ, τ)`` of the SBL iteration's update from the state's latest posterior: ``γ <- E[u²]`` (over-relaxed
-    by ``overrelax``, :func:`gsljax.inverse.banded.gamma_update`); with ``learn_tau_m`` the precision's EM
-    update beside it (§5h), else the state's own ``τ``."""
+    """``(γ, τ, rel_var, rel_noise)`` of the SBL iteration's update from the state's latest posterior: ``γ <- E[u²]``
+    (over-relaxed by ``overrelax``, :func:`gsljax.inverse.banded.gamma_update`); with ``learn_tau_m`` the
+    precision's EM update beside it (§5h), else the state's own ``τ``; with a ``relative_noise`` the variance it
+    adds where the posterior's ``f̂`` is (§5k), else the state's own (zeros); with ``learn_relative_noise`` σr
+    fitted to the innovations first."""
     post = state.norm
     gamma = gamma_update(state.gamma, post.u_mean, post.u_var, state.overrelax)
+    rel_noise, rel_var = state.rel_noise, state.rel_var
+    if state.learn_relative_noise:
+        rel_noise = learnt_relative_noise(state.innovations, state.relative_noise, RELATIVE_NOISE_MAX)
+    if state.relative:
+        sigma = rel_noise[..., None, None] if state.learn_relative_noise else state.relative_noise
+        rel_var = relative_variance(post.f_mean, sigma)
     if not state.learn_tau_m:
-        return gamma, state.tau
+        return gamma, state.tau, rel_var, rel_noise
     u = state.unit
     tau = learnt_tau_m(state.counts, state.sums / u, state.sumsq / u**2, post.f_mean, post.f_var, state.tau_m)
-    return gamma, tau
+    return gamma, tau, rel_var, rel_noise
 
 
 def update_unchecked(state: SBLState, cell: jax.Array, value: jax.Array, valid=True) -> SBLState:

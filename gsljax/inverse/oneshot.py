@@ -10,8 +10,18 @@ import jax
 import jax.numpy as jnp
 
 from gsljax.grid import broadcast_batch, check_cells, check_finite, flat_index
-from gsljax.inverse.banded import Posterior, SBLConfig, data_scale, in_units, learnt_tau_m, sbl_iteration
+from gsljax.inverse.banded import (
+    RELATIVE_NOISE_MAX,
+    Posterior,
+    SBLConfig,
+    data_scale,
+    in_units,
+    learnt_tau_m,
+    sbl_iteration,
+)
 from gsljax.inverse.checks import check_measurement_scale, check_model, check_prior
+from gsljax.inverse.incremental import empty_unchecked, update_unchecked
+from gsljax.inverse.sensor import learnt_relative_noise, relative_precision, relative_variance
 from gsljax.physics.forward import stencil
 
 
@@ -33,12 +43,17 @@ def _estimate(cells, values, mask, wind, gamma, scale, shape, boundary, config):
     counts = jnp.sum(onehot, axis=-2).reshape(onehot.shape[:-2] + shape)
     sums = jnp.einsum("...tc,...t->...c", onehot, values).reshape(counts.shape)
     tau = jnp.full(values.shape[:-1], config.tau_m, values.dtype)
+    sigma = config.relative_noise
+    if config.learn_relative_noise:  # §5k: σr from the innovations, the log read once in its order
+        sigma = learnt_sigma(coef, cells, values, mask, gamma, config)[..., None, None]
     if config.learn_tau_m:
         sumsq = jnp.einsum("...tc,...t->...c", onehot, values**2).reshape(counts.shape)
 
     def body(carry, _):
         post, tau = carry
         tau_m = tau if config.learn_tau_m else config.tau_m
+        if config.relative_noise or config.learn_relative_noise:  # §5k: each cell's precision, the last f̂'s
+            tau_m = relative_precision(tau_m, relative_variance(post.f_mean, sigma))
         post = sbl_iteration(coef, counts, sums, post.gamma, config.tau_s, tau_m, config.overrelax)
         if config.learn_tau_m:  # §5h: the precision's EM update beside γ's, from the same posterior
             tau = learnt_tau_m(counts, sums, sumsq, post.f_mean, post.f_var, config.tau_m)
@@ -47,8 +62,25 @@ def _estimate(cells, values, mask, wind, gamma, scale, shape, boundary, config):
     # The posterior rides in the carry: only the last one is kept (not a stack of all K).
     zero = jnp.zeros_like(gamma)
     (post, tau), _ = jax.lax.scan(body, (Posterior(zero, zero, zero, zero, gamma), tau), None, length=config.iterations)
-    post = post.replace(tau_m=tau)
+    sig = jnp.broadcast_to(jnp.asarray(sigma, values.dtype), values.shape[:-1] + (1, 1))[..., 0, 0]
+    post = post.replace(tau_m=tau, relative_noise=sig)
     return in_units(post, scale)
+
+
+def learnt_sigma(coef, cells, values, mask, gamma, config):
+    """``(...)`` the relative noise ``σr`` the incremental model learns from a log's innovations
+    (:mod:`gsljax.inverse.incremental`, ``learn_relative_noise``; docs/model.md §5k), the readings taken in
+    their order, ``values`` already in the model's unit: ``T`` incremental updates."""
+    state = empty_unchecked(coef, gamma, config, scale=jnp.ones(values.shape[:-1], values.dtype))
+
+    def step(st, xs):
+        cell, value, valid = xs
+        return update_unchecked(st, cell, value, valid), None
+
+    xs = (jnp.moveaxis(cells, -2, 0), jnp.moveaxis(values, -1, 0), jnp.moveaxis(mask, -1, 0))
+    state, _ = jax.lax.scan(step, state, xs)
+    # The estimate of the last refresh and the innovations since: σr as a refresh now would set it.
+    return learnt_relative_noise(state.innovations, config.relative_noise, RELATIVE_NOISE_MAX)
 
 
 def _check_measurements(cells, values, mask, shape):

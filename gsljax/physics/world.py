@@ -178,7 +178,9 @@ class Estimate:
     ``x``, ``y``: cell centres (m); ``sources``: candidate sources (:meth:`Area.candidates` of the source map);
     ``noise_sd``: the sensor noise std the model assumes, ``1/√τm`` (sensor unit; learnt with
     ``SBLConfig.learn_tau_m``); ``source_map``: the rates the estimate reports, ``u_mean`` where it is
-    ``SBLConfig.significance`` posterior sds above 0, else 0 (docs/model.md §5j; sensor unit · m²/s)."""
+    ``SBLConfig.significance`` posterior sds above 0, else 0 (docs/model.md §5j; sensor unit · m²/s);
+    ``relative_noise``: the share of a reading's concentration the model takes as its noise std (``σr``, told or
+    learnt, docs/model.md §5k; unitless)."""
 
     f_mean: np.ndarray
     f_var: np.ndarray
@@ -189,3 +191,4 @@ class Estimate:
     sources: list
     noise_sd: float = math.nan
     source_map: np.ndarray | None = None
+    relative_noise: float = 0.0

@@ -51,10 +51,18 @@ def columns(sbl, cells: jax.Array) -> jax.Array:
     return base - jnp.einsum("kr,kxy->rxy", sbl.chain[:, cells[:, 0], cells[:, 1]], sbl.chain)
 
 
-def _beta(w: jax.Array, cell: jax.Array, tau_m: float):
-    """``(β, w_c)`` of one more reading at ``cell``, ``w = Σ e_c`` its covariance column: ``β = τm/(1 + τm w_c)``."""
+def _at(tau_m, cell: jax.Array):
+    """The precision of a reading at ``cell``: ``tau_m`` a number, or a per-cell ``(nx, ny)`` map (a relative
+    noise, docs/model.md §5k)."""
+    return tau_m[cell[0], cell[1]] if jnp.ndim(tau_m) == 2 else tau_m
+
+
+def _beta(w: jax.Array, cell: jax.Array, tau_m):
+    """``(β, w_c)`` of one more reading at ``cell``, ``w = Σ e_c`` its covariance column: ``β = τm/(1 + τm w_c)``
+    (``τm`` the cell's precision, :func:`_at`)."""
     wc = jnp.maximum(w[cell[0], cell[1]], 0.0)
-    return tau_m / (1.0 + tau_m * wc), wc
+    tau = _at(tau_m, cell)
+    return tau / (1.0 + tau * wc), wc
 
 
 def _ratio(sbl) -> jax.Array:
@@ -62,7 +70,7 @@ def _ratio(sbl) -> jax.Array:
     return sbl.norm.gamma / (sbl.norm.gamma + 1.0 / sbl.tau_s)
 
 
-def measure(cols: jax.Array, j: jax.Array, cell: jax.Array, tau_m: float):
+def measure(cols: jax.Array, j: jax.Array, cell: jax.Array, tau_m):
     """One more measurement at ``cell``, the ``j``-th of the cells whose columns ``cols`` ``(k, nx, ny)`` hold.
 
     Returns ``(beta, w, new_cols)``: ``w = Σ e_c`` before it, ``β = τm / (1 + τm w_c)``, and the columns of
@@ -108,10 +116,10 @@ def expected_entropy_drop(sbl, cells: jax.Array, nodes: np.ndarray, weights: np.
     cols = columns(sbl, cells)
 
     def one(w, cell):
-        beta, wc = _beta(w, cell, sbl.precision)
+        beta, wc = _beta(w, cell, sbl.cell_precision)
         aw = apply_stencil(sbl.coef, w)
         u_var = jnp.maximum(post.u_var - ratio**2 * beta * aw**2, floor)
-        step = ratio * beta * jnp.sqrt(wc + 1.0 / sbl.precision) * aw  # the change of E[u] per unit z
+        step = ratio * beta * jnp.sqrt(wc + 1.0 / _at(sbl.cell_precision, cell)) * aw  # the change of E[u] per unit z
         after = jax.vmap(lambda z: entropy(source_belief(post.u_mean + z * step, u_var)))(jnp.asarray(nodes, w.dtype))
         return now - jnp.sum(jnp.asarray(weights, w.dtype) * after)
 
@@ -145,7 +153,7 @@ def tree_scores(sbl, pos: jax.Array, shape, horizon: int, criterion: str, *, bea
     cells = jnp.clip(pos[None, :] + jnp.asarray(offsets), 0, grid_max)
     cols = columns(sbl, cells)  # (r, nx, ny), normalised units
     moves = jnp.asarray(MOVES)
-    tau_m = sbl.precision
+    tau_m = sbl.cell_precision
     dtype = cols.dtype
 
     if criterion == "window":
