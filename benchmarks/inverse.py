@@ -33,7 +33,8 @@ def main():
     print("machine:", machine())
     n, b, t_len = args.grid, args.batch, args.steps
     shape = (n, n)
-    cfg = inverse.SBLConfig()
+    cfg = inverse.SBLConfig(learn_relative_noise=False)  # the baselines' model: a constant noise
+    learnt = inverse.SBLConfig()  # the default: σr learnt from the innovations (docs/model.md §5k)
     scen = jax.vmap(scenario.sample, in_axes=(0, None))(
         jax.random.split(jax.random.PRNGKey(0), b), scenario.ScenarioConfig(shape=shape)
     )
@@ -45,6 +46,17 @@ def main():
     est = jax.jit(lambda c, v, w: inverse.estimate(c, v, w, shape, config=cfg))
     comp, t = time_jax(est, cells, values, scen.wind, repeats=3)
     per_iter = t / (b * cfg.iterations)
+
+    est_l = jax.jit(lambda c, v, w: inverse.estimate(c, v, w, shape, config=learnt))
+    comp_l, t_l = time_jax(est_l, cells, values, scen.wind, repeats=3)
+    report(
+        f"inverse one-shot {n}x{n} batch {b} (whole estimate), σr learnt",
+        b / t_l,
+        b / t,
+        "estimates/s",
+        f"{t_l / b * 1e6:.0f} us/scenario against {t / b * 1e6:.0f} with a constant noise "
+        f"({t_l / t:.2f}x: one incremental pass of {t_len} updates first); compile {comp_l:.1f}s",
+    )
 
     cn, vn, wn = np.asarray(cells), np.asarray(values), np.asarray(scen.wind)
 
@@ -98,6 +110,15 @@ def main():
         1 / base,
         "updates/s",
         f"{per_upd * 1e6:.0f} us/scenario/update; baseline = one dense joint solve",
+    )
+    state_l = jax.vmap(lambda w: inverse.init(w, shape, config=learnt))(scen.wind)
+    _, t_l = time_jax(run, state_l, cells, values, repeats=3)
+    report(
+        f"inverse incremental {n}x{n} batch {b} (per update), σr learnt",
+        b * 10 / t_l,
+        1 / per_upd,
+        "updates/s",
+        f"{t_l / (b * 10) * 1e6:.0f} us/scenario/update against {per_upd * 1e6:.0f} with a constant noise",
     )
     k = 10
 

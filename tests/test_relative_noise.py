@@ -33,6 +33,13 @@ def _config(sigma, learn=False, **kw):
     )
 
 
+def _oracle(cells, vals, cfg, **kw):
+    """The dense oracle's incremental schedule for ``cfg``'s hyperparameters, in the data's own unit."""
+    return dense_incremental(
+        cells, vals, WIND, SHAPE, cfg.gamma0, cfg.tau_s, cfg.tau_m, cfg.prior_every, scale="auto", **kw
+    )
+
+
 def test_relative_precision_is_the_inverse_of_the_summed_variances():
     tau, f = 300.0, np.array([0.0, 0.1, 1.0, -2.0])
     got = np.asarray(sensor.relative_precision(tau, sensor.relative_variance(jnp.asarray(f), 0.4)))
@@ -62,27 +69,13 @@ def test_incremental_matches_dense_oracle_schedule(k):
     # Each step's posterior with the per-cell precisions of the last refresh, in a unit that grows along the walk.
     cells, vals = _walk(4, 10)
     cfg = _config(0.5, refresh_iterations=k)
-    refs = dense_incremental(
-        cells,
-        vals,
-        WIND,
-        SHAPE,
-        cfg.gamma0,
-        cfg.tau_s,
-        cfg.tau_m,
-        3,
-        scale="auto",
-        refresh_iterations=k,
-        relative_noise=0.5,
-    )
+    refs = _oracle(cells, vals, cfg, refresh_iterations=k, relative_noise=0.5)
     state = inverse.init(jnp.asarray(WIND), SHAPE, config=cfg)
     for t in range(10):
         state = inverse.update(state, jnp.asarray(cells[t]), vals[t])
         for name in FIELDS + (("gamma",) if (t + 1) % 3 == 0 else ()):
             assert rel_err(getattr(state.post, name), refs[t][name]) < 2e-3, (t, name)
-    plain = dense_incremental(
-        cells, vals, WIND, SHAPE, cfg.gamma0, cfg.tau_s, cfg.tau_m, 3, scale="auto", refresh_iterations=k
-    )
+    plain = _oracle(cells, vals, cfg, refresh_iterations=k)
     assert rel_err(plain[-1]["u_mean"], refs[-1]["u_mean"]) > 0.05
 
 
@@ -92,19 +85,7 @@ def test_learnt_relative_noise_matches_dense_oracle_schedule(prior):
     cells, vals = _walk(7, 12)
     vals = vals * np.exp(0.4 * np.random.default_rng(1).normal(size=12))  # a gain error
     cfg = _config(prior, learn=True)
-    refs = dense_incremental(
-        cells,
-        vals,
-        WIND,
-        SHAPE,
-        cfg.gamma0,
-        cfg.tau_s,
-        cfg.tau_m,
-        3,
-        scale="auto",
-        relative_noise=prior,
-        learn_relative_noise=True,
-    )
+    refs = _oracle(cells, vals, cfg, relative_noise=prior, learn_relative_noise=True)
     assert refs[-1]["relative_noise"] > 0.05  # the fit is in play
     state = inverse.init(jnp.asarray(WIND), SHAPE, config=cfg)
     for t in range(12):
@@ -123,17 +104,15 @@ def test_learnt_relative_noise_recovers_a_gain_error():
     cells = rng.integers(0, 8, (300, 2))
     clean = f[cells[:, 0], cells[:, 1]]
     cfg = inverse.SBLConfig(learn_relative_noise=True)
+    walk = jax.jit(lambda st, c, v: jax.lax.scan(lambda s, x: (inverse.update_unchecked(s, *x), None), st, (c, v))[0])
     for sigma, lo, hi in [(0.0, 0.0, 0.01), (0.3, 0.23, 0.39)]:
         vals = clean * np.exp(sigma * rng.normal(size=300) - sigma**2 / 2)
-        state = inverse.init(wind, shape, config=cfg)
-        for c, v in zip(cells, vals, strict=True):
-            state = inverse.update(state, jnp.asarray(c), v)
+        state = walk(inverse.init(wind, shape, config=cfg), jnp.asarray(cells), jnp.asarray(vals, jnp.float32))
         assert lo <= float(state.rel_noise) <= hi, sigma
         # The one-shot route learns it by the same pass over the log (in the log's unit, its largest value),
         # then weighs the readings with it.
         fixed = inverse.init(wind, shape, config=cfg, scale=float(np.abs(vals).max()))
-        for c, v in zip(cells, vals, strict=True):
-            fixed = inverse.update(fixed, jnp.asarray(c), v)
+        fixed = walk(fixed, jnp.asarray(cells), jnp.asarray(vals, jnp.float32))
         post = inverse.estimate(cells, vals, wind, shape, config=cfg)
         told = inverse.estimate(
             cells, vals, wind, shape, config=inverse.SBLConfig(relative_noise=float(fixed.rel_noise))
@@ -145,7 +124,7 @@ def test_learnt_relative_noise_recovers_a_gain_error():
             assert rel_err(plain.u_mean, post.u_mean) > 1e-2
 
 
-def test_incremental_eager_equals_jitted_and_vmap_equals_a_loop():
+def test_incremental_vmap_equals_a_loop():
     cfg = _config(0.4)
     winds, cells, vals, valid = random_batch(np.random.default_rng(3), 3, 7, SHAPE)
     vals = 10.0 * vals
@@ -158,13 +137,21 @@ def test_incremental_eager_equals_jitted_and_vmap_equals_a_loop():
             one = inverse.update(one, jnp.asarray(cells[i, t]), vals[i, t], bool(valid[i, t]))
         for name in FIELDS:
             np.testing.assert_allclose(getattr(one.post, name), getattr(batch.post, name)[i], rtol=1e-4, atol=1e-6)
+
+
+@pytest.mark.slow  # eager where_apply: ~11 s for four updates on a 3 x 4 grid
+def test_incremental_eager_equals_jitted():
+    cfg = _config(0.4, learn=True)  # the innovations' fit too
+    winds, cells, vals, _ = random_batch(np.random.default_rng(3), 1, 4, SHAPE)
+    vals = 10.0 * vals
+    small = (3, 4)  # four updates, a refresh and a refactorisation among them
     with jax.disable_jit():
-        eager = inverse.init(jnp.asarray(winds[0]), SHAPE, config=cfg)
+        eager = inverse.init(jnp.asarray(winds[0]), small, config=cfg)
         for t in range(4):
-            eager = inverse.update(eager, jnp.asarray(cells[0, t]), vals[0, t])
-    jitted = inverse.init(jnp.asarray(winds[0]), SHAPE, config=cfg)
+            eager = inverse.update(eager, jnp.asarray(cells[0, t] % small), vals[0, t])
+    jitted = inverse.init(jnp.asarray(winds[0]), small, config=cfg)
     for t in range(4):
-        jitted = inverse.update(jitted, jnp.asarray(cells[0, t]), vals[0, t])
+        jitted = inverse.update(jitted, jnp.asarray(cells[0, t] % small), vals[0, t])
     for name in FIELDS:
         np.testing.assert_allclose(getattr(eager.post, name), getattr(jitted.post, name), rtol=1e-4, atol=1e-6)
 

@@ -20,7 +20,7 @@ from gsljax.inverse.banded import (
     sbl_iteration,
 )
 from gsljax.inverse.checks import check_measurement_scale, check_model, check_prior
-from gsljax.inverse.incremental import empty_unchecked, update_unchecked
+from gsljax.inverse.incremental import empty_unchecked, recompute_unchecked, record_unchecked
 from gsljax.inverse.sensor import learnt_relative_noise, relative_precision, relative_variance
 from gsljax.physics.forward import stencil
 
@@ -70,12 +70,14 @@ def _estimate(cells, values, mask, wind, gamma, scale, shape, boundary, config):
 def learnt_sigma(coef, cells, values, mask, gamma, config):
     """``(...)`` the relative noise ``σr`` the incremental model learns from a log's innovations
     (:mod:`gsljax.inverse.incremental`, ``learn_relative_noise``; docs/model.md §5k), the readings taken in
-    their order, ``values`` already in the model's unit: ``T`` incremental updates."""
+    their order, ``values`` already in the model's unit: ``T`` posteriors, one per reading."""
     state = empty_unchecked(coef, gamma, config, scale=jnp.ones(values.shape[:-1], values.dtype))
 
     def step(st, xs):
+        # Each posterior by a full factorisation: the rank-one route's result (exact either way) from a
+        # program of one branch, which compiles in about half the time (docs/model.md §5k).
         cell, value, valid = xs
-        return update_unchecked(st, cell, value, valid), None
+        return recompute_unchecked(record_unchecked(st, cell, value, valid), full=True), None
 
     xs = (jnp.moveaxis(cells, -2, 0), jnp.moveaxis(values, -1, 0), jnp.moveaxis(mask, -1, 0))
     state, _ = jax.lax.scan(step, state, xs)
