@@ -55,7 +55,7 @@ def main():
         b / t,
         "estimates/s",
         f"{t_l / b * 1e6:.0f} us/scenario against {t / b * 1e6:.0f} with a constant noise "
-        f"({t_l / t:.2f}x: one incremental pass of {t_len} updates first); compile {comp_l:.1f}s",
+        f"({t_l / t:.2f}x: a pass over the {t_len} readings first); compile {comp_l:.1f}s",
     )
 
     cn, vn, wn = np.asarray(cells), np.asarray(values), np.asarray(scen.wind)
