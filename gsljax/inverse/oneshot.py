@@ -43,9 +43,9 @@ def _estimate(cells, values, mask, wind, gamma, scale, shape, boundary, config):
     counts = jnp.sum(onehot, axis=-2).reshape(onehot.shape[:-2] + shape)
     sums = jnp.einsum("...tc,...t->...c", onehot, values).reshape(counts.shape)
     tau = jnp.full(values.shape[:-1], config.tau_m, values.dtype)
-    sigma = config.relative_noise
+    sigma = jnp.full(values.shape[:-1], config.relative_noise, values.dtype)
     if config.learn_relative_noise:  # §5k: σr from the innovations, the log read once in its order
-        sigma = learnt_sigma(coef, cells, values, mask, gamma, config)[..., None, None]
+        sigma = _learnt_sigma(coef, cells, values, mask, gamma, config)
     if config.learn_tau_m:
         sumsq = jnp.einsum("...tc,...t->...c", onehot, values**2).reshape(counts.shape)
 
@@ -53,7 +53,7 @@ def _estimate(cells, values, mask, wind, gamma, scale, shape, boundary, config):
         post, tau = carry
         tau_m = tau if config.learn_tau_m else config.tau_m
         if config.relative_noise or config.learn_relative_noise:  # §5k: each cell's precision, the last f̂'s
-            tau_m = relative_precision(tau_m, relative_variance(post.f_mean, sigma))
+            tau_m = relative_precision(tau_m, relative_variance(post.f_mean, sigma[..., None, None]))
         post = sbl_iteration(coef, counts, sums, post.gamma, config.tau_s, tau_m, config.overrelax)
         if config.learn_tau_m:  # §5h: the precision's EM update beside γ's, from the same posterior
             tau = learnt_tau_m(counts, sums, sumsq, post.f_mean, post.f_var, config.tau_m)
@@ -62,12 +62,11 @@ def _estimate(cells, values, mask, wind, gamma, scale, shape, boundary, config):
     # The posterior rides in the carry: only the last one is kept (not a stack of all K).
     zero = jnp.zeros_like(gamma)
     (post, tau), _ = jax.lax.scan(body, (Posterior(zero, zero, zero, zero, gamma), tau), None, length=config.iterations)
-    sig = jnp.broadcast_to(jnp.asarray(sigma, values.dtype), values.shape[:-1] + (1, 1))[..., 0, 0]
-    post = post.replace(tau_m=tau, relative_noise=sig)
+    post = post.replace(tau_m=tau, relative_noise=sigma)
     return in_units(post, scale)
 
 
-def learnt_sigma(coef, cells, values, mask, gamma, config):
+def _learnt_sigma(coef, cells, values, mask, gamma, config):
     """``(...)`` the relative noise ``σr`` the incremental model learns from a log's innovations
     (:mod:`gsljax.inverse.incremental`, ``learn_relative_noise``; docs/model.md §5k), the readings taken in
     their order, ``values`` already in the model's unit: ``T`` posteriors, one per reading."""
