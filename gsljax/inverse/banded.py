@@ -137,8 +137,9 @@ class SBLConfig:
             )
         if (self.relative_noise or self.learn_relative_noise) and self.learn_tau_m:
             raise ValueError(
-                "SBLConfig: learn_tau_m learns a constant noise and relative_noise states one that grows with the "
-                "concentration; set one of them (docs/model.md §5h, §5k)"
+                "SBLConfig: learn_tau_m learns a constant noise and relative_noise / learn_relative_noise (on by "
+                "default) one that grows with the concentration; set one of them (learn_tau_m with "
+                "learn_relative_noise=false, relative_noise=0; docs/model.md §5h, §5k)"
             )
 
 
