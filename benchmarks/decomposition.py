@@ -93,7 +93,12 @@ def one_shot(cells, values, wind, shape, config, t, iterations, tau_m=None, rela
     noise or the told relative noise ``relative`` (§5k)."""
     extra = {} if tau_m is None else {"tau_m": tau_m}
     sbl = dataclasses.replace(
-        config.inverse, iterations=iterations, relative_noise=relative, learn_relative_noise=False, **extra
+        config.inverse,
+        iterations=iterations,
+        relative_noise=relative,
+        learn_relative_noise=False,
+        learn_shot_noise=False,
+        **extra,
     )
     mask = np.arange(cells.shape[1]) <= t
     with jax.enable_x64(True):

@@ -25,3 +25,5 @@ inverse:
   significance: 0.15 # source map: rates kept where > 0.15 posterior sds (§5j; the paper: 0)
   relative_noise: 0.0  # a reading's noise std as a share of its concentration (§5k): the prior when learnt
   learn_relative_noise: true  # learnt from the readings' innovations (§5k; the paper: a constant noise)
+  shot_noise: 0.0  # a reading's noise variance per unit of its concentration (§5k): the prior when learnt
+  learn_shot_noise: true  # learnt with relative_noise from the innovations (§5k; the paper: none)

@@ -10,3 +10,4 @@ env:
     overrelax: 1.0
     significance: 0.0
     learn_relative_noise: false
+    learn_shot_noise: false

@@ -88,6 +88,7 @@ def dense_sbl(
     learn_tau_m=False,
     overrelax=SBLConfig.overrelax,
     relative_noise=0.0,
+    shot_noise=0.0,
     **kw,
 ):
     """``iterations`` SBL iterations with the dense oracle; returns the last posterior dict (with
@@ -96,14 +97,15 @@ def dense_sbl(
     ``scale``: the unit the hyperparameters are in (``"auto"``: :func:`data_scale`). A model normalised
     by ``s`` is the model in the measurements' units with ``τs/s²``, ``τm/s²`` and ``γ0·s²``.
     ``learn_tau_m``: with each γ update, τm's EM update (:func:`dense_tau`), in ``[10, τm]`` normalised;
-    ``overrelax``: the γ update's ω (:func:`dense_gamma`); ``relative_noise`` σr: each iteration's readings at
-    cell c have variance ``1/τm + (σr f̂_c)²`` with the previous iteration's ``f̂`` (0 before the first)."""
+    ``overrelax``: the γ update's ω (:func:`dense_gamma`); ``relative_noise`` σr, ``shot_noise`` q (in the
+    measurements' unit): each iteration's readings at cell c have variance ``1/τm + q |f̂_c| + (σr f̂_c)²`` with the
+    previous iteration's ``f̂`` (0 before the first)."""
     s = data_scale(values, kw.get("mask")) if scale == "auto" else float(scale)
     g = np.broadcast_to(np.asarray(gamma0, np.float64), shape) * s**2
     tau = tau_m / s**2
     f_prev = np.zeros(shape)
     for _ in range(iterations):
-        taus = 1.0 / (1.0 / tau + (relative_noise * f_prev) ** 2)
+        taus = 1.0 / (1.0 / tau + shot_noise * np.abs(f_prev) + (relative_noise * f_prev) ** 2)
         post = dense_posterior(cells, values, wind, shape, g, tau_s / s**2, taus, **kw)
         f_prev = post["f_mean"]
         g = post["gamma"] = dense_gamma(g, post, overrelax, cap=1e3 * s**2)
@@ -136,6 +138,8 @@ def dense_incremental(
     overrelax=SBLConfig.overrelax,
     relative_noise=0.0,
     learn_relative_noise=False,
+    shot_noise=0.0,
+    learn_shot_noise=False,
 ):
     """The environment's inverse-model schedule with the dense oracle: after each measurement the
     Gaussian posterior for the current γ, then γ <- E[u²] on every ``prior_every``-th measurement.
@@ -147,27 +151,37 @@ def dense_incremental(
     it: the posterior after measurement t is that of ``τs/s_t²``, ``τm/s_t²``, ``γ'·s_t²``.
     ``learn_tau_m``: τm too is refreshed with γ (:func:`dense_tau`), held normalised like γ; each
     posterior dict then has ``tau_m`` (after the update, in the measurements' units).
-    ``relative_noise`` σr: a cell's readings have variance ``s²/τm + (σr f̂_c)²`` (in the measurements' units)
-    with ``f̂`` the posterior of the last refresh (0 before the first), §5k. ``learn_relative_noise``: σr refitted
-    at each refresh to the innovations so far — each reading against the previous step's posterior at its cell,
-    in the model's unit: ``x = f̂²``, ``y = (o − f̂)² − h − 1/τm``, weights ``1/(h + 1/τm + σr² x)²``, ``σr² = (Σ w x y
-    + σ0²) / (Σ w x² + 1)`` in ``[0, 100]`` (``σ0 = relative_noise``)."""
+    ``relative_noise`` σr, ``shot_noise`` q (in the measurements' unit): a cell's readings have variance
+    ``s²/τm + q |f̂_c| + (σr f̂_c)²`` (in the measurements' units) with ``f̂`` the posterior of the last refresh
+    (0 before the first), §5k. ``learn_relative_noise`` / ``learn_shot_noise``: σr² / q refitted at each refresh
+    to the innovations so far — each reading against the previous step's posterior at its cell, in the model's
+    unit at its time: ``x1 = |f̂|``, ``x2 = f̂²``, ``y = (o − f̂)² − h − 1/τm``, weights ``1/(h + 1/τm + q x1 + σr²
+    x2)²`` (q, σr the current estimates) — the normal equations of ``y ≈ q x1 + σr² x2`` over the learnt ones
+    (the told ones' terms moved to the left), each with one prior reading ``(x = 1, y = told value, w = 1)``,
+    solved in closed form; a negative coefficient of the joint fit: the better single fit. Sums with ``x1``
+    carried to a new unit exactly as the terms of a reading of that unit would be (``x1`` ∝ the unit, ``y``
+    and ``1/w`` ∝ its square). q, σr² in ``[0, 100]`` normalised."""
     g = np.full(shape, float(gamma0))  # in units of the scale²
     tau = float(tau_m)  # normalised
-    rel = np.zeros(shape)  # (σr f̂)² in the measurements' units
-    sigma, sxy, sxx = float(relative_noise), 0.0, 0.0
+    rel = np.zeros(shape)  # q |f̂| + (σr f̂)² in the measurements' units
+    q_meas, sigma = float(shot_noise), float(relative_noise)  # q in the measurements' unit
+    sums = np.zeros(5)  # Σ w (x1 y, x2 y, x1², x1 x2, x2²), in the unit of the step
     posts = []
     s_prev = None
     for t in range(len(cells)):
         s = data_scale(values[: t + 1]) if scale == "auto" else float(scale)
         c, v = cells[: t + 1], values[: t + 1]
-        if learn_relative_noise and posts:
+        if s_prev is not None and s != s_prev:
+            r = s / s_prev  # x1 is r times smaller in the new unit, y and the variance r² times
+            sums = sums * np.array([r, 1.0, r * r, r, 1.0])
+        if (learn_relative_noise or learn_shot_noise) and posts:
             x_, y_ = cells[t]
             f_c = posts[-1]["f_mean"][x_, y_] / s  # the previous posterior's mean, in the new unit
             h_c = posts[-1]["f_var"][x_, y_] / s_prev**2  # its variance, normalised (held as it is)
-            var = h_c + 1.0 / tau + sigma**2 * f_c**2
-            sxy += f_c**2 * ((values[t] / s - f_c) ** 2 - h_c - 1.0 / tau) / var**2
-            sxx += f_c**4 / var**2
+            x1, x2 = abs(f_c), f_c**2
+            var = h_c + 1.0 / tau + q_meas / s * x1 + sigma**2 * x2
+            y = (values[t] / s - f_c) ** 2 - h_c - 1.0 / tau
+            sums = sums + np.array([x1 * y, x2 * y, x1 * x1, x1 * x2, x2 * x2]) / var**2
         s_prev = s
 
         def solve(g, rel, tau, c=c, v=v, s=s):
@@ -181,15 +195,34 @@ def dense_incremental(
                     post = solve(g, rel, tau)
                 post["gamma"] = dense_gamma(g * s**2, post, overrelax, cap=1e3 * s**2)
                 g = post["gamma"] / s**2
-                if learn_relative_noise:
-                    sigma = float(np.sqrt(np.clip((sxy + relative_noise**2) / (sxx + 1.0), 0.0, 100.0)))
-                rel = (sigma * post["f_mean"]) ** 2
+                if learn_relative_noise or learn_shot_noise:
+                    q, s2 = _noise_fit(sums, shot_noise / s, relative_noise**2, learn_shot_noise, learn_relative_noise)
+                    q_meas, sigma = q * s, float(np.sqrt(s2))
+                rel = q_meas * np.abs(post["f_mean"]) + (sigma * post["f_mean"]) ** 2
                 if learn_tau_m:
                     tau = float(np.clip(dense_tau(c, v, post) * s**2, 10.0, tau_m))
         post["tau_m"] = tau / s**2
         post["relative_noise"] = sigma
+        post["shot_noise"] = q_meas
         posts.append(post)
     return posts
+
+
+def _noise_fit(sums, q0, s0, learn_q, learn_s):
+    """(q, σr²) of :func:`dense_incremental`'s fit, by the normal equations with the prior readings in them."""
+    m1y, m2y, m11, m12, m22 = sums
+    if learn_q and learn_s:
+        a = np.array([[m11 + 1.0, m12], [m12, m22 + 1.0]])
+        r = np.array([m1y + q0, m2y + s0])
+        q, s2 = np.linalg.solve(a, r)
+        if q < 0 or s2 < 0:  # the better single-term fit: the larger drop r²/a of the weighted squares
+            q1, s1 = max(r[0] / a[0, 0], 0.0), max(r[1] / a[1, 1], 0.0)
+            q, s2 = (q1, 0.0) if q1 * r[0] >= s1 * r[1] else (0.0, s1)
+    elif learn_q:
+        q, s2 = (m1y - s0 * m12 + q0) / (m11 + 1.0), s0
+    else:
+        q, s2 = q0, (m2y - q0 * m12 + s0) / (m22 + 1.0)
+    return float(np.clip(q, 0.0, 100.0)), float(np.clip(s2, 0.0, 100.0))
 
 
 # A 3 x 3 grid the snake covers in a few moves (termination by coverage; the eager environment check).

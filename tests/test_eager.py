@@ -58,7 +58,14 @@ def test_inverse_without_jit_tiny_grid(learn):
     cells, vals = _log(rng, shape, 4)
     wind = np.array([0.3, -0.4])
     cfg = inverse.SBLConfig(
-        learn_relative_noise=False, tau_s=10.0, tau_m=100.0, gamma0=1.0, iterations=2, prior_every=2, learn_tau_m=learn
+        learn_relative_noise=False,
+        learn_shot_noise=False,
+        tau_s=10.0,
+        tau_m=100.0,
+        gamma0=1.0,
+        iterations=2,
+        prior_every=2,
+        learn_tau_m=learn,
     )
     eager = []
     with jax.disable_jit():

@@ -32,7 +32,13 @@ def test_one_shot_learnt_precision_matches_the_dense_em():
     cells, vals, _ = _noisy_log(rng, shape, 24, 0.05, wind)
     vals = vals * 30.0  # the data's own unit: the precision is learnt in it
     cfg = inverse.SBLConfig(
-        learn_relative_noise=False, tau_s=20.0, tau_m=1e4, gamma0=1.0, iterations=6, learn_tau_m=True
+        learn_relative_noise=False,
+        learn_shot_noise=False,
+        tau_s=20.0,
+        tau_m=1e4,
+        gamma0=1.0,
+        iterations=6,
+        learn_tau_m=True,
     )
     post = inverse.estimate(jnp.asarray(cells), jnp.asarray(vals), jnp.asarray(wind), shape, config=cfg)
     ref = dense_sbl(cells, vals, wind, shape, 1.0, 20.0, 1e4, 6, scale="auto", learn_tau_m=True)
@@ -67,13 +73,13 @@ def test_the_learnt_noise_level_is_the_sensors():
     f = np.asarray(forward.solve(jnp.asarray(u), jnp.asarray(wind)), np.float64)
     sigma = 0.05 * f.max()
     vals = f[grid[:, 0], grid[:, 1]][None] + sigma * rng.normal(size=(8, len(grid)))
-    cfg = inverse.SBLConfig(learn_relative_noise=False, learn_tau_m=True)
+    cfg = inverse.SBLConfig(learn_relative_noise=False, learn_shot_noise=False, learn_tau_m=True)
     cells = jnp.broadcast_to(jnp.asarray(grid), (8,) + grid.shape)
     post = inverse.estimate(cells, jnp.asarray(vals), jnp.asarray(wind), shape, config=cfg, scale=1.0)
     std = 1.0 / np.sqrt(np.asarray(post.tau_m))
     np.testing.assert_allclose(std, sigma, rtol=0.15)
     np.testing.assert_allclose(std.mean(), sigma, rtol=0.06)
-    constant = inverse.SBLConfig(learn_relative_noise=False)
+    constant = inverse.SBLConfig(learn_relative_noise=False, learn_shot_noise=False)
     fixed = inverse.estimate(cells, jnp.asarray(vals), jnp.asarray(wind), shape, config=constant, scale=1.0)
     err = lambda p: np.abs(np.asarray(p.f_mean) - f).mean()  # noqa: E731
     assert err(post) < 0.8 * err(fixed)
@@ -83,7 +89,13 @@ def test_incremental_learnt_precision_matches_the_dense_schedule_and_vmaps():
     rng = np.random.default_rng(2)
     shape, wind = (5, 4), np.array([-0.4, 0.5])
     cfg = inverse.SBLConfig(
-        learn_relative_noise=False, tau_s=20.0, tau_m=1e4, gamma0=1.0, prior_every=3, learn_tau_m=True
+        learn_relative_noise=False,
+        learn_shot_noise=False,
+        tau_s=20.0,
+        tau_m=1e4,
+        gamma0=1.0,
+        prior_every=3,
+        learn_tau_m=True,
     )
     logs = [_noisy_log(rng, shape, 13, 0.08, wind)[:2] for _ in range(2)]
     refs = [dense_incremental(c, v, wind, shape, 1.0, 20.0, 1e4, 3, scale="auto", learn_tau_m=True) for c, v in logs]
@@ -114,7 +126,10 @@ def test_the_environment_learns_its_sensors_noise():
     base = EnvConfig(scenario.ScenarioConfig(shape=(8, 8), border=1, max_sources=2), t_max=60, observation="compact")
     env = GasSourceEnv(
         dataclasses.replace(
-            base, inverse=dataclasses.replace(base.inverse, learn_tau_m=True, learn_relative_noise=False)
+            base,
+            inverse=dataclasses.replace(
+                base.inverse, learn_tau_m=True, learn_relative_noise=False, learn_shot_noise=False
+            ),
         )
     )
 

@@ -26,6 +26,7 @@ def _walk(seed, steps, shape=SHAPE):
 def _config(k, omega, learn, **kw):
     return inverse.SBLConfig(
         learn_relative_noise=False,
+        learn_shot_noise=False,
         tau_s=30.0,
         tau_m=300.0,
         prior_every=3,
@@ -99,7 +100,13 @@ def test_overrelaxed_one_shot_matches_dense_sbl():
     cells, vals = _walk(6, 15)
     wind = np.array([-0.7, 0.3])
     cfg = inverse.SBLConfig(
-        learn_relative_noise=False, tau_s=20.0, tau_m=200.0, gamma0=1.0, iterations=6, overrelax=1.7
+        learn_relative_noise=False,
+        learn_shot_noise=False,
+        tau_s=20.0,
+        tau_m=200.0,
+        gamma0=1.0,
+        iterations=6,
+        overrelax=1.7,
     )
     post = inverse.estimate(jnp.asarray(cells), jnp.asarray(vals), jnp.asarray(wind), SHAPE, config=cfg)
     ref = dense_sbl(cells, vals, wind, SHAPE, 1.0, 20.0, 200.0, 6, scale="auto", overrelax=1.7)
@@ -135,4 +142,4 @@ def test_overrelaxed_update_by_hand():
 )
 def test_config_refuses_bad_schedules(field, value, match):
     with pytest.raises(ValueError, match=match):
-        inverse.SBLConfig(learn_relative_noise=False, **{field: value})
+        inverse.SBLConfig(learn_relative_noise=False, learn_shot_noise=False, **{field: value})

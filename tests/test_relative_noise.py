@@ -1,6 +1,6 @@
-"""A noise that grows with the concentration (``SBLConfig.relative_noise``, docs/model.md §5k): both routes and
-the planners' downdates against the dense float64 oracle with the same per-cell precisions (tests/helpers.py),
-jitted, eager and vmapped."""
+"""A noise that grows with the concentration (``SBLConfig.shot_noise``, ``relative_noise``, docs/model.md §5k):
+both routes and the planners' downdates against the dense float64 oracle with the same per-cell precisions and
+the same innovation fit (tests/helpers.py), jitted, eager and vmapped; the learnt terms recover a sensor's."""
 
 import jax
 import jax.numpy as jnp
@@ -27,9 +27,16 @@ def _walk(seed, steps, shape=SHAPE):
     return cells, 30.0 * rng.uniform(0, 1, steps) ** 2
 
 
-def _config(sigma, learn=False, **kw):
+def _config(sigma, learn=False, shot=0.0, learn_shot=False, **kw):
     return inverse.SBLConfig(
-        tau_s=30.0, tau_m=300.0, prior_every=3, relative_noise=sigma, learn_relative_noise=learn, **kw
+        tau_s=30.0,
+        tau_m=300.0,
+        prior_every=3,
+        relative_noise=sigma,
+        learn_relative_noise=learn,
+        shot_noise=shot,
+        learn_shot_noise=learn_shot,
+        **kw,
     )
 
 
@@ -42,20 +49,63 @@ def _oracle(cells, vals, cfg, **kw):
 
 def test_relative_precision_is_the_inverse_of_the_summed_variances():
     tau, f = 300.0, np.array([0.0, 0.1, 1.0, -2.0])
-    got = np.asarray(sensor.relative_precision(tau, sensor.relative_variance(jnp.asarray(f), 0.4)))
-    np.testing.assert_allclose(got, 1.0 / (1.0 / tau + (0.4 * f) ** 2), rtol=1e-6)
+    got = np.asarray(sensor.relative_precision(tau, sensor.concentration_variance(jnp.asarray(f), 0.2, 0.4)))
+    np.testing.assert_allclose(got, 1.0 / (1.0 / tau + 0.2 * np.abs(f) + (0.4 * f) ** 2), rtol=1e-6)
     assert got[0] == pytest.approx(tau) and (got <= tau).all() and (got > 0).all()
 
 
-@pytest.mark.parametrize("masked", [False, True])
-def test_one_shot_matches_dense_oracle(masked):
+def test_noise_fit_is_the_nonnegative_least_squares_solution():
+    # Readings whose excess variance is exactly q |f| + σr² f², weight 1 each, against a brute-force minimum of
+    # the weighted squares plus the prior readings' (x = 1, y = 0, w = 1 per learnt term) over a (q, σr²) grid.
+    f = np.linspace(0.2, 3.0, 40)
+    x1, x2 = f, f * f
+    q, s2 = np.meshgrid(np.linspace(0, 1, 501), np.linspace(0, 0.4, 401), indexing="ij")
+
+    def fit(y, *told_learn, n=1):
+        # n copies of each reading: y summed n times (the caller's), the squares of x n times.
+        sums = [np.sum(x1 * y), np.sum(x2 * y), n * np.sum(x1 * x1), n * np.sum(x1 * x2), n * np.sum(x2 * x2)]
+        got = np.asarray(sensor.learnt_noise(jnp.asarray(sums), *told_learn, 10.0), np.float64)
+        return got[0], got[1] ** 2
+
+    def brute(y):
+        loss = ((y - q[..., None] * x1 - s2[..., None] * x2) ** 2).sum(-1) + q**2 + s2**2
+        i = np.unravel_index(loss.argmin(), loss.shape)
+        return q[i], s2[i]
+
+    for y in (0.5 * x1 + 0.09 * x2, -0.3 * x1 + 0.2 * x2, 0.4 * x1 - 0.05 * x2):
+        np.testing.assert_allclose(fit(y, 0.0, 0.0, True, True), brute(y), atol=5e-3)  # the grid's valley
+    # Inside the feasible set the minimum is the normal equations' solution, to round-off.
+    y = 0.5 * x1 + 0.09 * x2
+    a = np.array([[x1 @ x1 + 1.0, x1 @ x2], [x1 @ x2, x2 @ x2 + 1.0]])
+    np.testing.assert_allclose(fit(y, 0.0, 0.0, True, True), np.linalg.solve(a, [x1 @ y, x2 @ y]), rtol=1e-4)
+    assert fit(-0.3 * x1 + 0.2 * x2, 0.0, 0.0, True, True)[0] == 0.0  # on the boundary
+    # Many readings outweigh the prior: the coefficients themselves.
+    np.testing.assert_allclose(fit(100 * (0.5 * x1 + 0.09 * x2), 0.0, 0.0, True, True, n=100), [0.5, 0.09], rtol=0.02)
+    # One coefficient told: the other alone, the told one's term taken out of y.
+    got = fit(0.5 * x1 + 0.09 * x2, 0.5, 0.0, False, True)
+    assert got[0] == pytest.approx(0.5) and got[1] == pytest.approx(0.09, rel=1e-2)
+
+
+@pytest.mark.parametrize(("masked", "shot"), [(False, 0.0), (True, 0.0), (False, 2.0)])
+def test_one_shot_matches_dense_oracle(masked, shot):
     # Every iteration's readings weighed by the previous iteration's f̂, in the data's own unit.
     cells, vals = _walk(1, 14)
     mask = np.arange(14) % 5 != 2 if masked else None
-    cfg = _config(0.3, iterations=6)
+    cfg = _config(0.3, shot=shot, iterations=6)
     post = inverse.estimate(cells, vals, jnp.asarray(WIND), SHAPE, config=cfg, mask=None if mask is None else mask)
     ref = dense_sbl(
-        cells, vals, WIND, SHAPE, cfg.gamma0, cfg.tau_s, cfg.tau_m, 6, scale="auto", relative_noise=0.3, mask=mask
+        cells,
+        vals,
+        WIND,
+        SHAPE,
+        cfg.gamma0,
+        cfg.tau_s,
+        cfg.tau_m,
+        6,
+        scale="auto",
+        relative_noise=0.3,
+        shot_noise=shot,
+        mask=mask,
     )
     for name in FIELDS + ("gamma",):
         assert rel_err(getattr(post, name), ref[name]) < 2e-3, name
@@ -64,12 +114,12 @@ def test_one_shot_matches_dense_oracle(masked):
     assert rel_err(plain["u_mean"], ref["u_mean"]) > 0.05
 
 
-@pytest.mark.parametrize("k", [1, 2])
-def test_incremental_matches_dense_oracle_schedule(k):
+@pytest.mark.parametrize(("k", "shot"), [(1, 0.0), (2, 0.0), (1, 3.0)])
+def test_incremental_matches_dense_oracle_schedule(k, shot):
     # Each step's posterior with the per-cell precisions of the last refresh, in a unit that grows along the walk.
     cells, vals = _walk(4, 10)
-    cfg = _config(0.5, refresh_iterations=k)
-    refs = _oracle(cells, vals, cfg, refresh_iterations=k, relative_noise=0.5)
+    cfg = _config(0.5, shot=shot, refresh_iterations=k)
+    refs = _oracle(cells, vals, cfg, refresh_iterations=k, relative_noise=0.5, shot_noise=shot)
     state = inverse.init(jnp.asarray(WIND), SHAPE, config=cfg)
     for t in range(10):
         state = inverse.update(state, jnp.asarray(cells[t]), vals[t])
@@ -79,48 +129,70 @@ def test_incremental_matches_dense_oracle_schedule(k):
     assert rel_err(plain[-1]["u_mean"], refs[-1]["u_mean"]) > 0.05
 
 
-@pytest.mark.parametrize("prior", [0.0, 0.3])
-def test_learnt_relative_noise_matches_dense_oracle_schedule(prior):
-    # σr refitted at each refresh to the innovations, every step's posterior with it, the unit growing.
+@pytest.mark.parametrize(
+    ("prior", "shot", "learn", "learn_shot"),
+    [(0.0, 0.0, True, True), (0.3, 0.0, True, False), (0.0, 1.0, False, True), (0.2, 0.5, True, True)],
+)
+def test_learnt_noise_matches_dense_oracle_schedule(prior, shot, learn, learn_shot):
+    # (q, σr) refitted at each refresh to the innovations, every step's posterior with them, the unit growing.
     cells, vals = _walk(7, 12)
     vals = vals * np.exp(0.4 * np.random.default_rng(1).normal(size=12))  # a gain error
-    cfg = _config(prior, learn=True)
-    refs = _oracle(cells, vals, cfg, relative_noise=prior, learn_relative_noise=True)
-    assert refs[-1]["relative_noise"] > 0.05  # the fit is in play
+    cfg = _config(prior, learn=learn, shot=shot, learn_shot=learn_shot)
+    kw = dict(relative_noise=prior, learn_relative_noise=learn, shot_noise=shot, learn_shot_noise=learn_shot)
+    refs = _oracle(cells, vals, cfg, **kw)
+    # The fit is in play: a learnt term moved off its prior.
+    moved = [abs(refs[-1]["relative_noise"] - prior) if learn else 0.0, abs(refs[-1]["shot_noise"] - shot) * learn_shot]
+    assert max(moved) > 0.05
     state = inverse.init(jnp.asarray(WIND), SHAPE, config=cfg)
     for t in range(12):
         state = inverse.update(state, jnp.asarray(cells[t]), vals[t])
         for name in FIELDS:
             assert rel_err(getattr(state.post, name), refs[t][name]) < 3e-3, (t, name)
-        assert float(state.rel_noise) == pytest.approx(refs[t]["relative_noise"], rel=3e-3, abs=1e-4), t
+        assert float(state.post.relative_noise) == pytest.approx(refs[t]["relative_noise"], rel=3e-3, abs=1e-4), t
+        assert float(state.post.shot_noise) == pytest.approx(refs[t]["shot_noise"], rel=3e-3, abs=1e-4), t
 
 
-def test_learnt_relative_noise_recovers_a_gain_error():
-    # A log-normal gain error of σ 0.3 (a relative std √(e^0.09 − 1) = 0.31) on 300 readings of a known plume:
-    # learnt within 25 %; without one, 0 (no reading departs from the model).
+def test_learnt_noise_recovers_a_gain_error_and_a_shot_noise():
+    # 300 readings of a known plume (its peak f_max). A log-normal gain error of σ 0.3 (a relative std
+    # √(e^0.09 − 1) = 0.31): σr learnt within 25 %, no shot term; a shot noise of variance q c, q = 0.05 f_max:
+    # q learnt within 25 %, no relative term; an exact sensor: both 0 (no reading departs from the model).
     shape, wind = (8, 8), jnp.array([0.5, 0.2])
     f = np.asarray(forward.solve(jnp.zeros(shape).at[3, 4].set(1.0), wind))
     rng = np.random.default_rng(0)
     cells = rng.integers(0, 8, (300, 2))
     clean = f[cells[:, 0], cells[:, 1]]
-    cfg = inverse.SBLConfig(learn_relative_noise=True)
+    q = 0.05 * f.max()
+    cfg = inverse.SBLConfig()  # the default: both learnt
     walk = jax.jit(lambda st, c, v: jax.lax.scan(lambda s, x: (inverse.update_unchecked(s, *x), None), st, (c, v))[0])
-    for sigma, lo, hi in [(0.0, 0.0, 0.01), (0.3, 0.23, 0.39)]:
-        vals = clean * np.exp(sigma * rng.normal(size=300) - sigma**2 / 2)
+    sensors = [
+        ("exact", clean, (0.0, 0.0), (0.0, 0.01)),
+        ("gain", clean * np.exp(0.3 * rng.normal(size=300) - 0.045), (0.0, 0.01 * q), (0.23, 0.39)),
+        ("shot", clean + np.sqrt(q * clean) * rng.normal(size=300), (0.75 * q, 1.25 * q), (0.0, 0.01)),
+    ]
+    for name, vals, (q_lo, q_hi), (s_lo, s_hi) in sensors:
         state = walk(inverse.init(wind, shape, config=cfg), jnp.asarray(cells), jnp.asarray(vals, jnp.float32))
-        assert lo <= float(state.rel_noise) <= hi, sigma
-        # The one-shot route learns it by the same pass over the log (in the log's unit, its largest value),
-        # then weighs the readings with it.
+        assert q_lo <= float(state.post.shot_noise) <= q_hi, name
+        assert s_lo <= float(state.post.relative_noise) <= s_hi, name
+        # The one-shot route learns them by the same pass over the log (in the log's unit, its largest value),
+        # then weighs the readings with them.
         fixed = inverse.init(wind, shape, config=cfg, scale=float(np.abs(vals).max()))
-        fixed = walk(fixed, jnp.asarray(cells), jnp.asarray(vals, jnp.float32))
+        fixed = walk(fixed, jnp.asarray(cells), jnp.asarray(vals, jnp.float32)).post
         post = inverse.estimate(cells, vals, wind, shape, config=cfg)
-        told = inverse.estimate(
-            cells, vals, wind, shape, config=inverse.SBLConfig(relative_noise=float(fixed.rel_noise))
+        # The same pass, by full factorisations: float32 round-off apart (which moves a learnt q by ~0.5 %).
+        assert float(post.relative_noise) == pytest.approx(float(fixed.relative_noise), rel=1e-2, abs=1e-6)
+        assert float(post.shot_noise) == pytest.approx(float(fixed.shot_noise), rel=1e-2, abs=1e-9)
+        told = inverse.SBLConfig(
+            relative_noise=float(post.relative_noise),
+            shot_noise=float(post.shot_noise),
+            learn_relative_noise=False,
+            learn_shot_noise=False,
         )
-        for name in FIELDS:
-            assert rel_err(getattr(post, name), getattr(told, name)) < 1e-4, (sigma, name)
-        if sigma:
-            plain = inverse.estimate(cells, vals, wind, shape, config=inverse.SBLConfig(learn_relative_noise=False))
+        want = inverse.estimate(cells, vals, wind, shape, config=told)
+        for k in FIELDS:
+            assert rel_err(getattr(post, k), getattr(want, k)) < 1e-4, (name, k)
+        if name != "exact":
+            constant = inverse.SBLConfig(learn_relative_noise=False, learn_shot_noise=False)
+            plain = inverse.estimate(cells, vals, wind, shape, config=constant)
             assert rel_err(plain.u_mean, post.u_mean) > 1e-2
 
 
@@ -202,7 +274,11 @@ def test_dense_posterior_takes_per_cell_precisions():
     [
         (dict(relative_noise=-0.1), "relative_noise: must be in"),
         (dict(relative_noise=11.0), "relative_noise: must be in"),
-        (dict(relative_noise=0.2, learn_tau_m=True, learn_relative_noise=False), "set one of them"),
+        (dict(relative_noise=0.2, learn_tau_m=True, learn_relative_noise=False, learn_shot_noise=False), "set one"),
+        (dict(shot_noise=0.2, learn_tau_m=True, learn_relative_noise=False, learn_shot_noise=False), "set one"),
+        (dict(learn_tau_m=True, learn_relative_noise=False), "set one of them"),
+        (dict(shot_noise=-0.1), "shot_noise: must be finite and >= 0"),
+        (dict(shot_noise=float("nan")), "shot_noise: must be finite"),
         (dict(learn_tau_m=True), "set one of them"),
         (dict(relative_noise="x"), "relative_noise"),
     ],

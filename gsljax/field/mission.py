@@ -360,4 +360,16 @@ class Mission:
         noise_sd = 1.0 / math.sqrt(float(post.tau_m))
         u_map = self.source_map()
         sources = self.area.candidates(u_map, u_var, min_relative)
-        return Estimate(f_mean, f_var, u_mean, u_var, xs, ys, sources, noise_sd, u_map, float(post.relative_noise))
+        return Estimate(
+            f_mean,
+            f_var,
+            u_mean,
+            u_var,
+            xs,
+            ys,
+            sources,
+            noise_sd,
+            u_map,
+            float(post.relative_noise),
+            float(post.shot_noise),
+        )

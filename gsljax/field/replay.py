@@ -13,7 +13,8 @@ own unit, §5f) and writes
   largest) with position, cell, rate and its standard deviation, what was read and skipped, and
   ``noise_sd``, the sensor noise std the model assumed (``--set inverse.learn_tau_m=true``: learnt from the
   readings, docs/model.md §5h), ``relative_noise``, the share of the concentration the model took as noise besides
-  (learnt from the log by default, §5k) and ``sensor_lag_s``, the sensor time constant undone (``--sensor-lag``, §5i);
+  and ``shot_noise``, its noise variance per unit of concentration (both learnt from the log by default, §5k),
+  and ``sensor_lag_s``, the sensor time constant undone (``--sensor-lag``, §5i);
 - ``DIR/map.png``: the concentration estimate with the measured points, its standard deviation, and the
   source map with the candidates.
 
@@ -162,7 +163,19 @@ def estimate(
     noise_sd = 1.0 / math.sqrt(float(post.tau_m))
     u_map = np.asarray(inverse.source_map(u_mean, u_var, config.significance), np.float64)
     sources = area.candidates(u_map, u_var, min_relative)
-    return Estimate(f_mean, f_var, u_mean, u_var, xs, ys, sources, noise_sd, u_map, float(post.relative_noise))
+    return Estimate(
+        f_mean,
+        f_var,
+        u_mean,
+        u_var,
+        xs,
+        ys,
+        sources,
+        noise_sd,
+        u_map,
+        float(post.relative_noise),
+        float(post.shot_noise),
+    )
 
 
 def main(argv=None):
@@ -226,6 +239,7 @@ def main(argv=None):
         "min_relative": args.min_relative,
         "noise_sd": est.noise_sd,
         "relative_noise": est.relative_noise,
+        "shot_noise": est.shot_noise,
         "sources": est.sources,
     }
     (out / "sources.json").write_text(json.dumps(summary, indent=1))
@@ -235,6 +249,8 @@ def main(argv=None):
         + f"; sensor noise sd {'learnt' if sbl_cfg.learn_tau_m else 'assumed'} {est.noise_sd:.3g}"
         + f" plus {est.relative_noise:.0%} of the concentration"
         + (" (learnt)" if sbl_cfg.learn_relative_noise else "")
+        + f", shot noise {est.shot_noise:.3g} per unit"
+        + (" (learnt)" if sbl_cfg.learn_shot_noise else "")
     )
     for s in est.sources[:5]:
         print(f"  source at ({s['x']:.2f}, {s['y']:.2f}) m: rate {s['rate']:.4g} ± {s['rate_sd']:.2g}")

@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+import math
 
 import flax.struct
 import jax
@@ -37,7 +38,8 @@ OVERRELAX_MAX = 2.0
 # (benchmarks/soak.py; 1e5 still left non-finite posteriors there). The largest γ of 128 Greedy or Random
 # episodes in each evaluated world was 345 (the plume world), so it changes nothing there.
 GAMMA_MAX = 1e3
-# The largest relative noise (SBLConfig.relative_noise): a reading's noise std ten times its concentration.
+# The largest relative noise (SBLConfig.relative_noise): a reading's noise std ten times its concentration; its
+# square bounds a learnt shot noise (normalised: the variance added at the unit's concentration).
 RELATIVE_NOISE_MAX = 10.0
 
 # Offsets δ = (dx, dy) with Q[j, j+δ] possibly non-zero and δ "upper" (dx > 0, or dx = 0 and dy >= 0).
@@ -73,6 +75,12 @@ class SBLConfig:
         learn_relative_noise: learn ``σr`` from the readings' innovations (each against the model's prediction
             before it), refreshed with γ; ``relative_noise`` is then its prior, counted as one reading (default
             on; off: the told ``relative_noise``), docs/model.md §5k.
+        shot_noise: a noise variance that grows with the concentration itself, ``q`` (docs/model.md §5k): a
+            cell's readings have variance ``1/τm + q |f̂| + σr² f̂²`` (the arrivals an intermittent plume's
+            filaments make in an averaging window, a counting detector), in the measurements' unit (a variance
+            per unit of concentration); ``>= 0``, 0 (default): none. Not with ``learn_tau_m``.
+        learn_shot_noise: learn ``q`` from the innovations beside ``σr`` (the two fitted together,
+            non-negative), ``shot_noise`` its prior (default on; off: the told ``shot_noise``), §5k.
         significance: the source map reported and scored (:func:`gsljax.inverse.maps.source_map`,
             docs/model.md §5j): a cell's rate kept where it is this many posterior standard deviations above 0
             (default 0.15; 0: the mean's non-negative part, the paper's map).
@@ -93,6 +101,8 @@ class SBLConfig:
     significance: float = 0.15
     relative_noise: float = 0.0
     learn_relative_noise: bool = True
+    shot_noise: float = 0.0
+    learn_shot_noise: bool = True
 
     # The values of the keys a saved config predates: what the model did before each key existed (the paper's
     # schedule and map). Run directories saved before them keep their behaviour (gsljax.rl.agent.saved_config).
@@ -102,6 +112,8 @@ class SBLConfig:
         "significance": 0.0,
         "relative_noise": 0.0,
         "learn_relative_noise": False,
+        "shot_noise": 0.0,
+        "learn_shot_noise": False,
     }
 
     # What float32 solves (measured against float64 on 64 random walks of 100 steps, every other setting at
@@ -135,12 +147,23 @@ class SBLConfig:
                 f"SBLConfig.relative_noise: must be in [0, {RELATIVE_NOISE_MAX:g}] (a reading's noise std as a share "
                 f"of the concentration, docs/model.md §5k), got {self.relative_noise!r}"
             )
-        if (self.relative_noise or self.learn_relative_noise) and self.learn_tau_m:
+        if not (math.isfinite(self.shot_noise) and self.shot_noise >= 0.0):
             raise ValueError(
-                "SBLConfig: learn_tau_m learns a constant noise and relative_noise / learn_relative_noise (on by "
-                "default) one that grows with the concentration; set one of them (learn_tau_m with "
-                "learn_relative_noise=false, relative_noise=0; docs/model.md §5h, §5k)"
+                f"SBLConfig.shot_noise: must be finite and >= 0 (a reading's noise variance per unit of its "
+                f"concentration, in the measurements' unit; docs/model.md §5k), got {self.shot_noise!r}"
             )
+        if self.concentration_noise and self.learn_tau_m:
+            raise ValueError(
+                "SBLConfig: learn_tau_m learns a constant noise and shot_noise / relative_noise / learn_shot_noise / "
+                "learn_relative_noise (the learnt ones on by default) one that grows with the concentration; set "
+                "one of them (learn_tau_m with learn_shot_noise=false, learn_relative_noise=false, shot_noise=0, "
+                "relative_noise=0; docs/model.md §5h, §5k)"
+            )
+
+    @property
+    def concentration_noise(self) -> bool:
+        """The readings' noise grows with the concentration: a shot or relative noise, told or learnt (§5k)."""
+        return bool(self.shot_noise or self.relative_noise or self.learn_shot_noise or self.learn_relative_noise)
 
 
 @flax.struct.dataclass
@@ -158,6 +181,8 @@ class Posterior:
         ``None`` inside the models, where it is held elsewhere.
     relative_noise: ``(...)`` the relative noise ``σr`` the posterior used (told, or learnt with
         ``SBLConfig.learn_relative_noise``; docs/model.md §5k); ``None`` inside the models.
+    shot_noise: ``(...)`` the shot noise ``q`` it used (told, or learnt with ``SBLConfig.learn_shot_noise``),
+        in the measurements' units; ``None`` inside the models.
     """
 
     f_mean: jax.Array
@@ -167,6 +192,7 @@ class Posterior:
     gamma: jax.Array
     tau_m: jax.Array | None = None
     relative_noise: jax.Array | None = None
+    shot_noise: jax.Array | None = None
 
 
 def _diag(vals: jax.Array, k: int) -> jax.Array:
@@ -373,12 +399,14 @@ def sigma_column(p_inv, l, e):
 
 def in_units(post: Posterior, scale) -> Posterior:
     """A posterior of the normalised model (measurements divided by ``scale``) in the measurements' units:
-    means times ``scale``, variances and ``γ`` times ``scale²`` (docs/model.md §5f). ``scale`` ``(...)``."""
+    means and the shot noise times ``scale``, variances and ``γ`` times ``scale²`` (docs/model.md §5f).
+    ``scale`` ``(...)``."""
     s0 = jnp.asarray(scale)
     s = s0[..., None, None]
     tau = None if post.tau_m is None else post.tau_m / s0**2
+    shot = None if post.shot_noise is None else post.shot_noise * s0
     means = (post.f_mean * s, post.f_var * s**2, post.u_mean * s, post.u_var * s**2, post.gamma * s**2)
-    return Posterior(*means, tau, post.relative_noise)
+    return Posterior(*means, tau, post.relative_noise, shot)
 
 
 def scale_range(dtype) -> tuple[float, float]:

@@ -33,7 +33,13 @@ from gsljax.inverse.banded import (
     source_marginals,
 )
 from gsljax.inverse.checks import check_measurement_scale, check_model, check_prior
-from gsljax.inverse.sensor import innovation_moments, learnt_relative_noise, relative_precision, relative_variance
+from gsljax.inverse.sensor import (
+    concentration_variance,
+    innovation_moments,
+    learnt_noise,
+    relative_precision,
+    rescale_moments,
+)
 from gsljax.physics.forward import apply_stencil, stencil
 
 # Most rank-one updates kept before refactorising (bounds the chain's memory when prior_every is large).
@@ -59,10 +65,11 @@ class SBLState:
         counts: ``(..., nx, ny)`` measurements per cell (``N``).
         sums: ``(..., nx, ny)`` sum of measured values per cell (``b``, in the measurements' units).
         sumsq: ``(..., nx, ny)`` sum of their squares (for a learnt ``τm``, §5h).
-        rel_var: ``(..., nx, ny)`` the variance a ``relative_noise`` adds to a cell's readings, normalised
-            (``(σr f̂)²`` of the posterior at the last γ refresh, §5k; zeros without one).
-        rel_noise: ``(...)`` ``σr``: ``relative_noise``, or with ``learn_relative_noise`` its latest estimate.
-        innovations: ``(..., 2)`` the innovations' summed moments for a learnt ``σr``
+        rel_var: ``(..., nx, ny)`` the variance a shot or relative noise adds to a cell's readings, normalised
+            (``q |f̂| + (σr f̂)²`` of the posterior at the last γ refresh, §5k; zeros without one).
+        noise: ``(..., 2)`` ``(q, σr)``, ``q`` normalised: ``shot_noise`` and ``relative_noise``, or those learnt
+            (``learn_shot_noise``, ``learn_relative_noise``) their latest estimates.
+        innovations: ``(..., 5)`` the innovations' summed moments for a learnt ``q`` or ``σr``, normalised
             (:func:`gsljax.inverse.sensor.innovation_moments`).
         tau: ``(...)`` the measurement precision of the next posterior, normalised: ``tau_m``, or with
             ``learn_tau_m`` its latest EM estimate (refreshed with ``γ``).
@@ -80,7 +87,7 @@ class SBLState:
         pending_cell, pending_value, pending: the measurement recorded by :func:`record_unchecked`
             and not yet folded into the posterior.
         tau_s, tau_m, prior_every, learn_tau_m, refresh_iterations, overrelax, relative_noise,
-            learn_relative_noise: static hyperparameters copied
+            learn_relative_noise, shot_noise, learn_shot_noise: static hyperparameters copied
             from the :class:`SBLConfig`.
         auto_scale: static; ``scale`` follows the data (``True``) or is fixed.
     """
@@ -90,7 +97,7 @@ class SBLState:
     sums: jax.Array
     sumsq: jax.Array
     rel_var: jax.Array
-    rel_noise: jax.Array
+    noise: jax.Array
     innovations: jax.Array
     tau: jax.Array
     gamma: jax.Array
@@ -115,11 +122,19 @@ class SBLState:
     overrelax: float = flax.struct.field(pytree_node=False, default=SBLConfig.overrelax)
     relative_noise: float = flax.struct.field(pytree_node=False, default=SBLConfig.relative_noise)
     learn_relative_noise: bool = flax.struct.field(pytree_node=False, default=False)
+    shot_noise: float = flax.struct.field(pytree_node=False, default=SBLConfig.shot_noise)
+    learn_shot_noise: bool = flax.struct.field(pytree_node=False, default=False)
 
     @property
     def relative(self) -> bool:
-        """Static: the readings' noise grows with the concentration (a ``relative_noise``, told or learnt; §5k)."""
-        return bool(self.relative_noise) or self.learn_relative_noise
+        """Static: the readings' noise grows with the concentration (a shot or relative noise, told or learnt;
+        §5k)."""
+        return bool(self.relative_noise or self.shot_noise) or self.learns_noise
+
+    @property
+    def learns_noise(self) -> bool:
+        """Static: the shot or the relative noise is learnt from the innovations (§5k)."""
+        return self.learn_shot_noise or self.learn_relative_noise
 
     @property
     def precision(self):
@@ -130,7 +145,7 @@ class SBLState:
     @property
     def cell_precision(self):
         """The normalised precision of a reading at each cell: :attr:`precision`, or with a
-        ``relative_noise`` the ``(..., nx, ny)`` map ``1 / (1/τ + rel_var)`` (§5k)."""
+        shot or relative noise the ``(..., nx, ny)`` map ``1 / (1/τ + rel_var)`` (§5k)."""
         if not self.relative:
             return self.precision
         tau = self.tau[..., None, None] if self.learn_tau_m else self.tau_m
@@ -145,7 +160,8 @@ class SBLState:
     def post(self) -> Posterior:
         """The latest Gaussian posterior in the measurements' units (``f̂``, ``h``, ``û``, ``Var(u)``, ``γ``,
         ``τm``)."""
-        return in_units(self.norm.replace(tau_m=self.tau, relative_noise=self.rel_noise), self.unit)
+        norm = self.norm.replace(tau_m=self.tau, relative_noise=self.noise[..., 1], shot_noise=self.noise[..., 0])
+        return in_units(norm, self.unit)
 
 
 def _blank(coef, gamma, config: SBLConfig, stale: bool, scale=None) -> SBLState:
@@ -161,8 +177,9 @@ def _blank(coef, gamma, config: SBLConfig, stale: bool, scale=None) -> SBLState:
         sums=zeros,
         sumsq=zeros,
         rel_var=zeros,
-        rel_noise=jnp.full(batch, config.relative_noise, gamma.dtype),
-        innovations=jnp.zeros(batch + (2,), gamma.dtype),
+        # q normalised: the told one in the unit (1 until the data set one, then rescaled as it grows).
+        noise=jnp.stack([config.shot_noise / jnp.where(fixed > 0, fixed, 1.0), fixed * 0 + config.relative_noise], -1),
+        innovations=jnp.zeros(batch + (5,), gamma.dtype),
         tau=jnp.full(batch, config.tau_m, gamma.dtype),
         gamma=gamma,
         n_updates=jnp.zeros(batch, jnp.int32),
@@ -186,6 +203,8 @@ def _blank(coef, gamma, config: SBLConfig, stale: bool, scale=None) -> SBLState:
         overrelax=config.overrelax,
         relative_noise=config.relative_noise,
         learn_relative_noise=config.learn_relative_noise,
+        shot_noise=config.shot_noise,
+        learn_shot_noise=config.learn_shot_noise,
     )
 
 
@@ -339,15 +358,23 @@ def record_unchecked(state: SBLState, cell: jax.Array, value: jax.Array, valid=T
             norm=state.norm.replace(f_mean=state.norm.f_mean * shrink, u_mean=state.norm.u_mean * shrink)
         )
         if state.relative:
-            # (σr f̂)² in the new unit, as the means; the cells' precisions 1/(1/τ + rel_var) are not unit-free
-            # then, so the factors are stale when the unit grows (§5k).
+            # q |f̂| + (σr f̂)² in the new unit, as the means (q by one power of it, its moments by theirs);
+            # the cells' precisions 1/(1/τ + rel_var) are not unit-free then, so the factors are stale when the
+            # unit grows (§5k).
             grew = state.unit != old
-            state = state.replace(rel_var=state.rel_var * shrink**2, stale=state.stale | grew)
-    if state.learn_relative_noise:
+            shrink0 = shrink[..., 0, 0]
+            state = state.replace(
+                rel_var=state.rel_var * shrink**2,
+                noise=state.noise.at[..., 0].multiply(shrink0),
+                innovations=rescale_moments(state.innovations, shrink0),
+                stale=state.stale | grew,
+            )
+    if state.learns_noise:
         # The reading against the prediction of the posterior before it (in the unit it now has, §5k).
         pick = lambda m: jnp.sum(jnp.where(hit, m, 0.0), (-2, -1))  # noqa: E731
         o = value / state.unit
-        mom = innovation_moments(pick(state.norm.f_mean), pick(state.norm.f_var), o, state.tau_m, state.rel_noise)
+        q, sigma = state.noise[..., 0], state.noise[..., 1]
+        mom = innovation_moments(pick(state.norm.f_mean), pick(state.norm.f_var), o, state.tau_m, q, sigma)
         state = state.replace(innovations=state.innovations + jnp.where(valid[..., None], mom, 0.0))
     return state.replace(
         counts=counts,
@@ -382,20 +409,20 @@ def recompute_unchecked(state: SBLState, *, full: bool = False) -> SBLState:
         # the update from it; the step's posterior is the last of them. Under vmap only the scenarios due pay.
         def more(st):
             for _ in range(st.refresh_iterations - 1):
-                gamma, tau, rel_var, rel_noise = _em(st)
-                st = _refactor(st.replace(gamma=gamma, tau=tau, rel_var=rel_var, rel_noise=rel_noise))
+                gamma, tau, rel_var, noise = _em(st)
+                st = _refactor(st.replace(gamma=gamma, tau=tau, rel_var=rel_var, noise=noise))
             return st
 
         new = where_apply(due, more, (new,), new, chunk=1 / 16)
-    gamma, tau, rel_var, rel_noise = _em(new)
+    gamma, tau, rel_var, noise = _em(new)
     gamma, tau = jnp.where(due, gamma, state.gamma), jnp.where(due, tau, state.tau)
     if state.relative:
-        rel_var, rel_noise = jnp.where(due, rel_var, new.rel_var), jnp.where(due, rel_noise, new.rel_noise)
+        rel_var, noise = jnp.where(due, rel_var, new.rel_var), jnp.where(due[..., None], noise, new.noise)
     return new.replace(
         gamma=gamma,
         tau=tau,
         rel_var=rel_var,
-        rel_noise=rel_noise,
+        noise=noise,
         norm=new.norm.replace(gamma=gamma),
         stale=jnp.where(state.pending, due, state.stale),
         pending=jnp.zeros_like(state.pending),
@@ -403,24 +430,25 @@ def recompute_unchecked(state: SBLState, *, full: bool = False) -> SBLState:
 
 
 def _em(state: SBLState):
-    """``(γ, τ, rel_var, rel_noise)`` of the SBL iteration's update from the state's latest posterior: ``γ <- E[u²]``
+    """``(γ, τ, rel_var, noise)`` of the SBL iteration's update from the state's latest posterior: ``γ <- E[u²]``
     (over-relaxed by ``overrelax``, :func:`gsljax.inverse.banded.gamma_update`); with ``learn_tau_m`` the
-    precision's EM update beside it (§5h), else the state's own ``τ``; with a ``relative_noise`` the variance it
-    adds where the posterior's ``f̂`` is (§5k), else the state's own (zeros); with ``learn_relative_noise`` σr
-    fitted to the innovations first."""
+    precision's EM update beside it (§5h), else the state's own ``τ``; with a shot or relative noise the variance
+    it adds where the posterior's ``f̂`` is (§5k), else the state's own (zeros); with ``learn_shot_noise`` /
+    ``learn_relative_noise`` ``(q, σr)`` fitted to the innovations first."""
     post = state.norm
     gamma = gamma_update(state.gamma, post.u_mean, post.u_var, state.overrelax)
-    rel_noise, rel_var = state.rel_noise, state.rel_var
-    if state.learn_relative_noise:
-        rel_noise = learnt_relative_noise(state.innovations, state.relative_noise, RELATIVE_NOISE_MAX)
+    noise, rel_var = state.noise, state.rel_var
+    if state.learns_noise:
+        told = state.shot_noise / state.unit, state.relative_noise
+        learn = state.learn_shot_noise, state.learn_relative_noise
+        noise = learnt_noise(state.innovations, *told, *learn, RELATIVE_NOISE_MAX)
     if state.relative:
-        sigma = rel_noise[..., None, None] if state.learn_relative_noise else state.relative_noise
-        rel_var = relative_variance(post.f_mean, sigma)
+        rel_var = concentration_variance(post.f_mean, noise[..., 0, None, None], noise[..., 1, None, None])
     if not state.learn_tau_m:
-        return gamma, state.tau, rel_var, rel_noise
+        return gamma, state.tau, rel_var, noise
     u = state.unit
     tau = learnt_tau_m(state.counts, state.sums / u, state.sumsq / u**2, post.f_mean, post.f_var, state.tau_m)
-    return gamma, tau, rel_var, rel_noise
+    return gamma, tau, rel_var, noise
 
 
 def update_unchecked(state: SBLState, cell: jax.Array, value: jax.Array, valid=True) -> SBLState:

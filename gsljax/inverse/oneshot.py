@@ -21,7 +21,7 @@ from gsljax.inverse.banded import (
 )
 from gsljax.inverse.checks import check_measurement_scale, check_model, check_prior
 from gsljax.inverse.incremental import empty_unchecked, recompute_unchecked, record_unchecked
-from gsljax.inverse.sensor import learnt_relative_noise, relative_precision, relative_variance
+from gsljax.inverse.sensor import concentration_variance, learnt_noise, relative_precision
 from gsljax.physics.forward import stencil
 
 
@@ -43,17 +43,18 @@ def _estimate(cells, values, mask, wind, gamma, scale, shape, boundary, config):
     counts = jnp.sum(onehot, axis=-2).reshape(onehot.shape[:-2] + shape)
     sums = jnp.einsum("...tc,...t->...c", onehot, values).reshape(counts.shape)
     tau = jnp.full(values.shape[:-1], config.tau_m, values.dtype)
-    sigma = jnp.full(values.shape[:-1], config.relative_noise, values.dtype)
-    if config.learn_relative_noise:  # §5k: σr from the innovations, the log read once in its order
-        sigma = _learnt_sigma(coef, cells, values, mask, gamma, config)
+    noise = jnp.stack([config.shot_noise / scale, jnp.full_like(tau, config.relative_noise)], -1)  # (q normalised, σr)
+    if config.learn_shot_noise or config.learn_relative_noise:  # §5k: from the innovations, the log read in order
+        noise = _learnt_noise(coef, cells, values, mask, gamma, scale, config)
     if config.learn_tau_m:
         sumsq = jnp.einsum("...tc,...t->...c", onehot, values**2).reshape(counts.shape)
 
     def body(carry, _):
         post, tau = carry
         tau_m = tau if config.learn_tau_m else config.tau_m
-        if config.relative_noise or config.learn_relative_noise:  # §5k: each cell's precision, the last f̂'s
-            tau_m = relative_precision(tau_m, relative_variance(post.f_mean, sigma[..., None, None]))
+        if config.concentration_noise:  # §5k: each cell's precision, the last f̂'s
+            rel_var = concentration_variance(post.f_mean, noise[..., 0, None, None], noise[..., 1, None, None])
+            tau_m = relative_precision(tau_m, rel_var)
         post = sbl_iteration(coef, counts, sums, post.gamma, config.tau_s, tau_m, config.overrelax)
         if config.learn_tau_m:  # §5h: the precision's EM update beside γ's, from the same posterior
             tau = learnt_tau_m(counts, sums, sumsq, post.f_mean, post.f_var, config.tau_m)
@@ -62,15 +63,17 @@ def _estimate(cells, values, mask, wind, gamma, scale, shape, boundary, config):
     # The posterior rides in the carry: only the last one is kept (not a stack of all K).
     zero = jnp.zeros_like(gamma)
     (post, tau), _ = jax.lax.scan(body, (Posterior(zero, zero, zero, zero, gamma), tau), None, length=config.iterations)
-    post = post.replace(tau_m=tau, relative_noise=sigma)
+    post = post.replace(tau_m=tau, relative_noise=noise[..., 1], shot_noise=noise[..., 0])
     return in_units(post, scale)
 
 
-def _learnt_sigma(coef, cells, values, mask, gamma, config):
-    """``(...)`` the relative noise ``σr`` the incremental model learns from a log's innovations
-    (:mod:`gsljax.inverse.incremental`, ``learn_relative_noise``; docs/model.md §5k), the readings taken in
-    their order, ``values`` already in the model's unit: ``T`` posteriors, one per reading."""
-    state = empty_unchecked(coef, gamma, config, scale=jnp.ones(values.shape[:-1], values.dtype))
+def _learnt_noise(coef, cells, values, mask, gamma, scale, config):
+    """``(..., 2)`` the shot and relative noise ``(q, σr)`` the incremental model learns from a log's innovations
+    (:mod:`gsljax.inverse.incremental`, ``learn_shot_noise``, ``learn_relative_noise``; docs/model.md §5k), the
+    readings taken in their order: ``T`` posteriors, one per reading. ``values`` and ``q`` in the unit
+    ``scale``, the incremental model's fixed one."""
+    state = empty_unchecked(coef, gamma, config, scale=scale)
+    values = values * scale[..., None]  # the state divides by its unit
 
     def step(st, xs):
         # Each posterior by a full factorisation: the rank-one route's result (exact either way) from a
@@ -80,8 +83,10 @@ def _learnt_sigma(coef, cells, values, mask, gamma, config):
 
     xs = (jnp.moveaxis(cells, -2, 0), jnp.moveaxis(values, -1, 0), jnp.moveaxis(mask, -1, 0))
     state, _ = jax.lax.scan(step, state, xs)
-    # The estimate of the last refresh and the innovations since: σr as a refresh now would set it.
-    return learnt_relative_noise(state.innovations, config.relative_noise, RELATIVE_NOISE_MAX)
+    # The estimate of the last refresh and the innovations since: (q, σr) as a refresh now would set them.
+    learn = config.learn_shot_noise, config.learn_relative_noise
+    told = config.shot_noise / state.unit, config.relative_noise
+    return learnt_noise(state.innovations, *told, *learn, RELATIVE_NOISE_MAX)
 
 
 def _check_measurements(cells, values, mask, shape):

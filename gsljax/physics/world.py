@@ -180,7 +180,8 @@ class Estimate:
     ``SBLConfig.learn_tau_m``); ``source_map``: the rates the estimate reports, ``u_mean`` where it is
     ``SBLConfig.significance`` posterior sds above 0, else 0 (docs/model.md §5j; sensor unit · m²/s);
     ``relative_noise``: the share of a reading's concentration the model takes as its noise std (``σr``, told or
-    learnt, docs/model.md §5k; unitless)."""
+    learnt, docs/model.md §5k; unitless); ``shot_noise``: the noise variance per unit of concentration it takes
+    beside them (``q``, a reading of ``c`` has variance ``noise_sd² + q c + (σr c)²``; sensor unit)."""
 
     f_mean: np.ndarray
     f_var: np.ndarray
@@ -192,3 +193,4 @@ class Estimate:
     noise_sd: float = math.nan
     source_map: np.ndarray | None = None
     relative_noise: float = 0.0
+    shot_noise: float = 0.0
