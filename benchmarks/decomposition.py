@@ -98,6 +98,7 @@ def one_shot(cells, values, wind, shape, config, t, iterations, tau_m=None, rela
         relative_noise=relative,
         learn_relative_noise=False,
         learn_shot_noise=False,
+        learn_additive_noise=False,
         **extra,
     )
     mask = np.arange(cells.shape[1]) <= t

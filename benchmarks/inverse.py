@@ -34,7 +34,7 @@ def main():
     n, b, t_len = args.grid, args.batch, args.steps
     shape = (n, n)
     # The baselines' model: a constant noise; the default: q and σr learnt from the innovations (docs/model.md §5k).
-    cfg = inverse.SBLConfig(learn_relative_noise=False, learn_shot_noise=False)
+    cfg = inverse.SBLConfig(learn_relative_noise=False, learn_shot_noise=False, learn_additive_noise=False)
     learnt = inverse.SBLConfig()
     scen = jax.vmap(scenario.sample, in_axes=(0, None))(
         jax.random.split(jax.random.PRNGKey(0), b), scenario.ScenarioConfig(shape=shape)

@@ -24,6 +24,7 @@ env:
     learn_relative_noise: true  # learnt from the readings' innovations (§5k; the paper: a constant noise)
     shot_noise: 0.0  # a reading's noise variance per unit of its concentration (§5k): the prior when learnt
     learn_shot_noise: true  # learnt with relative_noise from the innovations (§5k; the paper: none)
+    learn_additive_noise: true  # a constant noise beyond 1/tau_m learnt with them (§5k; the paper: none)
   # T_max: moves per episode. 200 (the paper's magnitudes suggest it): Greedy's mean normalised source error
   # is down to 1.1 % by t = 200, so longer episodes add almost nothing to E_source; Greedy/Random then comes out
   # at the paper's ratios (docs/inverse.md "Model choices").

@@ -11,3 +11,4 @@ env:
     significance: 0.0
     learn_relative_noise: false
     learn_shot_noise: false
+    learn_additive_noise: false

@@ -1,6 +1,8 @@
 """Dense float64 reference computations the tests compare against (never used by the library), and a
 scripted walk."""
 
+import itertools
+
 import jax
 import numpy as np
 
@@ -140,6 +142,7 @@ def dense_incremental(
     learn_relative_noise=False,
     shot_noise=0.0,
     learn_shot_noise=False,
+    learn_additive_noise=False,
 ):
     """The environment's inverse-model schedule with the dense oracle: after each measurement the
     Gaussian posterior for the current γ, then γ <- E[u²] on every ``prior_every``-th measurement.
@@ -152,36 +155,43 @@ def dense_incremental(
     ``learn_tau_m``: τm too is refreshed with γ (:func:`dense_tau`), held normalised like γ; each
     posterior dict then has ``tau_m`` (after the update, in the measurements' units).
     ``relative_noise`` σr, ``shot_noise`` q (in the measurements' unit): a cell's readings have variance
-    ``s²/τm + q |f̂_c| + (σr f̂_c)²`` (in the measurements' units) with ``f̂`` the posterior of the last refresh
-    (0 before the first), §5k. ``learn_relative_noise`` / ``learn_shot_noise``: σr² / q refitted at each refresh
-    to the innovations so far — each reading against the previous step's posterior at its cell, in the model's
-    unit at its time: ``x1 = |f̂|``, ``x2 = f̂²``, ``y = (o − f̂)² − h − 1/τm``, weights ``1/(h + 1/τm + q x1 + σr²
-    x2)²`` (q, σr the current estimates) — the normal equations of ``y ≈ q x1 + σr² x2`` over the learnt ones
-    (the told ones' terms moved to the left), each with one prior reading ``(x = 1, y = told value, w = 1)``,
-    solved in closed form; a negative coefficient of the joint fit: the better single fit. Sums with ``x1``
-    carried to a new unit exactly as the terms of a reading of that unit would be (``x1`` ∝ the unit, ``y``
-    and ``1/w`` ∝ its square). q, σr² in ``[0, 100]`` normalised."""
+    ``s²/τm + a + q |f̂_c| + (σr f̂_c)²`` (in the measurements' units, a = 0 unless learnt) with ``f̂`` the
+    posterior of the last refresh (0 before the first), §5k. ``learn_additive_noise`` / ``learn_shot_noise`` /
+    ``learn_relative_noise``: a / q / σr² refitted at each refresh to the innovations so far — each reading
+    against the previous step's posterior at its cell (from the second reading on; its mean in the model's unit
+    at the reading, its variance as held before it): ``x = (1, |f̂|, f̂²)``, ``y = (o − f̂)² − h − 1/τm``,
+    weights ``1/(h + 1/τm + θ·x)²`` (θ the current estimates) — ``y ≈ θ·x`` by
+    non-negative least squares over the learnt terms (the told ones' part moved into y), each with one prior
+    reading ``(x_k = 1, y = told value, w = 1)``: the subset of least squares among those whose normal equations
+    give no negative term (:func:`_noise_fit`). Sums carried to a new unit exactly as the terms of a reading of
+    that unit would be (``x_k`` ∝ the unit to the power 0, 1, 2, ``y`` and ``1/√w`` to 2). θ in ``[0, 100]``
+    normalised; ``tau_m`` reported as ``1/(1/τm + a)``."""
     g = np.full(shape, float(gamma0))  # in units of the scale²
     tau = float(tau_m)  # normalised
     rel = np.zeros(shape)  # q |f̂| + (σr f̂)² in the measurements' units
-    q_meas, sigma = float(shot_noise), float(relative_noise)  # q in the measurements' unit
-    sums = np.zeros(5)  # Σ w (x1 y, x2 y, x1², x1 x2, x2²), in the unit of the step
+    a_meas, q_meas, sigma = 0.0, float(shot_noise), float(relative_noise)  # in the measurements' units
+    learn = (learn_additive_noise, learn_shot_noise, learn_relative_noise)
+    ys, grams = np.zeros(3), np.zeros((3, 3))  # Σ w x y, Σ w x xᵀ, in the unit of the step
     posts = []
     s_prev = None
     for t in range(len(cells)):
         s = data_scale(values[: t + 1]) if scale == "auto" else float(scale)
         c, v = cells[: t + 1], values[: t + 1]
         if s_prev is not None and s != s_prev:
-            r = s / s_prev  # x1 is r times smaller in the new unit, y and the variance r² times
-            sums = sums * np.array([r, 1.0, r * r, r, 1.0])
-        if (learn_relative_noise or learn_shot_noise) and posts:
+            # x_k is r^k times smaller in the new unit, y and the variance r² times (w r⁴ times larger).
+            r = s / s_prev
+            p = np.array([0.0, 1.0, 2.0])
+            ys = ys * r ** (4 - 2 - p)
+            grams = grams * r ** (4 - p[:, None] - p[None, :])
+        if any(learn) and posts:
             x_, y_ = cells[t]
             f_c = posts[-1]["f_mean"][x_, y_] / s  # the previous posterior's mean, in the new unit
             h_c = posts[-1]["f_var"][x_, y_] / s_prev**2  # its variance, normalised (held as it is)
-            x1, x2 = abs(f_c), f_c**2
-            var = h_c + 1.0 / tau + q_meas / s * x1 + sigma**2 * x2
+            x = np.array([1.0, abs(f_c), f_c**2])
+            theta = np.array([a_meas / s**2, q_meas / s, sigma**2])
+            w = 1.0 / (h_c + 1.0 / tau + theta @ x) ** 2
             y = (values[t] / s - f_c) ** 2 - h_c - 1.0 / tau
-            sums = sums + np.array([x1 * y, x2 * y, x1 * x1, x1 * x2, x2 * x2]) / var**2
+            ys, grams = ys + w * x * y, grams + w * np.outer(x, x)
         s_prev = s
 
         def solve(g, rel, tau, c=c, v=v, s=s):
@@ -195,34 +205,41 @@ def dense_incremental(
                     post = solve(g, rel, tau)
                 post["gamma"] = dense_gamma(g * s**2, post, overrelax, cap=1e3 * s**2)
                 g = post["gamma"] / s**2
-                if learn_relative_noise or learn_shot_noise:
-                    q, s2 = _noise_fit(sums, shot_noise / s, relative_noise**2, learn_shot_noise, learn_relative_noise)
-                    q_meas, sigma = q * s, float(np.sqrt(s2))
-                rel = q_meas * np.abs(post["f_mean"]) + (sigma * post["f_mean"]) ** 2
+                if any(learn):
+                    a, q, s2 = _noise_fit(ys, grams, np.array([0.0, shot_noise / s, relative_noise**2]), learn)
+                    a_meas, q_meas, sigma = a * s**2, q * s, float(np.sqrt(s2))
+                rel = a_meas + q_meas * np.abs(post["f_mean"]) + (sigma * post["f_mean"]) ** 2
                 if learn_tau_m:
                     tau = float(np.clip(dense_tau(c, v, post) * s**2, 10.0, tau_m))
-        post["tau_m"] = tau / s**2
+        post["tau_m"] = 1.0 / (s**2 / tau + a_meas)
         post["relative_noise"] = sigma
         post["shot_noise"] = q_meas
         posts.append(post)
     return posts
 
 
-def _noise_fit(sums, q0, s0, learn_q, learn_s):
-    """(q, σr²) of :func:`dense_incremental`'s fit, by the normal equations with the prior readings in them."""
-    m1y, m2y, m11, m12, m22 = sums
-    if learn_q and learn_s:
-        a = np.array([[m11 + 1.0, m12], [m12, m22 + 1.0]])
-        r = np.array([m1y + q0, m2y + s0])
-        q, s2 = np.linalg.solve(a, r)
-        if q < 0 or s2 < 0:  # the better single-term fit: the larger drop r²/a of the weighted squares
-            q1, s1 = max(r[0] / a[0, 0], 0.0), max(r[1] / a[1, 1], 0.0)
-            q, s2 = (q1, 0.0) if q1 * r[0] >= s1 * r[1] else (0.0, s1)
-    elif learn_q:
-        q, s2 = (m1y - s0 * m12 + q0) / (m11 + 1.0), s0
-    else:
-        q, s2 = q0, (m2y - q0 * m12 + s0) / (m22 + 1.0)
-    return float(np.clip(q, 0.0, 100.0)), float(np.clip(s2, 0.0, 100.0))
+def _noise_fit(ys, grams, told, learn):
+    """θ of :func:`dense_incremental`'s fit: over every subset of the learnt terms (the others 0, the told ones
+    fixed), the least-squares solution with the prior readings; the feasible one (no negative term) of least
+    weighted squares, each evaluated directly as ``θᵀ(G + I_L)θ − 2 θᵀ(Σ w x y + told_L)`` restricted to the
+    learnt terms."""
+    free = [k for k in range(3) if learn[k]]
+    fixed = [k for k in range(3) if not learn[k]]
+    r = ys - grams[:, fixed] @ told[fixed] + told
+    a = grams + np.eye(3)
+    best, best_loss = np.where(learn, 0.0, told), 0.0
+    for size in range(1, len(free) + 1):
+        for sub in itertools.combinations(free, size):
+            idx = list(sub)
+            th = np.linalg.solve(a[np.ix_(idx, idx)], r[idx])
+            full = np.zeros(len(free))
+            full[[free.index(k) for k in idx]] = th
+            loss = full @ a[np.ix_(free, free)] @ full - 2.0 * full @ r[free]
+            if (th >= 0).all() and loss < best_loss:
+                best = np.where(learn, 0.0, told)
+                best[idx] = th
+                best_loss = loss
+    return tuple(float(v) for v in np.where(learn, np.clip(best, 0.0, 100.0), told))
 
 
 # A 3 x 3 grid the snake covers in a few moves (termination by coverage; the eager environment check).

@@ -163,6 +163,18 @@ def test_the_randomised_config_is_the_main_job_in_randomised_worlds():
     assert dataclasses.replace(cfg, env=env, lr_anneal=default.lr_anneal) == default
 
 
+def test_the_sensors_config_is_the_main_job_with_real_sensors():
+    from gsljax.training import run as train
+
+    cfg = train.load_config(str(ROOT / "configs" / "robust" / "sensors.yaml"))
+    truth = cfg.env.truth
+    assert truth.randomize and (truth.noise, truth.gain_noise, truth.lag) == (0.05, 0.2, 1.0)
+    default = train.TrainConfig()
+    # Everything else the main job's: its estimate (the learnt noise), PPO and schedule; the world the model's.
+    assert dataclasses.replace(cfg, env=dataclasses.replace(cfg.env, truth=default.env.truth)) == default
+    assert dataclasses.replace(truth, noise=0.0, gain_noise=0.0, lag=0.0, randomize=False) == default.env.truth
+
+
 @pytest.mark.parametrize(
     "make, match",
     [

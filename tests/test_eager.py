@@ -60,6 +60,7 @@ def test_inverse_without_jit_tiny_grid(learn):
     cfg = inverse.SBLConfig(
         learn_relative_noise=False,
         learn_shot_noise=False,
+        learn_additive_noise=False,
         tau_s=10.0,
         tau_m=100.0,
         gamma0=1.0,

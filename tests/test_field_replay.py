@@ -100,7 +100,8 @@ def test_headers_and_empty_logs(tmp_path):
 
 SMALL = ["--set", "inverse.tau_s=20", "--set", "inverse.tau_m=200", "--set", "inverse.gamma0=1",
          "--set", "inverse.iterations=6", "--set", "inverse.learn_relative_noise=false",
-         "--set", "inverse.learn_shot_noise=false"]  # fmt: skip
+         "--set", "inverse.learn_shot_noise=false",
+         "--set", "inverse.learn_additive_noise=false"]  # fmt: skip
 
 
 def test_replay_of_a_known_scenario_matches_the_dense_reference_and_estimate(tmp_path):
@@ -127,7 +128,13 @@ def test_replay_of_a_known_scenario_matches_the_dense_reference_and_estimate(tmp
     assert rel_err(got["f_mean"], ref["f_mean"]) < 2e-3 and rel_err(got["f_var"], ref["f_var"]) < 2e-3
     assert rel_err(got["u_mean"], k * ref["u_mean"]) < 2e-3 and rel_err(got["u_var"], k**2 * ref["u_var"]) < 2e-3
     cfg = inverse.SBLConfig(
-        learn_relative_noise=False, learn_shot_noise=False, tau_s=20.0, tau_m=200.0, gamma0=1.0, iterations=6
+        learn_relative_noise=False,
+        learn_shot_noise=False,
+        learn_additive_noise=False,
+        tau_s=20.0,
+        tau_m=200.0,
+        gamma0=1.0,
+        iterations=6,
     )
     post = inverse.estimate(jnp.asarray(cells), jnp.asarray(values), jnp.asarray(v), AREA.shape, config=cfg)
     np.testing.assert_allclose(got["f_mean"], post.f_mean, rtol=1e-6)

@@ -53,7 +53,14 @@ def test_gaussian_posterior_matches_dense_oracle(shape):
         for k in FIELDS:
             assert rel_err(getattr(post, k), ref[k]) < 2e-4, (tau_s, k)
     # The public one-shot route, once: estimate with one iteration is the same posterior.
-    cfg = inverse.SBLConfig(learn_relative_noise=False, learn_shot_noise=False, tau_s=tau_s, tau_m=tau_m, iterations=1)
+    cfg = inverse.SBLConfig(
+        learn_relative_noise=False,
+        learn_shot_noise=False,
+        learn_additive_noise=False,
+        tau_s=tau_s,
+        tau_m=tau_m,
+        iterations=1,
+    )
     one = inverse.estimate(
         jnp.asarray(cells), jnp.asarray(vals), jnp.asarray(wind), shape, config=cfg, gamma=gamma, scale=1.0
     )
@@ -70,7 +77,13 @@ def test_oracle_with_walls_and_mask(boundary):
     vals_in = np.where(mask, vals, np.nan)  # masked slots may hold garbage
     wind = np.array([0.4, -0.6])
     cfg = inverse.SBLConfig(
-        learn_relative_noise=False, learn_shot_noise=False, tau_s=10.0, tau_m=50.0, gamma0=0.5, iterations=4
+        learn_relative_noise=False,
+        learn_shot_noise=False,
+        learn_additive_noise=False,
+        tau_s=10.0,
+        tau_m=50.0,
+        gamma0=0.5,
+        iterations=4,
     )
     post = inverse.estimate(
         jnp.asarray(cells),
@@ -94,7 +107,13 @@ def test_iterations_match_dense_sbl(iterations):
     cells, vals = _log(rng, shape, 15)
     wind = np.array([-0.7, 0.3])
     cfg = inverse.SBLConfig(
-        learn_relative_noise=False, learn_shot_noise=False, tau_s=20.0, tau_m=200.0, gamma0=1.0, iterations=iterations
+        learn_relative_noise=False,
+        learn_shot_noise=False,
+        learn_additive_noise=False,
+        tau_s=20.0,
+        tau_m=200.0,
+        gamma0=1.0,
+        iterations=iterations,
     )
     post = inverse.estimate(jnp.asarray(cells), jnp.asarray(vals * 30.0), jnp.asarray(wind), shape, config=cfg)
     ref = dense_sbl(cells, vals * 30.0, wind, shape, 1.0, 20.0, 200.0, iterations, scale="auto")
@@ -105,7 +124,14 @@ def test_iterations_match_dense_sbl(iterations):
 def test_no_measurements_is_the_prior():
     shape = (4, 5)
     wind = np.array([0.5, 0.5])
-    cfg = inverse.SBLConfig(learn_relative_noise=False, learn_shot_noise=False, tau_s=5.0, gamma0=1.0, iterations=1)
+    cfg = inverse.SBLConfig(
+        learn_relative_noise=False,
+        learn_shot_noise=False,
+        learn_additive_noise=False,
+        tau_s=5.0,
+        gamma0=1.0,
+        iterations=1,
+    )
     post = inverse.estimate(jnp.zeros((0, 2), jnp.int32), jnp.zeros((0,)), jnp.asarray(wind), shape, config=cfg)
     a = forward.operator_dense(wind, shape)
     # Prior: A f = u + r, u ~ N(0, γ0 I), r ~ N(0, I/τs)  =>  Cov f = A⁻¹ (γ0 + 1/τs) A⁻ᵀ.
@@ -116,7 +142,14 @@ def test_no_measurements_is_the_prior():
 
 # The incremental tests share one grid and config, so they share the compiled update (single and vmapped).
 INC_SHAPE = (5, 6)
-INC = inverse.SBLConfig(learn_relative_noise=False, learn_shot_noise=False, tau_s=30.0, tau_m=300.0, prior_every=3)
+INC = inverse.SBLConfig(
+    learn_relative_noise=False,
+    learn_shot_noise=False,
+    learn_additive_noise=False,
+    tau_s=30.0,
+    tau_m=300.0,
+    prior_every=3,
+)
 
 
 def test_incremental_equals_one_shot():
@@ -140,7 +173,12 @@ def test_incremental_equals_one_shot():
             np.testing.assert_array_equal(state.gamma, gamma_used)
     # And the one-shot estimate from the same γ reproduces the incremental posterior.
     one_cfg = inverse.SBLConfig(
-        learn_relative_noise=False, learn_shot_noise=False, tau_s=30.0, tau_m=300.0, iterations=1
+        learn_relative_noise=False,
+        learn_shot_noise=False,
+        learn_additive_noise=False,
+        tau_s=30.0,
+        tau_m=300.0,
+        iterations=1,
     )
     one = inverse.estimate(
         jnp.asarray(cells), jnp.asarray(vals), wind, shape, config=one_cfg, gamma=jnp.asarray(gamma_used), scale=1.0
@@ -182,7 +220,9 @@ def test_vmap_equals_loop_and_batching():
     cells = np.stack([_log(rng, shape, 8)[0] for _ in range(b)])
     vals = rng.uniform(0, 1, (b, 8))
     winds = rng.uniform(-1, 1, (b, 2))
-    cfg = inverse.SBLConfig(learn_relative_noise=False, learn_shot_noise=False, iterations=3)
+    cfg = inverse.SBLConfig(
+        learn_relative_noise=False, learn_shot_noise=False, learn_additive_noise=False, iterations=3
+    )
     batched = inverse.estimate(jnp.asarray(cells), jnp.asarray(vals), jnp.asarray(winds), shape, config=cfg)
     vm = jax.vmap(lambda c, v, w: inverse.estimate(c, v, w, shape, config=cfg))(
         jnp.asarray(cells), jnp.asarray(vals), jnp.asarray(winds)
@@ -208,7 +248,12 @@ def test_float64_agrees_with_oracle_tightly():
             jnp.asarray(wind, jnp.float64),
             shape,
             config=inverse.SBLConfig(
-                learn_relative_noise=False, learn_shot_noise=False, tau_s=100.0, tau_m=1e4, iterations=1
+                learn_relative_noise=False,
+                learn_shot_noise=False,
+                learn_additive_noise=False,
+                tau_s=100.0,
+                tau_m=1e4,
+                iterations=1,
             ),
             gamma=jnp.asarray(gamma, jnp.float64),
             scale=1.0,
@@ -224,7 +269,7 @@ def test_rank_one_updates_match_dense_schedule_default_config():
     # Between γ refreshes the posterior is a Sherman-Morrison update of the last factorisation.
     rng = np.random.default_rng(3)
     shape = (14, 14)
-    cfg = inverse.SBLConfig(learn_relative_noise=False, learn_shot_noise=False)
+    cfg = inverse.SBLConfig(learn_relative_noise=False, learn_shot_noise=False, learn_additive_noise=False)
     wind = np.array([0.7, -0.4])
     pos, cells = np.array([7, 7]), []
     for _ in range(40):
@@ -286,7 +331,9 @@ def test_float32_refuses_grids_it_cannot_solve_and_float64_solves_them():
         inverse.estimate(jnp.asarray(cells), jnp.asarray(vals, jnp.float32), jnp.asarray(wind, jnp.float32), shape)
     with pytest.raises(ValueError, match="JAX_ENABLE_X64"):
         inverse.init(jnp.asarray(wind, jnp.float32), shape)
-    cfg = inverse.SBLConfig(learn_relative_noise=False, learn_shot_noise=False, iterations=6)
+    cfg = inverse.SBLConfig(
+        learn_relative_noise=False, learn_shot_noise=False, learn_additive_noise=False, iterations=6
+    )
     with jax.enable_x64(True):
         post = inverse.estimate(
             jnp.asarray(cells), jnp.asarray(vals, jnp.float64), jnp.asarray(wind, jnp.float64), shape, config=cfg

@@ -34,6 +34,7 @@ def test_one_shot_learnt_precision_matches_the_dense_em():
     cfg = inverse.SBLConfig(
         learn_relative_noise=False,
         learn_shot_noise=False,
+        learn_additive_noise=False,
         tau_s=20.0,
         tau_m=1e4,
         gamma0=1.0,
@@ -73,13 +74,15 @@ def test_the_learnt_noise_level_is_the_sensors():
     f = np.asarray(forward.solve(jnp.asarray(u), jnp.asarray(wind)), np.float64)
     sigma = 0.05 * f.max()
     vals = f[grid[:, 0], grid[:, 1]][None] + sigma * rng.normal(size=(8, len(grid)))
-    cfg = inverse.SBLConfig(learn_relative_noise=False, learn_shot_noise=False, learn_tau_m=True)
+    cfg = inverse.SBLConfig(
+        learn_relative_noise=False, learn_shot_noise=False, learn_additive_noise=False, learn_tau_m=True
+    )
     cells = jnp.broadcast_to(jnp.asarray(grid), (8,) + grid.shape)
     post = inverse.estimate(cells, jnp.asarray(vals), jnp.asarray(wind), shape, config=cfg, scale=1.0)
     std = 1.0 / np.sqrt(np.asarray(post.tau_m))
     np.testing.assert_allclose(std, sigma, rtol=0.15)
     np.testing.assert_allclose(std.mean(), sigma, rtol=0.06)
-    constant = inverse.SBLConfig(learn_relative_noise=False, learn_shot_noise=False)
+    constant = inverse.SBLConfig(learn_relative_noise=False, learn_shot_noise=False, learn_additive_noise=False)
     fixed = inverse.estimate(cells, jnp.asarray(vals), jnp.asarray(wind), shape, config=constant, scale=1.0)
     err = lambda p: np.abs(np.asarray(p.f_mean) - f).mean()  # noqa: E731
     assert err(post) < 0.8 * err(fixed)
@@ -91,6 +94,7 @@ def test_incremental_learnt_precision_matches_the_dense_schedule_and_vmaps():
     cfg = inverse.SBLConfig(
         learn_relative_noise=False,
         learn_shot_noise=False,
+        learn_additive_noise=False,
         tau_s=20.0,
         tau_m=1e4,
         gamma0=1.0,
@@ -128,7 +132,11 @@ def test_the_environment_learns_its_sensors_noise():
         dataclasses.replace(
             base,
             inverse=dataclasses.replace(
-                base.inverse, learn_tau_m=True, learn_relative_noise=False, learn_shot_noise=False
+                base.inverse,
+                learn_tau_m=True,
+                learn_relative_noise=False,
+                learn_shot_noise=False,
+                learn_additive_noise=False,
             ),
         )
     )

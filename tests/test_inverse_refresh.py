@@ -27,6 +27,7 @@ def _config(k, omega, learn, **kw):
     return inverse.SBLConfig(
         learn_relative_noise=False,
         learn_shot_noise=False,
+        learn_additive_noise=False,
         tau_s=30.0,
         tau_m=300.0,
         prior_every=3,
@@ -102,6 +103,7 @@ def test_overrelaxed_one_shot_matches_dense_sbl():
     cfg = inverse.SBLConfig(
         learn_relative_noise=False,
         learn_shot_noise=False,
+        learn_additive_noise=False,
         tau_s=20.0,
         tau_m=200.0,
         gamma0=1.0,
@@ -142,4 +144,6 @@ def test_overrelaxed_update_by_hand():
 )
 def test_config_refuses_bad_schedules(field, value, match):
     with pytest.raises(ValueError, match=match):
-        inverse.SBLConfig(learn_relative_noise=False, learn_shot_noise=False, **{field: value})
+        inverse.SBLConfig(
+            learn_relative_noise=False, learn_shot_noise=False, learn_additive_noise=False, **{field: value}
+        )

@@ -2,6 +2,8 @@
 both routes and the planners' downdates against the dense float64 oracle with the same per-cell precisions and
 the same innovation fit (tests/helpers.py), jitted, eager and vmapped; the learnt terms recover a sensor's."""
 
+import dataclasses
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -11,9 +13,10 @@ from gsljax import inverse
 from gsljax.inverse import sensor
 from gsljax.physics import forward
 from gsljax.policies import planners
-from tests.helpers import dense_incremental, dense_posterior, dense_sbl, random_batch, rel_err
+from tests.helpers import data_scale, dense_incremental, dense_posterior, dense_sbl, random_batch, rel_err
 
 FIELDS = ("f_mean", "f_var", "u_mean", "u_var")
+CONSTANT = dict(learn_relative_noise=False, learn_shot_noise=False, learn_additive_noise=False)  # the paper's noise
 SHAPE = (5, 6)
 WIND = np.array([0.6, 0.3])
 
@@ -28,6 +31,7 @@ def _walk(seed, steps, shape=SHAPE):
 
 
 def _config(sigma, learn=False, shot=0.0, learn_shot=False, **kw):
+    kw.setdefault("learn_additive_noise", False)
     return inverse.SBLConfig(
         tau_s=30.0,
         tau_m=300.0,
@@ -49,41 +53,51 @@ def _oracle(cells, vals, cfg, **kw):
 
 def test_relative_precision_is_the_inverse_of_the_summed_variances():
     tau, f = 300.0, np.array([0.0, 0.1, 1.0, -2.0])
-    got = np.asarray(sensor.relative_precision(tau, sensor.concentration_variance(jnp.asarray(f), 0.2, 0.4)))
-    np.testing.assert_allclose(got, 1.0 / (1.0 / tau + 0.2 * np.abs(f) + (0.4 * f) ** 2), rtol=1e-6)
-    assert got[0] == pytest.approx(tau) and (got <= tau).all() and (got > 0).all()
+    theta = jnp.array([0.01, 0.2, 0.16])
+    got = np.asarray(sensor.relative_precision(tau, sensor.concentration_variance(jnp.asarray(f), theta)))
+    np.testing.assert_allclose(got, 1.0 / (1.0 / tau + 0.01 + 0.2 * np.abs(f) + (0.4 * f) ** 2), rtol=1e-6)
+    plain = sensor.relative_precision(tau, sensor.concentration_variance(jnp.asarray(f), jnp.zeros(3)))
+    np.testing.assert_allclose(plain, tau)
+    assert (got <= tau).all() and (got > 0).all()
+
+
+def _sums(x, y, n=1):
+    """The nine summed moments of readings with regressors ``x`` ``(N, 3)``, excess ``y``, weight 1 (each ``n``
+    times, ``y`` already summed by the caller)."""
+    pairs = [n * np.sum(x[:, i] * x[:, j]) for i, j in sensor.PAIRS]
+    return jnp.asarray(np.concatenate([x.T @ y, pairs]))
 
 
 def test_noise_fit_is_the_nonnegative_least_squares_solution():
-    # Readings whose excess variance is exactly q |f| + σr² f², weight 1 each, against a brute-force minimum of
-    # the weighted squares plus the prior readings' (x = 1, y = 0, w = 1 per learnt term) over a (q, σr²) grid.
+    # Readings whose excess variance is exactly θ · x, x = (1, |f|, f²), weight 1 each, against a brute-force
+    # minimum of the squares plus the prior readings' (x_k = 1, y = 0, w = 1 per learnt term) over a θ grid.
     f = np.linspace(0.2, 3.0, 40)
-    x1, x2 = f, f * f
-    q, s2 = np.meshgrid(np.linspace(0, 1, 501), np.linspace(0, 0.4, 401), indexing="ij")
+    x = np.stack([np.ones_like(f), f, f * f], -1)
+    grid = np.stack(np.meshgrid(*[np.linspace(0, hi, n) for hi, n in [(0.4, 81), (1.0, 101), (0.4, 81)]]), -1)
 
-    def fit(y, *told_learn, n=1):
-        # n copies of each reading: y summed n times (the caller's), the squares of x n times.
-        sums = [np.sum(x1 * y), np.sum(x2 * y), n * np.sum(x1 * x1), n * np.sum(x1 * x2), n * np.sum(x2 * x2)]
-        got = np.asarray(sensor.learnt_noise(jnp.asarray(sums), *told_learn, 10.0), np.float64)
-        return got[0], got[1] ** 2
+    def fit(y, told=(0.0, 0.0, 0.0), learn=(True, True, True), n=1):
+        return np.asarray(sensor.learnt_noise(_sums(x, y, n), jnp.asarray(told), learn, 10.0), np.float64)
 
     def brute(y):
-        loss = ((y - q[..., None] * x1 - s2[..., None] * x2) ** 2).sum(-1) + q**2 + s2**2
-        i = np.unravel_index(loss.argmin(), loss.shape)
-        return q[i], s2[i]
+        loss = ((y - grid @ x.T) ** 2).sum(-1) + (grid**2).sum(-1)
+        return grid.reshape(-1, 3)[loss.argmin()]
 
-    for y in (0.5 * x1 + 0.09 * x2, -0.3 * x1 + 0.2 * x2, 0.4 * x1 - 0.05 * x2):
-        np.testing.assert_allclose(fit(y, 0.0, 0.0, True, True), brute(y), atol=5e-3)  # the grid's valley
+    cases = [0.1 + 0.5 * f + 0.09 * f * f, 0.05 - 0.3 * f + 0.2 * f * f, 0.4 * f - 0.05 * f * f, -0.2 + 0 * f]
+    for y in cases:
+        np.testing.assert_allclose(fit(y), brute(y), atol=0.03)  # the grid's spacing along a collinear valley
+        # The fit is optimal: no grid point has smaller squares (a strict check, beyond the grid's resolution).
+        loss = lambda t, y=y: ((y - x @ t) ** 2).sum() + (t**2).sum()  # noqa: E731
+        assert loss(fit(y)) <= loss(brute(y)) + 1e-6
+    assert fit(cases[1])[1] == 0.0 and (fit(cases[3]) == 0.0).all()  # on the boundary
     # Inside the feasible set the minimum is the normal equations' solution, to round-off.
-    y = 0.5 * x1 + 0.09 * x2
-    a = np.array([[x1 @ x1 + 1.0, x1 @ x2], [x1 @ x2, x2 @ x2 + 1.0]])
-    np.testing.assert_allclose(fit(y, 0.0, 0.0, True, True), np.linalg.solve(a, [x1 @ y, x2 @ y]), rtol=1e-4)
-    assert fit(-0.3 * x1 + 0.2 * x2, 0.0, 0.0, True, True)[0] == 0.0  # on the boundary
-    # Many readings outweigh the prior: the coefficients themselves.
-    np.testing.assert_allclose(fit(100 * (0.5 * x1 + 0.09 * x2), 0.0, 0.0, True, True, n=100), [0.5, 0.09], rtol=0.02)
-    # One coefficient told: the other alone, the told one's term taken out of y.
-    got = fit(0.5 * x1 + 0.09 * x2, 0.5, 0.0, False, True)
-    assert got[0] == pytest.approx(0.5) and got[1] == pytest.approx(0.09, rel=1e-2)
+    a = x.T @ x + np.eye(3)
+    np.testing.assert_allclose(fit(cases[0]), np.linalg.solve(a, x.T @ cases[0]), rtol=1e-3)
+    # Many readings outweigh the prior: the terms themselves.
+    np.testing.assert_allclose(fit(100 * cases[0], n=100), [0.1, 0.5, 0.09], rtol=0.02)
+    # Terms told: the others alone, the told ones' part taken out of y.
+    got = fit(cases[0], told=(0.1, 0.5, 0.0), learn=(False, False, True))
+    np.testing.assert_allclose(got[:2], [0.1, 0.5])
+    np.testing.assert_allclose(got[2], 0.09, rtol=1e-2)
 
 
 @pytest.mark.parametrize(("masked", "shot"), [(False, 0.0), (True, 0.0), (False, 2.0)])
@@ -130,18 +144,30 @@ def test_incremental_matches_dense_oracle_schedule(k, shot):
 
 
 @pytest.mark.parametrize(
-    ("prior", "shot", "learn", "learn_shot"),
-    [(0.0, 0.0, True, True), (0.3, 0.0, True, False), (0.0, 1.0, False, True), (0.2, 0.5, True, True)],
+    ("prior", "shot", "learn", "learn_shot", "additive"),
+    [
+        (0.0, 0.0, True, True, False),
+        (0.3, 0.0, True, False, False),
+        (0.0, 1.0, False, True, False),
+        (0.2, 0.5, True, True, True),
+        (0.0, 0.0, False, False, True),
+    ],
 )
-def test_learnt_noise_matches_dense_oracle_schedule(prior, shot, learn, learn_shot):
-    # (q, σr) refitted at each refresh to the innovations, every step's posterior with them, the unit growing.
+def test_learnt_noise_matches_dense_oracle_schedule(prior, shot, learn, learn_shot, additive):
+    # θ refitted at each refresh to the innovations, every step's posterior with it, the unit growing.
     cells, vals = _walk(7, 12)
-    vals = vals * np.exp(0.4 * np.random.default_rng(1).normal(size=12))  # a gain error
-    cfg = _config(prior, learn=learn, shot=shot, learn_shot=learn_shot)
+    rng = np.random.default_rng(1)
+    vals = vals * np.exp(0.4 * rng.normal(size=12)) + 3.0 * rng.normal(size=12) * additive  # gain, additive noise
+    cfg = _config(prior, learn=learn, shot=shot, learn_shot=learn_shot, learn_additive_noise=additive)
     kw = dict(relative_noise=prior, learn_relative_noise=learn, shot_noise=shot, learn_shot_noise=learn_shot)
-    refs = _oracle(cells, vals, cfg, **kw)
+    refs = _oracle(cells, vals, cfg, learn_additive_noise=additive, **kw)
     # The fit is in play: a learnt term moved off its prior.
-    moved = [abs(refs[-1]["relative_noise"] - prior) if learn else 0.0, abs(refs[-1]["shot_noise"] - shot) * learn_shot]
+    last = refs[-1]
+    moved = [
+        abs(last["relative_noise"] - prior) * learn,
+        abs(last["shot_noise"] - shot) * learn_shot,
+        abs(1.0 / last["tau_m"] - data_scale(vals) ** 2 / cfg.tau_m) * additive,
+    ]
     assert max(moved) > 0.05
     state = inverse.init(jnp.asarray(WIND), SHAPE, config=cfg)
     for t in range(12):
@@ -150,50 +176,68 @@ def test_learnt_noise_matches_dense_oracle_schedule(prior, shot, learn, learn_sh
             assert rel_err(getattr(state.post, name), refs[t][name]) < 3e-3, (t, name)
         assert float(state.post.relative_noise) == pytest.approx(refs[t]["relative_noise"], rel=3e-3, abs=1e-4), t
         assert float(state.post.shot_noise) == pytest.approx(refs[t]["shot_noise"], rel=3e-3, abs=1e-4), t
+        assert float(state.post.tau_m) == pytest.approx(refs[t]["tau_m"], rel=3e-3), t
 
 
-def test_learnt_noise_recovers_a_gain_error_and_a_shot_noise():
-    # 300 readings of a known plume (its peak f_max). A log-normal gain error of σ 0.3 (a relative std
-    # √(e^0.09 − 1) = 0.31): σr learnt within 25 %, no shot term; a shot noise of variance q c, q = 0.05 f_max:
-    # q learnt within 25 %, no relative term; an exact sensor: both 0 (no reading departs from the model).
+def test_learnt_noise_recovers_the_sensors():
+    # 300 readings of a known plume (its peak f_max), the default model (all three terms learnt). A log-normal gain
+    # error of σ 0.3 (a relative std √(e^0.09 − 1) = 0.31): σr within 25 %, no other term. Additive noise of std
+    # 0.05 f_max: the constant noise within 15 % (with the floor 1/τm, 1 % of the unit), nothing relative. An
+    # exact sensor: nothing beyond the floor. A shot noise (variance q c, q = 0.05 f_max): the three terms
+    # overlap for it, so the fitted variance at the readings' concentrations within 20 % of q c on average; with
+    # the additive term off, q itself within 25 %.
     shape, wind = (8, 8), jnp.array([0.5, 0.2])
     f = np.asarray(forward.solve(jnp.zeros(shape).at[3, 4].set(1.0), wind))
     rng = np.random.default_rng(0)
     cells = rng.integers(0, 8, (300, 2))
     clean = f[cells[:, 0], cells[:, 1]]
-    q = 0.05 * f.max()
-    cfg = inverse.SBLConfig()  # the default: both learnt
+    q, sd = 0.05 * f.max(), 0.05 * f.max()
+    cfg = inverse.SBLConfig()  # the default: every term learnt
     walk = jax.jit(lambda st, c, v: jax.lax.scan(lambda s, x: (inverse.update_unchecked(s, *x), None), st, (c, v))[0])
-    sensors = [
-        ("exact", clean, (0.0, 0.0), (0.0, 0.01)),
-        ("gain", clean * np.exp(0.3 * rng.normal(size=300) - 0.045), (0.0, 0.01 * q), (0.23, 0.39)),
-        ("shot", clean + np.sqrt(q * clean) * rng.normal(size=300), (0.75 * q, 1.25 * q), (0.0, 0.01)),
-    ]
-    for name, vals, (q_lo, q_hi), (s_lo, s_hi) in sensors:
+    gain = clean * np.exp(0.3 * rng.normal(size=300) - 0.045)
+    shot = clean + np.sqrt(q * clean) * rng.normal(size=300)
+    additive = clean + sd * rng.normal(size=300)
+    for name, vals in [("exact", clean), ("gain", gain), ("additive", additive), ("shot", shot)]:
         state = walk(inverse.init(wind, shape, config=cfg), jnp.asarray(cells), jnp.asarray(vals, jnp.float32))
-        assert q_lo <= float(state.post.shot_noise) <= q_hi, name
-        assert s_lo <= float(state.post.relative_noise) <= s_hi, name
+        post = state.post
+        floor = (0.01 * np.abs(vals).max()) ** 2  # 1/τm in the data's unit
+        extra = 1.0 / float(post.tau_m) - floor  # the learnt additive variance
+        q_fit, s_fit = float(post.shot_noise), float(post.relative_noise)
+        if name == "exact":
+            assert abs(extra) <= 1e-3 * floor and q_fit == 0.0 and s_fit <= 0.01
+        if name == "gain":
+            assert 0.23 <= s_fit <= 0.39 and q_fit <= 0.01 * q and extra <= 0.1 * floor
+        if name == "additive":
+            assert float(post.tau_m) ** -0.5 == pytest.approx(np.sqrt(sd**2 + floor), rel=0.15)
+            assert s_fit <= 0.05 and q_fit <= 0.1 * q
+        if name == "shot":
+            fitted = extra + q_fit * clean + (s_fit * clean) ** 2
+            assert np.mean(fitted) == pytest.approx(np.mean(q * clean), rel=0.2)
+            two = dataclasses.replace(cfg, learn_additive_noise=False)
+            alone = walk(inverse.init(wind, shape, config=two), jnp.asarray(cells), jnp.asarray(vals, jnp.float32))
+            assert 0.75 * q <= float(alone.post.shot_noise) <= 1.25 * q
+            assert float(alone.post.relative_noise) <= 0.01
         # The one-shot route learns them by the same pass over the log (in the log's unit, its largest value),
         # then weighs the readings with them.
-        fixed = inverse.init(wind, shape, config=cfg, scale=float(np.abs(vals).max()))
+        unit = float(np.abs(vals).max())
+        fixed = inverse.init(wind, shape, config=cfg, scale=unit)
         fixed = walk(fixed, jnp.asarray(cells), jnp.asarray(vals, jnp.float32)).post
-        post = inverse.estimate(cells, vals, wind, shape, config=cfg)
+        one = inverse.estimate(cells, vals, wind, shape, config=cfg)
         # The same pass, by full factorisations: float32 round-off apart (which moves a learnt q by ~0.5 %).
-        assert float(post.relative_noise) == pytest.approx(float(fixed.relative_noise), rel=1e-2, abs=1e-6)
-        assert float(post.shot_noise) == pytest.approx(float(fixed.shot_noise), rel=1e-2, abs=1e-9)
+        for k in ("relative_noise", "shot_noise", "tau_m"):
+            assert float(getattr(one, k)) == pytest.approx(float(getattr(fixed, k)), rel=2e-2, abs=1e-6), (name, k)
         told = inverse.SBLConfig(
-            relative_noise=float(post.relative_noise),
-            shot_noise=float(post.shot_noise),
-            learn_relative_noise=False,
-            learn_shot_noise=False,
+            relative_noise=float(one.relative_noise),
+            shot_noise=float(one.shot_noise),
+            tau_m=float(one.tau_m) * unit**2,  # with the learnt additive term, in the unit
+            **CONSTANT,
         )
         want = inverse.estimate(cells, vals, wind, shape, config=told)
         for k in FIELDS:
-            assert rel_err(getattr(post, k), getattr(want, k)) < 1e-4, (name, k)
+            assert rel_err(getattr(one, k), getattr(want, k)) < 1e-4, (name, k)
         if name != "exact":
-            constant = inverse.SBLConfig(learn_relative_noise=False, learn_shot_noise=False)
-            plain = inverse.estimate(cells, vals, wind, shape, config=constant)
-            assert rel_err(plain.u_mean, post.u_mean) > 1e-2
+            plain = inverse.estimate(cells, vals, wind, shape, config=inverse.SBLConfig(**CONSTANT))
+            assert rel_err(plain.u_mean, one.u_mean) > 1e-2
 
 
 def test_incremental_vmap_equals_a_loop():
@@ -274,8 +318,26 @@ def test_dense_posterior_takes_per_cell_precisions():
     [
         (dict(relative_noise=-0.1), "relative_noise: must be in"),
         (dict(relative_noise=11.0), "relative_noise: must be in"),
-        (dict(relative_noise=0.2, learn_tau_m=True, learn_relative_noise=False, learn_shot_noise=False), "set one"),
-        (dict(shot_noise=0.2, learn_tau_m=True, learn_relative_noise=False, learn_shot_noise=False), "set one"),
+        (
+            dict(
+                relative_noise=0.2,
+                learn_tau_m=True,
+                learn_relative_noise=False,
+                learn_shot_noise=False,
+                learn_additive_noise=False,
+            ),
+            "set one",
+        ),
+        (
+            dict(
+                shot_noise=0.2,
+                learn_tau_m=True,
+                learn_relative_noise=False,
+                learn_shot_noise=False,
+                learn_additive_noise=False,
+            ),
+            "set one",
+        ),
         (dict(learn_tau_m=True, learn_relative_noise=False), "set one of them"),
         (dict(shot_noise=-0.1), "shot_noise: must be finite and >= 0"),
         (dict(shot_noise=float("nan")), "shot_noise: must be finite"),

@@ -4,7 +4,7 @@
 # are the main job's PPO settings); run with
 #   python -m gsljax.train --config configs/agents/agent_a.yaml --out runs/agent_a
 env:
-  inverse: {prior_every: 5, overrelax: 1.0, significance: 0.0, learn_relative_noise: false, learn_shot_noise: false}  # the paper's estimate, as recorded (configs/paper.yaml)
+  inverse: {prior_every: 5, overrelax: 1.0, significance: 0.0, learn_relative_noise: false, learn_shot_noise: false, learn_additive_noise: false}  # the paper's estimate, as recorded (configs/paper.yaml)
   reward: concentration
   observation: image_sources
 network: image_centred    # per-cell features re-centred on the agent (gsljax.rl.networks; the paper names no network)

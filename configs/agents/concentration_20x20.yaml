@@ -1,7 +1,7 @@
 # Concentration Agent on the 20 x 20 grid of the paper's Fig. 3 (sources keep the 2-cell border).
 #   python -m gsljax.train --config configs/agents/concentration_20x20.yaml --out runs/concentration_20x20
 env:
-  inverse: {prior_every: 5, overrelax: 1.0, significance: 0.0, learn_relative_noise: false, learn_shot_noise: false}  # the paper's estimate, as recorded (configs/paper.yaml)
+  inverse: {prior_every: 5, overrelax: 1.0, significance: 0.0, learn_relative_noise: false, learn_shot_noise: false, learn_additive_noise: false}  # the paper's estimate, as recorded (configs/paper.yaml)
   scenario:
     shape: [20, 20]
   reward: concentration

@@ -4,7 +4,7 @@
 # are the main job's PPO settings); run with
 #   python -m gsljax.train --config configs/agents/model_free.yaml --out runs/model_free
 env:
-  inverse: {prior_every: 5, overrelax: 1.0, significance: 0.0, learn_relative_noise: false, learn_shot_noise: false}  # the paper's estimate, as recorded (configs/paper.yaml)
+  inverse: {prior_every: 5, overrelax: 1.0, significance: 0.0, learn_relative_noise: false, learn_shot_noise: false, learn_additive_noise: false}  # the paper's estimate, as recorded (configs/paper.yaml)
   reward: model_free
   observation: image
 network: image_centred    # per-cell features re-centred on the agent (gsljax.rl.networks; the paper names no network)

@@ -3,7 +3,7 @@
 # agent-centred window of O, here 21 x 21) with the grid changed; the CLI runs 20 x 20 in float64.
 #   python -m gsljax.train --config configs/egocentric/concentration_20x20.yaml --out runs/concentration_20x20
 env:
-  inverse: {prior_every: 5, overrelax: 1.0, significance: 0.0, learn_relative_noise: false, learn_shot_noise: false}  # the paper's estimate, as recorded (configs/paper.yaml)
+  inverse: {prior_every: 5, overrelax: 1.0, significance: 0.0, learn_relative_noise: false, learn_shot_noise: false, learn_additive_noise: false}  # the paper's estimate, as recorded (configs/paper.yaml)
   scenario:
     shape: [20, 20]
   reward: concentration

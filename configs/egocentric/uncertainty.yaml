@@ -4,7 +4,7 @@
 # (gsljax.env.observations.egocentric), 1.54 M env steps. The table's rows are 3 seeds:
 #   python -m gsljax.train --config configs/egocentric/uncertainty.yaml --seeds 3 --out runs/uncertainty
 env:
-  inverse: {prior_every: 5, overrelax: 1.0, significance: 0.0, learn_relative_noise: false, learn_shot_noise: false}  # the paper's estimate, as recorded (configs/paper.yaml)
+  inverse: {prior_every: 5, overrelax: 1.0, significance: 0.0, learn_relative_noise: false, learn_shot_noise: false, learn_additive_noise: false}  # the paper's estimate, as recorded (configs/paper.yaml)
   reward: uncertainty
   observation: egocentric
 algorithm: ppo

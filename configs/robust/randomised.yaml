@@ -5,7 +5,7 @@
 # the step's cost); the robustness study tests them unseen.
 #   python -m gsljax.train --config configs/robust/randomised.yaml --out runs/randomised
 env:
-  inverse: {prior_every: 5, overrelax: 1.0, significance: 0.0, learn_relative_noise: false, learn_shot_noise: false}  # the paper's estimate, as recorded (configs/paper.yaml)
+  inverse: {prior_every: 5, overrelax: 1.0, significance: 0.0, learn_relative_noise: false, learn_shot_noise: false, learn_additive_noise: false}  # the paper's estimate, as recorded (configs/paper.yaml)
   reward: concentration
   observation: egocentric_model
   truth:

@@ -11,9 +11,10 @@ own unit, §5f) and writes
   ``[x, y]``, with the cell centres ``x`` ``(NX,)``, ``y`` ``(NY,)`` in metres;
 - ``DIR/sources.json``: the candidate sources (local maxima of ``E[q]`` of at least ``--min-relative`` of the
   largest) with position, cell, rate and its standard deviation, what was read and skipped, and
-  ``noise_sd``, the sensor noise std the model assumed (``--set inverse.learn_tau_m=true``: learnt from the
-  readings, docs/model.md §5h), ``relative_noise``, the share of the concentration the model took as noise besides
-  and ``shot_noise``, its noise variance per unit of concentration (both learnt from the log by default, §5k),
+  ``noise_sd``, the sensor's constant noise std the model took (at least ``inverse.tau_m``'s, learnt from the
+  log's innovations by default, §5k; by EM from its residuals with ``learn_tau_m``, §5h), ``relative_noise``, the
+  share of the concentration it took as noise besides and ``shot_noise``, its noise variance per unit of
+  concentration (both learnt too by default, §5k),
   and ``sensor_lag_s``, the sensor time constant undone (``--sensor-lag``, §5i);
 - ``DIR/map.png``: the concentration estimate with the measured points, its standard deviation, and the
   source map with the candidates.
@@ -243,10 +244,11 @@ def main(argv=None):
         "sources": est.sources,
     }
     (out / "sources.json").write_text(json.dumps(summary, indent=1))
+    learnt_sd = sbl_cfg.learn_tau_m or sbl_cfg.learn_additive_noise
     print(
         f"{log.value.size} readings in {summary['cells_visited']} of {area.shape[0] * area.shape[1]} cells"
         + (f" ({len(log.skipped)} bad rows skipped)" if log.skipped else "")
-        + f"; sensor noise sd {'learnt' if sbl_cfg.learn_tau_m else 'assumed'} {est.noise_sd:.3g}"
+        + f"; sensor noise sd {'learnt' if learnt_sd else 'assumed'} {est.noise_sd:.3g}"
         + f" plus {est.relative_noise:.0%} of the concentration"
         + (" (learnt)" if sbl_cfg.learn_relative_noise else "")
         + f", shot noise {est.shot_noise:.3g} per unit"

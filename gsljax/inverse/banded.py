@@ -81,6 +81,8 @@ class SBLConfig:
             per unit of concentration); ``>= 0``, 0 (default): none. Not with ``learn_tau_m``.
         learn_shot_noise: learn ``q`` from the innovations beside ``σr`` (the two fitted together,
             non-negative), ``shot_noise`` its prior (default on; off: the told ``shot_noise``), §5k.
+        learn_additive_noise: learn, with them, an additive noise variance beyond ``1/τm`` (``tau_m`` is then the
+            most a reading is trusted, as with ``learn_tau_m``; its prior 0), §5k. Not with ``learn_tau_m``.
         significance: the source map reported and scored (:func:`gsljax.inverse.maps.source_map`,
             docs/model.md §5j): a cell's rate kept where it is this many posterior standard deviations above 0
             (default 0.15; 0: the mean's non-negative part, the paper's map).
@@ -103,6 +105,7 @@ class SBLConfig:
     learn_relative_noise: bool = True
     shot_noise: float = 0.0
     learn_shot_noise: bool = True
+    learn_additive_noise: bool = True
 
     # The values of the keys a saved config predates: what the model did before each key existed (the paper's
     # schedule and map). Run directories saved before them keep their behaviour (gsljax.rl.agent.saved_config).
@@ -114,6 +117,7 @@ class SBLConfig:
         "learn_relative_noise": False,
         "shot_noise": 0.0,
         "learn_shot_noise": False,
+        "learn_additive_noise": False,
     }
 
     # What float32 solves (measured against float64 on 64 random walks of 100 steps, every other setting at
@@ -154,16 +158,21 @@ class SBLConfig:
             )
         if self.concentration_noise and self.learn_tau_m:
             raise ValueError(
-                "SBLConfig: learn_tau_m learns a constant noise and shot_noise / relative_noise / learn_shot_noise / "
-                "learn_relative_noise (the learnt ones on by default) one that grows with the concentration; set "
-                "one of them (learn_tau_m with learn_shot_noise=false, learn_relative_noise=false, shot_noise=0, "
-                "relative_noise=0; docs/model.md §5h, §5k)"
+                "SBLConfig: learn_tau_m learns a constant noise from the residuals and shot_noise / relative_noise / "
+                "learn_shot_noise / learn_relative_noise / learn_additive_noise (the first two learnt ones on by "
+                "default) the noise from the innovations; set one of them (learn_tau_m with learn_shot_noise=false, "
+                "learn_relative_noise=false, shot_noise=0, relative_noise=0; docs/model.md §5h, §5k)"
             )
 
     @property
     def concentration_noise(self) -> bool:
         """The readings' noise grows with the concentration: a shot or relative noise, told or learnt (§5k)."""
-        return bool(self.shot_noise or self.relative_noise or self.learn_shot_noise or self.learn_relative_noise)
+        return bool(self.shot_noise or self.relative_noise or any(self.learnt_terms))
+
+    @property
+    def learnt_terms(self) -> tuple:
+        """Which noise terms (additive, shot, relative: ``gsljax.inverse.sensor.TERMS``) are learnt (§5k)."""
+        return (self.learn_additive_noise, self.learn_shot_noise, self.learn_relative_noise)
 
 
 @flax.struct.dataclass

@@ -39,6 +39,7 @@ from gsljax.inverse.sensor import (
     learnt_noise,
     relative_precision,
     rescale_moments,
+    rescale_terms,
 )
 from gsljax.physics.forward import apply_stencil, stencil
 
@@ -65,11 +66,12 @@ class SBLState:
         counts: ``(..., nx, ny)`` measurements per cell (``N``).
         sums: ``(..., nx, ny)`` sum of measured values per cell (``b``, in the measurements' units).
         sumsq: ``(..., nx, ny)`` sum of their squares (for a learnt ``τm``, §5h).
-        rel_var: ``(..., nx, ny)`` the variance a shot or relative noise adds to a cell's readings, normalised
-            (``q |f̂| + (σr f̂)²`` of the posterior at the last γ refresh, §5k; zeros without one).
-        noise: ``(..., 2)`` ``(q, σr)``, ``q`` normalised: ``shot_noise`` and ``relative_noise``, or those learnt
-            (``learn_shot_noise``, ``learn_relative_noise``) their latest estimates.
-        innovations: ``(..., 5)`` the innovations' summed moments for a learnt ``q`` or ``σr``, normalised
+        rel_var: ``(..., nx, ny)`` the variance the noise terms add to a cell's readings beside ``1/τ``,
+            normalised (``θ0 + θ1 |f̂| + θ2 f̂²`` of the posterior at the last γ refresh, §5k; zeros without them).
+        noise: ``(..., 3)`` the terms ``θ`` (:data:`gsljax.inverse.sensor.TERMS`: additive, shot ``q``,
+            relative ``σr²``), normalised: 0, ``shot_noise`` and ``relative_noise²``, or those learnt
+            (``learn_additive_noise``, ``learn_shot_noise``, ``learn_relative_noise``) their latest estimates.
+        innovations: ``(..., 9)`` the innovations' summed moments for the learnt terms, normalised
             (:func:`gsljax.inverse.sensor.innovation_moments`).
         tau: ``(...)`` the measurement precision of the next posterior, normalised: ``tau_m``, or with
             ``learn_tau_m`` its latest EM estimate (refreshed with ``γ``).
@@ -87,7 +89,7 @@ class SBLState:
         pending_cell, pending_value, pending: the measurement recorded by :func:`record_unchecked`
             and not yet folded into the posterior.
         tau_s, tau_m, prior_every, learn_tau_m, refresh_iterations, overrelax, relative_noise,
-            learn_relative_noise, shot_noise, learn_shot_noise: static hyperparameters copied
+            learn_relative_noise, shot_noise, learn_shot_noise, learn_additive_noise: static hyperparameters copied
             from the :class:`SBLConfig`.
         auto_scale: static; ``scale`` follows the data (``True``) or is fixed.
     """
@@ -124,17 +126,29 @@ class SBLState:
     learn_relative_noise: bool = flax.struct.field(pytree_node=False, default=False)
     shot_noise: float = flax.struct.field(pytree_node=False, default=SBLConfig.shot_noise)
     learn_shot_noise: bool = flax.struct.field(pytree_node=False, default=False)
+    learn_additive_noise: bool = flax.struct.field(pytree_node=False, default=False)
 
     @property
     def relative(self) -> bool:
-        """Static: the readings' noise grows with the concentration (a shot or relative noise, told or learnt;
-        §5k)."""
+        """Static: the readings' noise has terms beside the constant ``1/τ`` (a shot or relative noise told, or a
+        learnt term; §5k)."""
         return bool(self.relative_noise or self.shot_noise) or self.learns_noise
 
     @property
     def learns_noise(self) -> bool:
-        """Static: the shot or the relative noise is learnt from the innovations (§5k)."""
-        return self.learn_shot_noise or self.learn_relative_noise
+        """Static: a noise term is learnt from the innovations (§5k)."""
+        return any(self.learns)
+
+    @property
+    def learns(self) -> tuple:
+        """Static: which of the noise terms (additive, shot, relative) are learnt (§5k)."""
+        return (self.learn_additive_noise, self.learn_shot_noise, self.learn_relative_noise)
+
+    @property
+    def told_noise(self):
+        """``(..., 3)`` the told noise terms, normalised: ``(0, shot_noise / unit, relative_noise²)``."""
+        shot = self.shot_noise / self.unit
+        return jnp.stack([jnp.zeros_like(shot), shot, jnp.full_like(shot, self.relative_noise**2)], -1)
 
     @property
     def precision(self):
@@ -160,7 +174,12 @@ class SBLState:
     def post(self) -> Posterior:
         """The latest Gaussian posterior in the measurements' units (``f̂``, ``h``, ``û``, ``Var(u)``, ``γ``,
         ``τm``)."""
-        norm = self.norm.replace(tau_m=self.tau, relative_noise=self.noise[..., 1], shot_noise=self.noise[..., 0])
+        theta = self.noise
+        norm = self.norm.replace(
+            tau_m=relative_precision(self.tau, theta[..., 0]),
+            relative_noise=jnp.sqrt(theta[..., 2]),
+            shot_noise=theta[..., 1],
+        )
         return in_units(norm, self.unit)
 
 
@@ -177,9 +196,11 @@ def _blank(coef, gamma, config: SBLConfig, stale: bool, scale=None) -> SBLState:
         sums=zeros,
         sumsq=zeros,
         rel_var=zeros,
-        # q normalised: the told one in the unit (1 until the data set one, then rescaled as it grows).
-        noise=jnp.stack([config.shot_noise / jnp.where(fixed > 0, fixed, 1.0), fixed * 0 + config.relative_noise], -1),
-        innovations=jnp.zeros(batch + (5,), gamma.dtype),
+        # θ normalised: the told q in the unit (1 until the data set one, then rescaled as it grows).
+        noise=jnp.stack(
+            [fixed * 0, config.shot_noise / jnp.where(fixed > 0, fixed, 1.0), fixed * 0 + config.relative_noise**2], -1
+        ),
+        innovations=jnp.zeros(batch + (9,), gamma.dtype),
         tau=jnp.full(batch, config.tau_m, gamma.dtype),
         gamma=gamma,
         n_updates=jnp.zeros(batch, jnp.int32),
@@ -205,6 +226,7 @@ def _blank(coef, gamma, config: SBLConfig, stale: bool, scale=None) -> SBLState:
         learn_relative_noise=config.learn_relative_noise,
         shot_noise=config.shot_noise,
         learn_shot_noise=config.learn_shot_noise,
+        learn_additive_noise=config.learn_additive_noise,
     )
 
 
@@ -357,25 +379,29 @@ def record_unchecked(state: SBLState, cell: jax.Array, value: jax.Array, valid=T
         state = state.replace(
             norm=state.norm.replace(f_mean=state.norm.f_mean * shrink, u_mean=state.norm.u_mean * shrink)
         )
+
         if state.relative:
-            # q |f̂| + (σr f̂)² in the new unit, as the means (q by one power of it, its moments by theirs);
-            # the cells' precisions 1/(1/τ + rel_var) are not unit-free then, so the factors are stale when the
-            # unit grows (§5k).
+            # θ · x in the new unit, a variance (each θ_k and its moments by their powers of the unit); the
+            # cells' precisions 1/(1/τ + rel_var) are not unit-free then, so the factors are stale when the unit
+            # grows (§5k).
             grew = state.unit != old
             shrink0 = shrink[..., 0, 0]
             state = state.replace(
                 rel_var=state.rel_var * shrink**2,
-                noise=state.noise.at[..., 0].multiply(shrink0),
+                noise=rescale_terms(state.noise, shrink0),
                 innovations=rescale_moments(state.innovations, shrink0),
                 stale=state.stale | grew,
             )
     if state.learns_noise:
-        # The reading against the prediction of the posterior before it (in the unit it now has, §5k).
+        # The reading against the prediction of the posterior before it (its mean in the unit it now has, its
+        # variance as the posterior held it; §5k). Not the first reading: only the prior predicts it, which knows
+        # nothing of the data's unit.
         pick = lambda m: jnp.sum(jnp.where(hit, m, 0.0), (-2, -1))  # noqa: E731
         o = value / state.unit
-        q, sigma = state.noise[..., 0], state.noise[..., 1]
-        mom = innovation_moments(pick(state.norm.f_mean), pick(state.norm.f_var), o, state.tau_m, q, sigma)
-        state = state.replace(innovations=state.innovations + jnp.where(valid[..., None], mom, 0.0))
+        f_c, h_c = pick(state.norm.f_mean), pick(state.norm.f_var)
+        mom = innovation_moments(f_c, h_c, o, state.tau_m, state.noise)
+        seen = valid & (state.n_updates > 0)
+        state = state.replace(innovations=state.innovations + jnp.where(seen[..., None], mom, 0.0))
     return state.replace(
         counts=counts,
         sums=sums,
@@ -433,17 +459,15 @@ def _em(state: SBLState):
     """``(γ, τ, rel_var, noise)`` of the SBL iteration's update from the state's latest posterior: ``γ <- E[u²]``
     (over-relaxed by ``overrelax``, :func:`gsljax.inverse.banded.gamma_update`); with ``learn_tau_m`` the
     precision's EM update beside it (§5h), else the state's own ``τ``; with a shot or relative noise the variance
-    it adds where the posterior's ``f̂`` is (§5k), else the state's own (zeros); with ``learn_shot_noise`` /
-    ``learn_relative_noise`` ``(q, σr)`` fitted to the innovations first."""
+    it adds where the posterior's ``f̂`` is (§5k), else the state's own (zeros); with learnt noise terms ``θ``
+    fitted to the innovations first."""
     post = state.norm
     gamma = gamma_update(state.gamma, post.u_mean, post.u_var, state.overrelax)
     noise, rel_var = state.noise, state.rel_var
     if state.learns_noise:
-        told = state.shot_noise / state.unit, state.relative_noise
-        learn = state.learn_shot_noise, state.learn_relative_noise
-        noise = learnt_noise(state.innovations, *told, *learn, RELATIVE_NOISE_MAX)
+        noise = learnt_noise(state.innovations, state.told_noise, state.learns, RELATIVE_NOISE_MAX)
     if state.relative:
-        rel_var = concentration_variance(post.f_mean, noise[..., 0, None, None], noise[..., 1, None, None])
+        rel_var = concentration_variance(post.f_mean, noise[..., None, None, :])
     if not state.learn_tau_m:
         return gamma, state.tau, rel_var, noise
     u = state.unit

@@ -43,8 +43,9 @@ def _estimate(cells, values, mask, wind, gamma, scale, shape, boundary, config):
     counts = jnp.sum(onehot, axis=-2).reshape(onehot.shape[:-2] + shape)
     sums = jnp.einsum("...tc,...t->...c", onehot, values).reshape(counts.shape)
     tau = jnp.full(values.shape[:-1], config.tau_m, values.dtype)
-    noise = jnp.stack([config.shot_noise / scale, jnp.full_like(tau, config.relative_noise)], -1)  # (q normalised, σr)
-    if config.learn_shot_noise or config.learn_relative_noise:  # §5k: from the innovations, the log read in order
+    zero = jnp.zeros_like(tau)
+    noise = jnp.stack([zero, config.shot_noise / scale, zero + config.relative_noise**2], -1)  # θ, normalised
+    if any(config.learnt_terms):  # §5k: from the innovations, the log read in order
         noise = _learnt_noise(coef, cells, values, mask, gamma, scale, config)
     if config.learn_tau_m:
         sumsq = jnp.einsum("...tc,...t->...c", onehot, values**2).reshape(counts.shape)
@@ -53,8 +54,7 @@ def _estimate(cells, values, mask, wind, gamma, scale, shape, boundary, config):
         post, tau = carry
         tau_m = tau if config.learn_tau_m else config.tau_m
         if config.concentration_noise:  # §5k: each cell's precision, the last f̂'s
-            rel_var = concentration_variance(post.f_mean, noise[..., 0, None, None], noise[..., 1, None, None])
-            tau_m = relative_precision(tau_m, rel_var)
+            tau_m = relative_precision(tau_m, concentration_variance(post.f_mean, noise[..., None, None, :]))
         post = sbl_iteration(coef, counts, sums, post.gamma, config.tau_s, tau_m, config.overrelax)
         if config.learn_tau_m:  # §5h: the precision's EM update beside γ's, from the same posterior
             tau = learnt_tau_m(counts, sums, sumsq, post.f_mean, post.f_var, config.tau_m)
@@ -63,15 +63,16 @@ def _estimate(cells, values, mask, wind, gamma, scale, shape, boundary, config):
     # The posterior rides in the carry: only the last one is kept (not a stack of all K).
     zero = jnp.zeros_like(gamma)
     (post, tau), _ = jax.lax.scan(body, (Posterior(zero, zero, zero, zero, gamma), tau), None, length=config.iterations)
-    post = post.replace(tau_m=tau, relative_noise=noise[..., 1], shot_noise=noise[..., 0])
+    tau = relative_precision(tau, noise[..., 0])  # with a learnt additive term, the constant noise in all
+    post = post.replace(tau_m=tau, relative_noise=jnp.sqrt(noise[..., 2]), shot_noise=noise[..., 1])
     return in_units(post, scale)
 
 
 def _learnt_noise(coef, cells, values, mask, gamma, scale, config):
-    """``(..., 2)`` the shot and relative noise ``(q, σr)`` the incremental model learns from a log's innovations
-    (:mod:`gsljax.inverse.incremental`, ``learn_shot_noise``, ``learn_relative_noise``; docs/model.md §5k), the
-    readings taken in their order: ``T`` posteriors, one per reading. ``values`` and ``q`` in the unit
-    ``scale``, the incremental model's fixed one."""
+    """``(..., 3)`` the noise terms ``θ`` the incremental model learns from a log's innovations
+    (:mod:`gsljax.inverse.incremental`, ``learn_*_noise``; docs/model.md §5k), the readings taken in their order:
+    ``T`` posteriors, one per reading. ``values`` and ``θ`` in the unit ``scale``, the incremental model's fixed
+    one."""
     state = empty_unchecked(coef, gamma, config, scale=scale)
     values = values * scale[..., None]  # the state divides by its unit
 
@@ -83,10 +84,8 @@ def _learnt_noise(coef, cells, values, mask, gamma, scale, config):
 
     xs = (jnp.moveaxis(cells, -2, 0), jnp.moveaxis(values, -1, 0), jnp.moveaxis(mask, -1, 0))
     state, _ = jax.lax.scan(step, state, xs)
-    # The estimate of the last refresh and the innovations since: (q, σr) as a refresh now would set them.
-    learn = config.learn_shot_noise, config.learn_relative_noise
-    told = config.shot_noise / state.unit, config.relative_noise
-    return learnt_noise(state.innovations, *told, *learn, RELATIVE_NOISE_MAX)
+    # The estimate of the last refresh and the innovations since: θ as a refresh now would set it.
+    return learnt_noise(state.innovations, state.told_noise, state.learns, RELATIVE_NOISE_MAX)
 
 
 def _check_measurements(cells, values, mask, shape):

@@ -22,6 +22,7 @@ shrink (:func:`innovation_moments`, :func:`learnt_noise`).
 
 from __future__ import annotations
 
+import itertools
 import math
 
 import jax
@@ -60,11 +61,26 @@ def lag_noise_gain(keep: float) -> float:
     return math.sqrt(1.0 + keep * keep) / (1.0 - keep)
 
 
-def concentration_variance(f_mean, shot, relative):
-    """``q |f̂| + (σr f̂)²``: the variance a shot noise ``q`` and a relative noise ``σr`` add to a reading where the
-    model's concentration map is ``f̂`` (docs/model.md §5k), in the unit of ``f̂`` squared (``q`` in the unit of
-    ``f̂``); ``shot``, ``relative`` broadcastable to ``f_mean``."""
-    return shot * jnp.abs(f_mean) + (relative * f_mean) ** 2
+# The noise terms beside the constant ``1/τm`` (docs/model.md §5k): a reading where the concentration is ``f`` has
+# variance ``1/τm + Σ_k θ_k x_k`` with the regressors ``x = (1, |f|, f²)``: an additive noise beyond the floor
+# ``1/τm``, a shot noise (a variance that grows with ``f``) and a relative one (``θ = σr²``). Each ``θ_k x_k`` is a
+# variance: with the regressor carrying ``POWERS[k]`` powers of the unit, ``θ_k`` carries ``2 - POWERS[k]``.
+TERMS = ("additive", "shot", "relative")
+POWERS = (0, 1, 2)
+# The moments :func:`innovation_moments` sums: ``Σ w x_k y`` for each term, then ``Σ w x_i x_j`` for these pairs.
+PAIRS = ((0, 0), (0, 1), (0, 2), (1, 1), (1, 2), (2, 2))
+
+
+def regressors(f):
+    """``(..., 3)`` the terms' regressors ``(1, |f|, f²)`` at concentrations ``f``."""
+    return jnp.stack([jnp.ones_like(f), jnp.abs(f), f * f], -1)
+
+
+def concentration_variance(f_mean, theta):
+    """``θ0 + θ1 |f̂| + θ2 f̂²``: the variance the terms ``θ`` (:data:`TERMS`; ``θ2 = σr²``) add to a reading where
+    the model's concentration map is ``f̂`` (docs/model.md §5k), in the unit of ``f̂`` squared; ``theta[..., k]``
+    broadcastable to ``f_mean``."""
+    return theta[..., 0] + theta[..., 1] * jnp.abs(f_mean) + theta[..., 2] * f_mean * f_mean
 
 
 def relative_precision(tau, rel_var):
@@ -74,60 +90,62 @@ def relative_precision(tau, rel_var):
     return tau / (1.0 + tau * rel_var)
 
 
-# The moments :func:`innovation_moments` sums, by name: x1 = |f̂_c| (the shot term's regressor), x2 = f̂_c² (the
-# relative term's), y the innovation's excess over the constant noise; each weighted by w.
-MOMENTS = ("x1 y", "x2 y", "x1 x1", "x1 x2", "x2 x2")
-
-
-def innovation_moments(f_c, h_c, value, tau, shot, relative):
-    """``(..., 5)``: one reading's terms of the weighted least-squares fit of the noise's concentration terms
-    (docs/model.md §5k, in the order of :data:`MOMENTS`): ``x1 = |f̂_c|``, ``x2 = f̂_c²``,
-    ``y = (o − f̂_c)² − h_c − 1/τ`` (``E[y] = q x1 + σr² x2``), ``w = 1/(h_c + 1/τ + q x1 + σr² x2)²`` (the
-    squared predictive variance at the current estimates ``q = shot``, ``σr = relative``), with ``f_c``, ``h_c``
-    the predictive mean and variance of the reading's cell before it, ``value`` the reading, ``τ`` the constant
-    noise's precision; all in one unit. A cell predicted at 0 adds nothing."""
-    x1 = jnp.abs(f_c)
-    x2 = f_c * f_c
-    var = h_c + 1.0 / tau + shot * x1 + relative * relative * x2
+def innovation_moments(f_c, h_c, value, tau, theta):
+    """``(..., 9)``: one reading's terms of the weighted least-squares fit of the noise terms (docs/model.md §5k):
+    ``w x_k y`` for each term, then ``w x_i x_j`` for :data:`PAIRS`, with ``x`` the :func:`regressors` of ``f_c``,
+    ``y = (o − f̂_c)² − h_c − 1/τ`` (``E[y] = θ · x``), ``w = 1/(h_c + 1/τ + θ · x)²`` (the squared predictive
+    variance at the current estimate ``theta`` ``(..., 3)``), ``f_c``, ``h_c`` the predictive mean and variance of
+    the reading's cell before it, ``value`` the reading, ``τ`` the constant noise's precision; all in one unit."""
+    x = regressors(f_c)
+    var = h_c + 1.0 / tau + jnp.sum(theta * x, -1)
     w = 1.0 / (var * var)
     y = (value - f_c) ** 2 - h_c - 1.0 / tau
-    return jnp.stack([w * x1 * y, w * x2 * y, w * x1 * x1, w * x1 * x2, w * x2 * x2], -1)
+    pairs = [x[..., i] * x[..., j] for i, j in PAIRS]
+    return w[..., None] * jnp.concatenate([x * y[..., None], jnp.stack(pairs, -1)], -1)
 
 
 def rescale_moments(moments, shrink):
-    """Summed :func:`innovation_moments` in a unit ``1/shrink`` times the old (the data's unit grew): the
-    terms with ``x1`` (one power of the unit short of the others) divided by ``shrink`` per ``x1``."""
-    k = jnp.stack([1.0 / shrink, jnp.ones_like(shrink), 1.0 / shrink**2, 1.0 / shrink, jnp.ones_like(shrink)], -1)
-    return moments * k
+    """Summed :func:`innovation_moments` in a unit ``1/shrink`` times the old (the data's unit grew): each as that
+    reading's terms would be, ``x_k`` carrying ``POWERS[k]`` powers of the unit, ``y`` two, ``w`` minus four."""
+    powers = [POWERS[k] - 2 for k in range(3)] + [POWERS[i] + POWERS[j] - 4 for i, j in PAIRS]
+    return moments * jnp.stack([shrink**p for p in powers], -1)
 
 
-def learnt_noise(moments, shot, relative, learn_shot: bool, learn_relative: bool, largest: float):
-    """``(q, σr)`` ``(..., 2)`` from summed :func:`innovation_moments` ``(..., 5)``: the non-negative weighted
-    least-squares fit of ``y ≈ q x1 + σr² x2`` over the coefficients learnt (``learn_shot``,
-    ``learn_relative``), the others held at their told ``shot``, ``relative``. Each learnt coefficient has its told
-    value as a prior counted as one reading of weight 1 (a cell at the unit's concentration predicted with
-    variance 1 — less than any reading the model predicts with some confidence: the data decide from the first of
-    those on). Where the joint fit makes one coefficient negative, the better of the two single-term fits
-    (larger reduction of the weighted squares, ``b²/a``) with the other at 0. ``q`` and ``σr²`` kept in
-    ``[0, largest²]``."""
-    m1y, m2y, m11, m12, m22 = (moments[..., k] for k in range(5))
-    shot = jnp.broadcast_to(shot, m1y.shape)
-    rel2 = jnp.broadcast_to(relative * relative, m1y.shape)
+def rescale_terms(theta, shrink):
+    """The terms ``θ`` ``(..., 3)`` in a unit ``1/shrink`` times the old: ``θ_k`` times ``shrink^(2 − POWERS[k])``."""
+    return theta * jnp.stack([shrink ** (2 - p) for p in POWERS], -1)
+
+
+def learnt_noise(moments, told, learn: tuple, largest: float):
+    """``θ`` ``(..., 3)`` from summed :func:`innovation_moments` ``(..., 9)``: the non-negative weighted
+    least-squares fit of ``y ≈ θ · x`` over the terms ``learn`` names (three booleans, :data:`TERMS`), the others
+    held at their ``told`` values ``(..., 3)`` (their part of ``y`` taken out). Each learnt term has its told value
+    as a prior counted as one reading of weight 1 (``x_k = 1`` alone, ``y = told_k``: a reading predicted with
+    variance 1 — less than any the model predicts with some confidence: the data decide from the first of those
+    on). Non-negative exactly: every subset of the learnt terms solved by its normal equations, the feasible
+    solution (all ``>= 0``; none learnt: 0) of least weighted squares kept. Learnt terms kept in ``[0, largest²]``."""
+    told = jnp.asarray(told, moments.dtype)
+    told = jnp.broadcast_to(told, moments.shape[:-1] + (3,))
+    m = [[None] * 3 for _ in range(3)]
+    for n, (i, j) in enumerate(PAIRS):
+        m[i][j] = m[j][i] = moments[..., 3 + n]
+    gram = jnp.stack([jnp.stack(row, -1) for row in m], -2)  # (..., 3, 3)
+    fixed = [k for k in range(3) if not learn[k]]
+    free = [k for k in range(3) if learn[k]]
+    rhs = moments[..., :3] + told  # with the prior readings (used for the learnt terms only)
+    for k in fixed:  # the told terms' part of y taken out
+        rhs = rhs - gram[..., :, k] * told[..., k, None]
+    a = gram + jnp.eye(3, dtype=moments.dtype)
+    best = told.at[..., free].set(0.0)
+    best_loss = jnp.zeros(moments.shape[:-1], moments.dtype)
+    for size in range(1, len(free) + 1):
+        for sub in itertools.combinations(free, size):
+            idx = list(sub)
+            theta = jnp.linalg.solve(a[..., idx, :][..., :, idx], rhs[..., idx, None])[..., 0]
+            loss = -jnp.sum(rhs[..., idx] * theta, -1)  # θᵀAθ − 2θᵀr at the solution, up to a constant
+            ok = jnp.all(theta >= 0, -1) & (loss < best_loss)
+            cand = best.at[..., free].set(0.0).at[..., idx].set(theta)
+            best = jnp.where(ok[..., None], cand, best)
+            best_loss = jnp.where(ok, loss, best_loss)
     top = largest * largest
-    a11, a22 = m11 + 1.0, m22 + 1.0
-    if learn_shot and learn_relative:
-        r1, r2 = m1y + shot, m2y + rel2
-        det = a11 * a22 - m12 * m12
-        q, s2 = (r1 * a22 - r2 * m12) / det, (r2 * a11 - r1 * m12) / det
-        q1, s1 = jnp.maximum(r1 / a11, 0.0), jnp.maximum(r2 / a22, 0.0)
-        first = q1 * r1 >= s1 * r2  # the shot term alone reduces the squares more
-        ok = (q >= 0) & (s2 >= 0)
-        q = jnp.where(ok, q, jnp.where(first, q1, 0.0))
-        s2 = jnp.where(ok, s2, jnp.where(first, 0.0, s1))
-    elif learn_shot:
-        q, s2 = (m1y - rel2 * m12 + shot) / a11, rel2
-    elif learn_relative:
-        q, s2 = shot, (m2y - shot * m12 + rel2) / a22
-    else:
-        q, s2 = shot, rel2
-    return jnp.stack([jnp.clip(q, 0.0, top), jnp.sqrt(jnp.clip(s2, 0.0, top))], -1)
+    return jnp.where(jnp.asarray(learn), jnp.clip(best, 0.0, top), told)

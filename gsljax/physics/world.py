@@ -176,8 +176,9 @@ class Estimate:
     """The model's maps in world units, each ``(NX, NY)`` indexed ``[x, y]``: ``f_mean``, ``f_var`` (sensor
     unit, its square), ``u_mean``, ``u_var`` (emission rate per cell, sensor unit · m²/s, its square);
     ``x``, ``y``: cell centres (m); ``sources``: candidate sources (:meth:`Area.candidates` of the source map);
-    ``noise_sd``: the sensor noise std the model assumes, ``1/√τm`` (sensor unit; learnt with
-    ``SBLConfig.learn_tau_m``); ``source_map``: the rates the estimate reports, ``u_mean`` where it is
+    ``noise_sd``: the sensor's constant noise std the model assumes, ``1/√τm`` (sensor unit; learnt with
+    ``SBLConfig.learn_additive_noise``, the default, or ``learn_tau_m``); ``source_map``: the rates the estimate
+    reports, ``u_mean`` where it is
     ``SBLConfig.significance`` posterior sds above 0, else 0 (docs/model.md §5j; sensor unit · m²/s);
     ``relative_noise``: the share of a reading's concentration the model takes as its noise std (``σr``, told or
     learnt, docs/model.md §5k; unitless); ``shot_noise``: the noise variance per unit of concentration it takes
