@@ -13,6 +13,9 @@ sources, both normalised, the scores' Sinkhorn, ± its standard error over the e
   (the model's assumed precision ``τm``, a constant noise): what the incremental schedule loses;
 - ``one-shot, σr = s``: the same told a relative noise ``s`` (``--relative``, docs/model.md §5k): what the best
   constant ``σr`` could reach (for the gain axis ``--relative`` includes the sensor's own, ``√(e^{σ²} − 1)``);
+- ``one-shot K, learnt noise`` (``--learnt``): the one-shot model with the environment's learnt noise terms
+  (docs/model.md §5k: learnt by one pass over the readings, then ``K`` iterations with them): what the same
+  noise model reaches with every reading at once;
 - ``true noise``: the same with ``τm`` set to the sensor's true precision (worlds with additive noise): what a
   model told the noise would reach;
 - ``known lag``: the same on the readings deconvolved with the sensor's known first-order lag (worlds with
@@ -87,20 +90,15 @@ def play(config: EnvConfig, episodes: int, seed: int, checkpoints):
     )
 
 
-def one_shot(cells, values, wind, shape, config, t, iterations, tau_m=None, relative=0.0):
+def one_shot(cells, values, wind, shape, config, t, iterations, tau_m=None, relative=0.0, learnt=False):
     """The one-shot estimate's source map (§5j, ``config.inverse.significance``) from the first ``t + 1``
     readings, in float64 (the environment's fixed unit, the strongest source: ``scale = 1``), with a constant
-    noise or the told relative noise ``relative`` (§5k)."""
+    noise or the told relative noise ``relative``, or (``learnt``) the configuration's learnt noise terms (§5k)."""
     extra = {} if tau_m is None else {"tau_m": tau_m}
-    sbl = dataclasses.replace(
-        config.inverse,
-        iterations=iterations,
-        relative_noise=relative,
-        learn_relative_noise=False,
-        learn_shot_noise=False,
-        learn_additive_noise=False,
-        **extra,
-    )
+    if not learnt:
+        off = dict(learn_relative_noise=False, learn_shot_noise=False, learn_additive_noise=False)
+        extra.update(relative_noise=relative, **off)
+    sbl = dataclasses.replace(config.inverse, iterations=iterations, **extra)
     mask = np.arange(cells.shape[1]) <= t
     with jax.enable_x64(True):
         post = inverse.estimate(
@@ -134,6 +132,7 @@ def main():
     ap.add_argument("--set", nargs="*", default=[], metavar="KEY=VALUE", help="overrides, env.KEY=VALUE")
     ap.add_argument("--versus", nargs="*", default=None, metavar="KEY=VALUE", help="a second env row's overrides")
     ap.add_argument("--relative", type=float, nargs="*", default=[], help="told relative noises (one-shot rows)")
+    ap.add_argument("--learnt", action="store_true", help="a one-shot row with the env's learnt noise terms")
     args = ap.parse_args()
     print(f"# {machine()}; {args.episodes} episodes, seed {args.seed}, Greedy; E_t ± s.e. (cells)")
     print("| world | estimate | " + " | ".join(f"t = {t}" for t in args.checkpoints) + " | ≈ E_source |")
@@ -149,22 +148,24 @@ def main():
             rows[f"env, {' '.join(args.versus) or 'defaults'}"] = play(
                 other, args.episodes, args.seed, args.checkpoints
             )[-1]
-        variants = [(f"one-shot {k}", values, None, k, 0.0) for k in args.iterations]
+        variants = [(f"one-shot {k}", values, None, k, 0.0, False) for k in args.iterations]
         k_max = max(args.iterations)
+        if args.learnt:
+            variants.append((f"one-shot {k_max}, learnt noise", values, None, k_max, 0.0, True))
         if world.noise:
             std = world.noise * config.conc_scale * config.scenario.max_strength
-            variants.append((f"true noise, one-shot {k_max}", values, 1.0 / std**2, k_max, 0.0))
+            variants.append((f"true noise, one-shot {k_max}", values, 1.0 / std**2, k_max, 0.0, False))
         if world.lag:
-            variants.append((f"known lag, one-shot {k_max}", deconvolved(values, world), None, k_max, 0.0))
+            variants.append((f"known lag, one-shot {k_max}", deconvolved(values, world), None, k_max, 0.0, False))
         sigmas = list(args.relative)
         if world.gain_noise:
             sigmas.append(round(math.sqrt(math.expm1(world.gain_noise**2)), 3))  # the gain's relative std
         for s in sorted(set(sigmas)):
-            variants.append((f"one-shot {k_max}, σr = {s:g}", values, None, k_max, s))
-        for label, vals, tau_m, k, rel in variants:
+            variants.append((f"one-shot {k_max}, σr = {s:g}", values, None, k_max, s, False))
+        for label, vals, tau_m, k, rel, learnt in variants:
             rows[label] = {}
             for t in args.checkpoints:
-                u = one_shot(cells, vals, wind, config.shape, config, t, k, tau_m, rel)
+                u = one_shot(cells, vals, wind, config.shape, config, t, k, tau_m, rel, learnt)
                 rows[label][t] = np.asarray(metrics.emd(jnp.asarray(u), jnp.asarray(u_true)))
         for label, errs in rows.items():
             cols = [

@@ -33,7 +33,7 @@ def main():
     print("machine:", machine())
     n, b, t_len = args.grid, args.batch, args.steps
     shape = (n, n)
-    # The baselines' model: a constant noise; the default: q and σr learnt from the innovations (docs/model.md §5k).
+    # The baselines' model: a constant noise; the default: the noise's terms learnt from the innovations (§5k).
     cfg = inverse.SBLConfig(learn_relative_noise=False, learn_shot_noise=False, learn_additive_noise=False)
     learnt = inverse.SBLConfig()
     scen = jax.vmap(scenario.sample, in_axes=(0, None))(
@@ -51,7 +51,7 @@ def main():
     est_l = jax.jit(lambda c, v, w: inverse.estimate(c, v, w, shape, config=learnt))
     comp_l, t_l = time_jax(est_l, cells, values, scen.wind, repeats=3)
     report(
-        f"inverse one-shot {n}x{n} batch {b} (whole estimate), σr learnt",
+        f"inverse one-shot {n}x{n} batch {b} (whole estimate), the noise learnt",
         b / t_l,
         b / t,
         "estimates/s",
@@ -115,7 +115,7 @@ def main():
     state_l = jax.vmap(lambda w: inverse.init(w, shape, config=learnt))(scen.wind)
     _, t_l = time_jax(run, state_l, cells, values, repeats=3)
     report(
-        f"inverse incremental {n}x{n} batch {b} (per update), σr learnt",
+        f"inverse incremental {n}x{n} batch {b} (per update), the noise learnt",
         b * 10 / t_l,
         1 / per_upd,
         "updates/s",

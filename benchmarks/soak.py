@@ -22,7 +22,7 @@ import jax.numpy as jnp  # noqa: E402
 from _common import machine  # noqa: E402
 from gsljax import policies  # noqa: E402
 from gsljax.env import EnvConfig, EnvParams, GasSourceEnv  # noqa: E402
-from gsljax.inverse.banded import SBLConfig  # noqa: E402
+from gsljax.inverse import SBLConfig  # noqa: E402
 from gsljax.physics.scenario import ScenarioConfig  # noqa: E402
 
 S, I = ScenarioConfig, SBLConfig  # noqa: E741

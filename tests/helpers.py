@@ -11,6 +11,9 @@ from gsljax.inverse import SBLConfig
 from gsljax.physics import forward
 from gsljax.physics.scenario import ScenarioConfig
 
+# The paper's constant noise: the noise terms the default learns from the innovations off (docs/model.md §5k).
+CONSTANT_NOISE = dict(learn_relative_noise=False, learn_shot_noise=False, learn_additive_noise=False)
+
 
 def dense_posterior(
     cells, values, wind, shape, gamma, tau_s, tau_m, *, boundary="dirichlet", mask=None, overrelax=SBLConfig.overrelax
@@ -143,6 +146,7 @@ def dense_incremental(
     shot_noise=0.0,
     learn_shot_noise=False,
     learn_additive_noise=False,
+    noise_temper=1.0,
 ):
     """The environment's inverse-model schedule with the dense oracle: after each measurement the
     Gaussian posterior for the current γ, then γ <- E[u²] on every ``prior_every``-th measurement.
@@ -165,7 +169,8 @@ def dense_incremental(
     reading ``(x_k = 1, y = told value, w = 1)``: the subset of least squares among those whose normal equations
     give no negative term (:func:`_noise_fit`). Sums carried to a new unit exactly as the terms of a reading of
     that unit would be (``x_k`` ∝ the unit to the power 0, 1, 2, ``y`` and ``1/√w`` to 2). θ in ``[0, 100]``
-    normalised; ``tau_m`` reported as ``1/(1/τm + a)``."""
+    normalised; ``tau_m`` reported as ``1/(1/τm + a)``. ``noise_temper``: the learnt terms weigh the readings times
+    it (the reported ones as learnt)."""
     g = np.full(shape, float(gamma0))  # in units of the scale²
     tau = float(tau_m)  # normalised
     rel = np.zeros(shape)  # q |f̂| + (σr f̂)² in the measurements' units
@@ -208,7 +213,8 @@ def dense_incremental(
                 if any(learn):
                     a, q, s2 = _noise_fit(ys, grams, np.array([0.0, shot_noise / s, relative_noise**2]), learn)
                     a_meas, q_meas, sigma = a * s**2, q * s, float(np.sqrt(s2))
-                rel = a_meas + q_meas * np.abs(post["f_mean"]) + (sigma * post["f_mean"]) ** 2
+                t_a, t_q, t_s = (noise_temper if k else 1.0 for k in learn)  # the learnt terms tempered
+                rel = t_a * a_meas + t_q * q_meas * np.abs(post["f_mean"]) + t_s * (sigma * post["f_mean"]) ** 2
                 if learn_tau_m:
                     tau = float(np.clip(dense_tau(c, v, post) * s**2, 10.0, tau_m))
         post["tau_m"] = 1.0 / (s**2 / tau + a_meas)

@@ -13,7 +13,7 @@ import pytest
 from gsljax import inverse, metrics
 from gsljax.env import GasSourceEnv
 from gsljax.physics import forward
-from tests.helpers import SNAKE, dense_incremental, dense_sbl, rel_err, snake
+from tests.helpers import CONSTANT_NOISE, SNAKE, dense_incremental, dense_sbl, rel_err, snake
 
 FIELDS = ("f_mean", "f_var", "u_mean", "u_var", "gamma")
 
@@ -58,9 +58,7 @@ def test_inverse_without_jit_tiny_grid(learn):
     cells, vals = _log(rng, shape, 4)
     wind = np.array([0.3, -0.4])
     cfg = inverse.SBLConfig(
-        learn_relative_noise=False,
-        learn_shot_noise=False,
-        learn_additive_noise=False,
+        **CONSTANT_NOISE,
         tau_s=10.0,
         tau_m=100.0,
         gamma0=1.0,

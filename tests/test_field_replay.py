@@ -10,7 +10,7 @@ from gsljax import inverse
 from gsljax.field import replay
 from gsljax.physics import forward
 from gsljax.physics.world import Area
-from tests.helpers import dense_sbl, rel_err
+from tests.helpers import CONSTANT_NOISE, dense_sbl, rel_err
 
 AREA = Area(45.0, 30.0, (9, 6))  # 5 m square cells on a non-square grid
 
@@ -128,9 +128,7 @@ def test_replay_of_a_known_scenario_matches_the_dense_reference_and_estimate(tmp
     assert rel_err(got["f_mean"], ref["f_mean"]) < 2e-3 and rel_err(got["f_var"], ref["f_var"]) < 2e-3
     assert rel_err(got["u_mean"], k * ref["u_mean"]) < 2e-3 and rel_err(got["u_var"], k**2 * ref["u_var"]) < 2e-3
     cfg = inverse.SBLConfig(
-        learn_relative_noise=False,
-        learn_shot_noise=False,
-        learn_additive_noise=False,
+        **CONSTANT_NOISE,
         tau_s=20.0,
         tau_m=200.0,
         gamma0=1.0,
@@ -168,8 +166,12 @@ def test_replay_of_a_known_scenario_matches_the_dense_reference_and_estimate(tmp
     got = np.load(tmp_path / "gain" / "estimate.npz")
     post = inverse.estimate(jnp.asarray(cells), jnp.asarray(gained), jnp.asarray(v), AREA.shape)
     np.testing.assert_allclose(got["u_mean"], k * np.asarray(post.u_mean), rtol=1e-5, atol=1e-9)
-    reported = json.loads((tmp_path / "gain" / "sources.json").read_text())["relative_noise"]
-    assert reported == pytest.approx(float(post.relative_noise)) and 0.1 < reported < 1.0
+    reported = json.loads((tmp_path / "gain" / "sources.json").read_text())
+    assert reported["relative_noise"] == pytest.approx(float(post.relative_noise))
+    assert 0.1 < reported["relative_noise"] < 1.0
+    # the other learnt terms reported in the measurements' units: the shot noise, and the constant noise's sd
+    assert reported["shot_noise"] == pytest.approx(float(post.shot_noise), rel=1e-5, abs=1e-12)
+    assert reported["noise_sd"] == pytest.approx(1.0 / np.sqrt(float(post.tau_m)), rel=1e-5)
 
 
 def test_replay_cli_refuses_bad_input_with_one_line(tmp_path, capsys):

@@ -10,7 +10,7 @@ import pytest
 from gsljax import inverse
 from gsljax.inverse import banded
 from gsljax.physics import forward
-from tests.helpers import dense_incremental, dense_posterior, dense_sbl, random_batch, rel_err
+from tests.helpers import CONSTANT_NOISE, dense_incremental, dense_posterior, dense_sbl, random_batch, rel_err
 
 FIELDS = ("f_mean", "f_var", "u_mean", "u_var", "gamma")
 
@@ -54,9 +54,7 @@ def test_gaussian_posterior_matches_dense_oracle(shape):
             assert rel_err(getattr(post, k), ref[k]) < 2e-4, (tau_s, k)
     # The public one-shot route, once: estimate with one iteration is the same posterior.
     cfg = inverse.SBLConfig(
-        learn_relative_noise=False,
-        learn_shot_noise=False,
-        learn_additive_noise=False,
+        **CONSTANT_NOISE,
         tau_s=tau_s,
         tau_m=tau_m,
         iterations=1,
@@ -77,9 +75,7 @@ def test_oracle_with_walls_and_mask(boundary):
     vals_in = np.where(mask, vals, np.nan)  # masked slots may hold garbage
     wind = np.array([0.4, -0.6])
     cfg = inverse.SBLConfig(
-        learn_relative_noise=False,
-        learn_shot_noise=False,
-        learn_additive_noise=False,
+        **CONSTANT_NOISE,
         tau_s=10.0,
         tau_m=50.0,
         gamma0=0.5,
@@ -107,9 +103,7 @@ def test_iterations_match_dense_sbl(iterations):
     cells, vals = _log(rng, shape, 15)
     wind = np.array([-0.7, 0.3])
     cfg = inverse.SBLConfig(
-        learn_relative_noise=False,
-        learn_shot_noise=False,
-        learn_additive_noise=False,
+        **CONSTANT_NOISE,
         tau_s=20.0,
         tau_m=200.0,
         gamma0=1.0,
@@ -125,9 +119,7 @@ def test_no_measurements_is_the_prior():
     shape = (4, 5)
     wind = np.array([0.5, 0.5])
     cfg = inverse.SBLConfig(
-        learn_relative_noise=False,
-        learn_shot_noise=False,
-        learn_additive_noise=False,
+        **CONSTANT_NOISE,
         tau_s=5.0,
         gamma0=1.0,
         iterations=1,
@@ -143,9 +135,7 @@ def test_no_measurements_is_the_prior():
 # The incremental tests share one grid and config, so they share the compiled update (single and vmapped).
 INC_SHAPE = (5, 6)
 INC = inverse.SBLConfig(
-    learn_relative_noise=False,
-    learn_shot_noise=False,
-    learn_additive_noise=False,
+    **CONSTANT_NOISE,
     tau_s=30.0,
     tau_m=300.0,
     prior_every=3,
@@ -173,9 +163,7 @@ def test_incremental_equals_one_shot():
             np.testing.assert_array_equal(state.gamma, gamma_used)
     # And the one-shot estimate from the same γ reproduces the incremental posterior.
     one_cfg = inverse.SBLConfig(
-        learn_relative_noise=False,
-        learn_shot_noise=False,
-        learn_additive_noise=False,
+        **CONSTANT_NOISE,
         tau_s=30.0,
         tau_m=300.0,
         iterations=1,
@@ -220,9 +208,7 @@ def test_vmap_equals_loop_and_batching():
     cells = np.stack([_log(rng, shape, 8)[0] for _ in range(b)])
     vals = rng.uniform(0, 1, (b, 8))
     winds = rng.uniform(-1, 1, (b, 2))
-    cfg = inverse.SBLConfig(
-        learn_relative_noise=False, learn_shot_noise=False, learn_additive_noise=False, iterations=3
-    )
+    cfg = inverse.SBLConfig(**CONSTANT_NOISE, iterations=3)
     batched = inverse.estimate(jnp.asarray(cells), jnp.asarray(vals), jnp.asarray(winds), shape, config=cfg)
     vm = jax.vmap(lambda c, v, w: inverse.estimate(c, v, w, shape, config=cfg))(
         jnp.asarray(cells), jnp.asarray(vals), jnp.asarray(winds)
@@ -248,9 +234,7 @@ def test_float64_agrees_with_oracle_tightly():
             jnp.asarray(wind, jnp.float64),
             shape,
             config=inverse.SBLConfig(
-                learn_relative_noise=False,
-                learn_shot_noise=False,
-                learn_additive_noise=False,
+                **CONSTANT_NOISE,
                 tau_s=100.0,
                 tau_m=1e4,
                 iterations=1,
@@ -269,7 +253,7 @@ def test_rank_one_updates_match_dense_schedule_default_config():
     # Between γ refreshes the posterior is a Sherman-Morrison update of the last factorisation.
     rng = np.random.default_rng(3)
     shape = (14, 14)
-    cfg = inverse.SBLConfig(learn_relative_noise=False, learn_shot_noise=False, learn_additive_noise=False)
+    cfg = inverse.SBLConfig(**CONSTANT_NOISE)
     wind = np.array([0.7, -0.4])
     pos, cells = np.array([7, 7]), []
     for _ in range(40):
@@ -331,9 +315,7 @@ def test_float32_refuses_grids_it_cannot_solve_and_float64_solves_them():
         inverse.estimate(jnp.asarray(cells), jnp.asarray(vals, jnp.float32), jnp.asarray(wind, jnp.float32), shape)
     with pytest.raises(ValueError, match="JAX_ENABLE_X64"):
         inverse.init(jnp.asarray(wind, jnp.float32), shape)
-    cfg = inverse.SBLConfig(
-        learn_relative_noise=False, learn_shot_noise=False, learn_additive_noise=False, iterations=6
-    )
+    cfg = inverse.SBLConfig(**CONSTANT_NOISE, iterations=6)
     with jax.enable_x64(True):
         post = inverse.estimate(
             jnp.asarray(cells), jnp.asarray(vals, jnp.float64), jnp.asarray(wind, jnp.float64), shape, config=cfg

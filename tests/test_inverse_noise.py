@@ -10,7 +10,7 @@ import numpy as np
 from gsljax import inverse, policies
 from gsljax.env import EnvConfig, GasSourceEnv
 from gsljax.physics import forward, scenario
-from tests.helpers import dense_incremental, dense_sbl, rel_err
+from tests.helpers import CONSTANT_NOISE, dense_incremental, dense_sbl, rel_err
 
 FIELDS = ("f_mean", "f_var", "u_mean", "u_var", "gamma")
 
@@ -32,9 +32,7 @@ def test_one_shot_learnt_precision_matches_the_dense_em():
     cells, vals, _ = _noisy_log(rng, shape, 24, 0.05, wind)
     vals = vals * 30.0  # the data's own unit: the precision is learnt in it
     cfg = inverse.SBLConfig(
-        learn_relative_noise=False,
-        learn_shot_noise=False,
-        learn_additive_noise=False,
+        **CONSTANT_NOISE,
         tau_s=20.0,
         tau_m=1e4,
         gamma0=1.0,
@@ -74,15 +72,13 @@ def test_the_learnt_noise_level_is_the_sensors():
     f = np.asarray(forward.solve(jnp.asarray(u), jnp.asarray(wind)), np.float64)
     sigma = 0.05 * f.max()
     vals = f[grid[:, 0], grid[:, 1]][None] + sigma * rng.normal(size=(8, len(grid)))
-    cfg = inverse.SBLConfig(
-        learn_relative_noise=False, learn_shot_noise=False, learn_additive_noise=False, learn_tau_m=True
-    )
+    cfg = inverse.SBLConfig(**CONSTANT_NOISE, learn_tau_m=True)
     cells = jnp.broadcast_to(jnp.asarray(grid), (8,) + grid.shape)
     post = inverse.estimate(cells, jnp.asarray(vals), jnp.asarray(wind), shape, config=cfg, scale=1.0)
     std = 1.0 / np.sqrt(np.asarray(post.tau_m))
     np.testing.assert_allclose(std, sigma, rtol=0.15)
     np.testing.assert_allclose(std.mean(), sigma, rtol=0.06)
-    constant = inverse.SBLConfig(learn_relative_noise=False, learn_shot_noise=False, learn_additive_noise=False)
+    constant = inverse.SBLConfig(**CONSTANT_NOISE)
     fixed = inverse.estimate(cells, jnp.asarray(vals), jnp.asarray(wind), shape, config=constant, scale=1.0)
     err = lambda p: np.abs(np.asarray(p.f_mean) - f).mean()  # noqa: E731
     assert err(post) < 0.8 * err(fixed)
@@ -92,9 +88,7 @@ def test_incremental_learnt_precision_matches_the_dense_schedule_and_vmaps():
     rng = np.random.default_rng(2)
     shape, wind = (5, 4), np.array([-0.4, 0.5])
     cfg = inverse.SBLConfig(
-        learn_relative_noise=False,
-        learn_shot_noise=False,
-        learn_additive_noise=False,
+        **CONSTANT_NOISE,
         tau_s=20.0,
         tau_m=1e4,
         gamma0=1.0,
@@ -134,9 +128,7 @@ def test_the_environment_learns_its_sensors_noise():
             inverse=dataclasses.replace(
                 base.inverse,
                 learn_tau_m=True,
-                learn_relative_noise=False,
-                learn_shot_noise=False,
-                learn_additive_noise=False,
+                **CONSTANT_NOISE,
             ),
         )
     )

@@ -9,7 +9,7 @@ import pytest
 
 from gsljax import inverse
 from gsljax.inverse import banded
-from tests.helpers import dense_gamma, dense_incremental, dense_sbl, random_batch, rel_err
+from tests.helpers import CONSTANT_NOISE, dense_gamma, dense_incremental, dense_sbl, random_batch, rel_err
 
 FIELDS = ("f_mean", "f_var", "u_mean", "u_var")
 SHAPE = (5, 6)
@@ -25,9 +25,7 @@ def _walk(seed, steps, shape=SHAPE):
 
 def _config(k, omega, learn, **kw):
     return inverse.SBLConfig(
-        learn_relative_noise=False,
-        learn_shot_noise=False,
-        learn_additive_noise=False,
+        **CONSTANT_NOISE,
         tau_s=30.0,
         tau_m=300.0,
         prior_every=3,
@@ -101,9 +99,7 @@ def test_overrelaxed_one_shot_matches_dense_sbl():
     cells, vals = _walk(6, 15)
     wind = np.array([-0.7, 0.3])
     cfg = inverse.SBLConfig(
-        learn_relative_noise=False,
-        learn_shot_noise=False,
-        learn_additive_noise=False,
+        **CONSTANT_NOISE,
         tau_s=20.0,
         tau_m=200.0,
         gamma0=1.0,
@@ -144,6 +140,4 @@ def test_overrelaxed_update_by_hand():
 )
 def test_config_refuses_bad_schedules(field, value, match):
     with pytest.raises(ValueError, match=match):
-        inverse.SBLConfig(
-            learn_relative_noise=False, learn_shot_noise=False, learn_additive_noise=False, **{field: value}
-        )
+        inverse.SBLConfig(**CONSTANT_NOISE, **{field: value})

@@ -13,10 +13,17 @@ from gsljax import inverse
 from gsljax.inverse import sensor
 from gsljax.physics import forward
 from gsljax.policies import planners
-from tests.helpers import data_scale, dense_incremental, dense_posterior, dense_sbl, random_batch, rel_err
+from tests.helpers import (
+    CONSTANT_NOISE,
+    data_scale,
+    dense_incremental,
+    dense_posterior,
+    dense_sbl,
+    random_batch,
+    rel_err,
+)
 
 FIELDS = ("f_mean", "f_var", "u_mean", "u_var")
-CONSTANT = dict(learn_relative_noise=False, learn_shot_noise=False, learn_additive_noise=False)  # the paper's noise
 SHAPE = (5, 6)
 WIND = np.array([0.6, 0.3])
 
@@ -144,23 +151,29 @@ def test_incremental_matches_dense_oracle_schedule(k, shot):
 
 
 @pytest.mark.parametrize(
-    ("prior", "shot", "learn", "learn_shot", "additive"),
+    ("prior", "shot", "learn", "learn_shot", "additive", "temper"),
     [
-        (0.0, 0.0, True, True, False),
-        (0.3, 0.0, True, False, False),
-        (0.0, 1.0, False, True, False),
-        (0.2, 0.5, True, True, True),
-        (0.0, 0.0, False, False, True),
+        (0.0, 0.0, True, True, False, 1.0),
+        (0.3, 0.0, True, False, False, 1.0),
+        (0.0, 1.0, False, True, False, 1.0),
+        (0.2, 0.5, True, True, True, 1.0),
+        (0.0, 0.0, False, False, True, 1.0),
+        (0.2, 0.5, True, True, True, 4.0),  # tempered (SBLConfig.noise_temper)
     ],
 )
-def test_learnt_noise_matches_dense_oracle_schedule(prior, shot, learn, learn_shot, additive):
+def test_learnt_noise_matches_dense_oracle_schedule(prior, shot, learn, learn_shot, additive, temper):
     # θ refitted at each refresh to the innovations, every step's posterior with it, the unit growing.
     cells, vals = _walk(7, 12)
     rng = np.random.default_rng(1)
     vals = vals * np.exp(0.4 * rng.normal(size=12)) + 3.0 * rng.normal(size=12) * additive  # gain, additive noise
-    cfg = _config(prior, learn=learn, shot=shot, learn_shot=learn_shot, learn_additive_noise=additive)
+    cfg = _config(
+        prior, learn=learn, shot=shot, learn_shot=learn_shot, learn_additive_noise=additive, noise_temper=temper
+    )
     kw = dict(relative_noise=prior, learn_relative_noise=learn, shot_noise=shot, learn_shot_noise=learn_shot)
-    refs = _oracle(cells, vals, cfg, learn_additive_noise=additive, **kw)
+    refs = _oracle(cells, vals, cfg, learn_additive_noise=additive, noise_temper=temper, **kw)
+    if temper != 1.0:  # the tempered weights change the maps
+        plain = _oracle(cells, vals, cfg, learn_additive_noise=additive, **kw)
+        assert rel_err(plain[-1]["u_mean"], refs[-1]["u_mean"]) > 0.01
     # The fit is in play: a learnt term moved off its prior.
     last = refs[-1]
     moved = [
@@ -230,13 +243,13 @@ def test_learnt_noise_recovers_the_sensors():
             relative_noise=float(one.relative_noise),
             shot_noise=float(one.shot_noise),
             tau_m=float(one.tau_m) * unit**2,  # with the learnt additive term, in the unit
-            **CONSTANT,
+            **CONSTANT_NOISE,
         )
         want = inverse.estimate(cells, vals, wind, shape, config=told)
         for k in FIELDS:
             assert rel_err(getattr(one, k), getattr(want, k)) < 1e-4, (name, k)
         if name != "exact":
-            plain = inverse.estimate(cells, vals, wind, shape, config=inverse.SBLConfig(**CONSTANT))
+            plain = inverse.estimate(cells, vals, wind, shape, config=inverse.SBLConfig(**CONSTANT_NOISE))
             assert rel_err(plain.u_mean, one.u_mean) > 1e-2
 
 
@@ -341,6 +354,8 @@ def test_dense_posterior_takes_per_cell_precisions():
         (dict(learn_tau_m=True, learn_relative_noise=False), "set one of them"),
         (dict(shot_noise=-0.1), "shot_noise: must be finite and >= 0"),
         (dict(shot_noise=float("nan")), "shot_noise: must be finite"),
+        (dict(noise_temper=0.5), "noise_temper: must be in"),
+        (dict(noise_temper=float("inf")), "noise_temper: must be in"),
         (dict(learn_tau_m=True), "set one of them"),
         (dict(relative_noise="x"), "relative_noise"),
     ],

@@ -12,7 +12,7 @@ import pytest
 from gsljax import inverse, metrics
 from gsljax.env import rewards
 from gsljax.inverse.maps import source_map
-from tests.helpers import dense_incremental
+from tests.helpers import CONSTANT_NOISE, dense_incremental
 
 SHAPE = (6, 6)
 
@@ -40,9 +40,7 @@ def test_source_map_of_the_incremental_posterior_matches_the_dense_oracle(k):
     cells, vals = _noisy_walk(0, 25)
     wind = np.array([0.5, -0.2])
     cfg = inverse.SBLConfig(
-        learn_relative_noise=False,
-        learn_shot_noise=False,
-        learn_additive_noise=False,
+        **CONSTANT_NOISE,
         tau_s=30.0,
         tau_m=300.0,
         prior_every=3,
@@ -85,9 +83,7 @@ def test_source_map_invariants():
 @pytest.mark.parametrize("bad", [-0.1, 3.5, float("nan"), "x"])
 def test_significance_is_checked(bad):
     with pytest.raises(ValueError, match="significance"):
-        inverse.SBLConfig(
-            learn_relative_noise=False, learn_shot_noise=False, learn_additive_noise=False, significance=bad
-        )
+        inverse.SBLConfig(**CONSTANT_NOISE, significance=bad)
 
 
 def test_sources_reward_and_scores_use_the_source_map(small_env):
@@ -123,9 +119,7 @@ def test_replay_and_mission_report_the_source_map(tmp_path):
     rng = np.random.default_rng(5)
     pts, c = rng.uniform(0.5, 14.5, (30, 2)), rng.uniform(0.0, 2.0, 30) ** 2
     kw = dict(area=(15.0, 15.0), grid=(6, 6), wind=(0.3, 0.1), diffusivity=2.0)
-    cfg = inverse.SBLConfig(
-        learn_relative_noise=False, learn_shot_noise=False, learn_additive_noise=False, significance=0.5
-    )
+    cfg = inverse.SBLConfig(**CONSTANT_NOISE, significance=0.5)
     m = Mission(**kw, config=cfg)
     for p, v in zip(pts, c, strict=True):
         m.observe(*p, v)

@@ -27,7 +27,6 @@ from __future__ import annotations
 
 import dataclasses
 import functools
-import math
 from pathlib import Path
 
 import jax
@@ -37,6 +36,7 @@ import numpy as np
 from gsljax import inverse, policies
 from gsljax.env import EnvConfig, GasSourceEnv
 from gsljax.env.core import EnvState
+from gsljax.field.estimate import in_world
 from gsljax.grid import MOVES, Boundary, cell_mask
 from gsljax.inverse import sensor
 from gsljax.physics import forward
@@ -353,23 +353,5 @@ class Mission:
         """The latest posterior in world units: ``f_mean``, ``f_var`` (sensor unit), ``u_mean``, ``u_var``
         (emission rate per cell, unit·m²/s), all ``(NX, NY)``, cell centres ``x``, ``y`` and the candidate
         sources in metres (:meth:`gsljax.physics.world.Area.candidates`). All zeros before the first reading."""
-        post = self._state.sbl.post
-        f_mean, f_var = np.asarray(post.f_mean, np.float64), np.asarray(post.f_var, np.float64)
-        u_mean, u_var = self.rates(), np.asarray(post.u_var, np.float64) * self.diffusivity**2
-        xs, ys = self.area.centres()
-        noise_sd = 1.0 / math.sqrt(float(post.tau_m))
-        u_map = self.source_map()
-        sources = self.area.candidates(u_map, u_var, min_relative)
-        return Estimate(
-            f_mean,
-            f_var,
-            u_mean,
-            u_var,
-            xs,
-            ys,
-            sources,
-            noise_sd,
-            u_map,
-            float(post.relative_noise),
-            float(post.shot_noise),
-        )
+        significance = self._core.env_config.inverse.significance
+        return in_world(self._state.sbl.post, self.area, self.diffusivity, significance, min_relative)

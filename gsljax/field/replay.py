@@ -150,6 +150,7 @@ def estimate(
     import jax.numpy as jnp
 
     from gsljax import inverse
+    from gsljax.field.estimate import in_world
 
     config = inverse.SBLConfig() if config is None else config
     v = area.model_wind(wind, diffusivity)
@@ -157,26 +158,7 @@ def estimate(
     inverse.enable_float64_if_needed(area.shape)
     cells = area.cell_of(log.points)
     post = inverse.estimate(jnp.asarray(cells), jnp.asarray(values), jnp.asarray(v), area.shape, config=config)
-    k = float(diffusivity)
-    f_mean, f_var = np.asarray(post.f_mean, np.float64), np.asarray(post.f_var, np.float64)
-    u_mean, u_var = area.rate(np.asarray(post.u_mean, np.float64), k), np.asarray(post.u_var, np.float64) * k**2
-    xs, ys = area.centres()
-    noise_sd = 1.0 / math.sqrt(float(post.tau_m))
-    u_map = np.asarray(inverse.source_map(u_mean, u_var, config.significance), np.float64)
-    sources = area.candidates(u_map, u_var, min_relative)
-    return Estimate(
-        f_mean,
-        f_var,
-        u_mean,
-        u_var,
-        xs,
-        ys,
-        sources,
-        noise_sd,
-        u_map,
-        float(post.relative_noise),
-        float(post.shot_noise),
-    )
+    return in_world(post, area, diffusivity, config.significance, min_relative)
 
 
 def main(argv=None):

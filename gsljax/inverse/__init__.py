@@ -2,21 +2,23 @@
 
 The façade of the inverse model. One-shot :func:`estimate` for a log of measurements
 (:mod:`gsljax.inverse.oneshot`), and the incremental model ``init`` / ``update`` / ``posterior`` that the
-environment and the Greedy policy run (:mod:`gsljax.inverse.incremental`). Both are built on the Gaussian
-posterior for fixed γ in the banded form (:mod:`gsljax.inverse.banded`, ``O(nx · ny³)``) and check their
-inputs with one prologue (:mod:`gsljax.inverse.checks`). The map an estimate reports and is scored by:
+environment and the Greedy policy run (:mod:`gsljax.inverse.incremental`, its state :mod:`gsljax.inverse.state`).
+Both are built on the Gaussian posterior for fixed γ in the banded form (:mod:`gsljax.inverse.banded`,
+``O(nx · ny³)``), share their settings and result types (:mod:`gsljax.inverse.config`), weigh the readings with
+the sensor's noise (:mod:`gsljax.inverse.sensor`) and check their inputs with one prologue
+(:mod:`gsljax.inverse.checks`). The map an estimate reports and is scored by:
 :func:`source_map` (:mod:`gsljax.inverse.maps`).
 """
 
-from gsljax.inverse.banded import Posterior, SBLConfig, data_scale
+from gsljax.inverse.banded import data_scale
 from gsljax.inverse.checks import (
     FLOAT32_MAX_SIDE,
     check_measurement_scale,
     check_precision,
     enable_float64_if_needed,
 )
+from gsljax.inverse.config import Posterior, SBLConfig
 from gsljax.inverse.incremental import (
-    SBLState,
     empty_unchecked,
     init,
     posterior,
@@ -27,6 +29,7 @@ from gsljax.inverse.incremental import (
 )
 from gsljax.inverse.maps import source_map
 from gsljax.inverse.oneshot import estimate
+from gsljax.inverse.state import SBLState
 
 __all__ = [
     "FLOAT32_MAX_SIDE",

@@ -9,7 +9,8 @@ import jax.numpy as jnp
 import numpy as np
 
 from gsljax.grid import Boundary, check_field, check_shape, check_wind, is_concrete
-from gsljax.inverse.banded import SBLConfig, scale_range
+from gsljax.inverse.banded import scale_range
+from gsljax.inverse.config import SBLConfig
 
 
 def check_model(wind, shape, config, boundary):

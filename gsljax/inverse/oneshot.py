@@ -10,18 +10,11 @@ import jax
 import jax.numpy as jnp
 
 from gsljax.grid import broadcast_batch, check_cells, check_finite, flat_index
-from gsljax.inverse.banded import (
-    RELATIVE_NOISE_MAX,
-    Posterior,
-    SBLConfig,
-    data_scale,
-    in_units,
-    learnt_tau_m,
-    sbl_iteration,
-)
+from gsljax.inverse.banded import data_scale, in_units, learnt_tau_m, sbl_iteration
 from gsljax.inverse.checks import check_measurement_scale, check_model, check_prior
+from gsljax.inverse.config import RELATIVE_NOISE_MAX, Posterior, SBLConfig
 from gsljax.inverse.incremental import empty_unchecked, recompute_unchecked, record_unchecked
-from gsljax.inverse.sensor import concentration_variance, learnt_noise, relative_precision
+from gsljax.inverse.sensor import concentration_variance, learnt_noise, relative_precision, tempered
 from gsljax.physics.forward import stencil
 
 
@@ -45,8 +38,10 @@ def _estimate(cells, values, mask, wind, gamma, scale, shape, boundary, config):
     tau = jnp.full(values.shape[:-1], config.tau_m, values.dtype)
     zero = jnp.zeros_like(tau)
     noise = jnp.stack([zero, config.shot_noise / scale, zero + config.relative_noise**2], -1)  # θ, normalised
-    if any(config.learnt_terms):  # §5k: from the innovations, the log read in order
+    weigh = noise
+    if any(config.learnt_terms):  # §5k: from the innovations, the log read in order; tempered to weigh
         noise = _learnt_noise(coef, cells, values, mask, gamma, scale, config)
+        weigh = tempered(noise, config.learnt_terms, config.noise_temper)
     if config.learn_tau_m:
         sumsq = jnp.einsum("...tc,...t->...c", onehot, values**2).reshape(counts.shape)
 
@@ -54,7 +49,7 @@ def _estimate(cells, values, mask, wind, gamma, scale, shape, boundary, config):
         post, tau = carry
         tau_m = tau if config.learn_tau_m else config.tau_m
         if config.concentration_noise:  # §5k: each cell's precision, the last f̂'s
-            tau_m = relative_precision(tau_m, concentration_variance(post.f_mean, noise[..., None, None, :]))
+            tau_m = relative_precision(tau_m, concentration_variance(post.f_mean, weigh[..., None, None, :]))
         post = sbl_iteration(coef, counts, sums, post.gamma, config.tau_s, tau_m, config.overrelax)
         if config.learn_tau_m:  # §5h: the precision's EM update beside γ's, from the same posterior
             tau = learnt_tau_m(counts, sums, sumsq, post.f_mean, post.f_var, config.tau_m)
@@ -85,7 +80,7 @@ def _learnt_noise(coef, cells, values, mask, gamma, scale, config):
     xs = (jnp.moveaxis(cells, -2, 0), jnp.moveaxis(values, -1, 0), jnp.moveaxis(mask, -1, 0))
     state, _ = jax.lax.scan(step, state, xs)
     # The estimate of the last refresh and the innovations since: θ as a refresh now would set it.
-    return learnt_noise(state.innovations, state.told_noise, state.learns, RELATIVE_NOISE_MAX)
+    return learnt_noise(state.innovations, state.told_noise, state.learnt_terms, RELATIVE_NOISE_MAX)
 
 
 def _check_measurements(cells, values, mask, shape):

@@ -116,6 +116,14 @@ def rescale_terms(theta, shrink):
     return theta * jnp.stack([shrink ** (2 - p) for p in POWERS], -1)
 
 
+def tempered(theta, learnt: tuple, factor: float):
+    """The terms ``θ`` ``(..., 3)`` as they weigh the readings: those ``learnt`` (three booleans) times
+    ``factor`` (``SBLConfig.noise_temper``), a tempered likelihood; the told ones as told (docs/model.md §5k)."""
+    if factor == 1.0:
+        return theta
+    return theta * jnp.where(jnp.asarray(learnt), factor, 1.0).astype(theta.dtype)
+
+
 def learnt_noise(moments, told, learn: tuple, largest: float):
     """``θ`` ``(..., 3)`` from summed :func:`innovation_moments` ``(..., 9)``: the non-negative weighted
     least-squares fit of ``y ≈ θ · x`` over the terms ``learn`` names (three booleans, :data:`TERMS`), the others
