@@ -116,6 +116,36 @@ def rescale_terms(theta, shrink):
     return theta * jnp.stack([shrink ** (2 - p) for p in POWERS], -1)
 
 
+def _solve(a, r):
+    """``a⁻¹ r`` for a symmetric ``k × k`` system (``k <= 3``) of ``(...)`` arrays, by Cramer's rule on the system
+    scaled to a unit diagonal (the moments span many orders of magnitude; scaled, no product overflows float32):
+    elementwise, so cheap to compile and batch (``a`` is a Gram matrix plus the identity: positive definite)."""
+    k = len(r)
+    d = [jax.lax.rsqrt(a[i][i]) for i in range(k)]
+    y = _cramer([[a[i][j] * d[i] * d[j] for j in range(k)] for i in range(k)], [r[i] * d[i] for i in range(k)])
+    return [y[i] * d[i] for i in range(k)]
+
+
+def _cramer(a, r):
+    if len(r) == 1:
+        return [r[0] / a[0][0]]
+    if len(r) == 2:
+        det = a[0][0] * a[1][1] - a[0][1] * a[0][1]
+        return [(r[0] * a[1][1] - r[1] * a[0][1]) / det, (r[1] * a[0][0] - r[0] * a[0][1]) / det]
+    c00 = a[1][1] * a[2][2] - a[1][2] * a[1][2]
+    c01 = a[0][2] * a[1][2] - a[0][1] * a[2][2]
+    c02 = a[0][1] * a[1][2] - a[0][2] * a[1][1]
+    c11 = a[0][0] * a[2][2] - a[0][2] * a[0][2]
+    c12 = a[0][1] * a[0][2] - a[0][0] * a[1][2]
+    c22 = a[0][0] * a[1][1] - a[0][1] * a[0][1]
+    det = a[0][0] * c00 + a[0][1] * c01 + a[0][2] * c02
+    return [
+        (c00 * r[0] + c01 * r[1] + c02 * r[2]) / det,
+        (c01 * r[0] + c11 * r[1] + c12 * r[2]) / det,
+        (c02 * r[0] + c12 * r[1] + c22 * r[2]) / det,
+    ]
+
+
 def tempered(theta, learnt: tuple, factor: float):
     """The terms ``θ`` ``(..., 3)`` as they weigh the readings: those ``learnt`` (three booleans) times
     ``factor`` (``SBLConfig.noise_temper``), a tempered likelihood; the told ones as told (docs/model.md §5k)."""
@@ -132,28 +162,28 @@ def learnt_noise(moments, told, learn: tuple, largest: float):
     variance 1 — less than any the model predicts with some confidence: the data decide from the first of those
     on). Non-negative exactly: every subset of the learnt terms solved by its normal equations, the feasible
     solution (all ``>= 0``; none learnt: 0) of least weighted squares kept. Learnt terms kept in ``[0, largest²]``."""
-    told = jnp.asarray(told, moments.dtype)
-    told = jnp.broadcast_to(told, moments.shape[:-1] + (3,))
-    m = [[None] * 3 for _ in range(3)]
+    told = jnp.broadcast_to(jnp.asarray(told, moments.dtype), moments.shape[:-1] + (3,))
+    t = [told[..., k] for k in range(3)]
+    g = [[None] * 3 for _ in range(3)]  # Σ w x xᵀ, as (...) arrays: everything below is elementwise
     for n, (i, j) in enumerate(PAIRS):
-        m[i][j] = m[j][i] = moments[..., 3 + n]
-    gram = jnp.stack([jnp.stack(row, -1) for row in m], -2)  # (..., 3, 3)
-    fixed = [k for k in range(3) if not learn[k]]
+        g[i][j] = g[j][i] = moments[..., 3 + n]
     free = [k for k in range(3) if learn[k]]
-    rhs = moments[..., :3] + told  # with the prior readings (used for the learnt terms only)
-    for k in fixed:  # the told terms' part of y taken out
-        rhs = rhs - gram[..., :, k] * told[..., k, None]
-    a = gram + jnp.eye(3, dtype=moments.dtype)
-    best = told.at[..., free].set(0.0)
-    best_loss = jnp.zeros(moments.shape[:-1], moments.dtype)
+    # The right-hand side with the prior readings, the told terms' part of y taken out.
+    r = [moments[..., k] + t[k] - sum(g[k][j] * t[j] for j in range(3) if not learn[j]) for k in range(3)]
+    best = [jnp.zeros_like(t[k]) if learn[k] else t[k] for k in range(3)]
+    best_loss = jnp.zeros_like(t[0])
     for size in range(1, len(free) + 1):
-        for sub in itertools.combinations(free, size):
-            idx = list(sub)
-            theta = jnp.linalg.solve(a[..., idx, :][..., :, idx], rhs[..., idx, None])[..., 0]
-            loss = -jnp.sum(rhs[..., idx] * theta, -1)  # θᵀAθ − 2θᵀr at the solution, up to a constant
-            ok = jnp.all(theta >= 0, -1) & (loss < best_loss)
-            cand = best.at[..., free].set(0.0).at[..., idx].set(theta)
-            best = jnp.where(ok[..., None], cand, best)
+        for idx in itertools.combinations(free, size):
+            a = [[g[i][j] + (1.0 if i == j else 0.0) for j in idx] for i in idx]
+            theta = _solve(a, [r[i] for i in idx])
+            loss = -sum(r[i] * th for i, th in zip(idx, theta, strict=True))  # θᵀAθ − 2θᵀr at the solution
+            ok = loss < best_loss
+            for th in theta:
+                ok = ok & (th >= 0)
+            for k in free:
+                cand = theta[idx.index(k)] if k in idx else jnp.zeros_like(t[k])
+                best[k] = jnp.where(ok, cand, best[k])
             best_loss = jnp.where(ok, loss, best_loss)
     top = largest * largest
+    best = jnp.stack(best, -1)
     return jnp.where(jnp.asarray(learn), jnp.clip(best, 0.0, top), told)
