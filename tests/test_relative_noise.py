@@ -205,7 +205,7 @@ def test_learnt_noise_recovers_the_sensors():
     cells = rng.integers(0, 8, (300, 2))
     clean = f[cells[:, 0], cells[:, 1]]
     q, sd = 0.05 * f.max(), 0.05 * f.max()
-    cfg = inverse.SBLConfig()  # the default: every term learnt
+    cfg = inverse.SBLConfig(noise_temper=1.0)  # every term learnt (the default), weighing as learnt
     walk = jax.jit(lambda st, c, v: jax.lax.scan(lambda s, x: (inverse.update_unchecked(s, *x), None), st, (c, v))[0])
     gain = clean * np.exp(0.3 * rng.normal(size=300) - 0.045)
     shot = clean + np.sqrt(q * clean) * rng.normal(size=300)
@@ -248,6 +248,19 @@ def test_learnt_noise_recovers_the_sensors():
         want = inverse.estimate(cells, vals, wind, shape, config=told)
         for k in FIELDS:
             assert rel_err(getattr(one, k), getattr(want, k)) < 1e-4, (name, k)
+        # Tempered by 4 (the default): the readings weighed as if told 4× the variances it reports (learnt by a
+        # pass that weighs them so too).
+        hot = inverse.estimate(cells, vals, wind, shape, config=dataclasses.replace(cfg, noise_temper=4.0))
+        extra = 1.0 / float(hot.tau_m) - 1.0 / (cfg.tau_m / unit**2)  # the learnt additive variance
+        told4 = inverse.SBLConfig(
+            relative_noise=2.0 * float(hot.relative_noise),
+            shot_noise=4.0 * float(hot.shot_noise),
+            tau_m=unit**2 / (unit**2 / cfg.tau_m + 4.0 * extra),
+            **CONSTANT_NOISE,
+        )
+        want4 = inverse.estimate(cells, vals, wind, shape, config=told4)
+        for k in FIELDS:
+            assert rel_err(getattr(hot, k), getattr(want4, k)) < 1e-3, (name, k)
         if name != "exact":
             plain = inverse.estimate(cells, vals, wind, shape, config=inverse.SBLConfig(**CONSTANT_NOISE))
             assert rel_err(plain.u_mean, one.u_mean) > 1e-2

@@ -97,7 +97,7 @@ class SBLState:
     shot_noise: float = flax.struct.field(pytree_node=False, default=SBLConfig.shot_noise)
     learn_shot_noise: bool = flax.struct.field(pytree_node=False, default=False)
     learn_additive_noise: bool = flax.struct.field(pytree_node=False, default=False)
-    noise_temper: float = flax.struct.field(pytree_node=False, default=1.0)
+    noise_temper: float = flax.struct.field(pytree_node=False, default=SBLConfig.noise_temper)
 
     @property
     def relative(self) -> bool:
