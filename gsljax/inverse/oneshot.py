@@ -14,7 +14,14 @@ from gsljax.inverse.banded import data_scale, in_units, learnt_tau_m, sbl_iterat
 from gsljax.inverse.checks import check_measurement_scale, check_model, check_prior
 from gsljax.inverse.config import RELATIVE_NOISE_MAX, Posterior, SBLConfig
 from gsljax.inverse.incremental import empty_unchecked, recompute_unchecked, record_unchecked
-from gsljax.inverse.sensor import concentration_variance, learnt_noise, relative_precision, tempered
+from gsljax.inverse.sensor import (
+    concentration_variance,
+    learnt_noise,
+    relative_precision,
+    reported_noise,
+    tempered,
+    told_terms,
+)
 from gsljax.physics.forward import stencil
 
 
@@ -36,8 +43,7 @@ def _estimate(cells, values, mask, wind, gamma, scale, shape, boundary, config):
     counts = jnp.sum(onehot, axis=-2).reshape(onehot.shape[:-2] + shape)
     sums = jnp.einsum("...tc,...t->...c", onehot, values).reshape(counts.shape)
     tau = jnp.full(values.shape[:-1], config.tau_m, values.dtype)
-    zero = jnp.zeros_like(tau)
-    noise = jnp.stack([zero, config.shot_noise / scale, zero + config.relative_noise**2], -1)  # θ, normalised
+    noise = told_terms(config.shot_noise, config.relative_noise, scale)  # θ, normalised
     weigh = noise
     if any(config.learnt_terms):  # §5k: from the innovations, the log read in order; tempered to weigh
         noise = _learnt_noise(coef, cells, values, mask, gamma, scale, config)
@@ -58,8 +64,7 @@ def _estimate(cells, values, mask, wind, gamma, scale, shape, boundary, config):
     # The posterior rides in the carry: only the last one is kept (not a stack of all K).
     zero = jnp.zeros_like(gamma)
     (post, tau), _ = jax.lax.scan(body, (Posterior(zero, zero, zero, zero, gamma), tau), None, length=config.iterations)
-    tau = relative_precision(tau, noise[..., 0])  # with a learnt additive term, the constant noise in all
-    post = post.replace(tau_m=tau, relative_noise=jnp.sqrt(noise[..., 2]), shot_noise=noise[..., 1])
+    post = post.replace(**reported_noise(tau, noise))  # with a learnt additive term, the constant noise in all
     return in_units(post, scale)
 
 

@@ -90,6 +90,22 @@ def relative_precision(tau, rel_var):
     return tau / (1.0 + tau * rel_var)
 
 
+def told_terms(shot_noise: float, relative_noise: float, unit):
+    """``(..., 3)`` the told terms ``θ`` in the unit ``unit`` ``(...)``: ``(0, shot_noise / unit,
+    relative_noise²)`` (the additive term is only ever learnt; ``shot_noise`` in the measurements' unit)."""
+    shot = shot_noise / unit
+    return jnp.stack([jnp.zeros_like(shot), shot, jnp.full_like(shot, relative_noise**2)], -1)
+
+
+def reported_noise(tau, theta) -> dict:
+    """The noise a :class:`gsljax.inverse.config.Posterior` reports from the constant noise's precision ``τ``
+    ``(...)`` and the terms ``θ`` ``(..., 3)``, in their unit: ``tau_m = 1/(1/τ + θ0)``, ``shot_noise = θ1``,
+    ``relative_noise = √θ2``."""
+    return dict(
+        tau_m=relative_precision(tau, theta[..., 0]), shot_noise=theta[..., 1], relative_noise=jnp.sqrt(theta[..., 2])
+    )
+
+
 def innovation_moments(f_c, h_c, value, tau, theta):
     """``(..., 9)``: one reading's terms of the weighted least-squares fit of the noise terms (docs/model.md §5k):
     ``w x_k y`` for each term, then ``w x_i x_j`` for :data:`PAIRS`, with ``x`` the :func:`regressors` of ``f_c``,

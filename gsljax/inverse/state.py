@@ -10,7 +10,7 @@ import jax.numpy as jnp
 
 from gsljax.inverse.banded import in_units
 from gsljax.inverse.config import Posterior, SBLConfig
-from gsljax.inverse.sensor import relative_precision
+from gsljax.inverse.sensor import relative_precision, reported_noise, told_terms
 
 # Most rank-one updates kept before refactorising (bounds the chain's memory when prior_every is large).
 _MAX_CHAIN = 8
@@ -117,9 +117,8 @@ class SBLState:
 
     @property
     def told_noise(self):
-        """``(..., 3)`` the told noise terms, normalised: ``(0, shot_noise / unit, relative_noise²)``."""
-        shot = self.shot_noise / self.unit
-        return jnp.stack([jnp.zeros_like(shot), shot, jnp.full_like(shot, self.relative_noise**2)], -1)
+        """``(..., 3)`` the told noise terms, normalised (:func:`gsljax.inverse.sensor.told_terms`)."""
+        return told_terms(self.shot_noise, self.relative_noise, self.unit)
 
     @property
     def precision(self):
@@ -145,13 +144,7 @@ class SBLState:
     def post(self) -> Posterior:
         """The latest Gaussian posterior in the measurements' units (``f̂``, ``h``, ``û``, ``Var(u)``, ``γ``,
         ``τm``)."""
-        theta = self.noise
-        norm = self.norm.replace(
-            tau_m=relative_precision(self.tau, theta[..., 0]),
-            relative_noise=jnp.sqrt(theta[..., 2]),
-            shot_noise=theta[..., 1],
-        )
-        return in_units(norm, self.unit)
+        return in_units(self.norm.replace(**reported_noise(self.tau, self.noise)), self.unit)
 
 
 def blank(coef, gamma, config: SBLConfig, stale: bool, scale=None) -> SBLState:
@@ -168,9 +161,7 @@ def blank(coef, gamma, config: SBLConfig, stale: bool, scale=None) -> SBLState:
         sumsq=zeros,
         rel_var=zeros,
         # θ normalised: the told q in the unit (1 until the data set one, then rescaled as it grows).
-        noise=jnp.stack(
-            [fixed * 0, config.shot_noise / jnp.where(fixed > 0, fixed, 1.0), fixed * 0 + config.relative_noise**2], -1
-        ),
+        noise=told_terms(config.shot_noise, config.relative_noise, jnp.where(fixed > 0, fixed, 1.0)),
         innovations=jnp.zeros(batch + (9,), gamma.dtype),
         tau=jnp.full(batch, config.tau_m, gamma.dtype),
         gamma=gamma,
