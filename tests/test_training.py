@@ -211,6 +211,39 @@ def test_resume_equals_an_uninterrupted_run(tiny_run, tmp_path):
     assert all(np.isfinite(float(r["eval_E_source"])) for r in rows)  # the running evaluation
 
 
+def _rest(runner):  # all a runner holds beside the weights
+    return runner.train_state.opt_state, runner.env_state, runner.obs, runner.key, runner.update
+
+
+def test_a_fine_tune_starts_from_the_runs_weights(tiny_run, tmp_path):
+    """``init_from``: every seed starts from the finished run's latest weights, bit for bit, with the fresh
+    runner's optimiser state, environments and keys; the run trains from there and records its source; a
+    source with another network, or none, is a ValueError naming init_from."""
+    _, full, out = tiny_run
+    ft = train.load_config(None, TINY + ["total_env_steps=1024", f"init_from={out}", "seed=5", "seeds=2"])
+    init, _ = train.make_seed_chunks(ft)
+    fresh = init(jnp.stack([jax.random.PRNGKey(5), jax.random.PRNGKey(6)]))
+    started = train.initial_weights(fresh, ft)
+    for a, b in zip(_params(full), _params(started), strict=True):
+        assert b.shape == (2,) + a.shape
+        np.testing.assert_array_equal(b[0], a)
+        np.testing.assert_array_equal(b[1], a)
+    assert not all(np.array_equal(a, b[0]) for a, b in zip(_params(full), _params(fresh), strict=True))
+    for a, b in zip(jax.tree.leaves(_rest(fresh)), jax.tree.leaves(_rest(started)), strict=True):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+
+    tuned = train.run(dataclasses.replace(ft, seeds=1), tmp_path / "ft", progress=False)  # one chunk from there
+    assert agent.load_config(tmp_path / "ft").init_from == str(out)
+    moved = [np.abs(a - b).max() for a, b in zip(_params(full), _params(tuned), strict=True)]
+    assert 0 < max(moved) < 0.5  # trained on from the source's weights (lr 3e-3, 4 updates), not from scratch
+
+    other = train.load_config(None, TINY + ["env.observation=compact_model", f"init_from={out}"])
+    with pytest.raises(ValueError, match="init_from: .*network .*compact.*compact_model"):
+        train.initial_weights(fresh, other)
+    with pytest.raises(ValueError, match="init_from: .*no config.yaml"):
+        train.initial_weights(fresh, dataclasses.replace(ft, init_from=str(tmp_path / "nothing")))
+
+
 @pytest.mark.slow
 def test_an_annealed_run_gets_its_length_and_a_longer_resume_says_so(tmp_path, capsys):
     """The CLI hands the chunks the run's length: the learning rate logged per chunk is ``lr`` times the mean of

@@ -79,6 +79,10 @@ class TrainConfig:
             on CPU one after another through the one-seed program, so seed ``seed + i`` is exactly the run
             of that seed alone; on an accelerator (or ``--vmap-seeds``) side by side in one program
             (``jax.vmap`` over the whole update). See :func:`gsljax.training.run.make_seed_chunks`.
+        init_from: a finished one-seed run's directory, or ``None``: start from its agent's weights (its latest
+            checkpoint) instead of a random initialisation — a fine-tune, e.g. of the main job in other worlds.
+            The network must be the same (the same observation and ``network``); the optimiser starts afresh
+            and every seed starts from those weights (:func:`gsljax.training.run.initial_weights`).
     """
 
     env: EnvConfig = EnvConfig()
@@ -103,6 +107,7 @@ class TrainConfig:
     eval_every: int = 5
     seed: int = 0
     seeds: int = 1
+    init_from: str | None = None
 
     def __post_init__(self):
         ints = ("num_envs", "num_steps", "total_env_steps", "updates_per_chunk", "ppo_epochs", "ppo_minibatches")
@@ -405,11 +410,14 @@ def make_chunks(config: TrainConfig):
     """Jitted ``(init, update_chunk)`` for the CLI: ``update_chunk(runner, total_updates) -> (runner, summary)``
     runs ``updates_per_chunk`` updates of :func:`make_train`'s scan; ``num_chunks`` calls are the whole run.
     ``total_updates`` (``config.num_updates``) is traced: only ``lr_anneal`` reads it.
-    Memoised: runs in one process whose configs differ only in the budget, the seeds or the running
-    evaluation (which the update does not read; the key is ``init``'s argument) share the compiled chunk."""
+    Memoised: runs in one process whose configs differ only in the budget, the seeds, the running
+    evaluation or ``init_from`` (which the update does not read; the key is ``init``'s argument, the weights
+    :func:`gsljax.training.run.initial_weights`'s) share the compiled chunk."""
     if not isinstance(config, TrainConfig):
         raise ValueError(f"config: expected a TrainConfig, got {type(config).__name__}")
-    return _make_chunks(dataclasses.replace(config, total_env_steps=1, eval_episodes=0, eval_every=1, seed=0, seeds=1))
+    return _make_chunks(
+        dataclasses.replace(config, total_env_steps=1, eval_episodes=0, eval_every=1, seed=0, seeds=1, init_from=None)
+    )
 
 
 @functools.cache

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import argparse
 import csv
+import dataclasses
 import io
 import os
 import time
@@ -122,6 +123,40 @@ def make_seed_chunks(config: TrainConfig, vmap_seeds: bool | None = None):
     return jax.jit(jax.vmap(init)), jax.jit(jax.vmap(update_chunk, in_axes=(0, None)))
 
 
+def initial_weights(runner: RunnerState, config: TrainConfig) -> RunnerState:
+    """``runner`` with the network weights of the finished run ``config.init_from`` (every seed the same),
+    placed as ``runner``'s own; the optimiser state, environments and keys stay ``runner``'s (a fresh start of
+    training from trained weights: a fine-tune). ``ValueError`` naming ``init_from`` when the directory holds no
+    finished one-seed run or its network differs from ``config``'s."""
+    src = Path(config.init_from)
+    try:
+        source = agent.load_config(src)
+    except ValueError as err:
+        raise ValueError(f"init_from: {err}") from None
+    if source.seeds != 1:
+        raise ValueError(f"init_from: {src} trained {source.seeds} seeds; start from a one-seed run")
+
+    def layout(cfg):  # the network's parameter tree and each leaf's shape and dtype
+        tree = agent.abstract_params(cfg)
+        return jax.tree.structure(tree), [(x.shape, x.dtype) for x in jax.tree.leaves(tree)]
+
+    if layout(dataclasses.replace(config, seeds=1, init_from=None)) != layout(source):
+        raise ValueError(
+            f"init_from: {src}'s network (observation {source.env.observation!r}, network {source.network!r}, "
+            f"grid {source.env.shape}) is not this run's (observation {config.env.observation!r}, network "
+            f"{config.network!r}, grid {config.env.shape})"
+        )
+    try:
+        params = agent.load_params(src, source)
+    except ValueError as err:
+        raise ValueError(f"init_from: {err}") from None
+    if config.seeds > 1:
+        params = jax.tree.map(lambda x: np.broadcast_to(np.asarray(x), (config.seeds,) + x.shape), params)
+    old = runner.train_state.params
+    params = jax.tree.map(lambda new, o: jax.device_put(np.asarray(new, o.dtype), o.sharding), params, old)
+    return runner.replace(train_state=runner.train_state.replace(params=params))
+
+
 def run(
     config: TrainConfig,
     out: Path,
@@ -154,6 +189,8 @@ def run(
         print(f"note: {out} holds a run stopped before its first checkpoint; starting it afresh")
     init, update_chunk = make_seed_chunks(config, vmap_seeds)
     runner = init(jnp.stack([jax.random.PRNGKey(config.seed + i) for i in range(config.seeds)]))
+    if config.init_from is not None:  # a fine-tune (a resumed one's checkpoint below replaces these weights)
+        runner = initial_weights(runner, config)
     start = 0
     rows = []
     csv_path = out / "metrics.csv"
@@ -268,6 +305,11 @@ def main(argv=None):
     ap.add_argument("--out", default="runs/default", help="run directory (config, metrics.csv, checkpoints)")
     ap.add_argument("--resume", metavar="DIR", help="continue the run in DIR from its latest checkpoint")
     ap.add_argument(
+        "--init-from",
+        metavar="RUN",
+        help="start from the weights of the finished run RUN (a fine-tune; the same network); sets `init_from`",
+    )
+    ap.add_argument(
         "--eval-episodes",
         type=int,
         default=1000,
@@ -322,6 +364,8 @@ def main(argv=None):
         devices.initialize(*settings)
     if args.eval_episodes < 0:
         ap.error("--eval-episodes must be >= 0")
+    if args.resume and args.init_from is not None:
+        ap.error("--init-from: not with --resume (a resumed run continues from its own checkpoint)")
     if args.seeds is not None and args.seeds < 1:
         ap.error(f"--seeds: must be >= 1, got {args.seeds}")
     try:
@@ -336,7 +380,9 @@ def main(argv=None):
             cfg = agent.saved_config(out / "config.yaml", args.set)  # keys the run predates keep their old values
         else:
             out = Path(args.out)
-            cfg = load_config(args.config, args.set + ([f"seeds={args.seeds}"] if args.seeds is not None else []))
+            extra = [f"seeds={args.seeds}"] if args.seeds is not None else []
+            extra += [f"init_from={args.init_from}"] if args.init_from is not None else []
+            cfg = load_config(args.config, args.set + extra)
         # One CPU device per core (before anything touches a device; $GSLJAX_CPU_DEVICES sets the count):
         # each device steps its own environments and minibatch rows (devices.vmap, shard_map), which trained
         # 1.3x faster than one device on 2 cores (benchmarks/history/2026-12-22-results-log.md "Devices").
