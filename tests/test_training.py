@@ -10,7 +10,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from gsljax.evaluation import evaluate, rollout
+from gsljax.evaluation import evaluate, robustness, rollout, scores
 from gsljax.inverse import SBLConfig
 from gsljax.rl import actor_critic, agent
 from gsljax.rl.actor_critic import TrainConfig
@@ -624,6 +624,24 @@ def test_new_checkpoints_hold_the_params_as_their_own_item(tiny_run):
     assert jax.tree.structure(abstract) == jax.tree.structure(runner.train_state.params)
 
 
+def test_a_trained_run_is_scored_with_env_overrides_only(tiny_run, tmp_path, capsys):
+    """``agent.deployed_config`` (``evaluate``/``robustness --checkpoint RUN --set``): env.* keys change, nothing
+    else; a training key, or one that changes the network's inputs, is refused naming it."""
+    cfg, _, out = tiny_run
+    assert agent.deployed_config(out) == cfg
+    got = agent.deployed_config(out, ["env.inverse.noise_temper=4", "env.t_max=5"])
+    assert (got.env.inverse.noise_temper, got.env.t_max) == (4.0, 5)
+    assert dataclasses.replace(got, env=cfg.env) == cfg
+    assert dataclasses.replace(got.env, t_max=cfg.env.t_max, inverse=cfg.env.inverse) == cfg.env
+    with pytest.raises(ValueError, match=r"--set lr=1: a trained run takes env\.\* keys only"):
+        agent.deployed_config(out, ["lr=1"])
+    with pytest.raises(ValueError, match="env.observation=compact_model on .*network differs"):
+        agent.deployed_config(out, ["env.observation=compact_model"])
+    with pytest.raises(SystemExit):  # the study's --set goes the same way, before anything compiles
+        robustness.main(["--checkpoint", str(out), "--set", "ppo_clip=0.1", "--out", str(tmp_path / "r"), "--quiet"])
+    assert "--set ppo_clip=0.1: a trained run takes env.* keys only" in capsys.readouterr().err
+
+
 def test_lr_anneal_steps_with_the_scheduled_learning_rate():
     """``lr_anneal``: update ``u`` of ``T`` steps Adam with ``lr · (1 - u/T)``. Adam's step is linear in its
     learning rate, and its moments do not depend on it, so from the same state the annealed update ``u`` moves
@@ -701,6 +719,19 @@ def test_the_evaluator_scores_a_saved_run_as_the_run_did(tiny_run, tmp_path, cap
     last = list(csv.DictReader(open(out / "metrics.csv")))[-1]
     np.testing.assert_allclose(res["E_source"]["mean"], float(last["eval_E_source"]), rtol=1e-5)
     assert (tmp_path / "a_episode_agent.png").stat().st_size > 1000
+    # --set env.*: the same agent scored with another estimate, as a rollout built by hand with that config.
+    argv = ["--checkpoint", str(out), "--set", "env.inverse.gamma0=0.02", "--episodes", str(cfg.eval_episodes)]
+    argv += ["--seed", str(rollout.DEFAULT_SEED + 1), "--out", str(tmp_path / "b.json"), "--quiet", "--no-figures"]
+    other = evaluate.main(argv)
+    inv = dataclasses.replace(cfg.env.inverse, gamma0=0.02)
+    tcfg = dataclasses.replace(cfg, env=dataclasses.replace(cfg.env, inverse=inv))
+    roll = rollout.rollout(
+        rollout.scoring_env(tcfg.env), agent.policy(tcfg), cfg.eval_episodes, rollout.DEFAULT_SEED + 1,
+        policy_params=runner.train_state.params, progress=False,
+    )  # fmt: skip
+    want = scores.summarise("agent", roll, tcfg.env.t_max, rollout.DEFAULT_SEED + 1, tcfg.env)
+    np.testing.assert_allclose(other["E_source"]["mean"], want["E_source"]["mean"], rtol=1e-6)
+    assert other["E_source"]["mean"] != res["E_source"]["mean"]  # the override took effect
     # Resuming a finished run does nothing more and succeeds (its saved config round-trips).
     train.main(["--resume", str(out), "--quiet", "--eval-episodes", "0"])
     assert len(list(csv.DictReader(open(out / "metrics.csv")))) == cfg.num_chunks

@@ -100,7 +100,12 @@ def main(argv=None):
     ap.add_argument("--out", default="results.json", help="JSON path; figures are written beside it")
     ap.add_argument("--config", help="YAML with an 'env:' section (see configs/env.yaml)")
     ap.add_argument(
-        "--set", action="append", default=[], metavar="KEY=VALUE", help="override a config key, e.g. env.t_max=100"
+        "--set",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="override a config key, e.g. env.t_max=100 (with --checkpoint: the run's env.* keys, e.g. "
+        "env.inverse.noise_temper=4)",
     )
     ap.add_argument("--grid", type=int, help="square grid size, e.g. 20 for the 20 x 20 variant (Fig. 3)")
     ap.add_argument("--greedy-length", type=float, default=1.0, help="Greedy's region length in cells")
@@ -146,11 +151,12 @@ def main(argv=None):
         config_lib.check_output_dir(Path(args.out).parent, "--out")  # before the rollouts, not after
         pols = {}
         if args.checkpoint:
-            if args.config or args.grid or args.set:
+            if args.config or args.grid:
                 raise ValueError(
-                    "--checkpoint: the run's own config.yaml sets the environment; drop --config/--grid/--set"
+                    "--checkpoint: the run's own config.yaml sets the environment; drop --config/--grid "
+                    "(--set env.KEY=VALUE changes it)"
                 )
-            tcfg = agent.load_config(args.checkpoint)
+            tcfg = agent.deployed_config(args.checkpoint, args.set)
             cfg = tcfg.env
         else:
             cfg = load_env_config(args.config, args.grid, args.set)

@@ -200,6 +200,13 @@ def main(argv=None):
     ap.add_argument("--horizon", type=int, default=3, help="lookahead's horizon")
     ap.add_argument("--config", help="YAML with an 'env:' section for the baselines (default: a checkpoint's)")
     ap.add_argument(
+        "--set",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="an env.* key for every policy: the checkpoints' and the baselines' (e.g. env.inverse.noise_temper=4)",
+    )
+    ap.add_argument(
         "--versus",
         metavar="NAME",
         help="the policy every other one is compared with, episode by episode (default: greedy when scored)",
@@ -218,8 +225,8 @@ def main(argv=None):
         out = config_lib.check_output_dir(args.out, "--out")
         cache.enable()
         devices.use_cpu_cores()
-        runs = [(agent.load_config(d), d) for d in args.checkpoint]
-        base = runs[0][0].env if runs and not args.config else evaluate.load_env_config(args.config)
+        runs = [(agent.deployed_config(d, args.set), d) for d in args.checkpoint]
+        base = runs[0][0].env if runs and not args.config else evaluate.load_env_config(args.config, None, args.set)
         for tcfg, d in runs:  # the same episodes only where the scenarios and the model are the same
             if (tcfg.env.scenario, tcfg.env.inverse, tcfg.env.t_max) != (base.scenario, base.inverse, base.t_max):
                 raise ValueError(f"--checkpoint {d}: its scenarios, model or T_max differ from the others'")

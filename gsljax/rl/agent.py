@@ -114,6 +114,37 @@ def host_params(params):
     return jax.device_get(params)
 
 
+def same_network(a: TrainConfig, b: TrainConfig, what: str) -> None:
+    """``ValueError`` (prefixed ``what``) unless ``a`` and ``b`` build the same network: the same parameter tree,
+    leaf shapes and dtypes (one seed each), so weights trained under one run under the other."""
+
+    def layout(cfg):
+        tree = abstract_params(dataclasses.replace(cfg, seeds=1))
+        return jax.tree.structure(tree), [(x.shape, x.dtype) for x in jax.tree.leaves(tree)]
+
+    if layout(a) != layout(b):
+        raise ValueError(
+            f"{what}: the network differs (observation {a.env.observation!r}, network {a.network!r}, grid "
+            f"{a.env.shape} against observation {b.env.observation!r}, network {b.network!r}, grid {b.env.shape})"
+        )
+
+
+def deployed_config(run_dir: str | Path, overrides=()) -> TrainConfig:
+    """The run's :func:`load_config` with ``env.KEY=VALUE`` overrides: the same agent scored in another world, with
+    another estimate or episode length (``--set env.inverse.noise_temper=4``). Only ``env.`` keys (the training's
+    own settings do not change a trained agent); one that changes the network's inputs (the observation, the
+    grid) is a ``ValueError`` naming it."""
+    saved = load_config(run_dir)
+    if not overrides:
+        return saved
+    for item in overrides:
+        if not str(item).startswith("env."):
+            raise ValueError(f"--set {item}: a trained run takes env.* keys only (its world, its estimate)")
+    cfg = saved_config(Path(run_dir) / "config.yaml", overrides)
+    same_network(saved, cfg, f"--set {' '.join(map(str, overrides))} on {run_dir}")
+    return cfg
+
+
 def load_config(run_dir: str | Path) -> TrainConfig:
     """The :class:`TrainConfig` saved in a run directory (``RUN/config.yaml``, :func:`saved_config`)."""
     path = Path(run_dir) / "config.yaml"

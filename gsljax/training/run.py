@@ -135,17 +135,7 @@ def initial_weights(runner: RunnerState, config: TrainConfig) -> RunnerState:
         raise ValueError(f"init_from: {err}") from None
     if source.seeds != 1:
         raise ValueError(f"init_from: {src} trained {source.seeds} seeds; start from a one-seed run")
-
-    def layout(cfg):  # the network's parameter tree and each leaf's shape and dtype
-        tree = agent.abstract_params(cfg)
-        return jax.tree.structure(tree), [(x.shape, x.dtype) for x in jax.tree.leaves(tree)]
-
-    if layout(dataclasses.replace(config, seeds=1, init_from=None)) != layout(source):
-        raise ValueError(
-            f"init_from: {src}'s network (observation {source.env.observation!r}, network {source.network!r}, "
-            f"grid {source.env.shape}) is not this run's (observation {config.env.observation!r}, network "
-            f"{config.network!r}, grid {config.env.shape})"
-        )
+    agent.same_network(source, dataclasses.replace(config, init_from=None), f"init_from: {src}")
     try:
         params = agent.load_params(src, source)
     except ValueError as err:
