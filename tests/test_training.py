@@ -220,19 +220,21 @@ def test_a_fine_tune_starts_from_the_runs_weights(tiny_run, tmp_path):
     runner's optimiser state, environments and keys; the run trains from there and records its source; a
     source with another network, or none, is a ValueError naming init_from."""
     _, full, out = tiny_run
-    ft = train.load_config(None, TINY + ["total_env_steps=1024", f"init_from={out}", "seed=5", "seeds=2"])
+    ft = train.load_config(None, TINY + ["total_env_steps=1024", f"init_from={out}", "seed=5"])
     init, _ = train.make_seed_chunks(ft)
-    fresh = init(jnp.stack([jax.random.PRNGKey(5), jax.random.PRNGKey(6)]))
-    started = train.initial_weights(fresh, ft)
-    for a, b in zip(_params(full), _params(started), strict=True):
-        assert b.shape == (2,) + a.shape
-        np.testing.assert_array_equal(b[0], a)
-        np.testing.assert_array_equal(b[1], a)
-    assert not all(np.array_equal(a, b[0]) for a, b in zip(_params(full), _params(fresh), strict=True))
-    for a, b in zip(jax.tree.leaves(_rest(fresh)), jax.tree.leaves(_rest(started)), strict=True):
-        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    fresh = init(jax.random.PRNGKey(5)[None])
+    two = jax.tree.map(lambda x: jax.device_put(np.stack([np.asarray(x)] * 2)), fresh)  # a 2-seed runner's layout
+    for runner, cfg in ((fresh, ft), (two, dataclasses.replace(ft, seeds=2))):
+        started = train.initial_weights(runner, cfg)
+        for a, b in zip(_params(full), _params(started), strict=True):
+            np.testing.assert_array_equal(b if cfg.seeds == 1 else b[0], a)
+            if cfg.seeds == 2:
+                np.testing.assert_array_equal(b[1], a)
+        for a, b in zip(jax.tree.leaves(_rest(runner)), jax.tree.leaves(_rest(started)), strict=True):
+            np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    assert not all(np.array_equal(a, b) for a, b in zip(_params(full), _params(fresh), strict=True))
 
-    tuned = train.run(dataclasses.replace(ft, seeds=1), tmp_path / "ft", progress=False)  # one chunk from there
+    tuned = train.run(ft, tmp_path / "ft", progress=False)  # one chunk from there
     assert agent.load_config(tmp_path / "ft").init_from == str(out)
     moved = [np.abs(a - b).max() for a, b in zip(_params(full), _params(tuned), strict=True)]
     assert 0 < max(moved) < 0.5  # trained on from the source's weights (lr 3e-3, 4 updates), not from scratch
