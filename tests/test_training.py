@@ -217,8 +217,8 @@ def _rest(runner):  # all a runner holds beside the weights
 
 def test_a_fine_tune_starts_from_the_runs_weights(tiny_run, tmp_path):
     """``init_from``: every seed starts from the finished run's latest weights, bit for bit, with the fresh
-    runner's optimiser state, environments and keys; the run trains from there and records its source; a
-    source with another network, or none, is a ValueError naming init_from."""
+    runner's optimiser state, environments and keys; a source with another network, or none, is a ValueError
+    naming init_from. (The run that trains from there: test_a_fine_tuned_run_trains_on_from_its_source.)"""
     _, full, out = tiny_run
     ft = train.load_config(None, TINY + ["total_env_steps=1024", f"init_from={out}", "seed=5"])
     init, _ = train.make_seed_chunks(ft)
@@ -233,17 +233,26 @@ def test_a_fine_tune_starts_from_the_runs_weights(tiny_run, tmp_path):
         for a, b in zip(jax.tree.leaves(_rest(runner)), jax.tree.leaves(_rest(started)), strict=True):
             np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
     assert not all(np.array_equal(a, b) for a, b in zip(_params(full), _params(fresh), strict=True))
-
-    tuned = train.run(ft, tmp_path / "ft", progress=False)  # one chunk from there
-    assert agent.load_config(tmp_path / "ft").init_from == str(out)
-    moved = [np.abs(a - b).max() for a, b in zip(_params(full), _params(tuned), strict=True)]
-    assert 0 < max(moved) < 0.5  # trained on from the source's weights (lr 3e-3, 4 updates), not from scratch
-
     other = train.load_config(None, TINY + ["env.observation=compact_model", f"init_from={out}"])
     with pytest.raises(ValueError, match="init_from: .*network .*compact.*compact_model"):
         train.initial_weights(fresh, other)
     with pytest.raises(ValueError, match="init_from: .*no config.yaml"):
         train.initial_weights(fresh, dataclasses.replace(ft, init_from=str(tmp_path / "nothing")))
+
+
+@pytest.mark.slow  # a run end to end (its checkpoints written): the slow tier's kind
+def test_a_fine_tuned_run_trains_on_from_its_source(tiny_run, tmp_path):
+    """``train.run`` with ``init_from`` trains one chunk on from the source's weights (close to them, not to a
+    random initialisation) and records its source in config.yaml."""
+    _, full, out = tiny_run
+    ft = train.load_config(None, TINY + ["total_env_steps=1024", f"init_from={out}", "seed=5"])
+    tuned = train.run(ft, tmp_path / "ft", progress=False)
+    assert agent.load_config(tmp_path / "ft").init_from == str(out)
+    moved = [np.abs(a - b).max() for a, b in zip(_params(full), _params(tuned), strict=True)]
+    assert 0 < max(moved) < 0.5  # trained on from the source's weights (lr 3e-3, 4 updates), not from scratch
+    scratch = train.run(dataclasses.replace(ft, init_from=None), tmp_path / "scratch", progress=False)
+    far = [np.abs(a - b).max() for a, b in zip(_params(full), _params(scratch), strict=True)]
+    assert max(far) > 2 * max(moved)  # the same chunk from a random start ends far from the source
 
 
 @pytest.mark.slow
