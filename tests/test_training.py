@@ -215,7 +215,7 @@ def _rest(runner):  # all a runner holds beside the weights
     return runner.train_state.opt_state, runner.env_state, runner.obs, runner.key, runner.update
 
 
-def test_a_fine_tune_starts_from_the_runs_weights(tiny_run, tmp_path):
+def test_a_fine_tune_starts_from_the_runs_weights(tiny_run, tmp_path, capsys):
     """``init_from``: every seed starts from the finished run's latest weights, bit for bit, with the fresh
     runner's optimiser state, environments and keys; a source with another network, or none, is a ValueError
     naming init_from. (The run that trains from there: test_a_fine_tuned_run_trains_on_from_its_source.)"""
@@ -227,9 +227,7 @@ def test_a_fine_tune_starts_from_the_runs_weights(tiny_run, tmp_path):
     for runner, cfg in ((fresh, ft), (two, dataclasses.replace(ft, seeds=2))):
         started = train.initial_weights(runner, cfg)
         for a, b in zip(_params(full), _params(started), strict=True):
-            np.testing.assert_array_equal(b if cfg.seeds == 1 else b[0], a)
-            if cfg.seeds == 2:
-                np.testing.assert_array_equal(b[1], a)
+            np.testing.assert_array_equal(b, a if cfg.seeds == 1 else np.stack([a, a]))
         for a, b in zip(jax.tree.leaves(_rest(runner)), jax.tree.leaves(_rest(started)), strict=True):
             np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
     assert not all(np.array_equal(a, b) for a, b in zip(_params(full), _params(fresh), strict=True))
@@ -238,18 +236,29 @@ def test_a_fine_tune_starts_from_the_runs_weights(tiny_run, tmp_path):
         train.initial_weights(fresh, other)
     with pytest.raises(ValueError, match="init_from: .*no config.yaml"):
         train.initial_weights(fresh, dataclasses.replace(ft, init_from=str(tmp_path / "nothing")))
+    with pytest.raises(SystemExit):
+        train.main(["--resume", str(out), "--init-from", str(out), "--quiet"])
+    assert "--init-from: not with --resume" in capsys.readouterr().err
 
 
 @pytest.mark.slow  # a run end to end (its checkpoints written): the slow tier's kind
 def test_a_fine_tuned_run_trains_on_from_its_source(tiny_run, tmp_path):
     """``train.run`` with ``init_from`` trains one chunk on from the source's weights (close to them, not to a
-    random initialisation) and records its source in config.yaml."""
-    _, full, out = tiny_run
+    random initialisation) and records its source in config.yaml; resumed, it needs only its own checkpoint."""
+    import shutil
+
+    _, full, src = tiny_run
+    out = tmp_path / "source"
+    shutil.copytree(src, out)
     ft = train.load_config(None, TINY + ["total_env_steps=1024", f"init_from={out}", "seed=5"])
     tuned = train.run(ft, tmp_path / "ft", progress=False)
     assert agent.load_config(tmp_path / "ft").init_from == str(out)
     moved = [np.abs(a - b).max() for a, b in zip(_params(full), _params(tuned), strict=True)]
     assert 0 < max(moved) < 0.5  # trained on from the source's weights (lr 3e-3, 4 updates), not from scratch
+    shutil.rmtree(out)  # the source gone: the fine-tune's checkpoint is all a resume reads
+    again = train.run(ft, tmp_path / "ft", resume=True, progress=False)
+    for a, b in zip(_params(tuned), _params(again), strict=True):
+        np.testing.assert_array_equal(a, b)
     scratch = train.run(dataclasses.replace(ft, init_from=None), tmp_path / "scratch", progress=False)
     far = [np.abs(a - b).max() for a, b in zip(_params(full), _params(scratch), strict=True)]
     assert max(far) > 2 * max(moved)  # the same chunk from a random start ends far from the source

@@ -11,7 +11,6 @@ from __future__ import annotations
 
 import argparse
 import csv
-import dataclasses
 import io
 import os
 import time
@@ -135,7 +134,7 @@ def initial_weights(runner: RunnerState, config: TrainConfig) -> RunnerState:
         raise ValueError(f"init_from: {err}") from None
     if source.seeds != 1:
         raise ValueError(f"init_from: {src} trained {source.seeds} seeds; start from a one-seed run")
-    agent.same_network(source, dataclasses.replace(config, init_from=None), f"init_from: {src}")
+    agent.same_network(source, config, f"init_from: {src}")
     try:
         params = agent.load_params(src, source)
     except ValueError as err:
@@ -179,8 +178,6 @@ def run(
         print(f"note: {out} holds a run stopped before its first checkpoint; starting it afresh")
     init, update_chunk = make_seed_chunks(config, vmap_seeds)
     runner = init(jnp.stack([jax.random.PRNGKey(config.seed + i) for i in range(config.seeds)]))
-    if config.init_from is not None:  # a fine-tune (a resumed one's checkpoint below replaces these weights)
-        runner = initial_weights(runner, config)
     start = 0
     rows = []
     csv_path = out / "metrics.csv"
@@ -196,6 +193,8 @@ def run(
             if csv_path.exists():
                 with open(csv_path) as fh:  # rows of chunks after the checkpoint are redone
                     rows = [r for r in csv.DictReader(fh) if int(r["chunk"]) <= last]
+    if start == 0 and config.init_from is not None:  # a fine-tune's first chunk (a checkpoint holds its own weights)
+        runner = initial_weights(runner, config)
     if resume and config.lr_anneal and (out / "config.yaml").exists():
         before = (yaml.safe_load((out / "config.yaml").read_text()) or {}).get("total_env_steps")
         if before is not None and int(before) != config.total_env_steps:
