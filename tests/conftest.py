@@ -20,6 +20,13 @@ import tempfile
 TEST_XLA_FLAGS = "--xla_backend_optimization_level=0 --xla_cpu_use_fusion_emitters=false"
 os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + " " + TEST_XLA_FLAGS).strip()
 
+# The test process runs on one CPU device whichever test starts JAX: a CLI's main() called in-process
+# (train.main, evaluate.main) sets one device per core (gsljax.devices.use_cpu_cores) when it is the first to
+# start JAX, and every later in-process run would then shard over two devices — PPO drawing its minibatches
+# per device, so a reference run of a later test would be another training (test_two_processes_match_one
+# failed so after test_clis_switch_to_float64_where_float32_cannot_solve, only when that came first).
+os.environ.setdefault("GSLJAX_CPU_DEVICES", "1")
+
 import jax  # noqa: E402
 import pytest  # noqa: E402
 
