@@ -28,4 +28,4 @@ inverse:
   shot_noise: 0.0  # a reading's noise variance per unit of its concentration (§5k): the prior when learnt
   learn_shot_noise: true  # learnt with relative_noise from the innovations (§5k; the paper: none)
   learn_additive_noise: true  # a constant noise beyond 1/tau_m learnt with them (§5k; the paper: none)
-  noise_temper: 1.0  # the learnt terms weigh the readings times this, >= 1 (a tempered likelihood, §5k; 4 measured)
+  noise_temper: 4.0  # the learnt terms weigh the readings times this, >= 1 (a tempered likelihood, §5k)

@@ -16,3 +16,5 @@ num_envs: 256
 num_steps: 20                  # the paper's forward steps
 total_env_steps: 5120000       # 7-11 min of training here (one CPU device per core), then 1.5-2.5 min of scoring
 updates_per_chunk: 20
+train_noise_temper: 1.0        # learns on the untempered estimate; scored and deployed on env.inverse's (tempered 4,
+                               # docs/model.md §5k): trained tempered, seed 1 scored +0.58 +- 0.21 worse

@@ -25,7 +25,7 @@ env:
     shot_noise: 0.0  # a reading's noise variance per unit of its concentration (§5k): the prior when learnt
     learn_shot_noise: true  # learnt with relative_noise from the innovations (§5k; the paper: none)
     learn_additive_noise: true  # a constant noise beyond 1/tau_m learnt with them (§5k; the paper: none)
-    noise_temper: 1.0  # the learnt terms weigh the readings times this, >= 1 (a tempered likelihood, §5k; 4 measured)
+    noise_temper: 4.0  # the learnt terms weigh the readings times this, >= 1 (a tempered likelihood, §5k)
   # T_max: moves per episode. 200 (the paper's magnitudes suggest it): Greedy's mean normalised source error
   # is down to 1.1 % by t = 200, so longer episodes add almost nothing to E_source; Greedy/Random then comes out
   # at the paper's ratios (docs/inverse.md "Model choices").

@@ -621,6 +621,7 @@ def test_a_run_saved_before_the_split_restores():
     inv = cfg.env.inverse
     assert (inv.prior_every, inv.refresh_iterations, inv.overrelax, inv.significance) == (5, 1, 1.0, 0.0)
     assert inv != SBLConfig(prior_every=5)  # the defaults differ (the check could fail)
+    assert inv.noise_temper == 1.0 and cfg.train_noise_temper is None  # it learnt on its own (untempered) estimate
     over = agent.saved_config(LEGACY_RUN / "config.yaml", ["env.inverse.significance=0.5"]).env.inverse
     assert (over.overrelax, over.significance) == (1.0, 0.5)
     raw = ocp.StandardCheckpointer().restore((LEGACY_RUN / "checkpoints" / "0" / "default").resolve())
@@ -630,6 +631,27 @@ def test_a_run_saved_before_the_split_restores():
     for a, b in zip(got, want, strict=True):
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
     # The evaluator scores it from the command line: test_cli_end_to_end (slow).
+
+
+def test_the_agent_learns_untempered_and_is_scored_tempered(tiny_run):
+    """``train_noise_temper``: the training environments' estimate is untempered (1) by default, the run's
+    ``env`` (scored, deployed) tempered (``SBLConfig``'s 4); the rest of the environment the same. ``None``
+    learns on ``env``'s; a temper below 1 is refused naming the key; the saved run records it."""
+    cfg, _, out = tiny_run
+    assert (cfg.train_noise_temper, cfg.env.inverse.noise_temper) == (1.0, 4.0)
+    assert cfg.train_env.inverse.noise_temper == 1.0
+    assert dataclasses.replace(cfg.train_env.inverse, noise_temper=4.0) == cfg.env.inverse
+    assert dataclasses.replace(cfg.train_env, inverse=cfg.env.inverse) == cfg.env
+    init, _ = actor_critic.make_update(cfg)
+    runner = jax.eval_shape(init, jax.random.PRNGKey(0))  # the training environments' state, traced only
+    assert runner.env_state.sbl.noise_temper == 1.0  # static: what the learner's estimate weighs by
+    assert rollout.scoring_env(cfg.env).config.inverse.noise_temper == 4.0  # the running and final evaluations
+    same = dataclasses.replace(cfg, train_noise_temper=None)
+    assert same.train_env == same.env
+    assert jax.eval_shape(actor_critic.make_update(same)[0], jax.random.PRNGKey(0)).env_state.sbl.noise_temper == 4.0
+    with pytest.raises(ValueError, match="TrainConfig.train_noise_temper: .*must be in"):
+        train.load_config(None, TINY + ["train_noise_temper=0.5"])
+    assert agent.load_config(out).train_noise_temper == 1.0
 
 
 def test_new_checkpoints_hold_the_params_as_their_own_item(tiny_run):
@@ -649,8 +671,8 @@ def test_a_trained_run_is_scored_with_env_overrides_only(tiny_run, tmp_path, cap
     else; a training key, or one that changes the network's inputs, is refused naming it."""
     cfg, _, out = tiny_run
     assert agent.deployed_config(out) == cfg
-    got = agent.deployed_config(out, ["env.inverse.noise_temper=4", "env.t_max=5"])
-    assert (got.env.inverse.noise_temper, got.env.t_max) == (4.0, 5)
+    got = agent.deployed_config(out, ["env.inverse.noise_temper=2", "env.t_max=5"])
+    assert (got.env.inverse.noise_temper, got.env.t_max) == (2.0, 5)
     assert dataclasses.replace(got, env=cfg.env) == cfg
     assert dataclasses.replace(got.env, t_max=cfg.env.t_max, inverse=cfg.env.inverse) == cfg.env
     with pytest.raises(ValueError, match=r"--set lr=1: a trained run takes env\.\* keys only"):

@@ -62,10 +62,13 @@ class SBLConfig:
             non-negative), ``shot_noise`` its prior (default on; off: the told ``shot_noise``), §5k.
         learn_additive_noise: learn, with them, an additive noise variance beyond ``1/τm`` (``tau_m`` is then the
             most a reading is trusted; its prior 0; default on), §5k. The three off: the paper's constant noise.
-        noise_temper: the learnt noise terms weigh the readings multiplied by this (``>= 1``; 1, default: as
-            learnt) — a tempered likelihood for errors a variance does not capture (a plume's readings
-            correlated over a dwell); the terms reported are the learnt ones. 4 helps Greedy under every sensor
-            error but costs the main job's agent in the matched world (docs/model.md §5k).
+        noise_temper: the learnt noise terms weigh the readings multiplied by this (``>= 1``; 1: as learnt;
+            default 4) — a tempered likelihood for errors a variance does not capture (a plume's readings
+            correlated over a dwell, a gain error); the terms reported are the learnt ones; no effect with no
+            term learnt (the paper's constant noise). 4 takes Greedy's and the trained agent's ``E_source``
+            down by 4-28 under every sensor error at +0.14 in the matched world; the trainer learns on the
+            untempered estimate (``TrainConfig.train_noise_temper``: trained tempered the agent is worse),
+            docs/model.md §5k.
         significance: the source map reported and scored (:func:`gsljax.inverse.maps.source_map`,
             docs/model.md §5j): a cell's rate kept where it is this many posterior standard deviations above 0
             (default 0.15; 0: the mean's non-negative part, the paper's map).
@@ -89,7 +92,7 @@ class SBLConfig:
     shot_noise: float = 0.0
     learn_shot_noise: bool = True
     learn_additive_noise: bool = True
-    noise_temper: float = 1.0
+    noise_temper: float = 4.0
 
     # The values of the keys a saved config predates: what the model did before each key existed (the paper's
     # schedule and map). Run directories saved before them keep their behaviour (gsljax.rl.agent.saved_config).

@@ -83,6 +83,12 @@ class TrainConfig:
             checkpoint) instead of a random initialisation — a fine-tune, e.g. of the main job in other worlds.
             The network must be the same (the same observation and ``network``); the optimiser starts afresh
             and every seed starts from those weights (:func:`gsljax.training.run.initial_weights`).
+        train_noise_temper: the ``SBLConfig.noise_temper`` of the estimate the agent learns on (its observations
+            and rewards in training; 1, default: untempered), or ``None``: ``env.inverse``'s. The run is scored
+            (the running and final evaluations) and deployed (``gsljax.evaluate``, ``Mission``, the robot) on
+            ``env.inverse``'s own estimate, tempered by default: trained tempered the main job's agent scored
+            worse in the matched world (seed 1 +0.58 ± 0.21), trained untempered and deployed tempered level with
+            untempered (+0.135 ± 0.030) and far better under sensor errors (docs/model.md §5k). :attr:`train_env`.
     """
 
     env: EnvConfig = EnvConfig()
@@ -108,6 +114,7 @@ class TrainConfig:
     seed: int = 0
     seeds: int = 1
     init_from: str | None = None
+    train_noise_temper: float | None = 1.0
 
     def __post_init__(self):
         ints = ("num_envs", "num_steps", "total_env_steps", "updates_per_chunk", "ppo_epochs", "ppo_minibatches")
@@ -134,6 +141,19 @@ class TrainConfig:
             networks.resolve(self.env.observation, self.network)
         except ValueError as err:
             raise ValueError(f"TrainConfig.network: {err}") from None
+        if self.train_noise_temper is not None:
+            try:
+                self.train_env  # noqa: B018 - SBLConfig checks the temper's range
+            except ValueError as err:
+                raise ValueError(f"TrainConfig.train_noise_temper: {err}") from None
+
+    @property
+    def train_env(self) -> EnvConfig:
+        """The environment the agent learns in: ``env`` with ``train_noise_temper``'s estimate."""
+        if self.train_noise_temper is None or self.train_noise_temper == self.env.inverse.noise_temper:
+            return self.env
+        inv = dataclasses.replace(self.env.inverse, noise_temper=self.train_noise_temper)
+        return dataclasses.replace(self.env, inverse=inv)
 
     @property
     def steps_per_update(self) -> int:
@@ -251,7 +271,7 @@ def make_update(config: TrainConfig):
     scan the same ``update``."""
     if not isinstance(config, TrainConfig):
         raise ValueError(f"config: expected a TrainConfig, got {type(config).__name__}")
-    env = GasSourceEnv(config.env)
+    env = GasSourceEnv(config.train_env)
     env_params = env.default_params
     net, obs_ndim = network(config)
     n_env, n_steps = config.num_envs, config.num_steps

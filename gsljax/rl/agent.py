@@ -156,8 +156,11 @@ def load_config(run_dir: str | Path) -> TrainConfig:
 def saved_config(path: str | Path, overrides=()) -> TrainConfig:
     """A run's saved ``config.yaml`` (a full dump of its :class:`TrainConfig`) plus ``KEY=VALUE`` overrides.
     The inverse model's keys the run predates take the values they had before they existed
-    (``SBLConfig.PREDATED``), not today's defaults: a run keeps the model it was trained with."""
+    (``SBLConfig.PREDATED``), not today's defaults: a run keeps the model it was trained with; one that predates
+    ``train_noise_temper`` learnt on its ``env.inverse``'s estimate (``None``)."""
     data = config_lib.read(path, overrides)
+    if isinstance(data, dict):
+        data.setdefault("train_noise_temper", None)
     env = data.get("env")
     inv = env.get("inverse") if isinstance(env, dict) else None
     if isinstance(inv, dict):

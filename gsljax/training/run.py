@@ -388,6 +388,11 @@ def main(argv=None):
         f"observation {cfg.env.observation}: {cfg.num_chunks} chunks of "
         f"{cfg.updates_per_chunk * cfg.steps_per_update} env steps -> {out}"
     )
+    if cfg.train_env != cfg.env:
+        print(
+            f"the agent learns on the estimate with noise_temper {cfg.train_env.inverse.noise_temper:g} "
+            f"(train_noise_temper) and is scored on env.inverse's {cfg.env.inverse.noise_temper:g} (docs/training.md)"
+        )
     if jax.process_count() > 1:
         print(
             f"process {jax.process_index()} of {jax.process_count()}: {len(jax.devices())} devices in all, "
