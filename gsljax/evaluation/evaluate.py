@@ -105,7 +105,7 @@ def main(argv=None):
         default=[],
         metavar="KEY=VALUE",
         help="override a config key, e.g. env.t_max=100 (with --checkpoint: the run's env.* keys, e.g. "
-        "env.inverse.noise_temper=4)",
+        "env.inverse.noise_temper=4 on a run saved untempered)",
     )
     ap.add_argument("--grid", type=int, help="square grid size, e.g. 20 for the 20 x 20 variant (Fig. 3)")
     ap.add_argument("--greedy-length", type=float, default=1.0, help="Greedy's region length in cells")

@@ -204,7 +204,7 @@ def main(argv=None):
         action="append",
         default=[],
         metavar="KEY=VALUE",
-        help="an env.* key for every policy: the checkpoints' and the baselines' (e.g. env.inverse.noise_temper=4)",
+        help="an env.* key for every policy: the checkpoints' and the baselines' (e.g. env.inverse.noise_temper=1)",
     )
     ap.add_argument(
         "--versus",

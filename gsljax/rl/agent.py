@@ -131,9 +131,9 @@ def same_network(a: TrainConfig, b: TrainConfig, what: str) -> None:
 
 def deployed_config(run_dir: str | Path, overrides=()) -> TrainConfig:
     """The run's :func:`load_config` with ``env.KEY=VALUE`` overrides: the same agent scored in another world, with
-    another estimate or episode length (``--set env.inverse.noise_temper=4``). Only ``env.`` keys (the training's
-    own settings do not change a trained agent); one that changes the network's inputs (the observation, the
-    grid) is a ``ValueError`` naming it."""
+    another estimate or episode length (``--set env.inverse.noise_temper=4`` on a run saved untempered). Only
+    ``env.`` keys (the training's own settings do not change a trained agent); one that changes the network's
+    inputs (the observation, the grid) is a ``ValueError`` naming it."""
     saved = load_config(run_dir)
     if not overrides:
         return saved
