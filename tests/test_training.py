@@ -648,9 +648,13 @@ def test_the_agent_learns_untempered_and_is_scored_tempered(tiny_run):
     assert rollout.scoring_env(cfg.env).config.inverse.noise_temper == 4.0  # the running and final evaluations
     same = dataclasses.replace(cfg, train_noise_temper=None)
     assert same.train_env == same.env
+    paper_yaml = str(ROOT / "configs" / "agents" / "concentration.yaml")
+    paper = train.load_config(paper_yaml)  # no noise term learnt: the temper is inert, one environment
+    assert paper.train_env == paper.env and paper.env.inverse.noise_temper == 4.0
     assert jax.eval_shape(actor_critic.make_update(same)[0], jax.random.PRNGKey(0)).env_state.sbl.noise_temper == 4.0
-    with pytest.raises(ValueError, match="TrainConfig.train_noise_temper: .*must be in"):
-        train.load_config(None, TINY + ["train_noise_temper=0.5"])
+    for path, sets in ((None, TINY), (paper_yaml, [])):  # refused where it would be inert too
+        with pytest.raises(ValueError, match="TrainConfig.train_noise_temper: .*must be in"):
+            train.load_config(path, sets + ["train_noise_temper=0.5"])
     assert agent.load_config(out).train_noise_temper == 1.0
 
 

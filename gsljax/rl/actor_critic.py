@@ -142,18 +142,19 @@ class TrainConfig:
         except ValueError as err:
             raise ValueError(f"TrainConfig.network: {err}") from None
         if self.train_noise_temper is not None:
-            try:
-                self.train_env  # noqa: B018 - SBLConfig checks the temper's range
+            try:  # SBLConfig checks the temper's range
+                dataclasses.replace(self.env.inverse, noise_temper=self.train_noise_temper)
             except ValueError as err:
                 raise ValueError(f"TrainConfig.train_noise_temper: {err}") from None
 
     @property
     def train_env(self) -> EnvConfig:
-        """The environment the agent learns in: ``env`` with ``train_noise_temper``'s estimate."""
-        if self.train_noise_temper is None or self.train_noise_temper == self.env.inverse.noise_temper:
+        """The environment the agent learns in: ``env`` with ``train_noise_temper``'s estimate (``env`` itself
+        where no noise term is learnt: the temper weighs only the learnt ones, docs/model.md §5k)."""
+        inv = self.env.inverse
+        if self.train_noise_temper in (None, inv.noise_temper) or not any(inv.learnt_terms):
             return self.env
-        inv = dataclasses.replace(self.env.inverse, noise_temper=self.train_noise_temper)
-        return dataclasses.replace(self.env, inverse=inv)
+        return dataclasses.replace(self.env, inverse=dataclasses.replace(inv, noise_temper=self.train_noise_temper))
 
     @property
     def steps_per_update(self) -> int:
