@@ -9,11 +9,18 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from gsljax.grid import OFFSETS, Boundary, broadcast_batch, check_field, check_wind, shift
+from gsljax.grid import OFFSETS, Boundary, broadcast_batch, check_field, check_wind, is_concrete, shift
 from gsljax.linalg import inverse_no_pivot
+from gsljax.physics.obstacles import Obstacles, check_obstacles, with_obstacles
 
 
-def stencil(wind: jax.Array, shape: tuple[int, int], boundary: Boundary | None = None, xp=jnp) -> jax.Array:
+def stencil(
+    wind: jax.Array,
+    shape: tuple[int, int],
+    boundary: Boundary | None = None,
+    xp=jnp,
+    obstacles: Obstacles | None = None,
+) -> jax.Array:
     """Coefficients of the discretised operator ``A`` row by row (docs/model.md §2).
 
     Row ``(x, y)`` of ``A f = u`` reads ``Σ_k coef[k, x, y] f[(x, y) + OFFSETS[k]]``. This is the
@@ -27,6 +34,9 @@ def stencil(wind: jax.Array, shape: tuple[int, int], boundary: Boundary | None =
         shape: grid ``(nx, ny)``.
         boundary: which sides are zero-flux walls.
         xp: array module, ``jax.numpy`` (default) or ``numpy`` for float64 reference work.
+        obstacles: walls between cells and blocked cells inside the area
+            (:func:`gsljax.physics.obstacles.with_obstacles`; not validated here), broadcast against the wind's
+            batch; ``None``: none.
 
     Returns:
         ``(..., 5, nx, ny)`` coefficients in the order of ``grid.OFFSETS``.
@@ -51,7 +61,8 @@ def stencil(wind: jax.Array, shape: tuple[int, int], boundary: Boundary | None =
     west = xp.where(xi > 0, -1 - vx / 2, 0.0) * ones
     north = xp.where(yi < ny - 1, -1 + vy / 2, 0.0) * ones
     south = xp.where(yi > 0, -1 - vy / 2, 0.0) * ones
-    return xp.stack([centre, east, west, north, south], axis=-3)
+    coef = xp.stack([centre, east, west, north, south], axis=-3)
+    return coef if obstacles is None else with_obstacles(coef, wind, obstacles, xp)
 
 
 def apply_stencil(coef: jax.Array, f: jax.Array) -> jax.Array:
@@ -59,7 +70,7 @@ def apply_stencil(coef: jax.Array, f: jax.Array) -> jax.Array:
     return sum(coef[..., k, :, :] * shift(f, dx, dy) for k, (dx, dy) in enumerate(OFFSETS))
 
 
-def residual(f, u, wind, *, boundary="dirichlet") -> jax.Array:
+def residual(f, u, wind, *, boundary="dirichlet", obstacles: Obstacles | None = None) -> jax.Array:
     """Residual ``A f - u`` of eq. (2) on every cell, shape ``(..., nx, ny)``.
 
     Example:
@@ -73,11 +84,15 @@ def residual(f, u, wind, *, boundary="dirichlet") -> jax.Array:
     f = check_field("f", f)
     u = check_field("u", u, f.shape[-2:])
     w = check_wind(wind, b)
-    return apply_stencil(stencil(w, f.shape[-2:], b), f) - u
+    obs = None if obstacles is None else check_obstacles(obstacles, f.shape[-2:], b)
+    return apply_stencil(stencil(w, f.shape[-2:], b, obstacles=obs), f) - u
 
 
-def operator_coo(wind, shape, *, boundary="dirichlet") -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """The operator ``A`` as float64 COO triplets ``(rows, cols, values)`` in flat order ``c = x * ny + y``.
+def operator_coo(
+    wind, shape, *, boundary="dirichlet", obstacles: Obstacles | None = None
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The operator ``A`` as float64 COO triplets ``(rows, cols, values)`` in flat order ``c = x * ny + y``
+    (with ``obstacles``: unbatched; a closed face's coupling is left out).
 
     Feed them to ``scipy.sparse.coo_matrix((values, (rows, cols)), shape=(C, C))`` for a sparse reference
     or export; never used on a hot path.
@@ -88,23 +103,30 @@ def operator_coo(wind, shape, *, boundary="dirichlet") -> tuple[np.ndarray, np.n
     if w.shape != (2,):
         raise ValueError(f"wind: expected shape (2,), got {w.shape}")
     nx, ny = shape
-    coef = stencil(w, (nx, ny), b, xp=np)
+    if obstacles is not None:
+        obstacles = check_obstacles(obstacles, shape, b)
+        if obstacles.blocked.ndim != 2:
+            raise ValueError(f"obstacles: expected one (unbatched) set, got blocked of shape {obstacles.blocked.shape}")
+        obstacles = jax.tree.map(np.asarray, obstacles)
+    coef = stencil(w, (nx, ny), b, xp=np, obstacles=obstacles)
     xs, ys = np.meshgrid(np.arange(nx), np.arange(ny), indexing="ij")
     rows, cols, vals = [], [], []
     for k, (dx, dy) in enumerate(OFFSETS):
         inside = (xs + dx >= 0) & (xs + dx < nx) & (ys + dy >= 0) & (ys + dy < ny)
+        if k:  # a coupling a wall removed is no entry
+            inside &= coef[k] != 0
         rows.append(xs[inside] * ny + ys[inside])
         cols.append((xs[inside] + dx) * ny + ys[inside] + dy)
         vals.append(coef[k][inside])
     return np.concatenate(rows), np.concatenate(cols), np.concatenate(vals)
 
 
-def operator_dense(wind, shape, *, boundary="dirichlet") -> np.ndarray:
+def operator_dense(wind, shape, *, boundary="dirichlet", obstacles: Obstacles | None = None) -> np.ndarray:
     """The operator ``A`` as a dense ``(C, C)`` NumPy matrix in flat order ``c = x * ny + y``.
 
     For tests, small grids and export to other tools; never used on a hot path.
     """
-    rows, cols, vals = operator_coo(wind, shape, boundary=boundary)
+    rows, cols, vals = operator_coo(wind, shape, boundary=boundary, obstacles=obstacles)
     c = shape[0] * shape[1]
     a = np.zeros((c, c))
     np.add.at(a, (rows, cols), vals)
@@ -129,23 +151,29 @@ _CHUNK = 256
 
 
 @functools.partial(jax.jit, static_argnames=("boundary",))
-def solve_unchecked(u: jax.Array, wind: jax.Array, boundary: Boundary) -> jax.Array:
-    """:func:`solve` without the checks, for traced callers (``boundary`` a :class:`Boundary`)."""
+def solve_unchecked(u: jax.Array, wind: jax.Array, boundary: Boundary, obstacles: Obstacles | None = None) -> jax.Array:
+    """:func:`solve` without the checks, for traced callers (``boundary`` a :class:`Boundary`; ``obstacles``
+    unbatched or with ``u``'s batch)."""
     batch = u.shape[:-2]
     n = math.prod(batch)
     if n <= _CHUNK:
-        return _block_thomas(u, wind, boundary)
+        return _block_thomas(u, wind, boundary, obstacles)
     chunks = -(-n // _CHUNK)
     pad = chunks * _CHUNK - n  # padded scenarios solve u = 0 in still air (harmless, dropped below)
-    uf = jnp.pad(u.reshape((n,) + u.shape[-2:]), ((0, pad), (0, 0), (0, 0)))
-    wf = jnp.pad(wind.reshape(n, 2), ((0, pad), (0, 0)))
-    xs = (uf.reshape((chunks, _CHUNK) + u.shape[-2:]), wf.reshape(chunks, _CHUNK, 2))
-    f = jax.lax.map(lambda x: _block_thomas(x[0], x[1], boundary), xs)
+
+    def chunked(x):  # (batch..., rest) -> (chunks, _CHUNK, rest), padded with zeros (False)
+        x = x.reshape((n,) + x.shape[len(batch) :])
+        x = jnp.pad(x, ((0, pad),) + ((0, 0),) * (x.ndim - 1))
+        return x.reshape((chunks, _CHUNK) + x.shape[1:])
+
+    batched = obstacles is not None and obstacles.blocked.ndim > 2
+    xs = (chunked(u), chunked(wind), jax.tree.map(chunked, obstacles) if batched else None)
+    f = jax.lax.map(lambda x: _block_thomas(x[0], x[1], boundary, x[2] if batched else obstacles), xs)
     return f.reshape((chunks * _CHUNK,) + u.shape[-2:])[:n].reshape(u.shape)
 
 
-def _block_thomas(u: jax.Array, wind: jax.Array, boundary: Boundary) -> jax.Array:
-    return solve_stencil_unchecked(u, stencil(wind, u.shape[-2:], boundary))
+def _block_thomas(u: jax.Array, wind: jax.Array, boundary: Boundary, obstacles: Obstacles | None) -> jax.Array:
+    return solve_stencil_unchecked(u, stencil(wind, u.shape[-2:], boundary, obstacles=obstacles))
 
 
 def solve_stencil_unchecked(u: jax.Array, coef: jax.Array) -> jax.Array:
@@ -182,7 +210,7 @@ def solve_stencil_unchecked(u: jax.Array, coef: jax.Array) -> jax.Array:
     return jnp.moveaxis(f, 0, -2)
 
 
-def solve(u, wind, *, boundary="dirichlet") -> jax.Array:
+def solve(u, wind, *, boundary="dirichlet", obstacles: Obstacles | None = None) -> jax.Array:
     """Concentration field ``f`` solving ``A f = u`` (eqs. 1-2, docs/model.md §2).
 
     A jitted block-tridiagonal (banded) solve over x-lines, cost ``O(nx · ny³)``, batched over all
@@ -193,6 +221,9 @@ def solve(u, wind, *, boundary="dirichlet") -> jax.Array:
         wind: ``(..., 2)`` constant wind ``(vx, vy)``; its leading dims broadcast against ``u``'s.
         boundary: ``"dirichlet"`` (f = 0 outside the grid, the default), or a mapping of sides to
             ``"neumann"`` for zero-flux walls, e.g. ``{"x_lo": "neumann"}``.
+        obstacles: walls between cells and blocked cells inside the area
+            (:class:`gsljax.physics.obstacles.Obstacles`, unbatched or batched like ``u``); no source may lie in
+            a blocked cell, and every open cell must reach a side where gas leaves.
 
     Returns:
         ``(..., nx, ny)`` concentrations, the broadcast batch shape of ``u`` and ``wind``.
@@ -209,7 +240,15 @@ def solve(u, wind, *, boundary="dirichlet") -> jax.Array:
     u = check_field("u", u)
     w = check_wind(wind, b)
     batch = broadcast_batch(("u", u.shape, 2), ("wind", w.shape, 1))
+    obs = None
+    if obstacles is not None:
+        obs = check_obstacles(obstacles, u.shape[-2:], b)
+        batch = broadcast_batch(("u and wind", batch + u.shape[-2:], 2), ("obstacles.blocked", obs.blocked.shape, 2))
+        if is_concrete(u) and bool(jnp.any((u != 0) & obs.blocked)):
+            raise ValueError("u: a source lies in a blocked cell (no gas there, docs/model.md §2)")
+        if obs.blocked.ndim > 2:
+            obs = jax.tree.map(lambda a: jnp.broadcast_to(a, batch + a.shape[-2:]), obs)
     dtype = jnp.result_type(u.dtype, w.dtype)
     u = jnp.broadcast_to(u, batch + u.shape[-2:]).astype(dtype)
     w = jnp.broadcast_to(w, batch + (2,)).astype(dtype)
-    return solve_unchecked(u, w, b)
+    return solve_unchecked(u, w, b, obs)
