@@ -72,9 +72,10 @@ def example_episode(example: dict, path: str | Path, title: str = "") -> None:
     plt.close(fig)
 
 
-def replay_map(est, log, area, path: str | Path) -> None:
+def replay_map(est, log, area, path: str | Path, obstacles=None) -> None:
     """A replayed log in metres: ``E[f]`` with the measured points, ``sd(f)``, and the source map ``E[q]``
-    with the candidate sources (``est`` from :func:`gsljax.field.replay.estimate`)."""
+    with the candidate sources (``est`` from :func:`gsljax.field.replay.estimate`); with ``obstacles`` their
+    walls (white lines) and blocked cells (hatched) on every panel."""
     plt = _plt()
     fig, axes = plt.subplots(1, 3, figsize=(13, 4), constrained_layout=True)
     extent = (0.0, area.width, 0.0, area.height)
@@ -92,8 +93,21 @@ def replay_map(est, log, area, path: str | Path) -> None:
     axes[0].plot(log.x, log.y, ".", color="w", ms=2, alpha=0.6)
     for s in est.sources:
         axes[2].plot(s["x"], s["y"], "c+", ms=12, mew=2)
+    if obstacles is not None:
+        for ax in axes:
+            _draw_obstacles(ax, obstacles, area.cell_size)
     fig.savefig(path, dpi=110)
     plt.close(fig)
+
+
+def _draw_obstacles(ax, obstacles, h: float) -> None:
+    """Walls as white segments on the cell faces, blocked cells hatched (cells of side ``h`` metres)."""
+    segments = [((x + 1) * h, y * h, (x + 1) * h, (y + 1) * h) for x, y in np.argwhere(np.asarray(obstacles.wall_x))]
+    segments += [(x * h, (y + 1) * h, (x + 1) * h, (y + 1) * h) for x, y in np.argwhere(np.asarray(obstacles.wall_y))]
+    for x0, y0, x1, y1 in segments:
+        ax.plot([x0, x1], [y0, y1], color="w", lw=2.5, solid_capstyle="butt")
+    for x, y in np.argwhere(np.asarray(obstacles.blocked)):
+        ax.add_patch(_plt().Rectangle((x * h, y * h), h, h, facecolor="0.5", edgecolor="w", hatch="//", lw=0.5))
 
 
 def learning_curve(metrics_csv: str | Path, path: str | Path, reference: dict | None = None) -> None:

@@ -16,13 +16,27 @@ CONSTANT_NOISE = dict(learn_relative_noise=False, learn_shot_noise=False, learn_
 
 
 def dense_posterior(
-    cells, values, wind, shape, gamma, tau_s, tau_m, *, boundary="dirichlet", mask=None, overrelax=SBLConfig.overrelax
+    cells,
+    values,
+    wind,
+    shape,
+    gamma,
+    tau_s,
+    tau_m,
+    *,
+    boundary="dirichlet",
+    mask=None,
+    overrelax=SBLConfig.overrelax,
+    obstacles=None,
 ):
     """Gaussian posterior over z = [f; u] from the joint precision of docs/model.md §5a (O(C³)), with ``gamma``
-    the γ update from it (:func:`dense_gamma`, the library's default ``overrelax`` unless told)."""
+    the γ update from it (:func:`dense_gamma`, the library's default ``overrelax`` unless told). With
+    ``obstacles`` the operator has their walls and a blocked cell has no ``u`` variable at all (``u = 0``)."""
     nx, ny = shape
     c = nx * ny
-    a = forward.operator_dense(wind, shape, boundary=boundary)
+    a = forward.operator_dense(wind, shape, boundary=boundary, obstacles=obstacles)
+    if obstacles is not None:
+        return _dense_posterior_blocked(cells, values, a, shape, gamma, tau_s, tau_m, mask, overrelax, obstacles)
     n = np.zeros(c)
     b = np.zeros(c)
     for t, (x, y) in enumerate(np.asarray(cells)):
@@ -47,6 +61,42 @@ def dense_posterior(
         "u_var": var[c:].reshape(shape),
     }
     post["gamma"] = dense_gamma(g.reshape(shape), post, overrelax)
+    return post
+
+
+def _dense_posterior_blocked(cells, values, a, shape, gamma, tau_s, tau_m, mask, overrelax, obstacles):
+    """:func:`dense_posterior` over ``[f; u_open]``: the blocked cells' ``u`` left out of the joint."""
+    nx, ny = shape
+    c = nx * ny
+    open_ = ~np.asarray(obstacles.blocked, bool).ravel()
+    p = np.eye(c)[:, open_]  # C x C_open: u = P u_open
+    n, b = np.zeros(c), np.zeros(c)
+    for t, (x, y) in enumerate(np.asarray(cells)):
+        if mask is None or mask[t]:
+            n[x * ny + y] += 1
+            b[x * ny + y] += values[t]
+    g = np.broadcast_to(np.asarray(gamma, np.float64), shape).ravel()[open_]
+    tau_m = np.broadcast_to(np.asarray(tau_m, np.float64), shape).ravel()
+    lam = np.block(
+        [
+            [tau_s * a.T @ a + np.diag(tau_m * n), -tau_s * a.T @ p],
+            [-tau_s * p.T @ a, tau_s * np.eye(open_.sum()) + np.diag(1.0 / g)],
+        ]
+    )
+    cov = np.linalg.inv(lam)
+    mu = cov @ np.concatenate([tau_m * b, np.zeros(open_.sum())])
+    var = np.diag(cov)
+    u_mean, u_var = np.zeros(c), np.zeros(c)
+    u_mean[open_], u_var[open_] = mu[c:], var[c:]
+    post = {
+        "f_mean": mu[:c].reshape(shape),
+        "u_mean": u_mean.reshape(shape),
+        "f_var": var[:c].reshape(shape),
+        "u_var": u_var.reshape(shape),
+    }
+    full = np.zeros(c)
+    full[open_] = g
+    post["gamma"] = dense_gamma(full.reshape(shape), post, overrelax)
     return post
 
 
@@ -76,7 +126,9 @@ def dense_gamma(gamma, post, overrelax=1.0, cap=1e3):
     em = post["u_mean"] ** 2 + post["u_var"]
     if overrelax == 1.0:
         return em
-    return np.minimum(em * np.clip((em / gamma) ** (overrelax - 1.0), 1e-2, 1e2), cap)
+    gamma = np.asarray(gamma, np.float64)
+    ratio = np.divide(em, gamma, out=np.zeros_like(em), where=gamma > 0)  # γ = 0: a blocked cell, kept at 0
+    return np.minimum(em * np.clip(ratio ** (overrelax - 1.0), 1e-2, 1e2), cap)
 
 
 def dense_sbl(

@@ -161,3 +161,50 @@ def test_a_planner_drives_a_mission_and_is_masked():
     assert m.next_waypoint() == area.centre(order[1])
     with pytest.raises(ValueError, match="horizon"):
         _mission(policy="lookahead", policy_options={"horizon": 0})
+
+
+def _floor():
+    """A wall between x = 2 and x = 3 with a door at y = 4, and the blocked cell (4, 1), on the 7 x 6 grid."""
+    from gsljax.physics.obstacles import Obstacles
+
+    wx = np.zeros((6, 6), bool)
+    wx[2, :] = True
+    wx[2, 4] = False
+    blocked = np.zeros((7, 6), bool)
+    blocked[4, 1] = True
+    return Obstacles(jnp.asarray(blocked), jnp.asarray(wx), jnp.zeros((7, 5), bool))
+
+
+def test_obstacles_are_physics_and_navigation():
+    """A mission told a floor plan: no waypoint across a wall or into a blocked cell, no reading in one; its
+    posterior is the inverse model's with the same obstacles (dense-checked in tests/test_inverse_obstacles.py),
+    which the walls change."""
+    from gsljax import inverse
+    from gsljax.physics import forward
+
+    floor = _floor()
+    m = _mission(policy="random", obstacles=floor, seed=3)
+    m.observe(2.5 * H, 2.5 * H, 0.2)  # cell (2, 2): +x is behind the wall
+    picks = {m.next_waypoint() for _ in range(40)}
+    assert picks == {(1.5 * H, 2.5 * H), (2.5 * H, 3.5 * H), (2.5 * H, 1.5 * H)}
+    with pytest.raises(ValueError, match=r"lies in blocked cell \(4, 1\)"):
+        m.observe(4.5 * H, 1.5 * H, 0.1)
+    # Greedy driven by readings of the walled field: every move to a neighbour, open and not through a wall.
+    wind = np.array([0.4, 0.3])
+    u = jnp.zeros(CFG.shape).at[5, 2].set(1.0)
+    f = np.asarray(forward.solve(u, jnp.asarray(wind), obstacles=floor))
+    g = _mission(wind, obstacles=floor, start=(0.5 * H, 0.5 * H))
+    ref = inverse.init(jnp.asarray(wind), CFG.shape, config=CFG.inverse, obstacles=floor)
+    cell = (0, 0)
+    for _ in range(14):
+        g.observe((cell[0] + 0.5) * H, (cell[1] + 0.5) * H, f[cell])
+        ref = inverse.update(ref, jnp.asarray(cell), f[cell])
+        nxt = tuple(int(v) for v in np.floor(np.asarray(g.next_waypoint()) / H))
+        step = np.subtract(nxt, cell)
+        assert np.abs(step).sum() == 1 and not bool(floor.blocked[nxt])
+        assert not (step[0] and min(cell[0], nxt[0]) == 2 and nxt[1] != 4)  # across x = 2|3 only at the door
+        cell = nxt
+    est = g.estimate()
+    np.testing.assert_allclose(est.f_mean, np.asarray(ref.post.f_mean), rtol=1e-4, atol=1e-6)
+    np.testing.assert_allclose(est.u_mean, np.asarray(ref.post.u_mean) * K, rtol=1e-4, atol=1e-6)
+    assert est.u_mean[4, 1] == 0 and g.source_map()[4, 1] == 0

@@ -1,6 +1,7 @@
 """World units (gsljax.physics.world) and the replay of a measurement log (gsljax.field.replay)."""
 
 import json
+import re
 
 import jax.numpy as jnp
 import numpy as np
@@ -188,3 +189,60 @@ def test_replay_cli_refuses_bad_input_with_one_line(tmp_path, capsys):
         assert match in capsys.readouterr().err
     summary = replay.main(base + ["--out", str(tmp_path / "o"), "--skip-bad", "--no-figure"] + SMALL)
     assert summary["readings"] == 1 and summary["skipped"][0]["line"] == 3
+
+
+def test_replay_with_a_ros_map(tmp_path, capsys):
+    """`--map map.yaml`: the CLI's estimate is `inverse.estimate` with the map's obstacles (dense-checked in
+    tests/test_inverse_obstacles.py), reported in sources.json; a reading inside an obstacle is refused."""
+    from gsljax.physics.occupancy import load_map
+
+    # A 45 x 30 m floor at 0.5 m per pixel, the area's corner at (10, 5) m on it: a wall at x = 25 m
+    # (map frame 35 m) with a 5 m door at y = 10-15 m, a blocked block at x, y = 5-10, 20-25 m.
+    img = np.full((80, 120), 254, np.uint8)  # [row from the top, column]; the map covers 60 x 40 m
+    img[:, 69:71] = 0
+    img[80 - 40 : 80 - 30, 69:71] = 254  # the door: map y 15-20 m = area y 10-15 m
+    img[80 - 60 : 80 - 50, 30:40] = 0  # map (15-20, 25-30) m = area (5-10, 20-25) m: cell (1, 4)
+    (tmp_path / "floor.pgm").write_bytes(b"P5\n120 80\n255\n" + img.tobytes())
+    (tmp_path / "floor.yaml").write_text(
+        "image: floor.pgm\nresolution: 0.5\norigin: [0.0, 0.0, 0.0]\nnegate: 0\noccupied_thresh: 0.65\n"
+        "free_thresh: 0.196\n"
+    )
+    obstacles = load_map(tmp_path / "floor.yaml").obstacles(AREA, offset=(10.0, 5.0))
+    assert np.argwhere(np.asarray(obstacles.blocked)).tolist() == [[1, 4]]
+    assert np.flatnonzero(~np.asarray(obstacles.wall_x)[4]).tolist() == [2]  # the door, cell row y = 2
+    k, wind = 4.0, np.array([0.3, 0.2])
+    v = AREA.model_wind(wind, k)
+    u = np.zeros(AREA.shape)
+    u[2, 1] = 1.0
+    f = np.asarray(forward.solve(jnp.asarray(u), jnp.asarray(v), obstacles=obstacles))
+    rng = np.random.default_rng(2)
+    pts = rng.uniform([0, 0], [45, 30], size=(60, 2))
+    cells = AREA.cell_of(pts)
+    keep = ~np.asarray(obstacles.blocked)[cells[:, 0], cells[:, 1]]
+    pts, cells = pts[keep], cells[keep]
+    values = f[cells[:, 0], cells[:, 1]]
+    rows = [f"{0.5 * i},{float(p[0])!r},{float(p[1])!r},{float(values[i])!r}" for i, p in enumerate(pts)]
+    log = _write(tmp_path / "log.csv", rows)
+    base = [str(log), "--area", "45", "30", "--grid", "9", "6", "--wind", *map(str, wind), "--diffusivity", str(k)]
+    summary = replay.main(base + ["--out", str(tmp_path / "o"), "--map", str(tmp_path / "floor.yaml"),
+                                  "--map-offset", "10", "5", *SMALL])  # fmt: skip
+    got = np.load(tmp_path / "o" / "estimate.npz")
+    cfg = inverse.SBLConfig(**CONSTANT_NOISE, tau_s=20.0, tau_m=200.0, gamma0=1.0, iterations=6)
+    post = inverse.estimate(jnp.asarray(cells), jnp.asarray(values), jnp.asarray(v), AREA.shape, config=cfg,
+                            obstacles=obstacles)  # fmt: skip
+    np.testing.assert_allclose(got["u_mean"], k * np.asarray(post.u_mean), rtol=1e-6, atol=1e-12)
+    assert got["u_mean"][1, 4] == 0
+    assert summary["map"]["blocked_cells"] == 1 and summary["map"]["offset_m"] == [10.0, 5.0]
+    assert summary["sources"][0]["cell"] == [2, 1]
+    assert (tmp_path / "o" / "map.png").stat().st_size > 5000  # with the walls drawn
+    # A reading inside the block, and an offset without a map: refused in one line.
+    bad = _write(tmp_path / "bad.csv", rows + ["99,7.5,22.5,0.1"])
+    for args, match in (
+        ([str(bad)] + base[1:] + ["--map", str(tmp_path / "floor.yaml"), "--map-offset", "10", "5"],
+         r"reading \d+ at \(7.5, 22.5\) m lies in blocked cell \(1, 4\)"),
+        (base + ["--map-offset", "10", "5"], "--map-offset: places a --map"),
+        (base + ["--map", str(tmp_path / "none.yaml")], "none.yaml: no such file"),
+    ):  # fmt: skip
+        with pytest.raises(SystemExit):
+            replay.main(args + ["--out", str(tmp_path / "x"), "--no-figure", *SMALL])
+        assert re.search(match, capsys.readouterr().err)

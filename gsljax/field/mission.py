@@ -40,6 +40,8 @@ from gsljax.field.estimate import in_world
 from gsljax.grid import MOVES, Boundary, cell_mask
 from gsljax.inverse import sensor
 from gsljax.physics import forward
+from gsljax.physics.obstacles import closed_faces
+from gsljax.physics.occupancy import obstacles_for
 from gsljax.physics.scenario import Scenario, ScenarioConfig
 from gsljax.physics.world import Area, Estimate
 
@@ -71,8 +73,9 @@ class _Core:
         )
 
     @functools.partial(jax.jit, static_argnums=0)
-    def choose(self, key, state: EnvState, free, params):
-        """``(action, allowed)``: the policy's best move among the allowed ones (``allowed`` ``(4,)``)."""
+    def choose(self, key, state: EnvState, free, closed, params):
+        """``(action, allowed)``: the policy's best move among the allowed ones (``allowed`` ``(4,)``): into a
+        free cell of the area, not through a wall (``closed`` ``(4, nx, ny)``, the moves' faces a wall closes)."""
         k_score, k_pick = jax.random.split(key)
         obs = self.env.get_obs(state)
         if self.kind == "agent":
@@ -80,7 +83,7 @@ class _Core:
         else:
             scores = self.policy.scores(k_score, obs, state)
         cells, inside = policies.neighbours(state.pos, self.env_config.shape)
-        allowed = inside & free[cells[:, 0], cells[:, 1]]
+        allowed = inside & free[cells[:, 0], cells[:, 1]] & ~closed[:, state.pos[0], state.pos[1]]
         if self.sample:
             action = jax.random.categorical(k_pick, jnp.where(allowed, scores, -jnp.inf)).astype(jnp.int32)
         else:
@@ -113,7 +116,13 @@ class Mission:
             ``scores`` moves as it chooses when that move is allowed, else uniformly at random among the
             allowed), or a trained run's directory (``python -m gsljax.train --out``).
         policy_options: options of a named policy, e.g. ``{"horizon": 3}`` for ``"lookahead"``.
-        blocked: points ``[(x, y), ...]`` (m) whose cells the robot must never be sent to (obstacles).
+        blocked: points ``[(x, y), ...]`` (m) whose cells the robot must never be sent to (for navigation only:
+            the gas is not told; ``obstacles`` are physics too).
+        obstacles: walls and blocked cells the gas and the robot both respect (docs/model.md §2): the path of a
+            ROS ``map_server`` YAML, an image covering the area, a boolean ``(NX, NY)`` array of blocked cells,
+            a :class:`gsljax.physics.occupancy.OccupancyMap` or :class:`gsljax.physics.obstacles.Obstacles`
+            (:func:`gsljax.physics.occupancy.obstacles_for`). The model's operator has them, a blocked cell holds
+            no source and no reading, and no waypoint lies in a blocked cell or across a wall.
         start: optional ``(x, y)``: the robot's position before its first reading.
         max_rate: the strongest emission rate expected (unit·m²/s); needed by a trained agent.
         config: the :class:`gsljax.inverse.SBLConfig` of the model (a trained run's own by default).
@@ -140,6 +149,7 @@ class Mission:
         *,
         policy_options=None,
         blocked=(),
+        obstacles=None,
         start=None,
         max_rate: float | None = None,
         config: inverse.SBLConfig | None = None,
@@ -160,6 +170,7 @@ class Mission:
         self.wind_model = self.area.model_wind(wind, self.diffusivity)
         self.wind = tuple(float(a) for a in wind)
         boundary = Boundary.parse(boundary)
+        self.obstacles = None if obstacles is None else obstacles_for(obstacles, self.area, boundary=boundary)
         if max_rate is not None and not (np.isfinite(max_rate) and max_rate > 0):
             raise ValueError(f"max_rate: must be a finite number > 0 (unit·m²/s), got {max_rate!r}")
         self.max_rate = max_rate
@@ -186,6 +197,10 @@ class Mission:
         self._core = _Core(env_cfg, pol, kind, sample)
         self._key = jax.random.PRNGKey(seed)
         self._free = np.ones(self.area.shape, bool)
+        self._closed = np.zeros((4,) + self.area.shape, bool)  # the moves (grid.MOVES) a wall closes, per cell
+        if self.obstacles is not None:
+            self._free &= ~np.asarray(self.obstacles.blocked)
+            self._closed = np.asarray(closed_faces(self.obstacles))
         for p in np.asarray(blocked, np.float64).reshape(-1, 2):
             self._free[tuple(self.area.cell_of(p))] = False
         start_cell = None if start is None else self.area.cell_of(start)
@@ -241,10 +256,11 @@ class Mission:
         shape = env_cfg.shape
         dtype = jnp.result_type(float)
         v = jnp.asarray(self.wind_model, dtype)
-        coef = forward.stencil(v, shape, env_cfg.scenario.boundary)
+        coef = forward.stencil(v, shape, env_cfg.scenario.boundary, obstacles=self.obstacles)
         gamma = jnp.full(shape, env_cfg.inverse.gamma0, dtype)
         scale = None if self.max_rate is None else env_cfg.scenario.max_strength
-        sbl = inverse.empty_unchecked(coef, gamma, env_cfg.inverse, scale=scale)
+        blocked = None if self.obstacles is None else self.obstacles.blocked
+        sbl = inverse.empty_unchecked(coef, gamma, env_cfg.inverse, scale=scale, blocked=blocked)
         zeros = jnp.zeros(shape, dtype)
         pos = jnp.zeros(2, jnp.int32) if start is None else jnp.asarray(start, jnp.int32)
         unknown = Scenario(zeros, zeros, v, pos, jnp.zeros((1, 2), jnp.int32), jnp.zeros((), jnp.int32))
@@ -272,6 +288,8 @@ class Mission:
                 after the previous reading's.
         """
         cell = self.area.cell_of([x, y])
+        if self.obstacles is not None and bool(np.asarray(self.obstacles.blocked)[tuple(cell)]):
+            raise ValueError(f"observe: ({x:g}, {y:g}) m lies in blocked cell {tuple(cell.tolist())} of the obstacles")
         try:
             v = float(value)
         except (TypeError, ValueError):
@@ -310,12 +328,12 @@ class Mission:
 
         Raises:
             ValueError: no reading and no ``start`` yet (the robot's cell is unknown).
-            RuntimeError: every neighbour is off the area, blocked or unreachable.
+            RuntimeError: every neighbour is off the area, blocked, behind a wall or unreachable.
         """
         if not self._positioned:
             raise ValueError("next_waypoint: the robot's cell is unknown; observe() a reading or give start=")
         self._key, key = jax.random.split(self._key)
-        action, allowed = self._core.choose(key, self._state, self._free, self._params)
+        action, allowed = self._core.choose(key, self._state, self._free, self._closed, self._params)
         action, allowed = jax.device_get((action, allowed))
         if not allowed.any():
             raise RuntimeError(

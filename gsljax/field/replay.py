@@ -143,10 +143,22 @@ def undo_lag(log: Log, sensor_lag: float, path="log") -> np.ndarray:
 
 
 def estimate(
-    log: Log, area: Area, wind, diffusivity: float, config=None, min_relative: float = 0.1, sensor_lag: float = 0.0
+    log: Log,
+    area: Area,
+    wind,
+    diffusivity: float,
+    config=None,
+    min_relative: float = 0.1,
+    sensor_lag: float = 0.0,
+    obstacles=None,
 ) -> Estimate:
     """The one-shot SBL estimate of ``log``'s readings (:func:`gsljax.inverse.estimate`) in world units, with a
-    known sensor lag (s) undone first (:func:`undo_lag`)."""
+    known sensor lag (s) undone first (:func:`undo_lag`), in the area's walls and blocked cells ``obstacles``
+    (:class:`gsljax.physics.obstacles.Obstacles` on ``area``'s grid, or ``None``; docs/model.md §2).
+
+    Raises:
+        ValueError: a reading lies in a blocked cell (named with its point).
+    """
     import jax.numpy as jnp
 
     from gsljax import inverse
@@ -157,7 +169,18 @@ def estimate(
     values = undo_lag(log, sensor_lag)
     inverse.enable_float64_if_needed(area.shape)
     cells = area.cell_of(log.points)
-    post = inverse.estimate(jnp.asarray(cells), jnp.asarray(values), jnp.asarray(v), area.shape, config=config)
+    if obstacles is not None:
+        bad = np.asarray(obstacles.blocked)[cells[:, 0], cells[:, 1]]
+        if bad.any():
+            k = int(np.argmax(bad))
+            x, y = log.points[k]
+            raise ValueError(
+                f"reading {k} at ({x:g}, {y:g}) m lies in blocked cell {tuple(cells[k].tolist())} of the map "
+                "(no sensor inside an obstacle): check the map's offset, or the log"
+            )
+    post = inverse.estimate(
+        jnp.asarray(cells), jnp.asarray(values), jnp.asarray(v), area.shape, config=config, obstacles=obstacles
+    )
     return in_world(post, area, diffusivity, config.significance, min_relative)
 
 
@@ -174,12 +197,21 @@ def main(argv=None):
     ap.add_argument(
         "--sensor-lag", type=float, default=0.0, metavar="SECONDS", help="the sensor's known time constant (s)"
     )
+    ap.add_argument(
+        "--map",
+        metavar="PATH",
+        help="walls and obstacles: a ROS map_server YAML (map.yaml + its image) or an image covering the area",
+    )
+    ap.add_argument(
+        "--map-offset", nargs=2, type=float, metavar=("X", "Y"), help="the area's lower-left corner in the map (m)"
+    )
     ap.add_argument("--config", help="YAML with an optional 'inverse:' section (configs/core.yaml)")
     ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="e.g. inverse.tau_s=100")
     ap.add_argument("--no-figure", action="store_true")
     args = ap.parse_args(argv)
     from gsljax import cache, inverse
     from gsljax import config as config_lib
+    from gsljax.physics import occupancy
 
     try:
         cache.enable()
@@ -191,9 +223,15 @@ def main(argv=None):
         out = config_lib.check_output_dir(args.out, "--out")
         log = read_log(args.log, area, skip_bad=args.skip_bad)
         undo_lag(log, args.sensor_lag, args.log)  # refuse a log out of time order before the model runs
-    except ValueError as err:
+        if args.map_offset and not args.map:
+            raise ValueError("--map-offset: places a --map; give the map too")
+        obstacles = None
+        if args.map:
+            kw = {"offset": tuple(args.map_offset)} if args.map_offset else {}
+            obstacles = occupancy.obstacles_for(args.map, area, **kw)
+        est = estimate(log, area, args.wind, args.diffusivity, sbl_cfg, args.min_relative, args.sensor_lag, obstacles)
+    except (ValueError, FileNotFoundError) as err:
         ap.error(str(err))
-    est = estimate(log, area, args.wind, args.diffusivity, sbl_cfg, args.min_relative, args.sensor_lag)
     out.mkdir(parents=True, exist_ok=True)
     np.savez(
         out / "estimate.npz",
@@ -219,6 +257,14 @@ def main(argv=None):
         "units": {"f": "sensor unit", "rate": "sensor unit * m^2/s (emission rate of a cell, u*K)", "x, y": "m"},
         "inverse": dataclasses.asdict(sbl_cfg),
         "sensor_lag_s": args.sensor_lag,
+        "map": None
+        if obstacles is None
+        else {
+            "path": str(args.map),
+            "offset_m": list(args.map_offset) if args.map_offset else None,
+            "blocked_cells": int(np.asarray(obstacles.blocked).sum()),
+            "walls": int(np.asarray(obstacles.wall_x).sum() + np.asarray(obstacles.wall_y).sum()),
+        },
         "min_relative": args.min_relative,
         "noise_sd": est.noise_sd,
         "relative_noise": est.relative_noise,
@@ -239,7 +285,7 @@ def main(argv=None):
     for s in est.sources[:5]:
         print(f"  source at ({s['x']:.2f}, {s['y']:.2f}) m: rate {s['rate']:.4g} ± {s['rate_sd']:.2g}")
     if not args.no_figure:
-        figures.replay_map(est, log, area, out / "map.png")
+        figures.replay_map(est, log, area, out / "map.png", obstacles)
     print(f"wrote {out / 'estimate.npz'}, {out / 'sources.json'}" + ("" if args.no_figure else " and map.png"))
     return summary
 

@@ -13,7 +13,7 @@ import jax
 import jax.numpy as jnp
 
 from gsljax.batching import where_apply
-from gsljax.grid import check_cells, check_finite, flat_index
+from gsljax.grid import check_cells, check_finite, flat_index, is_concrete
 from gsljax.inverse.banded import (
     factor_posterior,
     gamma_update,
@@ -35,6 +35,7 @@ from gsljax.inverse.sensor import (
 )
 from gsljax.inverse.state import SBLState, blank
 from gsljax.physics.forward import apply_stencil, stencil
+from gsljax.physics.obstacles import Obstacles, check_obstacles
 
 
 def _refactor(state: SBLState) -> SBLState:
@@ -109,14 +110,24 @@ def _fold(state: SBLState) -> SBLState:
 
 
 @functools.partial(jax.jit, static_argnames=("shape", "boundary", "config"))
-def _init(wind, gamma, scale, shape, boundary, config):
-    coef = stencil(wind, shape, boundary)
+def _init(wind, gamma, scale, shape, boundary, config, obstacles=None):
+    coef = stencil(wind, shape, boundary, obstacles=obstacles)
+    blocked = None if obstacles is None else obstacles.blocked
     # The prior's Q = Aᵀ D⁻¹ A is the worst-conditioned base (no measurement pins any cell); the first
     # update refactorises with its measurement in, as after a γ refresh.
-    return _refactor(blank(coef, gamma, config, stale=True, scale=scale))
+    return _refactor(blank(coef, gamma, config, stale=True, scale=scale, blocked=blocked))
 
 
-def init(wind, shape, *, config: SBLConfig = SBLConfig(), gamma=None, scale=None, boundary="dirichlet") -> SBLState:
+def init(
+    wind,
+    shape,
+    *,
+    config: SBLConfig = SBLConfig(),
+    gamma=None,
+    scale=None,
+    boundary="dirichlet",
+    obstacles: Obstacles | None = None,
+) -> SBLState:
     """Starts the incremental inverse model with no measurements (the prior, ``γ = gamma0``).
 
     Args:
@@ -130,6 +141,9 @@ def init(wind, shape, *, config: SBLConfig = SBLConfig(), gamma=None, scale=None
             which makes the model free of the measurements' unit —, or a fixed ``> 0`` value (scalar or
             ``(...)``); the environment uses its scenarios' strongest source.
         boundary: as in :func:`gsljax.physics.forward.solve`.
+        obstacles: walls and blocked cells inside the area (:class:`gsljax.physics.obstacles.Obstacles`,
+            unbatched or with the wind's batch; docs/model.md §2): the model's operator has them, a blocked
+            cell holds no source, and :func:`update` refuses a reading there.
 
     Returns:
         :class:`SBLState` with batch shape ``wind.shape[:-1]``.
@@ -154,7 +168,8 @@ def init(wind, shape, *, config: SBLConfig = SBLConfig(), gamma=None, scale=None
         )
     else:
         g = g / s[..., None, None] ** 2
-    return _init(w, g, s, shape, b, config)
+    obs = None if obstacles is None else check_obstacles(obstacles, shape, b)
+    return _init(w, g, s, shape, b, config, obs)
 
 
 def record_unchecked(state: SBLState, cell: jax.Array, value: jax.Array, valid=True) -> SBLState:
@@ -269,6 +284,7 @@ def _em(state: SBLState):
     fitted to the innovations first."""
     post = state.norm
     gamma = gamma_update(state.gamma, post.u_mean, post.u_var, state.overrelax)
+    gamma = jnp.where(state.blocked, 0.0, gamma)  # a blocked cell's γ stays 0 exactly (its update: the floor)
     noise, rel_var = state.noise, state.rel_var
     if state.learns_noise:
         noise = learnt_noise(state.innovations, state.told_noise, state.learnt_terms, RELATIVE_NOISE_MAX)
@@ -288,14 +304,15 @@ def update_unchecked(state: SBLState, cell: jax.Array, value: jax.Array, valid=T
     return recompute_unchecked(record_unchecked(state, cell, value, valid))
 
 
-def empty_unchecked(coef: jax.Array, gamma: jax.Array, config: SBLConfig, scale=None) -> SBLState:
+def empty_unchecked(coef: jax.Array, gamma: jax.Array, config: SBLConfig, scale=None, blocked=None) -> SBLState:
     """An :class:`SBLState` with no measurements for stencil ``coef`` ``(..., 5, nx, ny)``.
 
-    ``gamma`` is in units of ``scale²`` (a fixed unit, or ``None`` to follow the data; see :func:`init`).
+    ``gamma`` is in units of ``scale²`` (a fixed unit, or ``None`` to follow the data; see :func:`init`);
+    ``blocked``: the cells the obstacles of ``coef`` block (``None``: none).
     Its ``post`` is all zeros (not yet computed): record measurements, then :func:`recompute_unchecked`
     (a full factorisation).
     """
-    return blank(coef, gamma, config, stale=True, scale=scale)
+    return blank(coef, gamma, config, stale=True, scale=scale, blocked=blocked)
 
 
 _update_jit = jax.jit(update_unchecked)
@@ -323,6 +340,13 @@ def update(state: SBLState, cell, value, valid=True) -> SBLState:
     cell = check_cells("cell", cell, shape)
     value = jnp.asarray(value)
     check_finite("value", value)
+    if is_concrete(state.blocked):
+        hit = jax.nn.one_hot(flat_index(cell, shape), shape[0] * shape[1], dtype=bool).reshape(cell.shape[:-1] + shape)
+        if bool(jnp.any(state.blocked & hit & jnp.asarray(valid)[..., None, None])):
+            raise ValueError(
+                f"cell: a reading in a blocked cell {cell.tolist()} (an obstacle: no gas and no sensor there, "
+                "docs/model.md §2)"
+            )
     # Too large a value is refused; a tiny one is not (it sets no unit; a reading of ~0 is legitimate).
     check_measurement_scale("value", jnp.abs(value) * jnp.asarray(valid), state.gamma.dtype, lower=False)
     return _update_jit(state, cell, value, valid)

@@ -23,10 +23,11 @@ from gsljax.inverse.sensor import (
     told_terms,
 )
 from gsljax.physics.forward import stencil
+from gsljax.physics.obstacles import Obstacles, check_obstacles
 
 
 @functools.partial(jax.jit, static_argnames=("shape", "boundary", "config"))
-def _estimate(cells, values, mask, wind, gamma, scale, shape, boundary, config):
+def _estimate(cells, values, mask, wind, gamma, scale, shape, boundary, config, obstacles=None):
     """``gamma``: in the measurements' units, or ``None`` for ``gamma0`` (in units of ``scale²``);
     ``scale``: the unit, or ``None`` for the data's own (:func:`gsljax.inverse.banded.data_scale`)."""
     nx, ny = shape
@@ -37,7 +38,11 @@ def _estimate(cells, values, mask, wind, gamma, scale, shape, boundary, config):
         gamma = jnp.full(values.shape[:-1] + shape, config.gamma0, values.dtype)
     else:
         gamma = gamma / scale[..., None, None] ** 2
-    coef = stencil(wind, shape, boundary)
+    coef = stencil(wind, shape, boundary, obstacles=obstacles)
+    blocked = None
+    if obstacles is not None:  # no source in a blocked cell (docs/model.md §2): γ = 0 there, kept by the updates
+        blocked = jnp.broadcast_to(obstacles.blocked, gamma.shape)
+        gamma = jnp.where(blocked, 0.0, gamma)
     flat = flat_index(cells, shape)
     onehot = jax.nn.one_hot(flat, nx * ny, dtype=values.dtype) * mask[..., None]
     counts = jnp.sum(onehot, axis=-2).reshape(onehot.shape[:-2] + shape)
@@ -46,7 +51,7 @@ def _estimate(cells, values, mask, wind, gamma, scale, shape, boundary, config):
     noise = told_terms(config.shot_noise, config.relative_noise, scale)  # θ, normalised
     weigh = noise
     if any(config.learnt_terms):  # §5k: from the innovations, the log read in order; tempered to weigh
-        noise = _learnt_noise(coef, cells, values, mask, gamma, scale, config)
+        noise = _learnt_noise(coef, cells, values, mask, gamma, scale, config, blocked)
         weigh = tempered(noise, config.learnt_terms, config.noise_temper)
     if config.learn_tau_m:
         sumsq = jnp.einsum("...tc,...t->...c", onehot, values**2).reshape(counts.shape)
@@ -57,6 +62,8 @@ def _estimate(cells, values, mask, wind, gamma, scale, shape, boundary, config):
         if config.concentration_noise:  # §5k: each cell's precision, the last f̂'s
             tau_m = relative_precision(tau_m, concentration_variance(post.f_mean, weigh[..., None, None, :]))
         post = sbl_iteration(coef, counts, sums, post.gamma, config.tau_s, tau_m, config.overrelax)
+        if blocked is not None:  # a blocked cell's γ stays 0 exactly (its update would give the floor)
+            post = post.replace(gamma=jnp.where(blocked, 0.0, post.gamma))
         if config.learn_tau_m:  # §5h: the precision's EM update beside γ's, from the same posterior
             tau = learnt_tau_m(counts, sums, sumsq, post.f_mean, post.f_var, config.tau_m)
         return (post, tau), None
@@ -68,12 +75,12 @@ def _estimate(cells, values, mask, wind, gamma, scale, shape, boundary, config):
     return in_units(post, scale)
 
 
-def _learnt_noise(coef, cells, values, mask, gamma, scale, config):
+def _learnt_noise(coef, cells, values, mask, gamma, scale, config, blocked=None):
     """``(..., 3)`` the noise terms ``θ`` the incremental model learns from a log's innovations
     (:mod:`gsljax.inverse.incremental`, ``learn_*_noise``; docs/model.md §5k), the readings taken in their order:
     ``T`` posteriors, one per reading. ``values`` and ``θ`` in the unit ``scale``, the incremental model's fixed
     one."""
-    state = empty_unchecked(coef, gamma, config, scale=scale)
+    state = empty_unchecked(coef, gamma, config, scale=scale, blocked=blocked)
     values = values * scale[..., None]  # the state divides by its unit
 
     def step(st, xs):
@@ -119,6 +126,7 @@ def estimate(
     gamma=None,
     scale=None,
     boundary="dirichlet",
+    obstacles: Obstacles | None = None,
 ) -> Posterior:
     """Source and concentration maps with uncertainty from a log of measurements (one-shot SBL).
 
@@ -140,6 +148,9 @@ def estimate(
             zeros), or a fixed finite ``> 0`` value, scalar or ``(...)`` (``1.0``: the hyperparameters are in
             the measurements' units, as in the paper).
         boundary: ``"dirichlet"`` or a mapping of sides to ``"neumann"``, as in :func:`gsljax.physics.forward.solve`.
+        obstacles: walls and blocked cells inside the area (:class:`gsljax.physics.obstacles.Obstacles`,
+            unbatched or with the batch; docs/model.md §2): the model's operator has them, a blocked cell holds
+            no source (``û = 0``, ``Var(u) = 0`` there), and a reading there is refused.
 
     Returns:
         :class:`Posterior` with fields of shape ``(..., nx, ny)`` (``tau_m``: ``(...)``, the measurement
@@ -159,6 +170,10 @@ def estimate(
     w, shape, b = check_model(wind, shape, config, boundary)
     cells, values, mask = _check_measurements(cells, values, mask, shape)
     batch = broadcast_batch(("cells", cells.shape, 2), ("wind", w.shape, 1))
+    obs = None
+    if obstacles is not None:
+        obs = check_obstacles(obstacles, shape, b)
+        batch = broadcast_batch(("cells and wind", batch + shape, 2), ("obstacles.blocked", obs.blocked.shape, 2))
     dtype = jnp.result_type(values.dtype, w.dtype)
     t = cells.shape[-2]
     cells = jnp.broadcast_to(cells, batch + (t, 2))
@@ -167,4 +182,14 @@ def estimate(
     w = jnp.broadcast_to(w, batch + (2,)).astype(dtype)
     g, s = check_prior(gamma, scale, shape, dtype, batch)
     check_measurement_scale("values", jnp.max(jnp.abs(values), axis=-1, initial=0.0), dtype)
-    return _estimate(cells, values, mask, w, g, s, shape, b, config)
+    if obs is not None:
+        at = jnp.take_along_axis(
+            jnp.broadcast_to(obs.blocked, batch + shape).reshape(batch + (-1,)), flat_index(cells, shape), -1
+        )
+        if bool(jnp.any(at & mask)):
+            t_bad = jnp.argwhere(at & mask)[0].tolist()
+            raise ValueError(
+                f"cells: reading {t_bad} lies in a blocked cell (an obstacle: no gas and no sensor there, "
+                "docs/model.md §2)"
+            )
+    return _estimate(cells, values, mask, w, g, s, shape, b, config, obs)

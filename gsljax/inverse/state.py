@@ -57,6 +57,8 @@ class SBLState:
         stale: ``(...)`` bool, the next posterior needs a full factorisation.
         pending_cell, pending_value, pending: the measurement recorded by :func:`record_unchecked`
             and not yet folded into the posterior.
+        blocked: ``(..., nx, ny)`` bool, the cells obstacles block (no gas, no sensor, no source: their ``γ``
+            is 0; docs/model.md §2); all False without obstacles.
         tau_s, tau_m, prior_every, learn_tau_m, refresh_iterations, overrelax, relative_noise,
             learn_relative_noise, shot_noise, learn_shot_noise, learn_additive_noise, noise_temper: static
             hyperparameters copied
@@ -85,6 +87,7 @@ class SBLState:
     pending_cell: jax.Array
     pending_value: jax.Array
     pending: jax.Array
+    blocked: jax.Array
     tau_s: float = flax.struct.field(pytree_node=False, default=SBLConfig.tau_s)
     tau_m: float = flax.struct.field(pytree_node=False, default=SBLConfig.tau_m)
     prior_every: int = flax.struct.field(pytree_node=False, default=SBLConfig.prior_every)
@@ -147,11 +150,14 @@ class SBLState:
         return in_units(self.norm.replace(**reported_noise(self.tau, self.noise)), self.unit)
 
 
-def blank(coef, gamma, config: SBLConfig, stale: bool, scale=None) -> SBLState:
+def blank(coef, gamma, config: SBLConfig, stale: bool, scale=None, blocked=None) -> SBLState:
     """A state with no measurements; factors, ``norm`` and ``asa`` zero (to be filled by the caller).
-    ``scale``: a fixed unit (scalar or ``(...)``), or ``None`` to follow the data."""
+    ``scale``: a fixed unit (scalar or ``(...)``), or ``None`` to follow the data; ``blocked``: the cells
+    obstacles block (``(..., nx, ny)``, broadcast to ``gamma``'s; their ``γ`` set to 0), or ``None``: none."""
     nx, ny = gamma.shape[-2:]
     batch = gamma.shape[:-2]
+    blocked = jnp.zeros(gamma.shape, bool) if blocked is None else jnp.broadcast_to(blocked, gamma.shape)
+    gamma = jnp.where(blocked, 0.0, gamma)  # no source in a blocked cell: u = 0 exactly there
     zeros = jnp.zeros_like(gamma)
     fixed = jnp.zeros(batch, gamma.dtype) if scale is None else jnp.broadcast_to(jnp.asarray(scale, gamma.dtype), batch)
     return SBLState(
@@ -177,6 +183,7 @@ def blank(coef, gamma, config: SBLConfig, stale: bool, scale=None) -> SBLState:
         pending_cell=jnp.zeros(batch + (2,), jnp.int32),
         pending_value=jnp.zeros(batch, gamma.dtype),
         pending=jnp.zeros(batch, bool),
+        blocked=blocked,
         tau_s=config.tau_s,
         tau_m=config.tau_m,
         prior_every=config.prior_every,
