@@ -10,6 +10,7 @@ env:
     max_strength: 1.0
     max_wind: 1.0
     boundary: dirichlet
+    layout: open       # the floor: open (the paper's) or rooms (configs/rooms.yaml; docs/model.md §2)
   inverse:             # chosen by benchmarks/sbl_defaults.py (configs/core.yaml)
     tau_s: 1000.0
     tau_m: 10000.0
@@ -65,3 +66,4 @@ env:
     lag: 0.0                 # sensor time constant (first-order response; 0: none)
     saturation: .inf         # readings clipped at this, in units of conc_scale * max_strength
     randomize: false
+  map_known: true           # with a floor of walls (scenario.layout rooms): the model is told them (false: map-blind)

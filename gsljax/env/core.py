@@ -34,9 +34,9 @@ from gsljax.config import convert_fields
 from gsljax.env import spaces
 from gsljax.env.observations import OBSERVATIONS
 from gsljax.env.rewards import REWARDS, StepInfo
-from gsljax.grid import MOVES, cell_mask, check_positive, is_concrete
+from gsljax.grid import MOVES, cell_mask, centred_window, check_positive, is_concrete
 from gsljax.inverse import sensor
-from gsljax.physics import forward, scenario
+from gsljax.physics import forward, obstacles, scenario
 
 # Actions (the paper's four moves): 0 = +x, 1 = -x, 2 = +y, 3 = -y (gsljax.grid.MOVES).
 NUM_ACTIONS = 4
@@ -64,6 +64,10 @@ class EnvConfig:
             datasheet), in the truth's time unit (a move takes ``truth.move_time`` plus ``truth.dwell``);
             each reading's first-order response is undone before the inverse model sees it
             (:func:`gsljax.inverse.sensor.undo_lag`, docs/model.md §5i). 0 (default): readings used as read.
+        map_known: with a floor of obstacles (``scenario.layout`` not ``"open"``), the robot's inverse model is
+            told its walls (default; docs/model.md §2) or is map-blind (``False``: the open area's model). The
+            robot moves in the walls either way: a move through a wall ends the episode as leaving the grid
+            does, and the observation carries the floor (five channels: blocked, and each move's face closed).
 
     The defaults are the main job's environment (``python -m gsljax.train``): the concentration reward
     and the agent-centred window of the model's maps. (Runs saved with the retired keys ``emd_solver``,
@@ -82,6 +86,7 @@ class EnvConfig:
     emd: metrics.EMDOptions = metrics.EMDOptions("dual")
     truth: truth.TruthConfig = truth.TruthConfig()
     sensor_lag: float = 0.0
+    map_known: bool = True
 
     def __post_init__(self):
         convert_fields(self, at_least={"t_max": 1, "pixels_per_cell": 1})
@@ -101,6 +106,17 @@ class EnvConfig:
             raise ValueError(f"EnvConfig.emd: expected an EMDOptions, got {type(self.emd).__name__}")
         if not isinstance(self.truth, truth.TruthConfig):
             raise ValueError(f"EnvConfig.truth: expected a TruthConfig, got {type(self.truth).__name__}")
+        if self.scenario.layout != "open":
+            if not self.truth.matched:
+                raise ValueError(
+                    f"EnvConfig: the truth's worlds do not model a floor's walls yet; scenario.layout "
+                    f"{self.scenario.layout!r} runs in the matched world only (truth: defaults)"
+                )
+            if not self.observation.startswith(("compact", "egocentric")):
+                raise ValueError(
+                    f"EnvConfig.observation: {self.observation!r} cannot show a floor's walls; with scenario.layout "
+                    f"{self.scenario.layout!r} use a compact* or egocentric* observation"
+                )
 
     @property
     def shape(self) -> tuple[int, int]:
@@ -262,7 +278,15 @@ class GasSourceEnv:
         it is a network's input, and float64 would only slow the network down. (``params`` and ``key``:
         gymnax's signature; the observation depends on neither.)"""
         del params, key
-        return self._obs(state, self.config).astype(jnp.float32)
+        obs = self._obs(state, self.config)
+        if state.scenario.obstacles is not None:  # the floor: blocked, and each move's face closed (0/1)
+            floor = obstacles.closed_faces(state.scenario.obstacles)
+            floor = jnp.concatenate([state.scenario.obstacles.blocked[..., None], jnp.moveaxis(floor, 0, -1)], -1)
+            floor = floor.astype(obs.dtype)
+            if self.config.observation.startswith("egocentric"):
+                floor = centred_window(floor, state.pos)[..., 1:]  # the window's own inside channel dropped
+            obs = jnp.concatenate([obs, floor], -1)
+        return obs.astype(jnp.float32)
 
     def _error(self, scen, post):
         if self._reward.error is None:
@@ -308,11 +332,13 @@ class GasSourceEnv:
         else:
             scen, ts, value = truth.episode(k_truth, scen, cfg.truth, cfg.scenario.boundary, self._unit)
         value = _noisy(k_noise, value, params)
-        coef = forward.stencil(scen.wind, cfg.shape, cfg.scenario.boundary)
+        floor = scen.obstacles if cfg.map_known else None  # what the robot's model is told of the walls
+        coef = forward.stencil(scen.wind, cfg.shape, cfg.scenario.boundary, obstacles=floor)
         gamma = jnp.full(cfg.shape, cfg.inverse.gamma0, scen.f.dtype)
         # The model measures in units of the strongest possible source (docs/model.md §5f): the paper's
         # setting at the default strengths (max 1), and the same episodes, scaled, at any other.
-        empty = inverse.empty_unchecked(coef, gamma, cfg.inverse, scale=cfg.scenario.max_strength)
+        blocked = None if floor is None else floor.blocked
+        empty = inverse.empty_unchecked(coef, gamma, cfg.inverse, scale=cfg.scenario.max_strength, blocked=blocked)
         sbl = inverse.record_unchecked(empty, scen.start, value)
         return scen, value, sbl, ts
 
@@ -387,6 +413,9 @@ class GasSourceEnv:
         action = jnp.clip(jnp.round(action), 0, NUM_ACTIONS - 1).astype(jnp.int32)
         target = state.pos + jnp.asarray(MOVES)[action]
         left = jnp.any((target < 0) | (target >= shape))
+        if state.scenario.obstacles is not None:  # through a wall or into a blocked cell: out, as off the grid
+            closed = obstacles.closed_faces(state.scenario.obstacles)
+            left = left | closed[action, state.pos[0], state.pos[1]]
         pos = jnp.where(left, state.pos, target)
 
         # The move and its measurement (none where the robot left): the one posterior of every step.

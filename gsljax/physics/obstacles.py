@@ -100,6 +100,52 @@ def with_obstacles(coef, wind, obstacles: Obstacles, xp=jnp):
     return xp.stack([centre, *sides], axis=-3)
 
 
+def rooms(key: jax.Array, shape, min_room: int = 2) -> Obstacles:
+    """A floor of four rooms (traced, for the scenario sampler): a wall across the area along y at a random
+    ``x`` and one along x at a random ``y`` (each room at least ``min_room`` cells a side), each of the four wall
+    segments the crossing makes holding one door (an open face) at a random place. Every room has two doors,
+    so all reach every side of the area; no cell is blocked."""
+    nx, ny = shape
+    kx, ky, *kd = jax.random.split(key, 6)
+    # The wall between x = xw and xw + 1 (the faces wall_x[xw, :]), and between y = yw and yw + 1.
+    xw = jax.random.randint(kx, (), min_room - 1, nx - min_room)
+    yw = jax.random.randint(ky, (), min_room - 1, ny - min_room)
+    door_y = (jax.random.randint(kd[0], (), 0, yw + 1), jax.random.randint(kd[1], (), yw + 1, ny))
+    door_x = (jax.random.randint(kd[2], (), 0, xw + 1), jax.random.randint(kd[3], (), xw + 1, nx))
+    xs, ys = jnp.arange(nx - 1)[:, None], jnp.arange(ny)[None, :]
+    wall_x = (xs == xw) & (ys != door_y[0]) & (ys != door_y[1])
+    xs, ys = jnp.arange(nx)[:, None], jnp.arange(ny - 1)[None, :]
+    wall_y = (ys == yw) & (xs != door_x[0]) & (xs != door_x[1])
+    return Obstacles(blocked=jnp.zeros((nx, ny), bool), wall_x=wall_x, wall_y=wall_y)
+
+
+def moves_between(obstacles: Obstacles, cells, steps: int) -> jax.Array:
+    """``(k, nx, ny)`` the fewest moves from each of ``cells`` ``(k, 2)`` to every cell through open faces
+    (never through a wall, into or out of a blocked cell, or off the grid), where at most ``steps`` (static);
+    ``steps + 1`` beyond. Traced: ``steps`` relaxations of the distances over the four moves."""
+    nx, ny = obstacles.shape
+    far = jnp.asarray(steps + 1, jnp.int32)
+    xs, ys = jnp.arange(nx)[:, None], jnp.arange(ny)[None, :]
+    d = jnp.where((xs == cells[:, 0, None, None]) & (ys == cells[:, 1, None, None]), 0, far).astype(jnp.int32)
+    open_ = ~closed_faces(obstacles)  # (4, nx, ny): +x, -x, +y, -y faces of each cell
+    blocked = obstacles.blocked
+
+    def relax(_, d):
+        p = jnp.pad(d, ((0, 0), (1, 1), (1, 1)), constant_values=steps + 1)
+        # The neighbour across each face: +x is p[x + 2, y + 1] in the padded array, and so on.
+        nb = (p[:, 2:, 1:-1], p[:, :-2, 1:-1], p[:, 1:-1, 2:], p[:, 1:-1, :-2])
+        best = d
+        for k in range(4):
+            best = jnp.minimum(best, jnp.where(open_[k], nb[k] + 1, far))
+        return jnp.where(blocked, far, jnp.minimum(best, far))
+
+    return jax.lax.fori_loop(0, steps, relax, d)
+
+
+# The scenario layouts (ScenarioConfig.layout): "open", the paper's, has no obstacles.
+LAYOUTS = {"rooms": rooms}
+
+
 def outlet_regions(obstacles: Obstacles, boundary: Boundary) -> tuple[np.ndarray, np.ndarray]:
     """``(labels, drained)`` for one (unbatched) set of obstacles: ``labels`` ``(nx, ny)`` the connected open
     regions (through open faces; ``-1`` on blocked cells) and ``drained`` ``(regions,)`` whether each reaches a

@@ -12,7 +12,7 @@ import jax.numpy as jnp
 
 from gsljax.config import convert_fields
 from gsljax.grid import MAX_WIND, MOVES, Boundary, check_shape
-from gsljax.physics import forward
+from gsljax.physics import forward, obstacles
 
 # The largest source strength a scenario may have: the environment's model measures in units of it, and
 # float32 carries units up to ~2.6e15 (gsljax.inverse.banded.scale_range) with the concentrations a few times larger.
@@ -25,6 +25,11 @@ MAX_STRENGTH = 1e12
 # there, and the inverse model turns non-finite in float32 and float64 alike
 # (benchmarks/history/2026-12-22-results-log.md, "Walls").
 MAX_AMPLIFICATION = 1e3
+# The strongest wind component of the "rooms" layout: a uniform wind drives the gas against the walls of a room
+# whose doors lie upwind. Measured (float64, dense) over 150 sampled floors on 14 x 14 at the four corner winds
+# of each bound: the largest amplification max_c (A⁻¹ 1)_c was 315 at 0.2 (p99 260, median 68), 860 at 0.3,
+# 5900 at 0.5 and 1.7e6 at 1 (open area at 1: 9).
+ROOMS_MAX_WIND = 0.2
 
 
 @functools.lru_cache(maxsize=64)
@@ -52,6 +57,9 @@ class ScenarioConfig:
         min_strength, max_strength: source strengths are uniform on this interval.
         max_wind: each wind component is uniform on ``[-max_wind, max_wind]`` (``<= 2``).
         boundary: ``"dirichlet"`` or a mapping of sides to ``"neumann"`` (see :class:`gsljax.grid.Boundary`).
+        layout: the floor: ``"open"`` (the paper's: no obstacles) or ``"rooms"`` (four rooms of random sizes,
+            two doors each: :func:`gsljax.physics.obstacles.rooms`; each side at least 4 cells); the scenario's
+            field has its walls (docs/model.md §2).
     """
 
     shape: tuple[int, int] = (14, 14)
@@ -62,6 +70,7 @@ class ScenarioConfig:
     max_strength: float = 1.0
     max_wind: float = 1.0
     boundary: object = "dirichlet"
+    layout: str = "open"
 
     def __post_init__(self):
         convert_fields(self, at_least={"min_sources": 0, "max_sources": 0, "border": 0})
@@ -86,6 +95,26 @@ class ScenarioConfig:
         if not 0 < self.min_strength <= self.max_strength:
             raise ValueError(
                 f"ScenarioConfig: need 0 < min_strength <= max_strength, got {self.min_strength}, {self.max_strength}"
+            )
+        if self.layout != "open" and self.layout not in obstacles.LAYOUTS:
+            raise ValueError(
+                f"ScenarioConfig.layout: unknown layout {self.layout!r}; choose 'open' or one of "
+                f"{sorted(obstacles.LAYOUTS)}"
+            )
+        if self.layout == "rooms" and self.max_wind > ROOMS_MAX_WIND:
+            raise ValueError(
+                f"ScenarioConfig.max_wind: at most {ROOMS_MAX_WIND:g} with layout 'rooms' (a uniform wind drives the "
+                "gas against a room's walls: at 0.2 the worst of 150 floors amplifies a uniform source 315 x, at 0.5 "
+                f"5900 x, beyond what the model resolves; indoors the drift is weak), got {self.max_wind:g}; "
+                "configs/rooms.yaml sets both"
+            )
+        if self.layout == "rooms" and min(nx, ny) < 4:
+            raise ValueError(f"ScenarioConfig.layout: 'rooms' needs at least 4 cells a side, got a {nx}x{ny} grid")
+        walls = self.boundary.x_lo + self.boundary.x_hi + self.boundary.y_lo + self.boundary.y_hi
+        if self.layout != "open" and walls >= 3:
+            raise ValueError(
+                f"ScenarioConfig.layout: {self.layout!r} inside three zero-flux sides traps the gas in the rooms "
+                "away from the open side; open a side"
             )
         if not 0 <= self.max_wind <= MAX_WIND:
             raise ValueError(f"ScenarioConfig.max_wind: must be in [0, {MAX_WIND}], got {self.max_wind}")
@@ -112,6 +141,8 @@ class Scenario:
         start: ``(..., 2)`` int32 start cell ``(x, y)``.
         source_cells: ``(..., max_sources, 2)`` int32 source cells; rows past ``n_sources`` are padding.
         n_sources: ``(...)`` int32 number of sources.
+        obstacles: the walls and blocked cells of the floor (:class:`gsljax.physics.obstacles.Obstacles`);
+            ``None`` in the open layout.
     """
 
     u: jax.Array
@@ -120,6 +151,7 @@ class Scenario:
     start: jax.Array
     source_cells: jax.Array
     n_sources: jax.Array
+    obstacles: obstacles.Obstacles | None = None
 
 
 def sample_sources(key: jax.Array, config: ScenarioConfig):
@@ -150,8 +182,13 @@ def sample_unchecked(key, config):
             jax.random.randint(jax.random.fold_in(k_start, 1), (), 0, ny),
         ]
     ).astype(jnp.int32)
-    f = forward.solve_unchecked(u, wind, config.boundary)
-    return Scenario(u=u, f=f, wind=wind, start=start, source_cells=cells, n_sources=n.astype(jnp.int32))
+    floor = None
+    if config.layout != "open":  # no layout blocks a cell yet: the sources and the start may lie anywhere
+        floor = obstacles.LAYOUTS[config.layout](jax.random.fold_in(key, 7), config.shape)
+    f = forward.solve_unchecked(u, wind, config.boundary, floor)
+    return Scenario(
+        u=u, f=f, wind=wind, start=start, source_cells=cells, n_sources=n.astype(jnp.int32), obstacles=floor
+    )
 
 
 def sample(key: jax.Array, config: ScenarioConfig = ScenarioConfig()) -> Scenario:

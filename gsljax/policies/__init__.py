@@ -12,6 +12,7 @@ blocked cells).
 from __future__ import annotations
 
 import functools
+import math
 
 import jax
 import jax.numpy as jnp
@@ -19,13 +20,18 @@ import numpy as np
 
 from gsljax.env.core import EnvConfig
 from gsljax.grid import MOVES
+from gsljax.physics.obstacles import closed_faces, moves_between
 from gsljax.policies import planners
 
 
-def neighbours(pos, shape):
-    """``(4, 2)`` neighbour cells (clipped into the grid) and ``(4,)`` whether each is inside."""
+def neighbours(pos, shape, floor=None):
+    """``(4, 2)`` neighbour cells (clipped into the grid) and ``(4,)`` whether each move stays inside: on the
+    grid and, with a ``floor`` (:class:`gsljax.physics.obstacles.Obstacles`), not through a wall or into a
+    blocked cell."""
     target = pos[None, :] + MOVES
     inside = jnp.all((target >= 0) & (target < jnp.array(shape)), axis=-1)
+    if floor is not None:
+        inside = inside & ~closed_faces(floor)[:, pos[0], pos[1]]
     return jnp.clip(target, 0, jnp.array(shape) - 1), inside
 
 
@@ -51,7 +57,7 @@ def random_policy(config: EnvConfig, fallback: str = "any"):
         raise ValueError(f"fallback: must be 'any' or 'inside', got {fallback!r}")
 
     def _unvisited(state):
-        cells, inside = neighbours(state.pos, config.shape)
+        cells, inside = neighbours(state.pos, config.shape, state.scenario.obstacles)
         return inside, inside & ~state.visited[cells[:, 0], cells[:, 1]]
 
     def policy(key, obs, state):
@@ -84,12 +90,20 @@ def greedy_policy(config: EnvConfig, length: float = 1.0):
         raise ValueError(f"length: must be > 0, got {length!r}")
     nx, ny = config.shape
     kx, ky = planners.window_matrix(length, nx), planners.window_matrix(length, ny)
+    reach = math.ceil(4 * length)  # a floor's window: cells within this many moves (weights down to e^-8)
 
     def scores(key, obs, state):
         del key, obs
         cells, _ = neighbours(state.pos, config.shape)
-        region = kx @ state.sbl.post.f_var @ ky  # separable Gaussian window, region[n] for every cell n
-        return region[cells[:, 0], cells[:, 1]]
+        floor = state.scenario.obstacles
+        if floor is None:
+            region = kx @ state.sbl.post.f_var @ ky  # separable Gaussian window, region[n] for every cell n
+            return region[cells[:, 0], cells[:, 1]]
+        # In a building the window follows the moves, not the straight line: a cell behind a wall is as far
+        # as the way round through a door (Greedy is not drawn against a wall it cannot pass).
+        d = moves_between(floor, cells, reach).astype(state.sbl.post.f_var.dtype)
+        weight = jnp.where(d <= reach, jnp.exp(-(d * d) / (2.0 * length**2)), 0.0)
+        return jnp.sum(weight * state.sbl.post.f_var, (-2, -1))
 
     return _best_allowed(config, scores)
 
@@ -99,7 +113,7 @@ def _best_allowed(config: EnvConfig, scores):
     carrying ``scores`` as ``policy.scores``."""
 
     def policy(key, obs, state):
-        _, inside = neighbours(state.pos, config.shape)
+        _, inside = neighbours(state.pos, config.shape, state.scenario.obstacles)
         return pick(key, inside, scores(key, obs, state))
 
     policy.scores = scores
@@ -132,7 +146,8 @@ def oracle_policy(config: EnvConfig):
         g = gap[jnp.argmin(dist)]
         along_x = jnp.abs(g[0]) >= jnp.abs(g[1])
         toward = jnp.where(along_x, jnp.where(g[0] > 0, 0, 1), jnp.where(g[1] > 0, 2, 3)).astype(jnp.int32)
-        return jnp.where(jnp.any(live), toward, fallback(key, obs, state))
+        _, inside = neighbours(state.pos, config.shape, scen.obstacles)  # a wall in the way: a random open move
+        return jnp.where(jnp.any(live) & inside[toward], toward, fallback(key, obs, state))
 
     return policy
 
