@@ -72,6 +72,27 @@ def main():
         "scen-iter/s",
         f"{per_iter * 1e6:.0f} us/scenario/iteration; compile {comp:.1f}s; baseline = one dense joint solve",
     )
+    # THE EVIDENCE (§5l): log p(o | γ0, wind) per scenario, against one SBL iteration (the posterior it reuses).
+    ev = jax.jit(lambda c, v, w: inverse.log_evidence(c, v, w, shape, config=cfg))
+    comp_e, t_e = time_jax(ev, cells, values, scen.wind, repeats=3)
+
+    def dense_evidence(i):  # the readings' T x T covariance S A⁻¹ D A⁻ᵀ Sᵀ + I/τm, by slogdet and solve (NumPy)
+        s = float(np.abs(vn[i]).max())
+        a_inv = np.linalg.inv(sparse_operator(wn[i], shape).toarray())
+        rows = a_inv[cn[i][:, 0] * n + cn[i][:, 1]] * np.sqrt(cfg.gamma0 + 1 / cfg.tau_s)
+        cov = rows @ rows.T + np.eye(t_len) / cfg.tau_m
+        o = vn[i] / s
+        np.linalg.slogdet(cov), np.linalg.solve(cov, o)
+
+    base_e = time_py(dense_evidence, min(b, 128))
+    report(
+        f"inverse log_evidence {n}x{n} batch {b}",
+        b / t_e,
+        1 / base_e,
+        "scenarios/s",
+        f"{t_e / b * 1e6:.0f} us/scenario, {t_e / b / per_iter:.2f}x one SBL iteration; compile {comp_e:.1f}s; "
+        "baseline = the dense Gaussian of the readings (NumPy)",
+    )
     ops = [sparse_operator(wn[i], shape) for i in range(min(b, 256))]  # A depends on the wind only: not timed
     flat = cn[..., 0] * n + cn[..., 1]
     sums = [np.bincount(flat[i], vn[i], n * n) for i in range(len(ops))]

@@ -175,6 +175,7 @@ def _floor():
     return Obstacles(jnp.asarray(blocked), jnp.asarray(wx), jnp.zeros((7, 5), bool))
 
 
+@pytest.mark.slow  # an integration check (a mission / the CLI with a map): the slow tier
 def test_obstacles_are_physics_and_navigation():
     """A mission told a floor plan: no waypoint across a wall or into a blocked cell, no reading in one; its
     posterior is the inverse model's with the same obstacles (dense-checked in tests/test_inverse_obstacles.py),

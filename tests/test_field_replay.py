@@ -191,6 +191,7 @@ def test_replay_cli_refuses_bad_input_with_one_line(tmp_path, capsys):
     assert summary["readings"] == 1 and summary["skipped"][0]["line"] == 3
 
 
+@pytest.mark.slow  # an integration check (a mission / the CLI with a map): the slow tier
 def test_replay_with_a_ros_map(tmp_path, capsys):
     """`--map map.yaml`: the CLI's estimate is `inverse.estimate` with the map's obstacles (dense-checked in
     tests/test_inverse_obstacles.py), reported in sources.json; a reading inside an obstacle is refused."""

@@ -32,9 +32,9 @@ from gsljax import inverse, metrics, truth
 from gsljax.batching import where_apply
 from gsljax.config import convert_fields
 from gsljax.env import spaces
-from gsljax.env.observations import OBSERVATIONS
+from gsljax.env.observations import OBSERVATIONS, with_floor
 from gsljax.env.rewards import REWARDS, StepInfo
-from gsljax.grid import MOVES, cell_mask, centred_window, check_positive, is_concrete
+from gsljax.grid import MOVES, cell_mask, check_positive, is_concrete
 from gsljax.inverse import sensor
 from gsljax.physics import forward, obstacles, scenario
 
@@ -278,15 +278,7 @@ class GasSourceEnv:
         it is a network's input, and float64 would only slow the network down. (``params`` and ``key``:
         gymnax's signature; the observation depends on neither.)"""
         del params, key
-        obs = self._obs(state, self.config)
-        if state.scenario.obstacles is not None:  # the floor: blocked, and each move's face closed (0/1)
-            floor = obstacles.closed_faces(state.scenario.obstacles)
-            floor = jnp.concatenate([state.scenario.obstacles.blocked[..., None], jnp.moveaxis(floor, 0, -1)], -1)
-            floor = floor.astype(obs.dtype)
-            if self.config.observation.startswith("egocentric"):
-                floor = centred_window(floor, state.pos)[..., 1:]  # the window's own inside channel dropped
-            obs = jnp.concatenate([obs, floor], -1)
-        return obs.astype(jnp.float32)
+        return with_floor(self._obs(state, self.config), state, self.config).astype(jnp.float32)
 
     def _error(self, scen, post):
         if self._reward.error is None:

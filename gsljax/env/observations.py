@@ -23,6 +23,7 @@ import jax
 import jax.numpy as jnp
 
 from gsljax.grid import cell_mask, centred_window
+from gsljax.physics.obstacles import closed_faces
 
 UNVISITED = -0.5  # eq. (8)
 _UNVISITED_PIXEL = 16.0
@@ -155,6 +156,20 @@ def egocentric_ground_truth(state, config) -> jax.Array:
 def compact_ground_truth(state, config) -> jax.Array:
     """``(nx, ny, 4)``: :func:`compact` plus the true ``f / conc_scale`` (GT agent)."""
     return jnp.stack(_compact_base(state, config) + [state.scenario.f / _conc(config)], -1)
+
+
+def with_floor(obs, state, config) -> jax.Array:
+    """``obs`` with the floor's five channels appended where the scenario has one (``scenario.layout`` not
+    ``"open"``): blocked, and each move's face closed (0/1, in the order of ``grid.MOVES``); windowed on the agent
+    like the rest for the ``egocentric*`` observations. ``obs`` itself in the open area."""
+    floor = state.scenario.obstacles
+    if floor is None:
+        return obs
+    fields = jnp.concatenate([floor.blocked[..., None], jnp.moveaxis(closed_faces(floor), 0, -1)], -1)
+    fields = fields.astype(obs.dtype)
+    if config.observation.startswith("egocentric"):
+        fields = centred_window(fields, state.pos)[..., 1:]  # the window's own inside channel dropped
+    return jnp.concatenate([obs, fields], -1)
 
 
 OBSERVATIONS = {

@@ -18,6 +18,7 @@ from gsljax.inverse.checks import (
     enable_float64_if_needed,
 )
 from gsljax.inverse.config import Posterior, SBLConfig
+from gsljax.inverse.evidence import log_evidence
 from gsljax.inverse.incremental import (
     empty_unchecked,
     init,
@@ -43,6 +44,7 @@ __all__ = [
     "enable_float64_if_needed",
     "estimate",
     "init",
+    "log_evidence",
     "posterior",
     "record_unchecked",
     "recompute_unchecked",

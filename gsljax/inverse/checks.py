@@ -8,7 +8,16 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from gsljax.grid import Boundary, check_field, check_shape, check_wind, is_concrete
+from gsljax.grid import (
+    Boundary,
+    check_cells,
+    check_field,
+    check_finite,
+    check_shape,
+    check_wind,
+    flat_index,
+    is_concrete,
+)
 from gsljax.inverse.banded import scale_range
 from gsljax.inverse.config import SBLConfig
 
@@ -111,3 +120,38 @@ def check_scale(scale, batch: tuple[int, ...], dtype):
         raise ValueError("scale: the measurement unit must be finite and > 0")
     check_measurement_scale("scale", s, dtype)
     return s
+
+
+def check_measurements(cells, values, mask, shape):
+    """A log's ``(cells (..., T, 2), values (..., T), mask (..., T))`` checked and converted (the masked-out
+    values zeroed), as :func:`gsljax.inverse.estimate` and :func:`gsljax.inverse.log_evidence` take them."""
+    cells = check_cells("cells", cells, shape)
+    if cells.ndim < 2:
+        raise ValueError(f"cells: expected shape (..., T, 2), got {cells.shape}")
+    values = jnp.asarray(values)
+    if values.shape != cells.shape[:-1]:
+        raise ValueError(f"values: expected shape {cells.shape[:-1]} to match cells {cells.shape}, got {values.shape}")
+    if not jnp.issubdtype(values.dtype, jnp.floating):
+        values = values.astype(jnp.result_type(float))
+    if mask is None:
+        mask = jnp.ones(values.shape, bool)
+    else:
+        mask = jnp.asarray(mask)
+        if mask.shape != values.shape or mask.dtype != bool:
+            raise ValueError(f"mask: expected a boolean array of shape {values.shape}, got {mask.dtype}{mask.shape}")
+    # Masked-out slots may hold anything (e.g. padding); only the used values must be finite.
+    check_finite("values", jnp.where(mask, values, 0.0))
+    return cells, jnp.where(mask, values, 0.0), mask
+
+
+def check_unblocked(cells, mask, blocked, batch, shape) -> None:
+    """A ``ValueError`` naming the first used reading (``cells`` ``(*batch, T, 2)``, ``mask``) that lies in a
+    ``blocked`` cell (broadcast to ``batch + shape``): no sensor inside an obstacle (docs/model.md §2)."""
+    at = jnp.take_along_axis(
+        jnp.broadcast_to(blocked, batch + shape).reshape(batch + (-1,)), flat_index(cells, shape), -1
+    )
+    if bool(jnp.any(at & mask)):
+        bad = jnp.argwhere(at & mask)[0].tolist()
+        raise ValueError(
+            f"cells: reading {bad} lies in a blocked cell (an obstacle: no gas and no sensor there, docs/model.md §2)"
+        )

@@ -9,9 +9,15 @@ import functools
 import jax
 import jax.numpy as jnp
 
-from gsljax.grid import broadcast_batch, check_cells, check_finite, flat_index
+from gsljax.grid import broadcast_batch, flat_index
 from gsljax.inverse.banded import data_scale, in_units, learnt_tau_m, sbl_iteration
-from gsljax.inverse.checks import check_measurement_scale, check_model, check_prior
+from gsljax.inverse.checks import (
+    check_measurement_scale,
+    check_measurements,
+    check_model,
+    check_prior,
+    check_unblocked,
+)
 from gsljax.inverse.config import RELATIVE_NOISE_MAX, Posterior, SBLConfig
 from gsljax.inverse.incremental import empty_unchecked, recompute_unchecked, record_unchecked
 from gsljax.inverse.sensor import (
@@ -95,26 +101,6 @@ def _learnt_noise(coef, cells, values, mask, gamma, scale, config, blocked=None)
     return learnt_noise(state.innovations, state.told_noise, state.learnt_terms, RELATIVE_NOISE_MAX)
 
 
-def _check_measurements(cells, values, mask, shape):
-    cells = check_cells("cells", cells, shape)
-    if cells.ndim < 2:
-        raise ValueError(f"cells: expected shape (..., T, 2), got {cells.shape}")
-    values = jnp.asarray(values)
-    if values.shape != cells.shape[:-1]:
-        raise ValueError(f"values: expected shape {cells.shape[:-1]} to match cells {cells.shape}, got {values.shape}")
-    if not jnp.issubdtype(values.dtype, jnp.floating):
-        values = values.astype(jnp.result_type(float))
-    if mask is None:
-        mask = jnp.ones(values.shape, bool)
-    else:
-        mask = jnp.asarray(mask)
-        if mask.shape != values.shape or mask.dtype != bool:
-            raise ValueError(f"mask: expected a boolean array of shape {values.shape}, got {mask.dtype}{mask.shape}")
-    # Masked-out slots may hold anything (e.g. padding); only the used values must be finite.
-    check_finite("values", jnp.where(mask, values, 0.0))
-    return cells, jnp.where(mask, values, 0.0), mask
-
-
 def estimate(
     cells,
     values,
@@ -168,7 +154,7 @@ def estimate(
         (2, 3)
     """
     w, shape, b = check_model(wind, shape, config, boundary)
-    cells, values, mask = _check_measurements(cells, values, mask, shape)
+    cells, values, mask = check_measurements(cells, values, mask, shape)
     batch = broadcast_batch(("cells", cells.shape, 2), ("wind", w.shape, 1))
     obs = None
     if obstacles is not None:
@@ -183,13 +169,5 @@ def estimate(
     g, s = check_prior(gamma, scale, shape, dtype, batch)
     check_measurement_scale("values", jnp.max(jnp.abs(values), axis=-1, initial=0.0), dtype)
     if obs is not None:
-        at = jnp.take_along_axis(
-            jnp.broadcast_to(obs.blocked, batch + shape).reshape(batch + (-1,)), flat_index(cells, shape), -1
-        )
-        if bool(jnp.any(at & mask)):
-            t_bad = jnp.argwhere(at & mask)[0].tolist()
-            raise ValueError(
-                f"cells: reading {t_bad} lies in a blocked cell (an obstacle: no gas and no sensor there, "
-                "docs/model.md §2)"
-            )
+        check_unblocked(cells, mask, obs.blocked, batch, shape)
     return _estimate(cells, values, mask, w, g, s, shape, b, config, obs)

@@ -210,6 +210,27 @@ def solve_stencil_unchecked(u: jax.Array, coef: jax.Array) -> jax.Array:
     return jnp.moveaxis(f, 0, -2)
 
 
+def log_det_unchecked(coef: jax.Array) -> jax.Array:
+    """``log det A`` ``(...)`` of the operator with stencil ``coef`` ``(..., 5, nx, ny)`` (an M-matrix: the
+    determinant is positive): the sum over the x-lines of ``log det S_i``, the Schur complements of the block
+    Thomas sweep (:func:`solve_stencil_unchecked`). Differentiable; no checks."""
+    t, east, west = _line_blocks(coef)
+    t = jnp.moveaxis(t, -3, 0)
+    east = jnp.moveaxis(east, -2, 0)
+    west = jnp.moveaxis(west, -2, 0)
+
+    def forward_sweep(carry, xs):
+        s_inv_prev, e_prev = carry
+        t_i, w_i, e_i = xs
+        s_i = t_i - w_i[..., :, None] * s_inv_prev * e_prev[..., None, :]
+        _, logdet = jnp.linalg.slogdet(s_i)
+        return (inverse_no_pivot(s_i), e_i), logdet
+
+    zero_m = jnp.zeros_like(t[0])
+    _, logdets = jax.lax.scan(forward_sweep, (zero_m, jnp.zeros_like(east[0])), (t, west, east))
+    return jnp.sum(logdets, axis=0)
+
+
 def solve(u, wind, *, boundary="dirichlet", obstacles: Obstacles | None = None) -> jax.Array:
     """Concentration field ``f`` solving ``A f = u`` (eqs. 1-2, docs/model.md §2).
 
