@@ -40,7 +40,6 @@ from gsljax.field.estimate import in_world
 from gsljax.grid import MOVES, Boundary, cell_mask
 from gsljax.inverse import sensor
 from gsljax.physics import forward
-from gsljax.physics.obstacles import closed_faces
 from gsljax.physics.occupancy import obstacles_for
 from gsljax.physics.scenario import Scenario, ScenarioConfig
 from gsljax.physics.world import Area, Estimate
@@ -73,17 +72,17 @@ class _Core:
         )
 
     @functools.partial(jax.jit, static_argnums=0)
-    def choose(self, key, state: EnvState, free, closed, params):
+    def choose(self, key, state: EnvState, free, floor, params):
         """``(action, allowed)``: the policy's best move among the allowed ones (``allowed`` ``(4,)``): into a
-        free cell of the area, not through a wall (``closed`` ``(4, nx, ny)``, the moves' faces a wall closes)."""
+        free cell of the area, not through a wall of ``floor`` (the mission's obstacles, or ``None``)."""
         k_score, k_pick = jax.random.split(key)
         obs = self.env.get_obs(state)
         if self.kind == "agent":
             scores = self.policy.scores(k_score, obs, state, params)
         else:
             scores = self.policy.scores(k_score, obs, state)
-        cells, inside = policies.neighbours(state.pos, self.env_config.shape)
-        allowed = inside & free[cells[:, 0], cells[:, 1]] & ~closed[:, state.pos[0], state.pos[1]]
+        cells, inside = policies.neighbours(state.pos, self.env_config.shape, floor)
+        allowed = inside & free[cells[:, 0], cells[:, 1]]
         if self.sample:
             action = jax.random.categorical(k_pick, jnp.where(allowed, scores, -jnp.inf)).astype(jnp.int32)
         else:
@@ -197,10 +196,8 @@ class Mission:
         self._core = _Core(env_cfg, pol, kind, sample)
         self._key = jax.random.PRNGKey(seed)
         self._free = np.ones(self.area.shape, bool)
-        self._closed = np.zeros((4,) + self.area.shape, bool)  # the moves (grid.MOVES) a wall closes, per cell
         if self.obstacles is not None:
             self._free &= ~np.asarray(self.obstacles.blocked)
-            self._closed = np.asarray(closed_faces(self.obstacles))
         for p in np.asarray(blocked, np.float64).reshape(-1, 2):
             self._free[tuple(self.area.cell_of(p))] = False
         start_cell = None if start is None else self.area.cell_of(start)
@@ -333,7 +330,7 @@ class Mission:
         if not self._positioned:
             raise ValueError("next_waypoint: the robot's cell is unknown; observe() a reading or give start=")
         self._key, key = jax.random.split(self._key)
-        action, allowed = self._core.choose(key, self._state, self._free, self._closed, self._params)
+        action, allowed = self._core.choose(key, self._state, self._free, self.obstacles, self._params)
         action, allowed = jax.device_get((action, allowed))
         if not allowed.any():
             raise RuntimeError(

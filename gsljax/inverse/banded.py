@@ -16,7 +16,7 @@ import functools
 import jax
 import jax.numpy as jnp
 
-from gsljax.grid import OFFSETS, shift
+from gsljax.grid import OFFSETS, flat_index, shift
 from gsljax.inverse.config import Posterior
 from gsljax.linalg import inverse_no_pivot
 from gsljax.physics.forward import apply_stencil
@@ -265,6 +265,17 @@ def data_scale(values, mask=None) -> jax.Array:
     a = jnp.where(a >= scale_range(a.dtype)[0], a, 0.0)  # values too small to be a unit count as zero
     m = jnp.max(a, axis=-1, initial=0.0)
     return jnp.where(m > 0, m, 1.0)
+
+
+def tally(cells, values, mask, shape):
+    """A log's readings per cell: ``(counts N, sums b, sums of squares)``, each ``(..., nx, ny)``, from ``cells``
+    ``(..., T, 2)``, ``values`` and ``mask`` ``(..., T)`` (masked-out slots count nothing)."""
+    nx, ny = shape
+    onehot = jax.nn.one_hot(flat_index(cells, shape), nx * ny, dtype=values.dtype) * mask[..., None]
+    counts = jnp.sum(onehot, axis=-2).reshape(onehot.shape[:-2] + shape)
+    sums = jnp.einsum("...tc,...t->...c", onehot, values).reshape(counts.shape)
+    sumsq = jnp.einsum("...tc,...t->...c", onehot, values**2).reshape(counts.shape)
+    return counts, sums, sumsq
 
 
 def sbl_iteration(coef, counts, sums, gamma, tau_s, tau_m, overrelax: float = 1.0):

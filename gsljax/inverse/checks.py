@@ -10,6 +10,7 @@ import numpy as np
 
 from gsljax.grid import (
     Boundary,
+    broadcast_batch,
     check_cells,
     check_field,
     check_finite,
@@ -20,6 +21,7 @@ from gsljax.grid import (
 )
 from gsljax.inverse.banded import scale_range
 from gsljax.inverse.config import SBLConfig
+from gsljax.physics.obstacles import check_obstacles
 
 
 def check_model(wind, shape, config, boundary):
@@ -155,3 +157,30 @@ def check_unblocked(cells, mask, blocked, batch, shape) -> None:
         raise ValueError(
             f"cells: reading {bad} lies in a blocked cell (an obstacle: no gas and no sensor there, docs/model.md §2)"
         )
+
+
+def check_log(cells, values, mask, wind, shape, config, boundary, obstacles):
+    """The prologue of the one-shot entries (:func:`gsljax.inverse.estimate`, :func:`gsljax.inverse.log_evidence`):
+    the model's inputs (:func:`check_model`), the log (:func:`check_measurements`) and the obstacles checked, all
+    broadcast to one batch in one float dtype, a reading in a blocked cell refused (:func:`check_unblocked`).
+
+    Returns:
+        ``(cells (*batch, T, 2), values (*batch, T), mask (*batch, T), wind (*batch, 2), shape, Boundary,
+        obstacles or None, batch)``.
+    """
+    w, shape, b = check_model(wind, shape, config, boundary)
+    cells, values, mask = check_measurements(cells, values, mask, shape)
+    batch = broadcast_batch(("cells", cells.shape, 2), ("wind", w.shape, 1))
+    obs = None
+    if obstacles is not None:
+        obs = check_obstacles(obstacles, shape, b)
+        batch = broadcast_batch(("cells and wind", batch + shape, 2), ("obstacles.blocked", obs.blocked.shape, 2))
+    dtype = jnp.result_type(values.dtype, w.dtype)
+    t = cells.shape[-2]
+    cells = jnp.broadcast_to(cells, batch + (t, 2))
+    values = jnp.broadcast_to(values, batch + (t,)).astype(dtype)
+    mask = jnp.broadcast_to(mask, batch + (t,))
+    w = jnp.broadcast_to(w, batch + (2,)).astype(dtype)
+    if obs is not None:
+        check_unblocked(cells, mask, obs.blocked, batch, shape)
+    return cells, values, mask, w, shape, b, obs, batch

@@ -22,26 +22,21 @@ import math
 import jax
 import jax.numpy as jnp
 
-from gsljax.grid import broadcast_batch, flat_index
-from gsljax.inverse.banded import data_scale, factor_posterior
-from gsljax.inverse.checks import check_measurements, check_model, check_prior, check_unblocked
+from gsljax.inverse.banded import data_scale, factor_posterior, tally
+from gsljax.inverse.checks import check_log, check_prior
 from gsljax.inverse.config import SBLConfig
 from gsljax.physics.forward import log_det_unchecked, stencil
-from gsljax.physics.obstacles import Obstacles, check_obstacles
+from gsljax.physics.obstacles import Obstacles
 
 
 def log_evidence_unchecked(cells, values, mask, wind, gamma, tau, scale, shape, boundary, config, obstacles=None):
     """:func:`log_evidence` without the checks (traced callers). ``gamma``: normalised (units of ``scale²``),
     ``tau``: the readings' precision, normalised, a number or ``(..., nx, ny)``; ``scale`` ``(...)``."""
-    nx, ny = shape
     values = values / scale[..., None]
     coef = stencil(wind, shape, boundary, obstacles=obstacles)
     if obstacles is not None:  # no source in a blocked cell: its γ is 0 (docs/model.md §2)
         gamma = jnp.where(obstacles.blocked, 0.0, gamma)
-    onehot = jax.nn.one_hot(flat_index(cells, shape), nx * ny, dtype=values.dtype) * mask[..., None]
-    counts = jnp.sum(onehot, axis=-2).reshape(onehot.shape[:-2] + shape)
-    sums = jnp.einsum("...tc,...t->...c", onehot, values).reshape(counts.shape)
-    sumsq = jnp.einsum("...tc,...t->...c", onehot, values**2).reshape(counts.shape)
+    counts, sums, sumsq = tally(cells, values, mask, shape)
     tau = jnp.broadcast_to(jnp.asarray(tau, values.dtype), counts.shape)
     f_mean, _, _, _, _, p_inv, _ = factor_posterior(coef, counts, sums, gamma, config.tau_s, tau)
     d = gamma + 1.0 / config.tau_s
@@ -99,21 +94,10 @@ def log_evidence(
         >>> bool(right > wrong)
         True
     """
-    w, shape, b = check_model(wind, shape, config, boundary)
-    cells, values, mask = check_measurements(cells, values, mask, shape)
-    batch = broadcast_batch(("cells", cells.shape, 2), ("wind", w.shape, 1))
-    obs = None
-    if obstacles is not None:
-        obs = check_obstacles(obstacles, shape, b)
-        batch = broadcast_batch(("cells and wind", batch + shape, 2), ("obstacles.blocked", obs.blocked.shape, 2))
-    dtype = jnp.result_type(values.dtype, w.dtype)
-    t = cells.shape[-2]
-    cells = jnp.broadcast_to(cells, batch + (t, 2))
-    values = jnp.broadcast_to(values, batch + (t,)).astype(dtype)
-    mask = jnp.broadcast_to(mask, batch + (t,))
-    w = jnp.broadcast_to(w, batch + (2,)).astype(dtype)
-    if obs is not None:
-        check_unblocked(cells, mask, obs.blocked, batch, shape)
+    cells, values, mask, w, shape, b, obs, batch = check_log(
+        cells, values, mask, wind, shape, config, boundary, obstacles
+    )
+    dtype = values.dtype
     g, s = check_prior(gamma, scale, shape, dtype, batch)
     if s is None:
         s = data_scale(values, mask)

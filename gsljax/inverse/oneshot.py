@@ -9,15 +9,8 @@ import functools
 import jax
 import jax.numpy as jnp
 
-from gsljax.grid import broadcast_batch, flat_index
-from gsljax.inverse.banded import data_scale, in_units, learnt_tau_m, sbl_iteration
-from gsljax.inverse.checks import (
-    check_measurement_scale,
-    check_measurements,
-    check_model,
-    check_prior,
-    check_unblocked,
-)
+from gsljax.inverse.banded import data_scale, in_units, learnt_tau_m, sbl_iteration, tally
+from gsljax.inverse.checks import check_log, check_measurement_scale, check_prior
 from gsljax.inverse.config import RELATIVE_NOISE_MAX, Posterior, SBLConfig
 from gsljax.inverse.incremental import empty_unchecked, recompute_unchecked, record_unchecked
 from gsljax.inverse.sensor import (
@@ -29,14 +22,13 @@ from gsljax.inverse.sensor import (
     told_terms,
 )
 from gsljax.physics.forward import stencil
-from gsljax.physics.obstacles import Obstacles, check_obstacles
+from gsljax.physics.obstacles import Obstacles
 
 
 @functools.partial(jax.jit, static_argnames=("shape", "boundary", "config"))
 def _estimate(cells, values, mask, wind, gamma, scale, shape, boundary, config, obstacles=None):
     """``gamma``: in the measurements' units, or ``None`` for ``gamma0`` (in units of ``scale²``);
     ``scale``: the unit, or ``None`` for the data's own (:func:`gsljax.inverse.banded.data_scale`)."""
-    nx, ny = shape
     if scale is None:
         scale = data_scale(values, mask)
     values = values / scale[..., None]
@@ -49,18 +41,13 @@ def _estimate(cells, values, mask, wind, gamma, scale, shape, boundary, config, 
     if obstacles is not None:  # no source in a blocked cell (docs/model.md §2): γ = 0 there, kept by the updates
         blocked = jnp.broadcast_to(obstacles.blocked, gamma.shape)
         gamma = jnp.where(blocked, 0.0, gamma)
-    flat = flat_index(cells, shape)
-    onehot = jax.nn.one_hot(flat, nx * ny, dtype=values.dtype) * mask[..., None]
-    counts = jnp.sum(onehot, axis=-2).reshape(onehot.shape[:-2] + shape)
-    sums = jnp.einsum("...tc,...t->...c", onehot, values).reshape(counts.shape)
+    counts, sums, sumsq = tally(cells, values, mask, shape)  # sumsq: used by learn_tau_m only (else dropped)
     tau = jnp.full(values.shape[:-1], config.tau_m, values.dtype)
     noise = told_terms(config.shot_noise, config.relative_noise, scale)  # θ, normalised
     weigh = noise
     if any(config.learnt_terms):  # §5k: from the innovations, the log read in order; tempered to weigh
         noise = _learnt_noise(coef, cells, values, mask, gamma, scale, config, blocked)
         weigh = tempered(noise, config.learnt_terms, config.noise_temper)
-    if config.learn_tau_m:
-        sumsq = jnp.einsum("...tc,...t->...c", onehot, values**2).reshape(counts.shape)
 
     def body(carry, _):
         post, tau = carry
@@ -153,21 +140,10 @@ def estimate(
         >>> tuple(int(i) for i in jnp.unravel_index(post.u_mean.argmax(), (6, 6)))
         (2, 3)
     """
-    w, shape, b = check_model(wind, shape, config, boundary)
-    cells, values, mask = check_measurements(cells, values, mask, shape)
-    batch = broadcast_batch(("cells", cells.shape, 2), ("wind", w.shape, 1))
-    obs = None
-    if obstacles is not None:
-        obs = check_obstacles(obstacles, shape, b)
-        batch = broadcast_batch(("cells and wind", batch + shape, 2), ("obstacles.blocked", obs.blocked.shape, 2))
-    dtype = jnp.result_type(values.dtype, w.dtype)
-    t = cells.shape[-2]
-    cells = jnp.broadcast_to(cells, batch + (t, 2))
-    values = jnp.broadcast_to(values, batch + (t,)).astype(dtype)
-    mask = jnp.broadcast_to(mask, batch + (t,))
-    w = jnp.broadcast_to(w, batch + (2,)).astype(dtype)
+    cells, values, mask, w, shape, b, obs, batch = check_log(
+        cells, values, mask, wind, shape, config, boundary, obstacles
+    )
+    dtype = values.dtype
     g, s = check_prior(gamma, scale, shape, dtype, batch)
     check_measurement_scale("values", jnp.max(jnp.abs(values), axis=-1, initial=0.0), dtype)
-    if obs is not None:
-        check_unblocked(cells, mask, obs.blocked, batch, shape)
     return _estimate(cells, values, mask, w, g, s, shape, b, config, obs)
