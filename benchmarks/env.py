@@ -22,13 +22,14 @@ from gsljax.evaluation.evaluate import load_env_config
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 
-def gsljax_rate(reward, batch, steps, observation, config: EnvConfig = EnvConfig()):
+def gsljax_rate(reward, batch, steps, observation, config: EnvConfig = EnvConfig(), inside: bool = False):
     """env-steps/s and compile seconds of ``steps`` random-move steps scanned in one program, the batch split
-    over the CPU devices where there are several (one by default)."""
+    over the CPU devices where there are several (one by default); ``inside``: moves that would leave the area
+    turned back, so episodes run to ``T_max`` (what a learnt wind's steps, from the 30th reading on, need)."""
     env = GasSourceEnv(dataclasses.replace(config, reward=reward, observation=observation))
     keys = devices.shard_batch(jax.random.split(jax.random.PRNGKey(0), batch))
     _, state = jax.jit(jax.vmap(env.reset))(keys)
-    comp, t = time_jax(random_steps(env, batch, steps), state, jax.random.PRNGKey(1), repeats=3)
+    comp, t = time_jax(random_steps(env, batch, steps, inside), state, jax.random.PRNGKey(1), repeats=3)
     return batch * steps / t, comp
 
 
@@ -147,6 +148,9 @@ def main():
     ap.add_argument("--batch", type=int, nargs="+", default=[256, 1024, 4096])
     ap.add_argument("--rewards", nargs="+", default=sorted(REWARDS), choices=sorted(REWARDS))
     ap.add_argument("--steps", type=int, default=20, help="env steps per timed call (scan length)")
+    ap.add_argument(
+        "--inside", action="store_true", help="random moves kept inside the area: episodes run to T_max (200 steps)"
+    )
     ap.add_argument("--observation", default="compact")
     ap.add_argument("--vector", action="store_true", help="also the Gymnasium vector env (needs the [gym] extra)")
     ap.add_argument(
@@ -160,7 +164,7 @@ def main():
     for reward in args.rewards:
         base = numpy_rate(reward, config=config)
         for b in args.batch:
-            rate, comp = gsljax_rate(reward, b, args.steps, args.observation, config)
+            rate, comp = gsljax_rate(reward, b, args.steps, args.observation, config, args.inside)
             report(
                 f"env step, reward {reward}, batch {b}",
                 rate,

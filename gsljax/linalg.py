@@ -10,23 +10,29 @@ import jax.numpy as jnp
 _UNROLL_MAX = 32
 
 
-def inverse_no_pivot(m: jax.Array) -> jax.Array:
+def inverse_no_pivot(m: jax.Array, log_det: bool = False):
     """Inverse of a batch of matrices that need no pivoting (SPD matrices, nonsingular M-matrices).
 
     Both kinds keep every Gauss-Jordan pivot positive, so the sweep is stable without row exchanges.
     Small matrices use an unrolled sweep vectorised over the batch; large ones use ``jnp.linalg.inv``.
+    No LAPACK call either way for small ones (a LAPACK custom call inside a loop run on several CPU devices
+    at once under ``shard_map`` deadlocked XLA's CPU runtime: the learnt wind's evidence, 2026-12-24).
 
     Args:
         m: ``(..., n, n)`` matrices.
+        log_det: also return ``log det m`` ``(...)``, the sum of the pivots' logarithms (static).
 
     Returns:
-        ``(..., n, n)`` inverses.
+        ``(..., n, n)`` inverses (and the log-determinants).
     """
     n = m.shape[-1]
     if n > _UNROLL_MAX:
-        return jnp.linalg.inv(m)
+        return (jnp.linalg.inv(m), jnp.linalg.slogdet(m)[1]) if log_det else jnp.linalg.inv(m)
     a = jnp.moveaxis(jnp.moveaxis(m, -1, 0), -1, 0)  # (n, n, ...): batch in the minor (vector) dims
+    logs = jnp.zeros(m.shape[:-2], m.dtype)
     for k in range(n):
+        if log_det:
+            logs = logs + jnp.log(a[k, k])
         piv = 1.0 / a[k, k]
         row = a[k] * piv
         col = a[:, k]
@@ -34,7 +40,8 @@ def inverse_no_pivot(m: jax.Array) -> jax.Array:
         a = a.at[k, :].set(row)
         a = a.at[:, k].set(-col * piv)
         a = a.at[k, k].set(piv)
-    return jnp.moveaxis(jnp.moveaxis(a, 0, -1), 0, -1)
+    inv = jnp.moveaxis(jnp.moveaxis(a, 0, -1), 0, -1)
+    return (inv, logs) if log_det else inv
 
 
 def solve_spd_unrolled(m: jax.Array, b: jax.Array) -> jax.Array:

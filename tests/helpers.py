@@ -100,6 +100,19 @@ def _dense_posterior_blocked(cells, values, a, shape, gamma, tau_s, tau_m, mask,
     return post
 
 
+def dense_log_evidence(cells, values, wind, gamma, tau, shape, tau_s, obstacles=None):
+    """``log N(o; 0, S A⁻¹ D A⁻ᵀ Sᵀ + diag(1/τ_{c_t}))`` in float64, by slogdet and solve (``D = diag(γ + 1/τs)``,
+    ``tau`` per cell)."""
+    a = forward.operator_dense(wind, shape, obstacles=obstacles)
+    d = np.asarray(gamma, np.float64).ravel() + 1.0 / tau_s
+    ainv = np.linalg.inv(a)
+    cov_f = ainv @ np.diag(d) @ ainv.T
+    idx = cells[:, 0] * shape[1] + cells[:, 1]
+    cov = cov_f[np.ix_(idx, idx)] + np.diag(1.0 / np.asarray(tau, np.float64).ravel()[idx])
+    _, logdet = np.linalg.slogdet(cov)
+    return -0.5 * (values @ np.linalg.solve(cov, values) + logdet + len(values) * np.log(2 * np.pi))
+
+
 def data_scale(values, mask=None):
     """The measurement unit of docs/model.md §5f, by hand: the largest |o| used, 1 if none is non-zero."""
     a = np.abs(np.asarray(values, np.float64))

@@ -10,21 +10,14 @@ from gsljax import inverse
 from gsljax.inverse.evidence import log_evidence_unchecked
 from gsljax.physics import forward
 from gsljax.physics.obstacles import Obstacles
+from tests.helpers import dense_log_evidence
 
 SHAPE = (5, 4)
 CFG = inverse.SBLConfig(tau_s=50.0)
 
 
 def _dense(cells, values, wind, gamma, tau, obstacles=None):
-    """``log N(o; 0, S A⁻¹ D A⁻ᵀ Sᵀ + diag(1/τ_{c_t}))`` in float64, by slogdet and solve."""
-    a = forward.operator_dense(wind, SHAPE, obstacles=obstacles)
-    d = np.asarray(gamma, np.float64).ravel() + 1.0 / CFG.tau_s
-    ainv = np.linalg.inv(a)
-    cov_f = ainv @ np.diag(d) @ ainv.T
-    idx = cells[:, 0] * SHAPE[1] + cells[:, 1]
-    cov = cov_f[np.ix_(idx, idx)] + np.diag(1.0 / np.asarray(tau, np.float64).ravel()[idx])
-    _, logdet = np.linalg.slogdet(cov)
-    return -0.5 * (values @ np.linalg.solve(cov, values) + logdet + len(values) * np.log(2 * np.pi))
+    return dense_log_evidence(cells, values, wind, gamma, tau, SHAPE, CFG.tau_s, obstacles)
 
 
 def _data(seed, n=14):

@@ -209,3 +209,34 @@ def test_obstacles_are_physics_and_navigation():
     np.testing.assert_allclose(est.f_mean, np.asarray(ref.post.f_mean), rtol=1e-4, atol=1e-6)
     np.testing.assert_allclose(est.u_mean, np.asarray(ref.post.u_mean) * K, rtol=1e-4, atol=1e-6)
     assert est.u_mean[4, 1] == 0 and g.source_map()[4, 1] == 0
+
+
+@pytest.mark.slow  # an integration check (a mission learning the wind): the slow tier
+def test_a_mission_with_no_wind_told_learns_it():
+    """``wind="auto"``: Greedy's mission driven by readings of a field in the wind (0.6, 0.3) cells per unit time
+    reports a learnt wind nearer it than the zero it started from, and the posterior the inverse model's with the
+    same prior (docs/model.md §5m)."""
+    import dataclasses
+
+    from gsljax import inverse
+    from gsljax.field.estimate import AUTO_WIND_SD
+    from gsljax.physics import forward
+
+    wind = np.array([0.6, 0.3])
+    u = jnp.zeros(CFG.shape).at[4, 3].set(1.0)
+    f = np.asarray(forward.solve(u, jnp.asarray(wind)))
+    cfg = dataclasses.replace(CFG.inverse, wind_start=9)
+    g = Mission(area=AREA, grid=CFG.shape, wind="auto", diffusivity=K, config=cfg, start=(0.5 * H, 0.5 * H))
+    learn = dataclasses.replace(cfg, learn_wind=True, wind_sd=AUTO_WIND_SD)
+    ref = inverse.init(jnp.zeros(2), CFG.shape, config=learn)
+    cell = (0, 0)
+    for _ in range(40):
+        g.observe((cell[0] + 0.5) * H, (cell[1] + 0.5) * H, f[cell])
+        ref = inverse.update(ref, jnp.asarray(cell), f[cell])
+        cell = tuple(int(v) for v in np.floor(np.asarray(g.next_waypoint()) / H))
+    est = g.estimate()
+    model = np.asarray(est.wind) * H / K
+    # float32: the wind's probes divide round-off by PROBE² (0.01), so two programs agree to a few 1e-3.
+    np.testing.assert_allclose(model, np.asarray(ref.wind), atol=5e-3)
+    assert np.linalg.norm(model - wind) < 0.5 * np.linalg.norm(wind)
+    np.testing.assert_allclose(est.u_mean, np.asarray(ref.post.u_mean) * K, rtol=0.05, atol=0.02 * est.u_mean.max())

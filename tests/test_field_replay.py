@@ -183,6 +183,8 @@ def test_replay_cli_refuses_bad_input_with_one_line(tmp_path, capsys):
         (["--out", str(tmp_path / "o"), "--grid", "9", "7"], "cells must be square"),
         (["--out", str(tmp_path / "o"), "--wind", "3", "0"], "above the model's limit"),
         (["--out", str(tmp_path / "o"), "--set", "inverse.tau_x=1"], "tau_x"),
+        (["--out", str(tmp_path / "o"), "--wind", "north"], "or 'auto' to learn it"),
+        (["--out", str(tmp_path / "o"), "--wind", "0.1"], "(wx, wy) in m/s, or 'auto'"),
     ):
         with pytest.raises(SystemExit):
             replay.main(base + extra)
@@ -247,3 +249,35 @@ def test_replay_with_a_ros_map(tmp_path, capsys):
         with pytest.raises(SystemExit):
             replay.main(args + ["--out", str(tmp_path / "x"), "--no-figure", *SMALL])
         assert re.search(match, capsys.readouterr().err)
+
+
+@pytest.mark.slow  # an integration check (the CLI learning the wind): the slow tier
+def test_replay_learns_the_wind_from_nothing_or_a_wrong_one(tmp_path, capsys):
+    """A 14 × 14 m area, the wind (0.8, 0.4) m/s at K = 1 m²/s, two sources, 200 random-walk readings with noise
+    of 1 % of the largest: ``--wind auto`` (none told) learns it within 0.1 m/s; told 37° off and 11 % slow,
+    ``--learn-wind`` ends nearer the truth than told; both find the two sources' cells (docs/model.md §5m)."""
+    import jax
+
+    from gsljax.physics import scenario
+
+    area = Area(14.0, 14.0, (14, 14))
+    wind = np.array([0.8, 0.4])
+    u = np.zeros(area.shape)
+    u[5, 7], u[9, 3] = 1.0, 0.6
+    f = np.asarray(forward.solve(jnp.asarray(u), jnp.asarray(area.model_wind(wind, 1.0))), np.float64)
+    walk = np.asarray(scenario.random_walk(jax.random.PRNGKey(3), jnp.array([2, 2]), 200, area.shape))
+    noise = 0.01 * np.random.default_rng(0).standard_normal(len(walk))
+    xs, ys = area.centres()
+    rows = [f"{t},{float(xs[i])!r},{float(ys[j])!r},{float(f[i, j] + noise[t])!r}" for t, (i, j) in enumerate(walk)]
+    log = str(_write(tmp_path / "log.csv", rows))
+    base = [log, "--area", "14", "14", "--grid", "14", "14", "--diffusivity", "1", "--no-figure"]
+    auto = replay.main(base + ["--wind", "auto", "--out", str(tmp_path / "auto")])
+    assert auto["wind_mps"] == "auto" and auto["wind_learnt"]
+    assert np.linalg.norm(np.subtract(auto["estimate_wind_mps"], wind)) < 0.1
+    assert "none told" in capsys.readouterr().out
+    told = (0.4, 0.8)
+    learnt = replay.main(base + ["--wind", *map(str, told), "--learn-wind", "--out", str(tmp_path / "told")])
+    off = np.linalg.norm(np.subtract(told, wind))
+    assert np.linalg.norm(np.subtract(learnt["estimate_wind_mps"], wind)) < off / 2
+    for summary in (auto, learnt):
+        assert {tuple(s["cell"]) for s in summary["sources"][:2]} == {(5, 7), (9, 3)}

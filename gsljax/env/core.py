@@ -36,7 +36,7 @@ from gsljax.env.observations import OBSERVATIONS, with_floor
 from gsljax.env.rewards import REWARDS, StepInfo
 from gsljax.grid import MOVES, cell_mask, check_positive, is_concrete
 from gsljax.inverse import sensor
-from gsljax.physics import forward, obstacles, scenario
+from gsljax.physics import obstacles, scenario
 
 # Actions (the paper's four moves): 0 = +x, 1 = -x, 2 = +y, 3 = -y (gsljax.grid.MOVES).
 NUM_ACTIONS = 4
@@ -325,12 +325,13 @@ class GasSourceEnv:
             scen, ts, value = truth.episode(k_truth, scen, cfg.truth, cfg.scenario.boundary, self._unit)
         value = _noisy(k_noise, value, params)
         floor = scen.obstacles if cfg.map_known else None  # what the robot's model is told of the walls
-        coef = forward.stencil(scen.wind, cfg.shape, cfg.scenario.boundary, obstacles=floor)
         gamma = jnp.full(cfg.shape, cfg.inverse.gamma0, scen.f.dtype)
         # The model measures in units of the strongest possible source (docs/model.md §5f): the paper's
-        # setting at the default strengths (max 1), and the same episodes, scaled, at any other.
-        blocked = None if floor is None else floor.blocked
-        empty = inverse.empty_unchecked(coef, gamma, cfg.inverse, scale=cfg.scenario.max_strength, blocked=blocked)
+        # setting at the default strengths (max 1), and the same episodes, scaled, at any other. With a learnt
+        # wind the told one is its prior (§5m).
+        empty = inverse.empty_for(
+            scen.wind, gamma, cfg.inverse, cfg.shape, cfg.scenario.boundary, floor, scale=cfg.scenario.max_strength
+        )
         sbl = inverse.record_unchecked(empty, scen.start, value)
         return scen, value, sbl, ts
 

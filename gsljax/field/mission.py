@@ -36,10 +36,9 @@ import numpy as np
 from gsljax import inverse, policies
 from gsljax.env import EnvConfig, GasSourceEnv
 from gsljax.env.core import EnvState
-from gsljax.field.estimate import in_world
+from gsljax.field.estimate import in_world, told_wind
 from gsljax.grid import MOVES, Boundary, cell_mask
 from gsljax.inverse import sensor
-from gsljax.physics import forward
 from gsljax.physics.occupancy import obstacles_for
 from gsljax.physics.scenario import Scenario, ScenarioConfig
 from gsljax.physics.world import Area, Estimate
@@ -109,7 +108,8 @@ class Mission:
     Args:
         area: ``(W, H)`` metres.
         grid: ``(NX, NY)`` cells (square: ``W/NX = H/NY``).
-        wind: ``(WX, WY)`` m/s, known to the model.
+        wind: ``(WX, WY)`` m/s, known to the model (with ``config.learn_wind`` the centre of its prior, then learnt:
+            docs/model.md §5m), or ``"auto"``: none told, learnt from the readings (:meth:`estimate` reports it).
         diffusivity: ``K``, m²/s.
         policy: ``"greedy"``, ``"random"``, another policy of :data:`gsljax.policies.POLICIES` (one without
             ``scores`` moves as it chooses when that move is allowed, else uniformly at random among the
@@ -166,6 +166,9 @@ class Mission:
             raise ValueError(f"area: expected (W, H) in metres, got {area!r}") from None
         self.area = Area(w, h, tuple(grid))
         self.diffusivity = float(diffusivity)
+        auto = isinstance(wind, str)
+        if auto:  # validates the word; the config (a run's own, or the given one) learns it below
+            wind, _ = told_wind(wind, inverse.SBLConfig())
         self.wind_model = self.area.model_wind(wind, self.diffusivity)
         self.wind = tuple(float(a) for a in wind)
         boundary = Boundary.parse(boundary)
@@ -188,8 +191,12 @@ class Mission:
                 raise ValueError("policy_options: only a named policy takes options, not a trained run")
             env_cfg, pol, self._params, sample = self._agent(Path(policy), sc, config, sample_actions, agent_seed)
             kind = "agent"
+            if auto:
+                env_cfg = dataclasses.replace(env_cfg, inverse=told_wind("auto", env_cfg.inverse)[1])
         else:
-            env_cfg = EnvConfig(scenario=sc, inverse=config or inverse.SBLConfig(), observation="compact")
+            model = config or inverse.SBLConfig()
+            model = told_wind("auto", model)[1] if auto else model
+            env_cfg = EnvConfig(scenario=sc, inverse=model, observation="compact")
             pol, kind, sample = self._baseline(policy, env_cfg, policy_options or {}), "baseline", False
         self.policy_name = str(policy)
         inverse.enable_float64_if_needed(self.area.shape)
@@ -253,11 +260,10 @@ class Mission:
         shape = env_cfg.shape
         dtype = jnp.result_type(float)
         v = jnp.asarray(self.wind_model, dtype)
-        coef = forward.stencil(v, shape, env_cfg.scenario.boundary, obstacles=self.obstacles)
         gamma = jnp.full(shape, env_cfg.inverse.gamma0, dtype)
         scale = None if self.max_rate is None else env_cfg.scenario.max_strength
-        blocked = None if self.obstacles is None else self.obstacles.blocked
-        sbl = inverse.empty_unchecked(coef, gamma, env_cfg.inverse, scale=scale, blocked=blocked)
+        boundary = env_cfg.scenario.boundary
+        sbl = inverse.empty_for(v, gamma, env_cfg.inverse, shape, boundary, self.obstacles, scale=scale)
         zeros = jnp.zeros(shape, dtype)
         pos = jnp.zeros(2, jnp.int32) if start is None else jnp.asarray(start, jnp.int32)
         unknown = Scenario(zeros, zeros, v, pos, jnp.zeros((1, 2), jnp.int32), jnp.zeros((), jnp.int32))

@@ -184,12 +184,34 @@ def estimate(
     return in_world(post, area, diffusivity, config.significance, min_relative)
 
 
+def _two_numbers(value, where: str):
+    try:
+        out = tuple(float(a) for a in value)
+    except (TypeError, ValueError):
+        out = ()
+    if len(out) != 2:
+        raise ValueError(f"{where}: (wx, wy) in m/s, or 'auto'; got {' '.join(map(str, value))!r}")
+    return out
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(prog="python -m gsljax.replay", description=__doc__.split("\n\n")[0])
     ap.add_argument("log", help="CSV with the header t,x,y,value (s, m, m, sensor unit)")
     ap.add_argument("--area", nargs=2, type=float, required=True, metavar=("W", "H"), help="area in metres")
     ap.add_argument("--grid", nargs=2, type=int, required=True, metavar=("NX", "NY"), help="cells (square)")
-    ap.add_argument("--wind", nargs=2, type=float, required=True, metavar=("WX", "WY"), help="wind in m/s")
+    ap.add_argument(
+        "--wind",
+        nargs="+",
+        required=True,
+        metavar="WX WY | auto",
+        help="wind in m/s, or 'auto': learnt from the readings (no anemometer; docs/model.md §5m)",
+    )
+    ap.add_argument(
+        "--learn-wind",
+        action="store_true",
+        help="the told wind a prior (inverse.wind_direction_sd, wind_speed_sd, wind_sd), the wind over the "
+        "diffusivity learnt by the evidence (docs/model.md §5m)",
+    )
     ap.add_argument("--diffusivity", type=float, required=True, metavar="K", help="diffusivity in m^2/s")
     ap.add_argument("--out", required=True, metavar="DIR")
     ap.add_argument("--skip-bad", action="store_true", help="skip (and count) bad rows instead of stopping")
@@ -211,13 +233,18 @@ def main(argv=None):
     args = ap.parse_args(argv)
     from gsljax import cache, inverse
     from gsljax import config as config_lib
+    from gsljax.field.estimate import told_wind
     from gsljax.physics import occupancy
 
     try:
         cache.enable()
         sbl_cfg = config_lib.load_sections({"inverse": inverse.SBLConfig}, args.config, args.set)["inverse"]
+        if args.learn_wind:
+            sbl_cfg = dataclasses.replace(sbl_cfg, learn_wind=True)
+        wind, sbl_cfg = told_wind(args.wind, sbl_cfg, "--wind")
+        wind = _two_numbers(wind, "--wind")
         area = Area(args.area[0], args.area[1], tuple(args.grid))
-        wind_cells = area.model_wind(args.wind, args.diffusivity)  # refuse a wind the grid cannot carry first
+        wind_cells = area.model_wind(wind, args.diffusivity)  # refuse a wind the grid cannot carry first
         if not 0.0 <= args.min_relative <= 1.0:
             raise ValueError(f"--min-relative: must be in [0, 1], got {args.min_relative}")
         out = config_lib.check_output_dir(args.out, "--out")
@@ -229,7 +256,7 @@ def main(argv=None):
         if args.map:
             kw = {"offset": tuple(args.map_offset)} if args.map_offset else {}
             obstacles = occupancy.obstacles_for(args.map, area, **kw)
-        est = estimate(log, area, args.wind, args.diffusivity, sbl_cfg, args.min_relative, args.sensor_lag, obstacles)
+        est = estimate(log, area, wind, args.diffusivity, sbl_cfg, args.min_relative, args.sensor_lag, obstacles)
     except (ValueError, FileNotFoundError) as err:
         ap.error(str(err))
     out.mkdir(parents=True, exist_ok=True)
@@ -251,9 +278,12 @@ def main(argv=None):
         "area_m": [area.width, area.height],
         "grid": list(area.shape),
         "cell_size_m": area.cell_size,
-        "wind_mps": list(args.wind),
+        "wind_mps": "auto" if args.wind == ["auto"] else list(wind),
         "diffusivity_m2ps": args.diffusivity,
         "model_wind_cells": wind_cells.tolist(),
+        # The wind the estimate used: told, or learnt (the wind over the diffusivity, in m/s at the told one).
+        "estimate_wind_mps": None if est.wind is None else list(est.wind),
+        "wind_learnt": sbl_cfg.learn_wind,
         "units": {"f": "sensor unit", "rate": "sensor unit * m^2/s (emission rate of a cell, u*K)", "x, y": "m"},
         "inverse": dataclasses.asdict(sbl_cfg),
         "sensor_lag_s": args.sensor_lag,
@@ -282,6 +312,9 @@ def main(argv=None):
         + f", shot noise {est.shot_noise:.3g} per unit"
         + (" (learnt)" if sbl_cfg.learn_shot_noise else "")
     )
+    if sbl_cfg.learn_wind:
+        told = "none told" if args.wind == ["auto"] else f"told ({wind[0]:.3g}, {wind[1]:.3g})"
+        print(f"wind learnt ({est.wind[0]:.3g}, {est.wind[1]:.3g}) m/s at K = {args.diffusivity:g} m^2/s ({told})")
     for s in est.sources[:5]:
         print(f"  source at ({s['x']:.2f}, {s['y']:.2f}) m: rate {s['rate']:.4g} ± {s['rate_sd']:.2g}")
     if not args.no_figure:

@@ -7,7 +7,8 @@ Both are built on the Gaussian posterior for fixed γ in the banded form (:mod:`
 ``O(nx · ny³)``), share their settings and result types (:mod:`gsljax.inverse.config`), weigh the readings with
 the sensor's noise (:mod:`gsljax.inverse.sensor`) and check their inputs with one prologue
 (:mod:`gsljax.inverse.checks`). The map an estimate reports and is scored by:
-:func:`source_map` (:mod:`gsljax.inverse.maps`).
+:func:`source_map` (:mod:`gsljax.inverse.maps`). The evidence of the readings (:func:`log_evidence`,
+:mod:`gsljax.inverse.evidence`) and the wind learnt by it (``SBLConfig.learn_wind``, :mod:`gsljax.inverse.wind`).
 """
 
 from gsljax.inverse.banded import data_scale
@@ -20,6 +21,7 @@ from gsljax.inverse.checks import (
 from gsljax.inverse.config import Posterior, SBLConfig
 from gsljax.inverse.evidence import log_evidence
 from gsljax.inverse.incremental import (
+    empty_for,
     empty_unchecked,
     init,
     posterior,
@@ -31,6 +33,7 @@ from gsljax.inverse.incremental import (
 from gsljax.inverse.maps import source_map
 from gsljax.inverse.oneshot import estimate
 from gsljax.inverse.state import SBLState
+from gsljax.inverse.wind import basis as wind_basis
 
 __all__ = [
     "FLOAT32_MAX_SIDE",
@@ -40,6 +43,7 @@ __all__ = [
     "check_measurement_scale",
     "check_precision",
     "data_scale",
+    "empty_for",
     "empty_unchecked",
     "enable_float64_if_needed",
     "estimate",
@@ -51,4 +55,5 @@ __all__ = [
     "source_map",
     "update",
     "update_unchecked",
+    "wind_basis",
 ]

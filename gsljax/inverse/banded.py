@@ -69,13 +69,20 @@ def _sigma_full(bands: dict, delta: tuple[int, int]) -> jax.Array:
     return shift(bands[neg], delta[0], delta[1])
 
 
-def factor_posterior(coef, counts, sums, gamma, tau_s: float, tau_m: float):
-    """Gaussian posterior marginals for fixed ``γ`` (docs/model.md §5b); all inputs ``(..., nx, ny)``.
+def _block2(a11, a12, a22):
+    """The symmetric ``2 × 2`` block matrix ``[[a11, a12], [a12ᵀ, a22]]``."""
+    top = jnp.concatenate([a11, a12], -1)
+    bot = jnp.concatenate([jnp.swapaxes(a12, -1, -2), a22], -1)
+    return jnp.concatenate([top, bot], -2)
 
-    Returns ``f_mean, f_var, u_mean, u_var`` and what the incremental update reuses: ``asa =
-    diag(A Σ_f Aᵀ)`` and the block LDLᵀ factors of ``Q`` (``p_inv`` ``(..., nx, ny, ny)``, the inverse
-    pivot blocks; ``l`` ``(..., nx, 2ny, ny)``, the multipliers of lines ``i+1`` and ``i+2``).
-    """
+
+def forward_sweep(coef, counts, sums, gamma, tau_s: float, tau_m: float):
+    """The block LDLᵀ elimination of ``Q = Aᵀ D⁻¹ A + τm N`` with the right-hand side ``b = τm · sums``, line by
+    line (all inputs ``(..., nx, ny)``): ``(p_inv, l, z, q00, log_det_q)`` with the lines first — ``p_inv``
+    ``(nx, ..., ny, ny)`` the inverse pivot blocks, ``l`` ``(nx, ..., 2ny, ny)`` the multipliers of lines ``i+1``
+    and ``i+2``, ``z`` ``(nx, ..., ny)`` the lines of ``L⁻¹ b`` (so ``bᵀ Q⁻¹ b = Σ_i z_iᵀ P_i⁻¹ z_i``) —, ``Q``'s
+    diagonal ``q00`` ``(..., nx, ny)`` and ``log det Q`` ``(...)`` from the sweep's own pivots (no LAPACK call).
+    The evidence needs no more (:mod:`gsljax.inverse.evidence`); :func:`factor_posterior` sweeps back from it."""
     nx, ny = counts.shape[-2:]
     d = gamma + 1.0 / tau_s
     q = _precision_bands(coef, 1.0 / d)
@@ -100,12 +107,7 @@ def factor_posterior(coef, counts, sums, gamma, tau_s: float, tau_m: float):
     q1_p = jnp.concatenate([q1, zm[None], zm[None]], 0)
     rhs_p = jnp.concatenate([rhs, zv[None], zv[None]], 0)
 
-    def block2(a11, a12, a22):
-        top = jnp.concatenate([a11, a12], -1)
-        bot = jnp.concatenate([jnp.swapaxes(a12, -1, -2), a22], -1)
-        return jnp.concatenate([top, bot], -2)
-
-    w0 = block2(qd_p[0], q1_p[0], qd_p[1])
+    w0 = _block2(qd_p[0], q1_p[0], qd_p[1])
     r0 = jnp.concatenate([rhs_p[0], rhs_p[1]], -1)
 
     # FORWARD SWEEP: block LDLᵀ, eliminating one x-line per step. Line i couples to line i+2 only
@@ -113,14 +115,14 @@ def factor_posterior(coef, counts, sums, gamma, tau_s: float, tau_m: float):
     def eliminate(carry, xs):
         w, r = carry
         q2_i, q1_next, qd_next2, rhs_next2 = xs
-        p_inv = inverse_no_pivot(w[..., :ny, :ny])
+        p_inv, log_det = inverse_no_pivot(w[..., :ny, :ny], log_det=True)
         r1 = w[..., ny:, :ny]  # Schur block of line i+1 against line i
         l1 = r1 @ p_inv
         l2 = q2_i[..., :, None] * p_inv  # diag(Q[i+2, i]) P⁻¹
         u11 = l1 @ jnp.swapaxes(r1, -1, -2)
         u12 = l1 * q2_i[..., None, :]
         u22 = l2 * q2_i[..., None, :]
-        w_new = block2(w[..., ny:, ny:] - u11, q1_next - u12, qd_next2 - u22)
+        w_new = _block2(w[..., ny:, ny:] - u11, q1_next - u12, qd_next2 - u22)
         z = r[..., :ny]
         r_new = jnp.concatenate(
             [
@@ -129,9 +131,25 @@ def factor_posterior(coef, counts, sums, gamma, tau_s: float, tau_m: float):
             ],
             -1,
         )
-        return (w_new, r_new), (p_inv, jnp.concatenate([l1, l2], -2), z)
+        return (w_new, r_new), (p_inv, jnp.concatenate([l1, l2], -2), z, log_det)
 
-    _, (p_inv, l, z) = jax.lax.scan(eliminate, (w0, r0), (q2d, q1_p[1 : nx + 1], qd_p[2:], rhs_p[2:]))
+    _, (p_inv, l, z, log_det) = jax.lax.scan(eliminate, (w0, r0), (q2d, q1_p[1 : nx + 1], qd_p[2:], rhs_p[2:]))
+    return p_inv, l, z, q00, jnp.sum(log_det, axis=0)
+
+
+def factor_posterior(coef, counts, sums, gamma, tau_s: float, tau_m: float):
+    """Gaussian posterior marginals for fixed ``γ`` (docs/model.md §5b); all inputs ``(..., nx, ny)``.
+
+    Returns ``f_mean, f_var, u_mean, u_var`` and what the incremental update reuses: ``asa =
+    diag(A Σ_f Aᵀ)`` and the block LDLᵀ factors of ``Q`` (``p_inv`` ``(..., nx, ny, ny)``, the inverse
+    pivot blocks; ``l`` ``(..., nx, 2ny, ny)``, the multipliers of lines ``i+1`` and ``i+2``).
+    """
+    ny = counts.shape[-1]
+    p_inv, l, z, q00, _ = forward_sweep(coef, counts, sums, gamma, tau_s, tau_m)
+    dtype = p_inv.dtype
+    eye = jnp.broadcast_to(jnp.eye(ny, dtype=dtype), p_inv.shape[1:])
+    zm = jnp.zeros_like(eye)
+    r0 = jnp.zeros(z.shape[1:-1] + (2 * ny,), dtype)
 
     # BACKWARD SWEEP: back substitution for the mean and Takahashi recursion for the band of Σ.
     def select(carry, xs):
@@ -142,7 +160,7 @@ def factor_posterior(coef, counts, sums, gamma, tau_s: float, tau_m: float):
         s_ii = p_inv_i + jnp.swapaxes(l_i, -1, -2) @ sl
         s_next_i = -sl[..., :ny, :]  # Σ[line i+1, line i]
         s_next2_i = -sl[..., ny:, :]  # Σ[line i+2, line i]
-        s_new = block2(s_ii, jnp.swapaxes(s_next_i, -1, -2), s[..., :ny, :ny])
+        s_new = _block2(s_ii, jnp.swapaxes(s_next_i, -1, -2), s[..., :ny, :ny])
         x_new = jnp.concatenate([x_i, x_next[..., :ny]], -1)
         s_nt = jnp.swapaxes(s_next_i, -1, -2)
         band = jnp.stack(
@@ -159,7 +177,7 @@ def factor_posterior(coef, counts, sums, gamma, tau_s: float, tau_m: float):
         )
         return (x_new, s_new), (x_i, band)
 
-    s0 = block2(eye, zm, eye)
+    s0 = _block2(eye, zm, eye)
     x0 = jnp.zeros_like(r0)
     _, (mean, band) = jax.lax.scan(select, (x0, s0), (p_inv, l, z), reverse=True)
     f_mean = jnp.moveaxis(mean, 0, -2)
@@ -243,7 +261,7 @@ def in_units(post: Posterior, scale) -> Posterior:
     tau = None if post.tau_m is None else post.tau_m / s0**2
     shot = None if post.shot_noise is None else post.shot_noise * s0
     means = (post.f_mean * s, post.f_var * s**2, post.u_mean * s, post.u_var * s**2, post.gamma * s**2)
-    return Posterior(*means, tau, post.relative_noise, shot)
+    return Posterior(*means, tau, post.relative_noise, shot, post.wind)
 
 
 def scale_range(dtype) -> tuple[float, float]:

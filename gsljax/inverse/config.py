@@ -69,6 +69,20 @@ class SBLConfig:
             down by 4-28 under every sensor error at +0.14 in the matched world; the trainer learns on the
             untempered estimate (``TrainConfig.train_noise_temper``: trained tempered the agent is worse),
             docs/model.md §5k.
+        learn_wind: learn the model's wind from the readings (docs/model.md §5m; :mod:`gsljax.inverse.wind`): the
+            told wind becomes the centre of a Gaussian prior, and every ``wind_every``-th reading from the
+            ``wind_start``-th on the wind takes one Newton step towards its most probable value under the
+            evidence at the current ``γ`` (both routes; the one-shot one steps after every third iteration). The
+            diffusivity is learnt with it (the model's wind is the wind over the diffusivity). Default off.
+        wind_direction_sd: the told wind's direction uncertainty, degrees (default 20).
+        wind_speed_sd: the told wind speed's relative uncertainty (default 0.3: the diffusivity or the speed
+            ×/÷ 1.3 at one standard deviation).
+        wind_sd: an uncertainty in every direction beside those two, in the model's wind units (cells per unit
+            time, ``w·h/K``; default 0.05); a told wind of zero with a large ``wind_sd`` (e.g. 1) learns a wind
+            from nothing (no anemometer).
+        wind_every: readings between two steps of the learnt wind (default 15).
+        wind_start: readings before its first step (default 30: the evidence of fewer moves the map nowhere
+            better, docs/model.md §5m).
         significance: the source map reported and scored (:func:`gsljax.inverse.maps.source_map`,
             docs/model.md §5j): a cell's rate kept where it is this many posterior standard deviations above 0
             (default 0.15; 0: the mean's non-negative part, the paper's map).
@@ -93,6 +107,12 @@ class SBLConfig:
     learn_shot_noise: bool = True
     learn_additive_noise: bool = True
     noise_temper: float = 4.0
+    learn_wind: bool = False
+    wind_direction_sd: float = 20.0
+    wind_speed_sd: float = 0.3
+    wind_sd: float = 0.05
+    wind_every: int = 15
+    wind_start: int = 30
 
     # The values of the keys a saved config predates: what the model did before each key existed (the paper's
     # schedule and map). Run directories saved before them keep their behaviour (gsljax.rl.agent.saved_config).
@@ -106,6 +126,7 @@ class SBLConfig:
         "learn_shot_noise": False,
         "learn_additive_noise": False,
         "noise_temper": 1.0,
+        "learn_wind": False,
     }
 
     # What float32 solves (measured against float64 on 64 random walks of 100 steps, every other setting at
@@ -124,7 +145,7 @@ class SBLConfig:
                     f"SBLConfig.{name}: must be in [{lo:g}, {hi:g}] (in units of the measurement scale, "
                     f"docs/model.md §5f; outside it the float32 model loses accuracy), got {v!r}"
                 )
-        for name in ("iterations", "prior_every", "refresh_iterations"):
+        for name in ("iterations", "prior_every", "refresh_iterations", "wind_every"):
             v = getattr(self, name)
             if v < 1:  # an int: convert_fields refused anything else
                 raise ValueError(f"SBLConfig.{name}: must be an integer >= 1, got {v!r}")
@@ -148,6 +169,20 @@ class SBLConfig:
             raise ValueError(
                 f"SBLConfig.noise_temper: must be in [1, {NOISE_TEMPER_MAX:g}] (the learnt noise's variance multiplied "
                 f"by it; docs/model.md §5k), got {self.noise_temper!r}"
+            )
+        if self.wind_start < 0:
+            raise ValueError(f"SBLConfig.wind_start: must be an integer >= 0, got {self.wind_start!r}")
+        for name, hi in (("wind_direction_sd", 180.0), ("wind_speed_sd", 10.0), ("wind_sd", 10.0)):
+            v = getattr(self, name)
+            if not (math.isfinite(v) and 0.0 <= v <= hi):
+                raise ValueError(
+                    f"SBLConfig.{name}: must be in [0, {hi:g}] (the told wind's uncertainty, docs/model.md §5m), "
+                    f"got {v!r}"
+                )
+        if self.learn_wind and self.wind_sd == 0 and (self.wind_direction_sd == 0 or self.wind_speed_sd == 0):
+            raise ValueError(
+                "SBLConfig: learn_wind with a prior that pins the wind (wind_sd 0 and wind_direction_sd or "
+                "wind_speed_sd 0): give the told wind an uncertainty (docs/model.md §5m)"
             )
         if self.concentration_noise and self.learn_tau_m:
             raise ValueError(
@@ -185,6 +220,8 @@ class Posterior:
         ``SBLConfig.learn_relative_noise``; docs/model.md §5k); ``None`` inside the models.
     shot_noise: ``(...)`` the shot noise ``q`` it used (told, or learnt with ``SBLConfig.learn_shot_noise``),
         in the measurements' units; ``None`` inside the models.
+    wind: ``(..., 2)`` the model's wind it used (told, or learnt with ``SBLConfig.learn_wind``; cells per unit
+        time, docs/model.md §5m); ``None`` inside the models and where the model was not given one.
     """
 
     f_mean: jax.Array
@@ -195,3 +232,4 @@ class Posterior:
     tau_m: jax.Array | None = None
     relative_noise: jax.Array | None = None
     shot_noise: jax.Array | None = None
+    wind: jax.Array | None = None

@@ -8,7 +8,8 @@ Woodbury, with ``Q = P + diag(τ N)`` (the posterior precision) and ``b = τ ⊙
 
     log p(o) = −½ (Σ_t τ_{c_t} o_t² − bᵀ Q⁻¹ b) − ½ log det Q + ½ log det P + ½ Σ_t log τ_{c_t} − (T/2) log 2π
 
-where ``Q⁻¹ b`` is the posterior mean ``f̂``, ``log det Q`` the sum of the block LDLᵀ pivots' log-determinants
+where ``bᵀ Q⁻¹ b = Σ_i z_iᵀ P_i⁻¹ z_i`` (``z = L⁻¹ b`` and the pivots ``P_i`` of the forward elimination alone: no
+backward sweep), ``log det Q`` the sum of the block LDLᵀ pivots' log-determinants
 and ``log det P = 2 log det A − Σ_c log d_c`` (``log det A`` from the forward model's block Thomas sweep,
 :func:`gsljax.physics.forward.log_det_unchecked`). ``O(nx · ny³)`` like one posterior, and differentiable:
 ``jax.grad`` of it with respect to the wind (or ``γ``) is the gradient of the evidence.
@@ -22,11 +23,32 @@ import math
 import jax
 import jax.numpy as jnp
 
-from gsljax.inverse.banded import data_scale, factor_posterior, tally
+from gsljax.inverse.banded import data_scale, forward_sweep, tally
 from gsljax.inverse.checks import check_log, check_prior
 from gsljax.inverse.config import SBLConfig
 from gsljax.physics.forward import log_det_unchecked, stencil
 from gsljax.physics.obstacles import Obstacles
+
+
+def normalised_unchecked(coef, counts, sums, sumsq, gamma, tau_s: float, tau):
+    """The log evidence of readings tallied per cell (``counts``, ``sums``, ``sumsq`` ``(..., nx, ny)``, in the
+    model's normalised unit) under stencil ``coef`` ``(..., 5, nx, ny)``, prior variances ``gamma`` and the readings'
+    precision ``tau`` (a number or ``(..., nx, ny)``), by the module's formula: the forward elimination of ``Q``
+    only (:func:`gsljax.inverse.banded.forward_sweep`; ``bᵀ Q⁻¹ b`` from its pivots and ``L⁻¹ b``), with
+    ``log det A`` from the forward model's sweep. ``(...)``."""
+    tau = jnp.asarray(tau, sums.dtype)
+    grid = counts.shape[-2:]
+    batch = jnp.broadcast_shapes(coef.shape[:-3], counts.shape[:-2], sums.shape[:-2], gamma.shape[:-2], tau.shape[:-2])
+    coef = jnp.broadcast_to(coef, batch + coef.shape[-3:])
+    counts, sums, sumsq, gamma, tau = (jnp.broadcast_to(a, batch + grid) for a in (counts, sums, sumsq, gamma, tau))
+    p_inv, _, z, _, log_det_q = forward_sweep(coef, counts, sums, gamma, tau_s, tau)
+    d = gamma + 1.0 / tau_s
+    log_det_p = 2.0 * log_det_unchecked(coef) - jnp.sum(jnp.log(d), axis=(-2, -1))
+    b_q_b = jnp.sum(z * jnp.einsum("l...ij,l...j->l...i", p_inv, z), axis=(0, -1))  # bᵀ Q⁻¹ b = Σ zᵢᵀ Pᵢ⁻¹ zᵢ
+    quad = jnp.sum(tau * sumsq, axis=(-2, -1)) - b_q_b
+    n = jnp.sum(counts, axis=(-2, -1))
+    log_tau = jnp.sum(counts * jnp.log(tau), axis=(-2, -1))
+    return -0.5 * quad - 0.5 * log_det_q + 0.5 * log_det_p + 0.5 * log_tau - 0.5 * n * math.log(2 * math.pi)
 
 
 def log_evidence_unchecked(cells, values, mask, wind, gamma, tau, scale, shape, boundary, config, obstacles=None):
@@ -37,15 +59,8 @@ def log_evidence_unchecked(cells, values, mask, wind, gamma, tau, scale, shape, 
     if obstacles is not None:  # no source in a blocked cell: its γ is 0 (docs/model.md §2)
         gamma = jnp.where(obstacles.blocked, 0.0, gamma)
     counts, sums, sumsq = tally(cells, values, mask, shape)
-    tau = jnp.broadcast_to(jnp.asarray(tau, values.dtype), counts.shape)
-    f_mean, _, _, _, _, p_inv, _ = factor_posterior(coef, counts, sums, gamma, config.tau_s, tau)
-    d = gamma + 1.0 / config.tau_s
-    log_det_q = -jnp.sum(jnp.linalg.slogdet(p_inv)[1], axis=-1)  # the pivots' inverses: one per x-line
-    log_det_p = 2.0 * log_det_unchecked(coef) - jnp.sum(jnp.log(d), axis=(-2, -1))
-    quad = jnp.sum(tau * sumsq, axis=(-2, -1)) - jnp.sum(tau * sums * f_mean, axis=(-2, -1))
+    normalised = normalised_unchecked(coef, counts, sums, sumsq, gamma, config.tau_s, tau)
     n = jnp.sum(mask, axis=-1).astype(values.dtype)
-    log_tau = jnp.sum(counts * jnp.log(tau), axis=(-2, -1))
-    normalised = -0.5 * quad - 0.5 * log_det_q + 0.5 * log_det_p + 0.5 * log_tau - 0.5 * n * math.log(2 * math.pi)
     return normalised - n * jnp.log(scale)  # the density of the readings in their own unit
 
 

@@ -34,6 +34,8 @@ from gsljax.inverse.sensor import (
     tempered,
 )
 from gsljax.inverse.state import SBLState, blank
+from gsljax.inverse.wind import basis as wind_basis
+from gsljax.inverse.wind import step as wind_step
 from gsljax.physics.forward import apply_stencil, stencil
 from gsljax.physics.obstacles import Obstacles, check_obstacles
 
@@ -109,13 +111,21 @@ def _fold(state: SBLState) -> SBLState:
     return where_apply(full, _refactor, (state,), inc, chunk=1 / 16)
 
 
-@functools.partial(jax.jit, static_argnames=("shape", "boundary", "config"))
-def _init(wind, gamma, scale, shape, boundary, config, obstacles=None):
+def empty_for(wind, gamma, config: SBLConfig, shape, boundary, obstacles=None, scale=None) -> SBLState:
+    """:func:`empty_unchecked` for the model's ``wind`` ``(..., 2)`` on grid ``shape`` with ``boundary`` and the
+    ``obstacles`` (or ``None``): the stencil, the blocked cells and, with ``config.learn_wind``, the wind's basis
+    (docs/model.md §5m). Traceable (the environment's reset, the mission's start)."""
     coef = stencil(wind, shape, boundary, obstacles=obstacles)
     blocked = None if obstacles is None else obstacles.blocked
+    w_basis = wind_basis(shape, boundary, obstacles, coef.dtype) if config.learn_wind else None
+    return empty_unchecked(coef, gamma, config, scale=scale, blocked=blocked, wind=wind, wind_basis=w_basis)
+
+
+@functools.partial(jax.jit, static_argnames=("shape", "boundary", "config"))
+def _init(wind, gamma, scale, shape, boundary, config, obstacles=None):
     # The prior's Q = Aᵀ D⁻¹ A is the worst-conditioned base (no measurement pins any cell); the first
     # update refactorises with its measurement in, as after a γ refresh.
-    return _refactor(blank(coef, gamma, config, stale=True, scale=scale, blocked=blocked))
+    return _refactor(empty_for(wind, gamma, config, shape, boundary, obstacles, scale))
 
 
 def init(
@@ -131,7 +141,8 @@ def init(
     """Starts the incremental inverse model with no measurements (the prior, ``γ = gamma0``).
 
     Args:
-        wind: ``(..., 2)`` wind known to the model.
+        wind: ``(..., 2)`` wind known to the model (with ``config.learn_wind`` the centre of its prior, then
+            learnt: docs/model.md §5m; the posterior reports the wind it used).
         shape: grid ``(nx, ny)``.
         config: :class:`SBLConfig` (its τs, τm and ``prior_every`` travel in the state); its
             hyperparameters are in units of ``scale`` (docs/model.md §5f).
@@ -265,7 +276,7 @@ def recompute_unchecked(state: SBLState, *, full: bool = False) -> SBLState:
     gamma, tau = jnp.where(due, gamma, state.gamma), jnp.where(due, tau, state.tau)
     if state.relative:
         rel_var, noise = jnp.where(due, rel_var, new.rel_var), jnp.where(due[..., None], noise, new.noise)
-    return new.replace(
+    new = new.replace(
         gamma=gamma,
         tau=tau,
         rel_var=rel_var,
@@ -274,6 +285,18 @@ def recompute_unchecked(state: SBLState, *, full: bool = False) -> SBLState:
         stale=jnp.where(state.pending, due, state.stale),
         pending=jnp.zeros_like(state.pending),
     )
+    if not state.learn_wind:
+        return new
+    # §5m: the wind's step at the refreshed γ, on the readings so far; its new stencil makes the next
+    # posterior a full factorisation. Under vmap only the scenarios due pay.
+    n = state.n_updates
+    due_wind = state.pending & (n >= state.wind_start) & (n % state.wind_every == 0)
+    tau = new.cell_precision
+    args = (new.coef, new.wind_basis, new.wind, new.told_wind, new.wind_precision, new.counts)
+    args = args + (new.sums / new.unit, new.sumsq / new.unit**2, new.gamma, tau)
+    fn = functools.partial(wind_step, tau_s=new.tau_s)
+    wind, coef = where_apply(due_wind, fn, args, (new.wind, new.coef), chunk=1 / 16)
+    return new.replace(wind=wind, coef=coef, stale=new.stale | due_wind)
 
 
 def _em(state: SBLState):
@@ -304,15 +327,18 @@ def update_unchecked(state: SBLState, cell: jax.Array, value: jax.Array, valid=T
     return recompute_unchecked(record_unchecked(state, cell, value, valid))
 
 
-def empty_unchecked(coef: jax.Array, gamma: jax.Array, config: SBLConfig, scale=None, blocked=None) -> SBLState:
+def empty_unchecked(
+    coef: jax.Array, gamma: jax.Array, config: SBLConfig, scale=None, blocked=None, wind=None, wind_basis=None
+) -> SBLState:
     """An :class:`SBLState` with no measurements for stencil ``coef`` ``(..., 5, nx, ny)``.
 
     ``gamma`` is in units of ``scale²`` (a fixed unit, or ``None`` to follow the data; see :func:`init`);
-    ``blocked``: the cells the obstacles of ``coef`` block (``None``: none).
+    ``blocked``: the cells the obstacles of ``coef`` block (``None``: none); ``wind``: ``coef``'s wind (reported;
+    with ``config.learn_wind`` the told one, needed with ``wind_basis``, :func:`gsljax.inverse.wind.basis`).
     Its ``post`` is all zeros (not yet computed): record measurements, then :func:`recompute_unchecked`
     (a full factorisation).
     """
-    return blank(coef, gamma, config, stale=True, scale=scale, blocked=blocked)
+    return blank(coef, gamma, config, stale=True, scale=scale, blocked=blocked, wind=wind, wind_basis=wind_basis)
 
 
 _update_jit = jax.jit(update_unchecked)

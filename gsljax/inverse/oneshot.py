@@ -4,6 +4,7 @@ full SBL iterations, each the Gaussian posterior for fixed γ (:mod:`gsljax.inve
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 
 import jax
@@ -21,8 +22,14 @@ from gsljax.inverse.sensor import (
     tempered,
     told_terms,
 )
+from gsljax.inverse.wind import basis as wind_basis
+from gsljax.inverse.wind import prior_precision
+from gsljax.inverse.wind import step as wind_step
 from gsljax.physics.forward import stencil
 from gsljax.physics.obstacles import Obstacles
+
+# With a learnt wind the one-shot model steps it after every this many iterations (docs/model.md §5m).
+_WIND_ROUND = 3
 
 
 @functools.partial(jax.jit, static_argnames=("shape", "boundary", "config"))
@@ -50,21 +57,50 @@ def _estimate(cells, values, mask, wind, gamma, scale, shape, boundary, config, 
         weigh = tempered(noise, config.learnt_terms, config.noise_temper)
 
     def body(carry, _):
-        post, tau = carry
-        tau_m = tau if config.learn_tau_m else config.tau_m
-        if config.concentration_noise:  # §5k: each cell's precision, the last f̂'s
-            tau_m = relative_precision(tau_m, concentration_variance(post.f_mean, weigh[..., None, None, :]))
-        post = sbl_iteration(coef, counts, sums, post.gamma, config.tau_s, tau_m, config.overrelax)
+        post, tau, coef, wind = carry
+        post = sbl_iteration(coef, counts, sums, post.gamma, config.tau_s, _precision(post, tau), config.overrelax)
         if blocked is not None:  # a blocked cell's γ stays 0 exactly (its update would give the floor)
             post = post.replace(gamma=jnp.where(blocked, 0.0, post.gamma))
         if config.learn_tau_m:  # §5h: the precision's EM update beside γ's, from the same posterior
             tau = learnt_tau_m(counts, sums, sumsq, post.f_mean, post.f_var, config.tau_m)
-        return (post, tau), None
+        return (post, tau, coef, wind), None
+
+    def _precision(post, tau):
+        tau_m = tau if config.learn_tau_m else config.tau_m
+        if config.concentration_noise:  # §5k: each cell's precision, the last f̂'s
+            tau_m = relative_precision(tau_m, concentration_variance(post.f_mean, weigh[..., None, None, :]))
+        return tau_m
 
     # The posterior rides in the carry: only the last one is kept (not a stack of all K).
     zero = jnp.zeros_like(gamma)
-    (post, tau), _ = jax.lax.scan(body, (Posterior(zero, zero, zero, zero, gamma), tau), None, length=config.iterations)
-    post = post.replace(**reported_noise(tau, noise))  # with a learnt additive term, the constant noise in all
+    wind = jnp.broadcast_to(wind, gamma.shape[:-2] + (2,))
+    carry = (
+        Posterior(zero, zero, zero, zero, gamma),
+        tau,
+        jnp.broadcast_to(coef, gamma.shape[:-2] + coef.shape[-3:]),
+        wind,
+    )
+    rounds = (config.iterations - 1) // _WIND_ROUND if config.learn_wind else 0
+    if rounds:
+        # §5m: after every third iteration but the last three, the wind's step at that γ (where the log has
+        # wind_start readings or more).
+        w_basis = wind_basis(shape, boundary, obstacles, values.dtype)
+        told = wind
+        prec = prior_precision(told, config.wind_direction_sd, config.wind_speed_sd, config.wind_sd)
+        enough = (jnp.sum(mask, -1) >= config.wind_start)[..., None]
+
+        def wind_round(carry, _):
+            carry, _ = jax.lax.scan(body, carry, None, length=_WIND_ROUND)
+            post, tau, coef, w = carry
+            args = (coef, w_basis, w, told, prec, counts, sums, sumsq, post.gamma, _precision(post, tau))
+            w_new, coef_new = wind_step(*args, tau_s=config.tau_s)
+            w_new = jnp.where(enough, w_new, w)
+            coef_new = jnp.where(enough[..., None, None], coef_new, coef)
+            return (post, tau, coef_new, w_new), None
+
+        carry, _ = jax.lax.scan(wind_round, carry, None, length=rounds)
+    (post, tau, _, wind), _ = jax.lax.scan(body, carry, None, length=config.iterations - rounds * _WIND_ROUND)
+    post = post.replace(**reported_noise(tau, noise), wind=wind)  # with a learnt additive term, the constant noise
     return in_units(post, scale)
 
 
@@ -73,6 +109,8 @@ def _learnt_noise(coef, cells, values, mask, gamma, scale, config, blocked=None)
     (:mod:`gsljax.inverse.incremental`, ``learn_*_noise``; docs/model.md §5k), the readings taken in their order:
     ``T`` posteriors, one per reading. ``values`` and ``θ`` in the unit ``scale``, the incremental model's fixed
     one."""
+    if config.learn_wind:  # the noise from the told wind's innovations (the wind is learnt after, §5m)
+        config = dataclasses.replace(config, learn_wind=False)
     state = empty_unchecked(coef, gamma, config, scale=scale, blocked=blocked)
     values = values * scale[..., None]  # the state divides by its unit
 
@@ -111,7 +149,8 @@ def estimate(
     Args:
         cells: ``(..., T, 2)`` integer cells ``(x, y)`` where measurement ``t`` was taken; revisits allowed.
         values: ``(..., T)`` measured concentrations ``o_t``.
-        wind: ``(..., 2)`` wind ``(vx, vy)`` known to the model, ``|v| <= 2``.
+        wind: ``(..., 2)`` wind ``(vx, vy)`` known to the model, ``|v| <= 2`` (with ``config.learn_wind`` the centre
+            of its prior, then learnt: docs/model.md §5m; the posterior's ``wind`` is the one it used).
         shape: grid ``(nx, ny)``.
         mask: optional ``(..., T)`` booleans; ``False`` slots are ignored (their values may be anything).
         config: :class:`SBLConfig`; τs, τm and ``gamma0`` are in units of ``scale``.

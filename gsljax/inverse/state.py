@@ -11,6 +11,7 @@ import jax.numpy as jnp
 from gsljax.inverse.banded import in_units
 from gsljax.inverse.config import Posterior, SBLConfig
 from gsljax.inverse.sensor import relative_precision, reported_noise, told_terms
+from gsljax.inverse.wind import prior_precision
 
 # Most rank-one updates kept before refactorising (bounds the chain's memory when prior_every is large).
 _MAX_CHAIN = 8
@@ -59,10 +60,14 @@ class SBLState:
             and not yet folded into the posterior.
         blocked: ``(..., nx, ny)`` bool, the cells obstacles block (no gas, no sensor, no source: their ``γ``
             is 0; docs/model.md §2); all False without obstacles.
+        wind: ``(..., 2)`` the model's wind, whose stencil ``coef`` is: told, or learnt (``learn_wind``,
+            docs/model.md §5m); ``None`` where the state was not given one (reported, never used, without learning).
+        told_wind, wind_precision, wind_basis: with ``learn_wind``, the prior's centre ``(..., 2)`` and precision
+            ``(..., 2, 2)`` (:func:`gsljax.inverse.wind.prior_precision`) and the stencil's derivatives ``(..., 2, 5,
+            nx, ny)`` (:func:`gsljax.inverse.wind.basis`); ``None`` without.
         tau_s, tau_m, prior_every, learn_tau_m, refresh_iterations, overrelax, relative_noise,
-            learn_relative_noise, shot_noise, learn_shot_noise, learn_additive_noise, noise_temper: static
-            hyperparameters copied
-            from the :class:`SBLConfig`.
+            learn_relative_noise, shot_noise, learn_shot_noise, learn_additive_noise, noise_temper, learn_wind,
+            wind_every, wind_start: static hyperparameters copied from the :class:`SBLConfig`.
         auto_scale: static; ``scale`` follows the data (``True``) or is fixed.
     """
 
@@ -88,6 +93,10 @@ class SBLState:
     pending_value: jax.Array
     pending: jax.Array
     blocked: jax.Array
+    wind: jax.Array | None = None
+    told_wind: jax.Array | None = None
+    wind_precision: jax.Array | None = None
+    wind_basis: jax.Array | None = None
     tau_s: float = flax.struct.field(pytree_node=False, default=SBLConfig.tau_s)
     tau_m: float = flax.struct.field(pytree_node=False, default=SBLConfig.tau_m)
     prior_every: int = flax.struct.field(pytree_node=False, default=SBLConfig.prior_every)
@@ -101,6 +110,9 @@ class SBLState:
     learn_shot_noise: bool = flax.struct.field(pytree_node=False, default=False)
     learn_additive_noise: bool = flax.struct.field(pytree_node=False, default=False)
     noise_temper: float = flax.struct.field(pytree_node=False, default=SBLConfig.noise_temper)
+    learn_wind: bool = flax.struct.field(pytree_node=False, default=False)
+    wind_every: int = flax.struct.field(pytree_node=False, default=SBLConfig.wind_every)
+    wind_start: int = flax.struct.field(pytree_node=False, default=SBLConfig.wind_start)
 
     @property
     def relative(self) -> bool:
@@ -147,15 +159,30 @@ class SBLState:
     def post(self) -> Posterior:
         """The latest Gaussian posterior in the measurements' units (``f̂``, ``h``, ``û``, ``Var(u)``, ``γ``,
         ``τm``)."""
-        return in_units(self.norm.replace(**reported_noise(self.tau, self.noise)), self.unit)
+        return in_units(self.norm.replace(**reported_noise(self.tau, self.noise), wind=self.wind), self.unit)
 
 
-def blank(coef, gamma, config: SBLConfig, stale: bool, scale=None, blocked=None) -> SBLState:
+def blank(
+    coef, gamma, config: SBLConfig, stale: bool, scale=None, blocked=None, wind=None, wind_basis=None
+) -> SBLState:
     """A state with no measurements; factors, ``norm`` and ``asa`` zero (to be filled by the caller).
     ``scale``: a fixed unit (scalar or ``(...)``), or ``None`` to follow the data; ``blocked``: the cells
-    obstacles block (``(..., nx, ny)``, broadcast to ``gamma``'s; their ``γ`` set to 0), or ``None``: none."""
+    obstacles block (``(..., nx, ny)``, broadcast to ``gamma``'s; their ``γ`` set to 0), or ``None``: none;
+    ``wind``: the wind of ``coef`` ``(..., 2)`` (needed with ``config.learn_wind``, then the told one, with
+    ``wind_basis``, :func:`gsljax.inverse.wind.basis`)."""
     nx, ny = gamma.shape[-2:]
     batch = gamma.shape[:-2]
+    told = precision = None
+    if config.learn_wind:
+        if wind is None or wind_basis is None:
+            raise ValueError("SBLConfig.learn_wind: the state needs the told wind and the stencil's wind basis")
+        wind = jnp.broadcast_to(jnp.asarray(wind, gamma.dtype), batch + (2,))
+        wind_basis = jnp.broadcast_to(jnp.asarray(wind_basis, gamma.dtype), batch + (2, 5, nx, ny))
+        told = wind
+        precision = prior_precision(wind, config.wind_direction_sd, config.wind_speed_sd, config.wind_sd)
+    else:
+        wind_basis = None
+        wind = None if wind is None else jnp.broadcast_to(jnp.asarray(wind, gamma.dtype), batch + (2,))
     blocked = jnp.zeros(gamma.shape, bool) if blocked is None else jnp.broadcast_to(blocked, gamma.shape)
     gamma = jnp.where(blocked, 0.0, gamma)  # no source in a blocked cell: u = 0 exactly there
     zeros = jnp.zeros_like(gamma)
@@ -184,6 +211,10 @@ def blank(coef, gamma, config: SBLConfig, stale: bool, scale=None, blocked=None)
         pending_value=jnp.zeros(batch, gamma.dtype),
         pending=jnp.zeros(batch, bool),
         blocked=blocked,
+        wind=wind,
+        told_wind=told,
+        wind_precision=precision,
+        wind_basis=wind_basis,
         tau_s=config.tau_s,
         tau_m=config.tau_m,
         prior_every=config.prior_every,
@@ -197,4 +228,7 @@ def blank(coef, gamma, config: SBLConfig, stale: bool, scale=None, blocked=None)
         learn_shot_noise=config.learn_shot_noise,
         learn_additive_noise=config.learn_additive_noise,
         noise_temper=config.noise_temper,
+        learn_wind=config.learn_wind,
+        wind_every=config.wind_every,
+        wind_start=config.wind_start,
     )

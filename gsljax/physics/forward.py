@@ -223,8 +223,8 @@ def log_det_unchecked(coef: jax.Array) -> jax.Array:
         s_inv_prev, e_prev = carry
         t_i, w_i, e_i = xs
         s_i = t_i - w_i[..., :, None] * s_inv_prev * e_prev[..., None, :]
-        _, logdet = jnp.linalg.slogdet(s_i)
-        return (inverse_no_pivot(s_i), e_i), logdet
+        s_inv, logdet = inverse_no_pivot(s_i, log_det=True)  # an M-matrix: positive pivots, no LAPACK
+        return (s_inv, e_i), logdet
 
     zero_m = jnp.zeros_like(t[0])
     _, logdets = jax.lax.scan(forward_sweep, (zero_m, jnp.zeros_like(east[0])), (t, west, east))

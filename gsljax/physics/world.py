@@ -182,7 +182,9 @@ class Estimate:
     ``SBLConfig.significance`` posterior sds above 0, else 0 (docs/model.md §5j; sensor unit · m²/s);
     ``relative_noise``: the share of a reading's concentration the model takes as its noise std (``σr``, told or
     learnt, docs/model.md §5k; unitless); ``shot_noise``: the noise variance per unit of concentration it takes
-    beside them (``q``, a reading of ``c`` has variance ``noise_sd² + q c + (σr c)²``; sensor unit)."""
+    beside them (``q``, a reading of ``c`` has variance ``noise_sd² + q c + (σr c)²``; sensor unit); ``wind``: the
+    wind the model used, ``(wx, wy)`` m/s at the told diffusivity (told, or learnt with ``SBLConfig.learn_wind``:
+    the model learns the wind over the diffusivity, ``v = w·h/K``, docs/model.md §5m), ``None`` if not known."""
 
     f_mean: np.ndarray
     f_var: np.ndarray
@@ -195,3 +197,4 @@ class Estimate:
     source_map: np.ndarray | None = None
     relative_noise: float = 0.0
     shot_noise: float = 0.0
+    wind: tuple | None = None
