@@ -10,6 +10,7 @@ import os
 os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 
 import argparse  # noqa: E402
+import dataclasses  # noqa: E402
 import sys  # noqa: E402
 
 import jax
@@ -92,6 +93,18 @@ def main():
         "scenarios/s",
         f"{t_e / b * 1e6:.0f} us/scenario, {t_e / b / per_iter:.2f}x one SBL iteration; compile {comp_e:.1f}s; "
         "baseline = the dense Gaussian of the readings (NumPy)",
+    )
+    # THE WIND LEARNT (§5m): the one-shot estimate with learn_wind (nine steps of six evidences each, from the 30th
+    # reading) against the same without, both with the constant noise; the 60 readings clear wind_start.
+    wind_cfg = dataclasses.replace(cfg, learn_wind=True)
+    est_w = jax.jit(lambda c, v, w: inverse.estimate(c, v, w, shape, config=wind_cfg))
+    comp_w, t_w = time_jax(est_w, cells, values, scen.wind, repeats=3)
+    report(
+        f"inverse one-shot {n}x{n} batch {b} (whole estimate), the wind learnt",
+        b / t_w,
+        b / t,
+        "estimates/s",
+        f"{t_w / b * 1e6:.0f} us/scenario against {t / b * 1e6:.0f} told ({t_w / t:.2f}x); compile {comp_w:.1f}s",
     )
     ops = [sparse_operator(wn[i], shape) for i in range(min(b, 256))]  # A depends on the wind only: not timed
     flat = cn[..., 0] * n + cn[..., 1]

@@ -10,9 +10,9 @@ a quadratic fitted to six evidences around ``v`` (probes ``PROBE`` apart; the st
 is ``coef + Δv · basis``), within a trust region of ``RADIUS`` and along the gradient where the fit is not concave.
 Alternating with the γ updates this is coordinate ascent on the joint log posterior of ``(γ, v)``.
 
-Measured (docs/model.md §5m): 64 scenarios, 200 random-walk readings, the told wind 30° off, 10 rounds of three SBL
-iterations and one step: the direction's median error 30° → 5°, the map's EMD 2.46 → 2.15 cells against 2.09 with
-the true wind; in the matched world +0.04 ± 0.04.
+Measured (docs/model.md §5m, benchmarks/RESULTS.md "Learnt wind"): on Greedy's 300 held-out episodes the told wind
+30° off costs 1.20× the matched world's ``E_source`` learnt, 1.66× told; 15° off 1.08× (1.16×); the diffusivity
+×/÷ 1.52 1.21× (1.39×); the matched world +0.54 ± 0.15.
 """
 
 from __future__ import annotations
