@@ -190,6 +190,8 @@ def test_a_wind_prior_that_pins_it_is_refused():
         inverse.SBLConfig(wind_direction_sd=-1.0)
     with pytest.raises(ValueError, match="wind_every"):
         inverse.SBLConfig(wind_every=0)
+    with pytest.raises(ValueError, match="wind_tau_s"):
+        inverse.SBLConfig(wind_tau_s=1e9)
 
 
 def _rotate(w, deg):

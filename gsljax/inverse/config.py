@@ -81,6 +81,9 @@ class SBLConfig:
             time, ``w·h/K``; default 0.05); a told wind of zero with a large ``wind_sd`` (e.g. 1) learns a wind
             from nothing (no anemometer).
         wind_every: readings between two steps of the learnt wind (default 15).
+        wind_tau_s: the PDE residual's precision the wind's evidence takes (default 1e5; the posterior keeps
+            ``tau_s``): the residual's variance lets a wrong wind explain the readings with diffuse sources, and
+            at ``tau_s`` (1000) the evidence prefers a wind 1.15× faster than the truth's (docs/model.md §5m).
         wind_start: readings before its first step (default 30: the evidence of fewer moves the map nowhere
             better, docs/model.md §5m).
         significance: the source map reported and scored (:func:`gsljax.inverse.maps.source_map`,
@@ -113,6 +116,7 @@ class SBLConfig:
     wind_sd: float = 0.05
     wind_every: int = 15
     wind_start: int = 30
+    wind_tau_s: float = 1.0e5
 
     # The values of the keys a saved config predates: what the model did before each key existed (the paper's
     # schedule and map). Run directories saved before them keep their behaviour (gsljax.rl.agent.saved_config).
@@ -133,7 +137,7 @@ class SBLConfig:
     # its default; benchmarks/history/2026-12-22-results-log.md "Hyperparameter ranges"): no non-finite value
     # anywhere, errors of the order of the defaults'. tau_m below 10 (noise above 30 % of the largest reading) or
     # above 1e8 loses float32 accuracy (incremental f̂ off by 10-60 %; 22 % at 1e9).
-    RANGES = {"tau_s": (1e-2, 1e7), "tau_m": (1e1, 1e8), "gamma0": (1e-6, 1e3)}
+    RANGES = {"tau_s": (1e-2, 1e7), "tau_m": (1e1, 1e8), "gamma0": (1e-6, 1e3), "wind_tau_s": (1e-2, 1e7)}
 
     def __post_init__(self):
         convert_fields(self)

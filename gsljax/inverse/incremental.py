@@ -294,7 +294,7 @@ def recompute_unchecked(state: SBLState, *, full: bool = False) -> SBLState:
     tau = new.cell_precision
     args = (new.coef, new.wind_basis, new.wind, new.told_wind, new.wind_precision, new.counts)
     args = args + (new.sums / new.unit, new.sumsq / new.unit**2, new.gamma, tau)
-    fn = functools.partial(wind_step, tau_s=new.tau_s)
+    fn = functools.partial(wind_step, tau_s=new.wind_tau_s)
     wind, coef = where_apply(due_wind, fn, args, (new.wind, new.coef), chunk=1 / 16)
     return new.replace(wind=wind, coef=coef, stale=new.stale | due_wind)
 

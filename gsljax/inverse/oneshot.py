@@ -93,7 +93,7 @@ def _estimate(cells, values, mask, wind, gamma, scale, shape, boundary, config, 
             carry, _ = jax.lax.scan(body, carry, None, length=_WIND_ROUND)
             post, tau, coef, w = carry
             args = (coef, w_basis, w, told, prec, counts, sums, sumsq, post.gamma, _precision(post, tau))
-            w_new, coef_new = wind_step(*args, tau_s=config.tau_s)
+            w_new, coef_new = wind_step(*args, tau_s=config.wind_tau_s)
             w_new = jnp.where(enough, w_new, w)
             coef_new = jnp.where(enough[..., None, None], coef_new, coef)
             return (post, tau, coef_new, w_new), None

@@ -67,7 +67,7 @@ class SBLState:
             nx, ny)`` (:func:`gsljax.inverse.wind.basis`); ``None`` without.
         tau_s, tau_m, prior_every, learn_tau_m, refresh_iterations, overrelax, relative_noise,
             learn_relative_noise, shot_noise, learn_shot_noise, learn_additive_noise, noise_temper, learn_wind,
-            wind_every, wind_start: static hyperparameters copied from the :class:`SBLConfig`.
+            wind_every, wind_start, wind_tau_s: static hyperparameters copied from the :class:`SBLConfig`.
         auto_scale: static; ``scale`` follows the data (``True``) or is fixed.
     """
 
@@ -113,6 +113,7 @@ class SBLState:
     learn_wind: bool = flax.struct.field(pytree_node=False, default=False)
     wind_every: int = flax.struct.field(pytree_node=False, default=SBLConfig.wind_every)
     wind_start: int = flax.struct.field(pytree_node=False, default=SBLConfig.wind_start)
+    wind_tau_s: float = flax.struct.field(pytree_node=False, default=SBLConfig.wind_tau_s)
 
     @property
     def relative(self) -> bool:
@@ -231,4 +232,5 @@ def blank(
         learn_wind=config.learn_wind,
         wind_every=config.wind_every,
         wind_start=config.wind_start,
+        wind_tau_s=config.wind_tau_s,
     )

@@ -11,8 +11,9 @@ is ``coef + Δv · basis``), within a trust region of ``RADIUS`` and along the g
 Alternating with the γ updates this is coordinate ascent on the joint log posterior of ``(γ, v)``.
 
 Measured (docs/model.md §5m, benchmarks/RESULTS.md "Learnt wind"): on Greedy's 300 held-out episodes the told wind
-30° off costs 1.20× the matched world's ``E_source`` learnt, 1.66× told; 15° off 1.08× (1.16×); the diffusivity
-×/÷ 1.52 1.21× (1.39×); the matched world +0.54 ± 0.15.
+30° off costs 1.17× the matched world's ``E_source`` learnt, 1.66× told; 15° off 1.07× (1.16×); the diffusivity
+×/÷ 1.52 1.19× (1.39×); the matched world +0.32 ± 0.12. The evidence takes its own PDE-residual precision
+(``SBLConfig.wind_tau_s``): at the posterior's it leans to a faster wind.
 """
 
 from __future__ import annotations
@@ -69,7 +70,8 @@ def prior_precision(told, direction_sd: float, speed_sd: float, sd: float) -> ja
 
 def step(coef, wind_basis, wind, told, precision, counts, sums, sumsq, gamma, tau, *, tau_s: float):
     """``(wind, coef)`` after one step of the wind towards its most probable value at ``γ`` (the module's
-    Newton step). All normalised as the incremental model holds them: ``coef`` ``(..., 5, nx, ny)``,
+    Newton step), the evidence with the PDE residual's precision ``tau_s`` (the models pass
+    ``SBLConfig.wind_tau_s``). All normalised as the incremental model holds them: ``coef`` ``(..., 5, nx, ny)``,
     ``wind_basis`` :func:`basis`'s, ``wind`` / ``told`` ``(..., 2)``, ``precision`` ``(..., 2, 2)``
     (:func:`prior_precision`), ``counts`` / ``sums`` / ``sumsq`` / ``gamma`` ``(..., nx, ny)``, ``tau`` a number or
     ``(..., nx, ny)``. The cost: six evidences, each the forward elimination of ``Q`` and of ``A``."""
