@@ -29,7 +29,7 @@ def inverse_no_pivot(m: jax.Array, log_det: bool = False):
     if n > _UNROLL_MAX:
         return (jnp.linalg.inv(m), jnp.linalg.slogdet(m)[1]) if log_det else jnp.linalg.inv(m)
     a = jnp.moveaxis(jnp.moveaxis(m, -1, 0), -1, 0)  # (n, n, ...): batch in the minor (vector) dims
-    logs = jnp.zeros(m.shape[:-2], m.dtype)
+    logs = jnp.zeros(m.shape[:-2], m.dtype) if log_det else None
     for k in range(n):
         if log_det:
             logs = logs + jnp.log(a[k, k])

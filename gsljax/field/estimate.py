@@ -19,10 +19,9 @@ AUTO_WIND_SD = 1.0
 def told_wind(wind, config: inverse.SBLConfig, where: str = "wind"):
     """``(wind, config)`` for a wind in m/s ``(wx, wy)`` or ``"auto"``: ``"auto"`` is no wind told, learnt from
     the readings (``config`` with ``learn_wind`` on and ``wind_sd`` at least :data:`AUTO_WIND_SD`)."""
-    if isinstance(wind, str) or (isinstance(wind, list | tuple) and len(wind) == 1 and isinstance(wind[0], str)):
-        word = wind if isinstance(wind, str) else wind[0]
-        if word != "auto":
-            raise ValueError(f"{where}: (wx, wy) in m/s, or 'auto' to learn it from the readings; got {word!r}")
+    if isinstance(wind, str):
+        if wind != "auto":
+            raise ValueError(f"{where}: (wx, wy) in m/s, or 'auto' to learn it from the readings; got {wind!r}")
         return (0.0, 0.0), dataclasses.replace(config, learn_wind=True, wind_sd=max(config.wind_sd, AUTO_WIND_SD))
     return wind, config
 

@@ -241,7 +241,7 @@ def main(argv=None):
         sbl_cfg = config_lib.load_sections({"inverse": inverse.SBLConfig}, args.config, args.set)["inverse"]
         if args.learn_wind:
             sbl_cfg = dataclasses.replace(sbl_cfg, learn_wind=True)
-        wind, sbl_cfg = told_wind(args.wind, sbl_cfg, "--wind")
+        wind, sbl_cfg = told_wind(args.wind[0] if len(args.wind) == 1 else args.wind, sbl_cfg, "--wind")
         wind = _two_numbers(wind, "--wind")
         area = Area(args.area[0], args.area[1], tuple(args.grid))
         wind_cells = area.model_wind(wind, args.diffusivity)  # refuse a wind the grid cannot carry first

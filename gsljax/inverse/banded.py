@@ -76,12 +76,13 @@ def _block2(a11, a12, a22):
     return jnp.concatenate([top, bot], -2)
 
 
-def forward_sweep(coef, counts, sums, gamma, tau_s: float, tau_m: float):
+def forward_sweep(coef, counts, sums, gamma, tau_s: float, tau_m: float, log_det: bool = False):
     """The block LDLᵀ elimination of ``Q = Aᵀ D⁻¹ A + τm N`` with the right-hand side ``b = τm · sums``, line by
     line (all inputs ``(..., nx, ny)``): ``(p_inv, l, z, q00, log_det_q)`` with the lines first — ``p_inv``
     ``(nx, ..., ny, ny)`` the inverse pivot blocks, ``l`` ``(nx, ..., 2ny, ny)`` the multipliers of lines ``i+1``
     and ``i+2``, ``z`` ``(nx, ..., ny)`` the lines of ``L⁻¹ b`` (so ``bᵀ Q⁻¹ b = Σ_i z_iᵀ P_i⁻¹ z_i``) —, ``Q``'s
-    diagonal ``q00`` ``(..., nx, ny)`` and ``log det Q`` ``(...)`` from the sweep's own pivots (no LAPACK call).
+    diagonal ``q00`` ``(..., nx, ny)`` and, with ``log_det`` (static), ``log det Q`` ``(...)`` from the sweep's own
+    pivots (no LAPACK call; ``None`` without).
     The evidence needs no more (:mod:`gsljax.inverse.evidence`); :func:`factor_posterior` sweeps back from it."""
     nx, ny = counts.shape[-2:]
     d = gamma + 1.0 / tau_s
@@ -115,7 +116,8 @@ def forward_sweep(coef, counts, sums, gamma, tau_s: float, tau_m: float):
     def eliminate(carry, xs):
         w, r = carry
         q2_i, q1_next, qd_next2, rhs_next2 = xs
-        p_inv, log_det = inverse_no_pivot(w[..., :ny, :ny], log_det=True)
+        pivot = w[..., :ny, :ny]
+        p_inv, logs = inverse_no_pivot(pivot, log_det=True) if log_det else (inverse_no_pivot(pivot), None)
         r1 = w[..., ny:, :ny]  # Schur block of line i+1 against line i
         l1 = r1 @ p_inv
         l2 = q2_i[..., :, None] * p_inv  # diag(Q[i+2, i]) P⁻¹
@@ -131,10 +133,10 @@ def forward_sweep(coef, counts, sums, gamma, tau_s: float, tau_m: float):
             ],
             -1,
         )
-        return (w_new, r_new), (p_inv, jnp.concatenate([l1, l2], -2), z, log_det)
+        return (w_new, r_new), (p_inv, jnp.concatenate([l1, l2], -2), z, logs)
 
-    _, (p_inv, l, z, log_det) = jax.lax.scan(eliminate, (w0, r0), (q2d, q1_p[1 : nx + 1], qd_p[2:], rhs_p[2:]))
-    return p_inv, l, z, q00, jnp.sum(log_det, axis=0)
+    _, (p_inv, l, z, logs) = jax.lax.scan(eliminate, (w0, r0), (q2d, q1_p[1 : nx + 1], qd_p[2:], rhs_p[2:]))
+    return p_inv, l, z, q00, None if logs is None else jnp.sum(logs, axis=0)
 
 
 def factor_posterior(coef, counts, sums, gamma, tau_s: float, tau_m: float):

@@ -41,7 +41,7 @@ def normalised_unchecked(coef, counts, sums, sumsq, gamma, tau_s: float, tau):
     batch = jnp.broadcast_shapes(coef.shape[:-3], counts.shape[:-2], sums.shape[:-2], gamma.shape[:-2], tau.shape[:-2])
     coef = jnp.broadcast_to(coef, batch + coef.shape[-3:])
     counts, sums, sumsq, gamma, tau = (jnp.broadcast_to(a, batch + grid) for a in (counts, sums, sumsq, gamma, tau))
-    p_inv, _, z, _, log_det_q = forward_sweep(coef, counts, sums, gamma, tau_s, tau)
+    p_inv, _, z, _, log_det_q = forward_sweep(coef, counts, sums, gamma, tau_s, tau, log_det=True)
     d = gamma + 1.0 / tau_s
     log_det_p = 2.0 * log_det_unchecked(coef) - jnp.sum(jnp.log(d), axis=(-2, -1))
     b_q_b = jnp.sum(z * jnp.einsum("l...ij,l...j->l...i", p_inv, z), axis=(0, -1))  # bᵀ Q⁻¹ b = Σ zᵢᵀ Pᵢ⁻¹ zᵢ
