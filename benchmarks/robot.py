@@ -26,8 +26,8 @@ class NumpyMission:
     """Greedy on the SBL model in plain NumPy, with :class:`gsljax.field.mission.Mission`'s interface."""
 
     def __init__(self, area, grid, wind, diffusivity, policy="greedy", *, blocked=(), start=None, max_rate=None,
-                 seed=0, config=None):  # fmt: skip
-        assert policy == "greedy"
+                 seed=0, config=None, obstacles=None):  # fmt: skip
+        assert policy == "greedy" and obstacles is None
         self.area, self.k = Area(*area, tuple(grid)), float(diffusivity)
         self.cfg = config or inverse.SBLConfig()
         nx, ny = self.area.shape

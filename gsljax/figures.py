@@ -358,6 +358,8 @@ def robot_mission(res: dict, path: str | Path) -> None:
         ax.imshow(np.asarray(field).T, origin="lower", extent=ext, cmap="inferno")
         for x, y, r in res["trees"]:
             ax.add_patch(plt.Circle((x, y), r, color="forestgreen", alpha=0.8))
+        for x0, y0, x1, y1 in res.get("walls", ()):
+            ax.plot([x0, x1], [y0, y1], "-", color="white", lw=2.5, solid_capstyle="butt")
         ax.set_title(title)
         ax.set_xlabel("x (m)")
         ax.set_ylabel("y (m)")

@@ -31,9 +31,18 @@ from pathlib import Path
 
 import numpy as np
 
-from gsljax import figures
+from gsljax import figures, inverse, policies
 from gsljax.config import convert_fields
+from gsljax.field.navigation import PathSearch, clearance, wall_segments
+from gsljax.physics.scenario import ROOMS_MAX_WIND
 from gsljax.physics.world import Area
+from gsljax.rl import agent
+
+LAYOUTS = ("open", "rooms")
+WIND_MODES = ("told", "learn", "auto")
+# In a building a tree's edge keeps this far from every wall: the robot's inflated footprint beside the wall's
+# leaves a passage of at least a metre (twice robot_radius + margin, 1.8 m, plus 1 m), so no tree closes a door.
+WALL_CLEARANCE_M = 2.8
 
 
 @dataclasses.dataclass(frozen=True)
@@ -51,6 +60,15 @@ class RobotConfig:
         diffusivity: ``K`` (m²/s) that maps the scenario's wind to m/s (docs/model.md §9).
         noise: standard deviation of the measurement noise (the field's unit).
         waypoint_timeout_s: a waypoint not reached in this time is marked unreachable.
+        layout: ``"open"`` (the paper's: trees only) or ``"rooms"``: a building of four rooms with two doors each
+            (:func:`gsljax.physics.obstacles.rooms`, the wind at most ``ROOMS_MAX_WIND``): the gas flows in its
+            walls, the robot drives through its doors, and trees keep ``WALL_CLEARANCE_M`` from every wall.
+        map_known: in ``"rooms"``, the mission's model is told the walls (``Mission(obstacles=)``, docs/model.md
+            §2); false: map-blind (the open area's model; the robot still drives around the walls).
+        wind: ``"told"`` (the model told the scenario's wind, turned by ``wind_turn_deg``), ``"learn"`` (that
+            told wind the centre of a prior, learnt from the readings: ``SBLConfig.learn_wind``, docs/model.md
+            §5m) or ``"auto"`` (no wind told: learnt from nothing, ``Mission(wind="auto")``).
+        wind_turn_deg: the told wind turned by this many degrees (an anemometer or forecast off; 0: the truth's).
     """
 
     size_m: float = 50.0
@@ -68,6 +86,10 @@ class RobotConfig:
     diffusivity: float = 1.0
     noise: float = 0.0
     waypoint_timeout_s: float = 60.0
+    layout: str = "open"
+    map_known: bool = True
+    wind: str = "told"
+    wind_turn_deg: float = 0.0
 
     def __post_init__(self):
         convert_fields(
@@ -91,102 +113,44 @@ class RobotConfig:
             raise ValueError(f"RobotConfig.tree_radius_m: need 0 < low <= high, got {self.tree_radius_m}")
         if self.grid < 5 or self.trees < 0:
             raise ValueError(f"RobotConfig: grid must be >= 5 and trees >= 0, got {self.grid}, {self.trees}")
+        if self.layout not in LAYOUTS:
+            raise ValueError(f"RobotConfig.layout: one of {', '.join(LAYOUTS)}, got {self.layout!r}")
+        if self.wind not in WIND_MODES:
+            raise ValueError(f"RobotConfig.wind: one of {', '.join(WIND_MODES)}, got {self.wind!r}")
+        if not (math.isfinite(self.wind_turn_deg) and abs(self.wind_turn_deg) <= 180):
+            raise ValueError(f"RobotConfig.wind_turn_deg: must be in [-180, 180] degrees, got {self.wind_turn_deg!r}")
+        if self.wind == "auto" and self.wind_turn_deg:
+            raise ValueError("RobotConfig.wind_turn_deg: the 'auto' wind is told nothing to turn")
+
+    @property
+    def inflate_m(self) -> float:
+        """How far the path search keeps the robot's centre from a tree or a wall."""
+        return self.robot_radius_m + self.margin_m
+
+    def path_search(self, trees, walls) -> PathSearch:
+        """The :class:`gsljax.field.navigation.PathSearch` of this robot among ``trees`` and ``walls``."""
+        return PathSearch(self.size_m, trees, self.inflate_m, self.resolution_m, walls)
 
 
-class PathSearch:
-    """Shortest collision-free paths on an occupancy grid (cells of ``resolution_m``; a cell is occupied
-    when its centre is within ``r + robot_radius + margin`` of a tree), 8-connected, by SciPy's Dijkstra."""
-
-    def __init__(self, size: float, trees: np.ndarray, config: RobotConfig):
-        from scipy.sparse import coo_matrix
-
-        self.res = config.resolution_m
-        self.n = int(math.ceil(size / self.res))
-        c = (np.arange(self.n) + 0.5) * self.res
-        gx, gy = np.meshgrid(c, c, indexing="ij")
-        occ = np.zeros((self.n, self.n), bool)
-        for x, y, r in trees:
-            occ |= (gx - x) ** 2 + (gy - y) ** 2 < (r + config.robot_radius_m + config.margin_m) ** 2
-        self.occupied = occ
-        idx = np.arange(self.n * self.n).reshape(self.n, self.n)
-        rows, cols, w = [], [], []
-        for dx, dy in ((1, 0), (0, 1), (1, 1), (1, -1)):
-            a = idx[max(0, -dx) : self.n - max(0, dx), max(0, -dy) : self.n - max(0, dy)]
-            b = idx[max(0, dx) : self.n - max(0, -dx), max(0, dy) : self.n - max(0, -dy)]
-            ok = ~occ.ravel()[a.ravel()] & ~occ.ravel()[b.ravel()]
-            rows.append(a.ravel()[ok])
-            cols.append(b.ravel()[ok])
-            w.append(np.full(ok.sum(), self.res * math.hypot(dx, dy)))
-        r, cl, ww = np.concatenate(rows), np.concatenate(cols), np.concatenate(w)
-        m = self.n * self.n
-        self.graph = coo_matrix((np.concatenate([ww, ww]), (np.concatenate([r, cl]), np.concatenate([cl, r]))),
-                                shape=(m, m)).tocsr()  # fmt: skip
-
-    def _node(self, p) -> tuple[int, int]:
-        i = np.clip((np.asarray(p) / self.res).astype(int), 0, self.n - 1)
-        return int(i[0]), int(i[1])
-
-    def free(self, p) -> bool:
-        return not self.occupied[self._node(p)]
-
-    def path(self, start, goal) -> np.ndarray | None:
-        """Waypoints ``(k, 2)`` from near ``start`` to ``goal`` (metres), or ``None`` if there is none."""
-        from scipy.sparse.csgraph import dijkstra
-
-        g = self._node(goal)
-        if self.occupied[g]:
-            return None
-        s = self._node(start)
-        if self.occupied[s]:  # the robot brushed the inflated margin: start from the nearest free cell
-            free = np.argwhere(~self.occupied)
-            s = tuple(free[np.argmin(((free - np.array(s)) ** 2).sum(-1))])
-        si, gi = s[0] * self.n + s[1], g[0] * self.n + g[1]
-        dist, pred = dijkstra(self.graph, indices=si, return_predecessors=True)
-        if not np.isfinite(dist[gi]):
-            return None
-        nodes = [gi]
-        while nodes[-1] != si:
-            nodes.append(pred[nodes[-1]])
-        nodes = np.array(nodes[::-1])
-        pts = (np.stack([nodes // self.n, nodes % self.n], -1) + 0.5) * self.res
-        pts[-1] = goal
-        if self.free(start):
-            pts[0] = start  # from where the robot is, not from its path-search cell's centre
-        return self._shortcut(pts)
-
-    def _segment_free(self, a, b) -> bool:
-        steps = max(2, int(np.ceil(np.hypot(*(b - a)) / (self.res / 2))) + 1)
-        pts = a + np.linspace(0.0, 1.0, steps)[:, None] * (b - a)
-        i = np.clip((pts / self.res).astype(int), 0, self.n - 1)
-        return not self.occupied[i[:, 0], i[:, 1]].any()
-
-    def _shortcut(self, pts: np.ndarray) -> np.ndarray:
-        """The grid path with every corner dropped that a straight free segment can skip (line of sight)."""
-        out, i = [pts[0]], 0
-        while i < len(pts) - 1:
-            j = len(pts) - 1
-            while j > i + 1 and not self._segment_free(pts[i], pts[j]):
-                j -= 1
-            out.append(pts[j])
-            i = j
-        # Densified (a point every half cell) so that the follower's lookahead slides along each segment.
-        dense = [out[0]]
-        for a, b in zip(out[:-1], out[1:], strict=True):
-            k = max(1, int(np.ceil(np.hypot(*(b - a)) / (self.res / 2))))
-            dense.extend(a + np.arange(1, k + 1)[:, None] / k * (b - a))
-        return np.asarray(dense)
-
-
-def forest(seed: int, config: RobotConfig, start=None):
-    """``(scenario, trees (n, 3), start (2,))``: a paper scenario on ``config.grid`` cells and trees that keep
-    clear of its start cell's centre (the default start; a ``start`` given instead may hit a tree)."""
+def world(seed: int, config: RobotConfig, start=None):
+    """``(scenario, trees (n, 3), walls (k, 4), start (2,))``: a paper scenario on ``config.grid`` cells (in
+    ``"rooms"``, a building's: the gas in its walls), its walls as segments in metres
+    (:func:`gsljax.field.navigation.wall_segments`; none in the open layout) and trees that keep clear of the
+    start cell's centre (the default start; a ``start`` given instead may hit a tree) and, in a building, of the
+    walls."""
     import jax
 
     from gsljax.physics import scenario
 
-    sc_cfg = scenario.ScenarioConfig(shape=(config.grid, config.grid))
+    rooms = config.layout == "rooms"
+    sc_cfg = scenario.ScenarioConfig(
+        shape=(config.grid, config.grid),
+        layout=config.layout,
+        **({"max_wind": ROOMS_MAX_WIND} if rooms else {}),
+    )
     scen = jax.tree.map(np.asarray, scenario.sample(jax.random.PRNGKey(seed), sc_cfg))
     area = Area(config.size_m, config.size_m, (config.grid, config.grid))
+    walls = wall_segments(scen.obstacles, area.cell_size)
     home = np.asarray(area.centre(scen.start), float)
     start = home if start is None else area.check_points(start, "start")
     rng = np.random.default_rng(seed)
@@ -194,9 +158,31 @@ def forest(seed: int, config: RobotConfig, start=None):
     while len(trees) < config.trees:
         x, y = rng.uniform(0, config.size_m, 2)
         r = rng.uniform(*config.tree_radius_m)
-        if math.hypot(x - home[0], y - home[1]) > r + config.robot_radius_m + config.margin_m + 1.0:
-            trees.append((x, y, r))
-    return scen, np.array(trees, float).reshape(-1, 3), start
+        if math.hypot(x - home[0], y - home[1]) <= r + config.inflate_m + 1.0:
+            continue
+        if rooms and clearance([(x, y)], np.zeros((0, 3)), walls)[0] < r + WALL_CLEARANCE_M:
+            continue
+        trees.append((x, y, r))
+    return scen, np.array(trees, float).reshape(-1, 3), walls, start
+
+
+def told_wind(scen_wind, config: RobotConfig, area: Area):
+    """The wind the mission is told (m/s) for the scenario's model wind ``scen_wind`` (cells per unit time):
+    turned by ``wind_turn_deg``; ``"auto"`` for ``config.wind == "auto"``."""
+    if config.wind == "auto":
+        return "auto"
+    w = np.asarray(scen_wind, float) * config.diffusivity / area.cell_size
+    a = math.radians(config.wind_turn_deg)
+    return np.array([w[0] * math.cos(a) - w[1] * math.sin(a), w[0] * math.sin(a) + w[1] * math.cos(a)])
+
+
+def model_config(policy, config: RobotConfig):
+    """The mission's :class:`gsljax.inverse.SBLConfig`: ``None`` (the policy's own: the default, or a trained
+    run's) unless ``config.wind`` is ``"learn"``, then that with ``learn_wind`` on."""
+    if config.wind != "learn":
+        return None
+    base = inverse.SBLConfig() if str(policy) in policies.POLICIES else agent.load_config(Path(policy)).env.inverse
+    return dataclasses.replace(base, learn_wind=True)
 
 
 def run_mission(seed: int, config: RobotConfig, policy: str, duration: float, start=None, mission_class=None) -> dict:
@@ -209,19 +195,24 @@ def run_mission(seed: int, config: RobotConfig, policy: str, duration: float, st
     from gsljax import metrics
     from gsljax.field.mission import Mission
 
-    scen, trees, start = forest(seed, config, start)
+    scen, trees, walls, start = world(seed, config, start)
     area = Area(config.size_m, config.size_m, (config.grid, config.grid))
     for x, y, r in trees:
         if math.hypot(start[0] - x, start[1] - y) < r + config.robot_radius_m:
             raise ValueError(f"start {tuple(start)} m lies inside the tree at ({x:.2f}, {y:.2f}) m, radius {r:.2f} m")
+    if clearance([start], trees[:0], walls)[0] < config.robot_radius_m:
+        raise ValueError(f"start {tuple(start)} m lies within the robot's radius ({config.robot_radius_m:g} m) of a "
+                         "wall")  # fmt: skip
     k = config.diffusivity
-    wind = np.asarray(scen.wind) * k / area.cell_size  # the scenario's model wind, in m/s
-    search = PathSearch(config.size_m, trees, config)
+    wind = told_wind(scen.wind, config, area)
+    search = config.path_search(trees, walls)
     xs, ys = area.centres()
     blocked = [(x, y) for x in xs for y in ys if not search.free((x, y))]
+    floor = scen.obstacles if config.layout == "rooms" and config.map_known else None
     mission = (mission_class or Mission)(area=(config.size_m, config.size_m), grid=area.shape, wind=wind,
                                          diffusivity=k, policy=policy, blocked=blocked, start=start,
-                                         max_rate=k * 1.0, seed=seed)  # fmt: skip
+                                         max_rate=k * 1.0, seed=seed, config=model_config(policy, config),
+                                         obstacles=floor)  # fmt: skip
     rng = np.random.default_rng(seed + 1)
 
     def measure(p):
@@ -259,10 +250,8 @@ def run_mission(seed: int, config: RobotConfig, policy: str, duration: float, st
             speed = config.max_speed_mps * max(0.0, math.cos(alpha)) ** 2 if abs(alpha) < math.pi / 3 else 0.0
             speed = min(speed, np.hypot(*(goal - pose[:2])) / config.dt_s)
             new = pose + config.dt_s * np.array([speed * math.cos(pose[2]), speed * math.sin(pose[2]), omega])
-            if trees.size and np.min(np.hypot(trees[:, 0] - new[0], trees[:, 1] - new[1]) - trees[:, 2]) < (
-                config.robot_radius_m
-            ):
-                new[:2] = pose[:2]  # a step into a tree is never taken: turn on the spot instead
+            if clearance([new[:2]], trees, walls)[0] < config.robot_radius_m:
+                new[:2] = pose[:2]  # a step into a tree or a wall is never taken: turn on the spot instead
             new[:2] = np.clip(new[:2], 0.0, config.size_m)
             pose = new
             t += config.dt_s
@@ -289,6 +278,8 @@ def run_mission(seed: int, config: RobotConfig, policy: str, duration: float, st
         "area": [config.size_m, config.size_m],
         "grid": list(area.shape),
         "trees": trees.round(4).tolist(),
+        "layout": config.layout,
+        "walls": walls.round(4).tolist(),
         "start": [float(start[0]), float(start[1])],
         "trajectory": traj,
         "waypoints": waypoints,
@@ -299,7 +290,9 @@ def run_mission(seed: int, config: RobotConfig, policy: str, duration: float, st
         "emd_final": emd[-1],
         "duration_s": duration,
         "max_speed_mps": config.max_speed_mps,
-        "wind_mps": wind.tolist(),
+        "wind_mps": (np.asarray(scen.wind) * k / area.cell_size).tolist(),
+        "told_wind_mps": None if isinstance(wind, str) else np.asarray(wind).tolist(),
+        "estimate_wind_mps": None if est.wind is None else list(est.wind),
         "sources": [
             {"x": area.centre(c)[0], "y": area.centre(c)[1], "strength": float(scen.u[c[0], c[1]])}
             for c in np.asarray(scen.source_cells)[: int(scen.n_sources)]
@@ -330,6 +323,15 @@ def main(argv=None):
     ap.add_argument("--noise", type=float, default=0.0, help="measurement noise std (the field's unit)")
     ap.add_argument("--trees", type=int, default=RobotConfig.trees)
     ap.add_argument("--max-speed", type=float, default=RobotConfig.max_speed_mps, help="m/s")
+    ap.add_argument("--layout", choices=LAYOUTS, default=RobotConfig.layout, help="open (trees only, the paper's) "
+                    "or rooms: a building of four rooms with two doors each, the gas in its walls")  # fmt: skip
+    ap.add_argument("--map-blind", action="store_true", help="with --layout rooms: the model is not told the walls "
+                    "(the robot still drives around them)")  # fmt: skip
+    ap.add_argument("--wind", choices=WIND_MODES, default=RobotConfig.wind, help="told (the scenario's wind, "
+                    "turned by --wind-turn), learn (that wind a prior, learnt from the readings) or auto (none "
+                    "told)")  # fmt: skip
+    ap.add_argument("--wind-turn", type=float, default=0.0, metavar="DEG", help="the told wind turned by DEG "
+                    "degrees (an anemometer off)")  # fmt: skip
     ap.add_argument("--out", required=True, metavar="DIR")
     args = ap.parse_args(argv)
     from gsljax import cache
@@ -344,7 +346,10 @@ def main(argv=None):
         cache.enable()
         if args.missions < 1 or not args.duration > 0:
             raise ValueError("--missions must be >= 1 and --duration > 0")
-        cfg = RobotConfig(trees=args.trees, noise=args.noise, max_speed_mps=args.max_speed)
+        if args.map_blind and args.layout != "rooms":
+            raise ValueError("--map-blind: only with --layout rooms (the open layout has no walls to tell)")
+        cfg = RobotConfig(trees=args.trees, noise=args.noise, max_speed_mps=args.max_speed, layout=args.layout,
+                          map_known=not args.map_blind, wind=args.wind, wind_turn_deg=args.wind_turn)  # fmt: skip
         out = config_lib.check_output_dir(args.out, "--out")
         results = []
         t0 = time.perf_counter()
