@@ -10,7 +10,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from gsljax import truth
+from gsljax import inverse, truth
 from gsljax.env import EnvConfig, GasSourceEnv
 from gsljax.grid import Boundary
 from gsljax.physics import forward, scenario
@@ -283,6 +283,40 @@ def test_the_environment_in_a_mismatched_world():
             o, singles[i], r, *_ = env.step(ks[i], singles[i], int(a[i]))
             np.testing.assert_allclose(np.asarray(ob[i]), np.asarray(o), rtol=1e-4, atol=1e-6)
             np.testing.assert_allclose(float(rb[i]), float(r), rtol=1e-3, atol=1e-6)
+
+
+def test_walls_on_the_map_are_the_models_operator():
+    """``walls_known``: the robot's model runs on the truth's operator — the static zero-flux boundary of the
+    episode's walled side (an independent stencil), and its posterior is the incremental model's with that
+    boundary on the same readings; refused with a learnt wind."""
+    base = EnvConfig(scenario.ScenarioConfig(shape=SHAPE, border=1, max_sources=2), t_max=6, observation="compact")
+    cfg = dataclasses.replace(base, truth=truth.TruthConfig(walls=1), walls_known=True)
+    env, blind = GasSourceEnv(cfg), GasSourceEnv(dataclasses.replace(cfg, walls_known=False))
+    sides = ("x_lo", "x_hi", "y_lo", "y_hi")
+    seen = set()
+    for seed in range(6):
+        key = jax.random.PRNGKey(seed)
+        _, s = env.reset(key)
+        _, b = blind.reset(key)
+        side = sides[int(np.argmax(np.asarray(s.truth.mismatch.walls)))]
+        seen.add(side)
+        walled = Boundary.parse({side: "neumann"})
+        np.testing.assert_allclose(np.asarray(s.sbl.coef), np.asarray(forward.stencil(s.scenario.wind, SHAPE, walled)),
+                                   rtol=1e-6, atol=1e-7)  # fmt: skip
+        np.testing.assert_array_equal(np.asarray(b.sbl.coef), np.asarray(forward.stencil(b.scenario.wind, SHAPE)))
+        if seed == 0:  # the posterior along a few moves: the incremental model told the walled side
+            ref = inverse.init(s.scenario.wind, SHAPE, config=cfg.inverse, scale=cfg.scenario.max_strength,
+                               boundary={side: "neumann"})  # fmt: skip
+            ref = inverse.update(ref, s.pos, s.reading)
+            for t, a in enumerate((0, 2, 0, 3)):
+                _, s, *_ = env.step(jax.random.PRNGKey(100 + t), s, a)
+                ref = inverse.update(ref, s.pos, s.reading)
+            for name in ("f_mean", "u_mean", "u_var"):
+                want = getattr(inverse.posterior(ref), name)
+                assert rel_err(getattr(s.sbl.post, name), want) < 1e-4, name
+    assert len(seen) >= 2  # the walled side varies between episodes
+    with pytest.raises(ValueError, match="EnvConfig.walls_known: the learnt wind"):
+        dataclasses.replace(cfg, inverse=inverse.SBLConfig(learn_wind=True))
 
 
 @pytest.mark.slow  # a CLI end to end (training, evaluation, the study): the slow tier's kind

@@ -68,6 +68,9 @@ class EnvConfig:
             told its walls (default; docs/model.md §2) or is map-blind (``False``: the open area's model). The
             robot moves in the walls either way: a move through a wall ends the episode as leaving the grid
             does, and the observation carries the floor (five channels: blocked, and each move's face closed).
+        walls_known: the robot's model is told the truth's zero-flux sides (``truth.walls``: a map that has them;
+            docs/model.md §10): its operator has them, the truth's own. Default ``False``: the walls are unknown,
+            the robustness study's ``walls`` axis (its ``known_walls`` axis sets this). Not with a learnt wind.
 
     The defaults are the main job's environment (``python -m gsljax.train``): the concentration reward
     and the agent-centred window of the model's maps. (Runs saved with the retired keys ``emd_solver``,
@@ -87,6 +90,7 @@ class EnvConfig:
     truth: truth.TruthConfig = truth.TruthConfig()
     sensor_lag: float = 0.0
     map_known: bool = True
+    walls_known: bool = False
 
     def __post_init__(self):
         convert_fields(self, at_least={"t_max": 1, "pixels_per_cell": 1})
@@ -106,6 +110,11 @@ class EnvConfig:
             raise ValueError(f"EnvConfig.emd: expected an EMDOptions, got {type(self.emd).__name__}")
         if not isinstance(self.truth, truth.TruthConfig):
             raise ValueError(f"EnvConfig.truth: expected a TruthConfig, got {type(self.truth).__name__}")
+        if self.walls_known and self.inverse.learn_wind:
+            raise ValueError(
+                "EnvConfig.walls_known: the learnt wind (inverse.learn_wind) steps the open area's operator, not one "
+                "with the truth's walls; set one of them"
+            )
         if self.scenario.layout != "open":
             if not self.truth.matched:
                 raise ValueError(
@@ -329,9 +338,13 @@ class GasSourceEnv:
         # The model measures in units of the strongest possible source (docs/model.md §5f): the paper's
         # setting at the default strengths (max 1), and the same episodes, scaled, at any other. With a learnt
         # wind the told one is its prior (§5m).
-        empty = inverse.empty_for(
-            scen.wind, gamma, cfg.inverse, cfg.shape, cfg.scenario.boundary, floor, scale=cfg.scenario.max_strength
-        )
+        scale = cfg.scenario.max_strength
+        if cfg.walls_known and ts is not None:  # the truth's zero-flux sides on the robot's map: its operator's
+            coef = truth.stencil_with_walls(scen.wind, cfg.shape, cfg.scenario.boundary, ts.mismatch.walls)
+            empty = inverse.empty_unchecked(coef, gamma, cfg.inverse, scale=scale, wind=scen.wind)
+        else:
+            boundary = cfg.scenario.boundary
+            empty = inverse.empty_for(scen.wind, gamma, cfg.inverse, cfg.shape, boundary, floor, scale=scale)
         sbl = inverse.record_unchecked(empty, scen.start, value)
         return scen, value, sbl, ts
 

@@ -43,6 +43,7 @@ AXES = {
         (0, 0.3, 0.6, 0.9),
     ),
     "walls": ("unknown walls", lambda s: TruthConfig(walls=int(s)), (0, 1, 2)),
+    "known_walls": ("walls on the map, told", lambda s: TruthConfig(walls=int(s)), (0, 1, 2)),
     "refine": ("truth grid 1 + s times finer", lambda s: TruthConfig(refine=1 + int(s)), (0, 1, 3)),
     "noise": (
         "noise std / (conc_scale max_strength)",
@@ -60,7 +61,7 @@ AXES = {
 }
 DEFAULT_AXES = ("wind_direction", "diffusivity", "noise", "plume")
 # axis -> what the robot is told of the world at strength s (EnvConfig fields): a known sensor lag is undone.
-TOLD = {"known_lag": lambda s: {"sensor_lag": float(s)}}
+TOLD = {"known_lag": lambda s: {"sensor_lag": float(s)}, "known_walls": lambda s: {"walls_known": bool(s)}}
 
 
 def told_at(axis: str, strength: float) -> dict:
