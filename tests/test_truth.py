@@ -287,8 +287,8 @@ def test_the_environment_in_a_mismatched_world():
 
 def test_walls_on_the_map_are_the_models_operator():
     """``walls_known``: the robot's model runs on the truth's operator — the static zero-flux boundary of the
-    episode's walled side (an independent stencil), and its posterior is the incremental model's with that
-    boundary on the same readings; refused with a learnt wind."""
+    episode's walled side (an independent stencil), its posterior the incremental model's with that boundary on
+    the same readings, and a learnt wind's basis that boundary's."""
     base = EnvConfig(scenario.ScenarioConfig(shape=SHAPE, border=1, max_sources=2), t_max=6, observation="compact")
     cfg = dataclasses.replace(base, truth=truth.TruthConfig(walls=1), walls_known=True)
     env, blind = GasSourceEnv(cfg), GasSourceEnv(dataclasses.replace(cfg, walls_known=False))
@@ -315,8 +315,12 @@ def test_walls_on_the_map_are_the_models_operator():
                 want = getattr(inverse.posterior(ref), name)
                 assert rel_err(getattr(s.sbl.post, name), want) < 1e-4, name
     assert len(seen) >= 2  # the walled side varies between episodes
-    with pytest.raises(ValueError, match="EnvConfig.walls_known: the learnt wind"):
-        dataclasses.replace(cfg, inverse=inverse.SBLConfig(learn_wind=True))
+    # A learnt wind steps the walled operator: its basis the walled boundary's (docs/model.md §5m).
+    learnt = GasSourceEnv(dataclasses.replace(cfg, inverse=inverse.SBLConfig(learn_wind=True)))
+    _, s = learnt.reset(jax.random.PRNGKey(0))
+    side = sides[int(np.argmax(np.asarray(s.truth.mismatch.walls)))]
+    want = inverse.wind_basis(SHAPE, Boundary.parse({side: "neumann"}))
+    np.testing.assert_allclose(np.asarray(s.sbl.wind_basis), np.asarray(want), atol=1e-6)
 
 
 @pytest.mark.slow  # a CLI end to end (training, evaluation, the study): the slow tier's kind

@@ -36,6 +36,7 @@ from gsljax.env.observations import OBSERVATIONS, with_floor
 from gsljax.env.rewards import REWARDS, StepInfo
 from gsljax.grid import MOVES, cell_mask, check_positive, is_concrete
 from gsljax.inverse import sensor
+from gsljax.inverse.wind import basis_of
 from gsljax.physics import obstacles, scenario
 
 # Actions (the paper's four moves): 0 = +x, 1 = -x, 2 = +y, 3 = -y (gsljax.grid.MOVES).
@@ -70,7 +71,7 @@ class EnvConfig:
             does, and the observation carries the floor (five channels: blocked, and each move's face closed).
         walls_known: the robot's model is told the truth's zero-flux sides (``truth.walls``: a map that has them;
             docs/model.md §10): its operator has them, the truth's own. Default ``False``: the walls are unknown,
-            the robustness study's ``walls`` axis (its ``known_walls`` axis sets this). Not with a learnt wind.
+            the robustness study's ``walls`` axis (its ``known_walls`` axis sets this).
 
     The defaults are the main job's environment (``python -m gsljax.train``): the concentration reward
     and the agent-centred window of the model's maps. (Runs saved with the retired keys ``emd_solver``,
@@ -110,11 +111,6 @@ class EnvConfig:
             raise ValueError(f"EnvConfig.emd: expected an EMDOptions, got {type(self.emd).__name__}")
         if not isinstance(self.truth, truth.TruthConfig):
             raise ValueError(f"EnvConfig.truth: expected a TruthConfig, got {type(self.truth).__name__}")
-        if self.walls_known and self.inverse.learn_wind:
-            raise ValueError(
-                "EnvConfig.walls_known: the learnt wind (inverse.learn_wind) steps the open area's operator, not one "
-                "with the truth's walls; set one of them"
-            )
         if self.scenario.layout != "open":
             if not self.truth.matched:
                 raise ValueError(
@@ -340,8 +336,13 @@ class GasSourceEnv:
         # wind the told one is its prior (§5m).
         scale = cfg.scenario.max_strength
         if cfg.walls_known and ts is not None:  # the truth's zero-flux sides on the robot's map: its operator's
-            coef = truth.stencil_with_walls(scen.wind, cfg.shape, cfg.scenario.boundary, ts.mismatch.walls)
-            empty = inverse.empty_unchecked(coef, gamma, cfg.inverse, scale=scale, wind=scen.wind)
+
+            def operator(w):
+                return truth.stencil_with_walls(w, cfg.shape, cfg.scenario.boundary, ts.mismatch.walls)
+
+            coef = operator(scen.wind)
+            w_basis = basis_of(operator, coef.dtype) if cfg.inverse.learn_wind else None  # §5m in the walls
+            empty = inverse.empty_unchecked(coef, gamma, cfg.inverse, scale=scale, wind=scen.wind, wind_basis=w_basis)
         else:
             boundary = cfg.scenario.boundary
             empty = inverse.empty_for(scen.wind, gamma, cfg.inverse, cfg.shape, boundary, floor, scale=scale)

@@ -41,10 +41,15 @@ def basis(shape, boundary, obstacles=None, dtype=jnp.float32) -> jax.Array:
     """``(..., 2, 5, nx, ny)`` the stencil's derivatives along ``vx`` and ``vy``
     (:func:`gsljax.physics.forward.stencil`; exact: the stencil is affine in the wind, walls included), so the
     stencil of ``v + Δv`` is ``coef + Δv · basis``. Batched like ``obstacles``."""
-    zero = jnp.zeros(2, dtype)
-    c0 = stencil(zero, shape, boundary, obstacles=obstacles)
-    dx = stencil(jnp.array([1.0, 0.0], dtype), shape, boundary, obstacles=obstacles) - c0
-    dy = stencil(jnp.array([0.0, 1.0], dtype), shape, boundary, obstacles=obstacles) - c0
+    return basis_of(lambda w: stencil(w, shape, boundary, obstacles=obstacles), dtype)
+
+
+def basis_of(operator, dtype=jnp.float32) -> jax.Array:
+    """:func:`basis` of any stencil ``operator(wind)`` affine in the wind ``(2,)`` (e.g. one with traced walls):
+    its differences at the unit winds from the zero wind's."""
+    c0 = operator(jnp.zeros(2, dtype))
+    dx = operator(jnp.array([1.0, 0.0], dtype)) - c0
+    dy = operator(jnp.array([0.0, 1.0], dtype)) - c0
     return jnp.stack([dx, dy], -4)
 
 
