@@ -240,3 +240,52 @@ def test_a_mission_with_no_wind_told_learns_it():
     np.testing.assert_allclose(model, np.asarray(ref.wind), atol=5e-3)
     assert np.linalg.norm(model - wind) < 0.5 * np.linalg.norm(wind)
     np.testing.assert_allclose(est.u_mean, np.asarray(ref.post.u_mean) * K, rtol=0.05, atol=0.02 * est.u_mean.max())
+
+
+@pytest.mark.slow  # an integration check (a run trained in a building, driving a mission): the slow tier
+def test_in_a_building_the_mission_is_the_environment(tmp_path):
+    """On a building's floor the mission's Greedy picks the environment's move (its window follows the moves in
+    the walls, docs/model.md §3), and a run trained there sees the floor's channels: the mission's waypoint is its
+    allowed move of largest logit on the environment's observation of the same state."""
+    import dataclasses
+
+    from gsljax.physics.scenario import ScenarioConfig
+    from gsljax.rl import agent
+    from gsljax.training import run as train
+    from tests.conftest import TINY
+
+    cfg = dataclasses.replace(CFG, scenario=ScenarioConfig(shape=CFG.shape, border=1, max_sources=3, layout="rooms",
+                                                           max_wind=0.2))  # fmt: skip
+    env = GasSourceEnv(cfg)
+    _, state = env.reset(jax.random.PRNGKey(2))
+    floor = state.scenario.obstacles
+    wind = np.asarray(state.scenario.wind)
+    m = _mission(wind, obstacles=floor, max_rate=K * cfg.scenario.max_strength, start=(0.5 * H, 0.5 * H))
+    greedy = policies.make("greedy", cfg)
+    for t in range(8):
+        if t:
+            action = int(greedy(jax.random.PRNGKey(0), None, state))
+            _, state, _, term, trunc, _ = env.step(jax.random.PRNGKey(t), state, action)
+            assert not bool(term | trunc)
+        cell = np.asarray(state.pos)
+        m.observe(*((cell + 0.5) * H), float(state.measured[cell[0], cell[1]]))
+        want = np.asarray(state.pos) + policies.MOVES[int(greedy(jax.random.PRNGKey(0), None, state))]
+        assert m.next_waypoint() == Area(*AREA, CFG.shape).centre(want)
+    # A tiny run trained in a building (5 x 5), in a mission told a floor and in one told none.
+    tcfg = train.load_config(None, TINY + ["total_env_steps=512", "eval_episodes=0", "env.scenario.layout=rooms",
+                                           "env.scenario.max_wind=0.2"])  # fmt: skip
+    out = tmp_path / "rooms"
+    train.run(tcfg, out, progress=False)
+    params = agent.load_params(out, tcfg)
+    _, s5 = GasSourceEnv(tcfg.env).reset(jax.random.PRNGKey(1))
+    for told in (s5.scenario.obstacles, None):
+        mm = Mission(area=(5, 5), grid=(5, 5), wind=(0.0, 0.0), diffusivity=1.0, policy=str(out), max_rate=1.0,
+                     obstacles=told, start=(2.5, 2.5))  # fmt: skip
+        mm.observe(2.5, 2.5, 0.05)
+        obs = GasSourceEnv(mm._core.env_config).get_obs(mm.state)
+        assert obs.shape[-1] == GasSourceEnv(tcfg.env).get_obs(s5).shape[-1]  # the floor's five channels in
+        logits = np.asarray(agent.policy(tcfg).scores(None, obs, mm.state, params))
+        cells, inside = policies.neighbours(mm.state.pos, (5, 5), mm.obstacles)
+        allowed = np.asarray(inside) & (np.asarray(cells) >= 0).all(-1)
+        best = int(np.argmax(np.where(allowed, logits, -np.inf)))
+        assert mm.next_waypoint() == mm.area.centre(np.asarray(mm.state.pos) + policies.MOVES[best])

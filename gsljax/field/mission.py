@@ -39,6 +39,7 @@ from gsljax.env.core import EnvState
 from gsljax.field.estimate import in_world, told_wind
 from gsljax.grid import MOVES, Boundary, cell_mask
 from gsljax.inverse import sensor
+from gsljax.physics.obstacles import Obstacles
 from gsljax.physics.occupancy import obstacles_for
 from gsljax.physics.scenario import Scenario, ScenarioConfig
 from gsljax.physics.world import Area, Estimate
@@ -189,8 +190,14 @@ class Mission:
         if isinstance(policy, str | Path) and str(policy) not in policies.POLICIES:
             if policy_options:
                 raise ValueError("policy_options: only a named policy takes options, not a trained run")
-            env_cfg, pol, self._params, sample = self._agent(Path(policy), sc, config, sample_actions, agent_seed)
+            env_cfg, pol, self._params, sample, on_floor = self._agent(
+                Path(policy), sc, config, sample_actions, agent_seed
+            )
             kind = "agent"
+            # What the agent sees of the floor is what it was trained with: a floor's five channels (the mission's
+            # walls, or none) for an agent trained in a building, none for one trained in the open area.
+            floor = self.obstacles if self.obstacles is not None else Obstacles.open(self.area.shape)
+            shown = floor if on_floor else None
             if auto:
                 env_cfg = dataclasses.replace(env_cfg, inverse=told_wind("auto", env_cfg.inverse)[1])
         else:
@@ -198,6 +205,7 @@ class Mission:
             model = told_wind("auto", model)[1] if auto else model
             env_cfg = EnvConfig(scenario=sc, inverse=model, observation="compact")
             pol, kind, sample = self._baseline(policy, env_cfg, policy_options or {}), "baseline", False
+            shown = self.obstacles  # a baseline's window follows the moves in the walls (docs/model.md §3)
         self.policy_name = str(policy)
         inverse.enable_float64_if_needed(self.area.shape)
         self._core = _Core(env_cfg, pol, kind, sample)
@@ -210,7 +218,7 @@ class Mission:
         start_cell = None if start is None else self.area.cell_of(start)
         if start_cell is not None and not self._free[tuple(start_cell)]:
             raise ValueError(f"start: {tuple(start)} m lies in a blocked cell {tuple(start_cell.tolist())}")
-        self._state = self._empty(env_cfg, start_cell)
+        self._state = self._empty(env_cfg, start_cell, shown)
         self._positioned = start is not None
         self.readings = 0
 
@@ -254,9 +262,12 @@ class Mission:
             raise ValueError(f"agent_seed: {run} trained {tcfg.seeds} seed(s), got {agent_seed}")
         env_cfg = dataclasses.replace(tcfg.env, scenario=sc, inverse=config or tcfg.env.inverse)
         params = agent.Seeds.of(tcfg).split(agent.load_params(run, tcfg))[agent_seed]
-        return env_cfg, agent.policy(tcfg, deterministic=not sample_actions), params, bool(sample_actions)
+        pol = agent.policy(tcfg, deterministic=not sample_actions)
+        return env_cfg, pol, params, bool(sample_actions), tcfg.env.scenario.layout != "open"
 
-    def _empty(self, env_cfg: EnvConfig, start):
+    def _empty(self, env_cfg: EnvConfig, start, shown):
+        """The environment's state of a mission with no reading; ``shown``: the floor the policy sees (the
+        scenario's ``obstacles``: the observation's floor channels, Greedy's window), or ``None``."""
         shape = env_cfg.shape
         dtype = jnp.result_type(float)
         v = jnp.asarray(self.wind_model, dtype)
@@ -266,7 +277,8 @@ class Mission:
         sbl = inverse.empty_for(v, gamma, env_cfg.inverse, shape, boundary, self.obstacles, scale=scale)
         zeros = jnp.zeros(shape, dtype)
         pos = jnp.zeros(2, jnp.int32) if start is None else jnp.asarray(start, jnp.int32)
-        unknown = Scenario(zeros, zeros, v, pos, jnp.zeros((1, 2), jnp.int32), jnp.zeros((), jnp.int32))
+        shown = None if shown is None else jax.tree.map(jnp.asarray, shown)
+        unknown = Scenario(zeros, zeros, v, pos, jnp.zeros((1, 2), jnp.int32), jnp.zeros((), jnp.int32), shown)
         return EnvState(
             scenario=unknown,  # the truth is unknown: only the ground-truth observations read it (refused)
             pos=pos,
