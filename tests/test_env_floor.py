@@ -116,6 +116,53 @@ def test_baselines_never_cross_a_wall_and_vmap_equals_a_loop():
         _, s, *_ = env.step(jax.random.PRNGKey(200 + t), s, a)
 
 
+@pytest.mark.slow  # an oracle check of a planner in a building (its own programs): the slow tier
+def test_lookahead_sequences_stay_behind_the_walls():
+    """H = 2 on a floor: each first move's score is the best over the sequences that cross no wall, each scored
+    by dense float64 posteriors in the walls (the drop of total Var(f)); a first move through a wall is -inf."""
+    from tests.helpers import dense_posterior
+
+    env = GasSourceEnv(CFG)
+    n = 6
+    obs, states = jax.vmap(env.reset)(jax.random.split(jax.random.PRNGKey(8), n))
+    greedy, step = jax.jit(jax.vmap(policies.make("greedy", CFG))), jax.jit(jax.vmap(env.step))
+    for t in range(7):  # 8 readings: the last not a γ refresh, so the factors hold the state's γ
+        keys = jax.random.split(jax.random.PRNGKey(30 + t), n)
+        obs, states, *_ = step(keys, states, greedy(keys, obs, states))
+    pol = policies.make("lookahead", CFG, horizon=2, criterion="var_f")
+    got = np.asarray(jax.jit(jax.vmap(pol.scores))(jax.random.split(jax.random.PRNGKey(0), n), obs, states))
+    walled = 0
+    for i in range(n):
+        s = jax.tree.map(lambda a, i=i: a[i], states)
+        sbl, floor = s.sbl, s.scenario.obstacles
+        closed = np.asarray(closed_faces(floor))
+        counts = np.asarray(sbl.counts)
+        cells = [(x, y) for x, y in zip(*np.nonzero(counts), strict=True) for _ in range(int(counts[x, y]))]
+        tau = np.broadcast_to(np.asarray(sbl.cell_precision, np.float64), CFG.shape)
+
+        def total_var(extra, s=s, sbl=sbl, floor=floor, cells=cells, tau=tau):
+            c = np.array(cells + extra)
+            post = dense_posterior(c, np.zeros(len(c)), np.asarray(s.scenario.wind, np.float64), CFG.shape,
+                                   np.asarray(sbl.gamma, np.float64), sbl.tau_s, tau, obstacles=floor)  # fmt: skip
+            return post["f_var"].sum()
+
+        base, want = total_var([]), np.full(4, -np.inf)
+        pos = np.asarray(s.pos)
+        for m1 in range(4):
+            for m2 in range(4):
+                a, b = pos + MOVES[m1], pos + MOVES[m1] + MOVES[m2]
+                if not all((0 <= p).all() and (p < CFG.shape).all() for p in (a, b)):
+                    continue
+                if closed[m1, pos[0], pos[1]] or closed[m2, a[0], a[1]]:
+                    walled += 1
+                    continue
+                want[m1] = max(want[m1], base - total_var([tuple(a), tuple(b)]))
+        finite = np.isfinite(want)
+        np.testing.assert_array_equal(np.isfinite(got[i]), finite)
+        np.testing.assert_allclose(got[i][finite], want[finite], rtol=5e-3, atol=1e-5 * np.abs(want[finite]).max())
+    assert walled > 0  # some sequence met a wall
+
+
 @pytest.mark.parametrize(
     "change, match",
     [

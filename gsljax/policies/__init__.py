@@ -162,8 +162,8 @@ def lookahead_policy(
     — ``"var_f"`` the drop of total ``Var(f)``, ``"window"`` Greedy's windowed uncertainty of each cell
     entered (``horizon=1`` is Greedy), ``"var_u"`` the drop of ``Var(u)`` weighted by the source belief.
     Every sequence is scored while ``4^horizon ≤ beam`` (exhaustive), otherwise a beam of ``beam`` partial
-    sequences per level. Sequences never leave the grid; they may revisit cells (a repeat measurement
-    scores what it still teaches). Replanned every step.
+    sequences per level. Sequences never leave the grid nor cross a floor's walls; they may revisit cells (a
+    repeat measurement scores what it still teaches). Replanned every step.
 
     Args:
         config: the environment's :class:`EnvConfig`.
@@ -183,7 +183,10 @@ def lookahead_policy(
 
     def scores(key, obs, state):
         del key, obs
-        return planners.tree_scores(state.sbl, state.pos, config.shape, horizon, criterion, beam=beam, window=window)
+        floor = state.scenario.obstacles  # sequences through the walls are never scored
+        return planners.tree_scores(
+            state.sbl, state.pos, config.shape, horizon, criterion, beam=beam, window=window, floor=floor
+        )
 
     return _best_allowed(config, scores)  # the -inf of a move off the grid is never allowed
 

@@ -26,6 +26,7 @@ from jax.scipy.special import ndtr
 from gsljax.grid import MOVES
 from gsljax.inverse.banded import sigma_column
 from gsljax.physics.forward import apply_stencil
+from gsljax.physics.obstacles import closed_faces
 
 #: Scores of one planned measurement (docs/model.md §5g): ``var_f`` the drop of ``Σ_c Var(f_c)``;
 #: ``window`` Greedy's criterion — the uncertainty of the measured cell's Gaussian window before the
@@ -132,12 +133,13 @@ def window_matrix(length: float, n: int) -> jax.Array:
     return jnp.exp(-((i[:, None] - i[None, :]) ** 2) / (2.0 * length**2))
 
 
-def tree_scores(sbl, pos: jax.Array, shape, horizon: int, criterion: str, *, beam: int, window=None):
+def tree_scores(sbl, pos: jax.Array, shape, horizon: int, criterion: str, *, beam: int, window=None, floor=None):
     """The best score of any ``horizon``-move sequence beginning with each move: ``(4,)``, ``-inf`` for a move
     off the grid. A sequence's score is the sum of its measurements' scores (:data:`CRITERIA`), each taken
     on the posterior after the sequence's earlier measurements (rank-one downdates, :func:`measure`; ``γ``
-    fixed). Sequences that leave the grid are never scored. Every sequence is scored while a level has at
-    most ``beam`` nodes (``4^H ≤ beam``: exhaustive); beyond, the ``beam`` best partial sequences are kept.
+    fixed). Sequences that leave the grid, or with a ``floor`` (:class:`gsljax.physics.obstacles.Obstacles`)
+    cross a wall or enter a blocked cell at any move, are never scored. Every sequence is scored while a level
+    has at most ``beam`` nodes (``4^H ≤ beam``: exhaustive); beyond, the ``beam`` best partial sequences are kept.
 
     ``window`` is reported in the measurements' units, as Greedy's scores (``h`` of ``sbl.post``, the
     downdates times ``unit²``); ``window = (kx, ky)`` are its :func:`window_matrix` along x and y.
@@ -168,10 +170,16 @@ def tree_scores(sbl, pos: jax.Array, shape, horizon: int, criterion: str, *, bea
     else:
         raise ValueError(f"criterion: must be one of {CRITERIA}, got {criterion!r}")
 
-    def child(node_cols, node_extra, off, last):
-        """Score of one more measurement after a node, and (unless ``last``) the child's state."""
+    closed = None if floor is None else closed_faces(floor)  # (4, nx, ny), in the order of MOVES
+
+    def child(node_cols, node_extra, prev, k, last):
+        """Score of move ``k`` after a node at offset ``prev``, and (unless ``last``) the child's state."""
+        off = prev + moves[k]
         target = pos + off
         inside = jnp.all((target >= 0) & (target <= grid_max))
+        if closed is not None:  # through a wall (or into a blocked cell) from the node's cell: never
+            here = jnp.clip(pos + prev, 0, grid_max)
+            inside = inside & ~closed[k, here[0], here[1]]
         cell = jnp.clip(target, 0, grid_max)
         j = table[off[0] + horizon, off[1] + horizon]
         beta, w, new_cols = measure(node_cols, j, cell, tau_m)
@@ -198,10 +206,10 @@ def tree_scores(sbl, pos: jax.Array, shape, horizon: int, criterion: str, *, bea
         n = first.shape[0]
         c_off = off[:, None, :] + moves[None, :, :]  # (n, 4, 2)
 
-        def per_node(nc, ne, offs, last=last):
-            return jax.vmap(lambda o: child(nc, ne, o, last))(offs)
+        def per_node(nc, ne, prev, last=last):
+            return jax.vmap(lambda k: child(nc, ne, prev, k, last))(jnp.arange(4))
 
-        gain, inside, c_cols, c_extra = jax.vmap(per_node)(node_cols, node_extra, c_off)
+        gain, inside, c_cols, c_extra = jax.vmap(per_node)(node_cols, node_extra, off)
         c_first = jnp.where(first[:, None] < 0, jnp.arange(4, dtype=jnp.int32)[None, :], first[:, None])
         c_score = jnp.where(inside, score[:, None] + gain, -jnp.inf)
         first, off, score = c_first.reshape(-1), c_off.reshape(-1, 2), c_score.reshape(-1)
