@@ -246,7 +246,8 @@ def test_a_mission_with_no_wind_told_learns_it():
 def test_in_a_building_the_mission_is_the_environment(tmp_path):
     """On a building's floor the mission's Greedy picks the environment's move (its window follows the moves in
     the walls, docs/model.md §3), and a run trained there sees the floor's channels: the mission's waypoint is its
-    allowed move of largest logit on the environment's observation of the same state."""
+    allowed move of largest logit on the environment's observation of the same state, and the evaluator's agent
+    takes its best move through no wall."""
     import dataclasses
 
     from gsljax.physics.scenario import ScenarioConfig
@@ -277,6 +278,19 @@ def test_in_a_building_the_mission_is_the_environment(tmp_path):
     out = tmp_path / "rooms"
     train.run(tcfg, out, progress=False)
     params = agent.load_params(out, tcfg)
+    # The evaluator's agent moves as the mission does: its best move through no wall (off the grid allowed).
+    from gsljax.physics.obstacles import closed_faces
+
+    env5 = GasSourceEnv(tcfg.env)
+    keys = jax.random.split(jax.random.PRNGKey(3), 32)
+    obs5, st5 = jax.vmap(env5.reset)(keys)
+    act, logits = agent.policy(tcfg), agent.policy(tcfg).scores
+    got = np.asarray(jax.vmap(act, in_axes=(0, 0, 0, None))(keys, obs5, st5, params))
+    raw = np.asarray(jax.vmap(logits, in_axes=(0, 0, 0, None))(keys, obs5, st5, params))
+    pos = np.asarray(st5.pos)
+    closed = np.asarray(jax.vmap(closed_faces)(st5.scenario.obstacles))[np.arange(32), :, pos[:, 0], pos[:, 1]]
+    np.testing.assert_array_equal(got, np.argmax(np.where(closed, -np.inf, raw), -1))
+    assert closed.any() and not closed[np.arange(32), got].any()
     _, s5 = GasSourceEnv(tcfg.env).reset(jax.random.PRNGKey(1))
     for told in (s5.scenario.obstacles, None):
         mm = Mission(area=(5, 5), grid=(5, 5), wind=(0.0, 0.0), diffusivity=1.0, policy=str(out), max_rate=1.0,

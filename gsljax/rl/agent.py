@@ -24,6 +24,7 @@ import jax.numpy as jnp
 from gsljax import config as config_lib
 from gsljax.env import GasSourceEnv
 from gsljax.inverse import SBLConfig
+from gsljax.physics.obstacles import closed_faces
 from gsljax.rl import networks
 from gsljax.rl.actor_critic import TrainConfig, network
 from gsljax.rl.checkpoints import Checkpoints
@@ -33,6 +34,8 @@ def policy(config: TrainConfig, deterministic: bool = True):
     """``policy(key, obs, state, params) -> action`` of the trained network (for :mod:`gsljax.evaluation.evaluate`).
 
     ``deterministic`` (default, as A3C's usual test loop) takes the most probable action; ``False`` samples.
+    On a building's floor (the state's ``scenario.obstacles``) only among the moves that cross no wall, as
+    :class:`gsljax.field.mission.Mission` moves it (a move off the grid stays the paper's, eq. 16).
     Measured on a PPO agent (1000 episodes): argmax 38.1 ± 0.6 ``E_source`` and 7 % of episodes leaving the
     grid, sampling 40.4 ± 0.8 and 25 %. One function object per ``(config, deterministic)``, so a jitted
     rollout of it compiles once; the parameters are its traced argument.
@@ -53,6 +56,9 @@ def _policy(config: TrainConfig, deterministic: bool):
 
     def act(key, obs, state, params):
         logits = scores(key, obs, state, params)
+        floor = None if state is None else state.scenario.obstacles
+        if floor is not None:  # on a floor never through a wall, as a mission moves it (off the grid: eq. 16's rule)
+            logits = jnp.where(closed_faces(floor)[:, state.pos[0], state.pos[1]], -jnp.inf, logits)
         if deterministic:
             return jnp.argmax(logits).astype(jnp.int32)
         return jax.random.categorical(key, logits).astype(jnp.int32)
