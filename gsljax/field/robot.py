@@ -8,7 +8,9 @@ with the trees inflated by the robot's radius and a margin (SciPy's ``csgraph.di
 pure-pursuit follower drives it within the speed and turn-rate limits; on arrival the robot measures the gas
 (the truth in the cell it stands in, plus optional noise) and the mission updates its model. A waypoint the
 path search cannot reach (inside an inflated tree, cut off, or not reached in ``waypoint_timeout_s``) is marked
-unreachable and another is asked for.
+unreachable and another is asked for. ``--layout rooms`` makes the world a building (the gas in its walls, the
+robot through its doors, the mission told the walls unless ``--map-blind``); ``--wind learn`` / ``auto`` /
+``--wind-turn DEG`` give the mission a wind to learn (docs/field.md).
 
 Writes ``DIR/mission.json`` (``area``, ``trees`` ``[[x, y, r]]``, ``trajectory`` ``[[t, x, y]]`` at 2 Hz,
 ``waypoints``, per measurement ``time_s`` and ``emd`` (EMD of the source estimate to the truth, in cells, the
