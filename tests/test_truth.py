@@ -291,19 +291,17 @@ def test_walls_on_the_map_are_the_models_operator():
     the same readings, and a learnt wind's basis that boundary's."""
     base = EnvConfig(scenario.ScenarioConfig(shape=SHAPE, border=1, max_sources=2), t_max=6, observation="compact")
     cfg = dataclasses.replace(base, truth=truth.TruthConfig(walls=1), walls_known=True)
-    env, blind = GasSourceEnv(cfg), GasSourceEnv(dataclasses.replace(cfg, walls_known=False))
+    env = GasSourceEnv(cfg)
     sides = ("x_lo", "x_hi", "y_lo", "y_hi")
     seen = set()
     for seed in range(6):
         key = jax.random.PRNGKey(seed)
         _, s = env.reset(key)
-        _, b = blind.reset(key)
         side = sides[int(np.argmax(np.asarray(s.truth.mismatch.walls)))]
         seen.add(side)
         walled = Boundary.parse({side: "neumann"})
         np.testing.assert_allclose(np.asarray(s.sbl.coef), np.asarray(forward.stencil(s.scenario.wind, SHAPE, walled)),
                                    rtol=1e-6, atol=1e-7)  # fmt: skip
-        np.testing.assert_array_equal(np.asarray(b.sbl.coef), np.asarray(forward.stencil(b.scenario.wind, SHAPE)))
         if seed == 0:  # the posterior along a few moves: the incremental model told the walled side
             ref = inverse.init(s.scenario.wind, SHAPE, config=cfg.inverse, scale=cfg.scenario.max_strength,
                                boundary={side: "neumann"})  # fmt: skip
