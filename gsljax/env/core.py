@@ -36,7 +36,6 @@ from gsljax.env.observations import OBSERVATIONS, with_floor
 from gsljax.env.rewards import REWARDS, StepInfo
 from gsljax.grid import MOVES, cell_mask, check_positive, is_concrete
 from gsljax.inverse import sensor
-from gsljax.inverse.wind import basis_of
 from gsljax.physics import obstacles, scenario
 
 # Actions (the paper's four moves): 0 = +x, 1 = -x, 2 = +y, 3 = -y (gsljax.grid.MOVES).
@@ -334,17 +333,14 @@ class GasSourceEnv:
         # The model measures in units of the strongest possible source (docs/model.md §5f): the paper's
         # setting at the default strengths (max 1), and the same episodes, scaled, at any other. With a learnt
         # wind the told one is its prior (§5m).
-        scale = cfg.scenario.max_strength
+        scale, boundary = cfg.scenario.max_strength, cfg.scenario.boundary
         if cfg.walls_known and ts is not None:  # the truth's zero-flux sides on the robot's map: its operator's
 
             def operator(w):
-                return truth.stencil_with_walls(w, cfg.shape, cfg.scenario.boundary, ts.mismatch.walls)
+                return truth.stencil_with_walls(w, cfg.shape, boundary, ts.mismatch.walls)
 
-            coef = operator(scen.wind)
-            w_basis = basis_of(operator, coef.dtype) if cfg.inverse.learn_wind else None  # §5m in the walls
-            empty = inverse.empty_unchecked(coef, gamma, cfg.inverse, scale=scale, wind=scen.wind, wind_basis=w_basis)
+            empty = inverse.empty_of(operator, scen.wind, gamma, cfg.inverse, scale=scale)
         else:
-            boundary = cfg.scenario.boundary
             empty = inverse.empty_for(scen.wind, gamma, cfg.inverse, cfg.shape, boundary, floor, scale=scale)
         sbl = inverse.record_unchecked(empty, scen.start, value)
         return scen, value, sbl, ts

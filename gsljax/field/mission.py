@@ -196,8 +196,9 @@ class Mission:
             kind = "agent"
             # What the agent sees of the floor is what it was trained with: a floor's five channels (the mission's
             # walls, or none) for an agent trained in a building, none for one trained in the open area.
-            floor = self.obstacles if self.obstacles is not None else Obstacles.open(self.area.shape)
-            shown = floor if on_floor else None
+            shown = None
+            if on_floor:
+                shown = self.obstacles if self.obstacles is not None else Obstacles.open(self.area.shape)
             if auto:
                 env_cfg = dataclasses.replace(env_cfg, inverse=told_wind("auto", env_cfg.inverse)[1])
         else:

@@ -168,13 +168,12 @@ def world(seed: int, config: RobotConfig, start=None):
     return scen, np.array(trees, float).reshape(-1, 3), walls, start
 
 
-def told_wind(scen_wind, config: RobotConfig, area: Area):
-    """The wind the mission is told (m/s) for the scenario's model wind ``scen_wind`` (cells per unit time):
-    turned by ``wind_turn_deg``; ``"auto"`` for ``config.wind == "auto"``."""
+def mission_wind(true_wind, config: RobotConfig):
+    """The wind the mission is told (m/s): the true one ``true_wind`` (m/s) turned by ``wind_turn_deg``, or
+    ``"auto"`` for ``config.wind == "auto"``."""
     if config.wind == "auto":
         return "auto"
-    w = np.asarray(scen_wind, float) * config.diffusivity / area.cell_size
-    a = math.radians(config.wind_turn_deg)
+    w, a = np.asarray(true_wind, float), math.radians(config.wind_turn_deg)
     return np.array([w[0] * math.cos(a) - w[1] * math.sin(a), w[0] * math.sin(a) + w[1] * math.cos(a)])
 
 
@@ -206,7 +205,8 @@ def run_mission(seed: int, config: RobotConfig, policy: str, duration: float, st
         raise ValueError(f"start {tuple(start)} m lies within the robot's radius ({config.robot_radius_m:g} m) of a "
                          "wall")  # fmt: skip
     k = config.diffusivity
-    wind = told_wind(scen.wind, config, area)
+    true_wind = np.asarray(scen.wind, float) * k / area.cell_size  # the scenario's model wind, in m/s
+    wind = mission_wind(true_wind, config)
     search = config.path_search(trees, walls)
     xs, ys = area.centres()
     blocked = [(x, y) for x in xs for y in ys if not search.free((x, y))]
@@ -292,7 +292,7 @@ def run_mission(seed: int, config: RobotConfig, policy: str, duration: float, st
         "emd_final": emd[-1],
         "duration_s": duration,
         "max_speed_mps": config.max_speed_mps,
-        "wind_mps": (np.asarray(scen.wind) * k / area.cell_size).tolist(),
+        "wind_mps": true_wind.tolist(),
         "told_wind_mps": None if isinstance(wind, str) else np.asarray(wind).tolist(),
         "estimate_wind_mps": None if est.wind is None else list(est.wind),
         "sources": [

@@ -22,6 +22,7 @@ from gsljax.inverse.config import Posterior, SBLConfig
 from gsljax.inverse.evidence import log_evidence
 from gsljax.inverse.incremental import (
     empty_for,
+    empty_of,
     empty_unchecked,
     init,
     posterior,
@@ -44,6 +45,7 @@ __all__ = [
     "check_precision",
     "data_scale",
     "empty_for",
+    "empty_of",
     "empty_unchecked",
     "enable_float64_if_needed",
     "estimate",

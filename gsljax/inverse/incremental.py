@@ -34,7 +34,7 @@ from gsljax.inverse.sensor import (
     tempered,
 )
 from gsljax.inverse.state import SBLState, blank
-from gsljax.inverse.wind import basis as wind_basis
+from gsljax.inverse.wind import basis_of
 from gsljax.inverse.wind import step as wind_step
 from gsljax.physics.forward import apply_stencil, stencil
 from gsljax.physics.obstacles import Obstacles, check_obstacles
@@ -115,9 +115,17 @@ def empty_for(wind, gamma, config: SBLConfig, shape, boundary, obstacles=None, s
     """:func:`empty_unchecked` for the model's ``wind`` ``(..., 2)`` on grid ``shape`` with ``boundary`` and the
     ``obstacles`` (or ``None``): the stencil, the blocked cells and, with ``config.learn_wind``, the wind's basis
     (docs/model.md §5m). Traceable (the environment's reset, the mission's start)."""
-    coef = stencil(wind, shape, boundary, obstacles=obstacles)
     blocked = None if obstacles is None else obstacles.blocked
-    w_basis = wind_basis(shape, boundary, obstacles, coef.dtype) if config.learn_wind else None
+    operator = functools.partial(stencil, shape=shape, boundary=boundary, obstacles=obstacles)
+    return empty_of(operator, wind, gamma, config, scale=scale, blocked=blocked)
+
+
+def empty_of(operator, wind, gamma, config: SBLConfig, scale=None, blocked=None) -> SBLState:
+    """:func:`empty_unchecked` for the stencil ``operator(wind)`` of any operator affine in the wind (the
+    environment's with the truth's walls; :func:`empty_for`'s), with the wind's basis from it when
+    ``config.learn_wind`` (:func:`gsljax.inverse.wind.basis_of`). Traceable."""
+    coef = operator(wind)
+    w_basis = basis_of(operator, coef.dtype) if config.learn_wind else None
     return empty_unchecked(coef, gamma, config, scale=scale, blocked=blocked, wind=wind, wind_basis=w_basis)
 
 
