@@ -36,6 +36,7 @@ from gsljax.batching import where_apply
 from gsljax.config import convert_fields
 from gsljax.env import EnvConfig, GasSourceEnv
 from gsljax.rl import networks
+from gsljax.rl.moves import allowed_moves, mask_walls
 
 TRAIN_STREAM = 0x7A1  # fold_in tag of training randomness (evaluation uses gsljax.evaluation.rollout.EVAL_STREAM)
 
@@ -183,6 +184,7 @@ class Transition(NamedTuple):
     log_prob: jax.Array  # (T, N) float32, of the action under the rollout's policy
     ep_return: jax.Array  # (T, N) return of the episode that ended at this step (where done)
     ep_length: jax.Array  # (T, N) int32
+    allowed: jax.Array | None = None  # (T, N, 4) bool, the moves through no wall (on a floor; None in the open area)
 
 
 @flax.struct.dataclass
@@ -238,7 +240,7 @@ def actor_critic_loss(params, apply_fn, batch: Transition, adv, targets, config:
     devices' mean gradient is the gradient of the whole minibatch's loss.
     """
     logits, value = apply_fn(params, batch.obs)
-    logp_all, entropy = categorical(logits)
+    logp_all, entropy = categorical(mask_walls(logits, batch.allowed))
     logp = jnp.take_along_axis(logp_all, batch.action[..., None], -1)[..., 0]
     if config.normalize_advantages:
         if axis_name is None:
@@ -341,27 +343,21 @@ def make_update(config: TrainConfig):
         ts = TrainState.create(apply_fn=net.apply, params=params, tx=tx)
         return RunnerState(ts, env_state, obs, k_run, jnp.zeros((), jnp.int32))
 
-    def update(runner: RunnerState, _, total_updates=None):
-        """One update; ``total_updates`` (the run's length, may be traced) sets ``lr_anneal``'s schedule."""
-        if config.lr_anneal and total_updates is None:
-            raise ValueError("TrainConfig.lr_anneal: the update needs the run's total_updates")
-        ts = runner.train_state
-        if config.lr_anneal:
-            done = runner.update.astype(jnp.float32)
-            lr_scale = jnp.clip(1.0 - done / jnp.asarray(total_updates, jnp.float32), 0.0, 1.0)
-        else:
-            lr_scale = jnp.ones((), jnp.float32)
+    def collect(params, env_state, obs, key):
+        """``num_steps`` steps of every environment under the policy ``params``: ``(env_state, obs, key, traj)``
+        (``traj`` a :class:`Transition`); on a floor the policy samples among the moves through no wall."""
 
-        # COLLECT TRAJECTORIES
         def env_step(carry, _):
             env_state, obs, key = carry
             key, k_act, k_env = jax.random.split(key, 3)
-            logits, value = apply_fn(ts.params, obs)
+            logits, value = apply_fn(params, obs)
+            allowed = None if env_state.scenario.obstacles is None else jax.vmap(allowed_moves)(env_state)
+            logits = mask_walls(logits, allowed)
             action = jax.random.categorical(k_act, logits).astype(jnp.int32)
             logp = jnp.take_along_axis(jax.nn.log_softmax(logits), action[:, None], -1)[:, 0]
             obs2, env_state, reward, terminated, truncated, info, final_value = devices.vmap(
                 env_step_one, in_axes=(0, 0, 0, None, None)
-            )(jax.random.split(k_env, n_env), env_state, action, env_params, ts.params)
+            )(jax.random.split(k_env, n_env), env_state, action, env_params, params)
             # The learner is float32 also where the model runs in float64 (grids above 15 cells a side).
             f32 = functools.partial(jnp.asarray, dtype=jnp.float32)
             tr = Transition(
@@ -375,10 +371,26 @@ def make_update(config: TrainConfig):
                 logp,
                 f32(info["episode_return"]),
                 info["episode_length"],
+                allowed,
             )
             return (env_state, obs2, key), tr
 
-        (env_state, obs, key), traj = jax.lax.scan(env_step, (runner.env_state, runner.obs, runner.key), None, n_steps)
+        (env_state, obs, key), traj = jax.lax.scan(env_step, (env_state, obs, key), None, n_steps)
+        return env_state, obs, key, traj
+
+    def update(runner: RunnerState, _, total_updates=None):
+        """One update; ``total_updates`` (the run's length, may be traced) sets ``lr_anneal``'s schedule."""
+        if config.lr_anneal and total_updates is None:
+            raise ValueError("TrainConfig.lr_anneal: the update needs the run's total_updates")
+        ts = runner.train_state
+        if config.lr_anneal:
+            done = runner.update.astype(jnp.float32)
+            lr_scale = jnp.clip(1.0 - done / jnp.asarray(total_updates, jnp.float32), 0.0, 1.0)
+        else:
+            lr_scale = jnp.ones((), jnp.float32)
+
+        # COLLECT TRAJECTORIES
+        env_state, obs, key, traj = collect(ts.params, runner.env_state, runner.obs, runner.key)
 
         # ADVANTAGES
         _, last_value = apply_fn(ts.params, obs)
@@ -409,6 +421,7 @@ def make_update(config: TrainConfig):
         }
         return RunnerState(ts, env_state, obs, key, runner.update + 1), metrics
 
+    update.collect = collect  # for the tests: what one update collects
     return init, update
 
 

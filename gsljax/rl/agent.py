@@ -24,10 +24,10 @@ import jax.numpy as jnp
 from gsljax import config as config_lib
 from gsljax.env import GasSourceEnv
 from gsljax.inverse import SBLConfig
-from gsljax.physics.obstacles import closed_faces
 from gsljax.rl import networks
 from gsljax.rl.actor_critic import TrainConfig, network
 from gsljax.rl.checkpoints import Checkpoints
+from gsljax.rl.moves import allowed_moves, mask_walls
 
 
 def policy(config: TrainConfig, deterministic: bool = True):
@@ -56,9 +56,8 @@ def _policy(config: TrainConfig, deterministic: bool):
 
     def act(key, obs, state, params):
         logits = scores(key, obs, state, params)
-        floor = None if state is None else state.scenario.obstacles
-        if floor is not None:  # on a floor never through a wall, as a mission moves it (off the grid: eq. 16's rule)
-            logits = jnp.where(closed_faces(floor)[:, state.pos[0], state.pos[1]], -jnp.inf, logits)
+        # On a floor never through a wall, as it was trained and as a mission moves it (off the grid: eq. 16's rule).
+        logits = mask_walls(logits, None if state is None else allowed_moves(state))
         if deterministic:
             return jnp.argmax(logits).astype(jnp.int32)
         return jax.random.categorical(key, logits).astype(jnp.int32)
