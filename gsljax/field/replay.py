@@ -21,6 +21,13 @@ own unit, §5f) and writes
 
 A row outside the area, a malformed row or a non-finite number is refused with its line number; with
 ``--skip-bad`` it is skipped and counted instead.
+
+``LOG`` may be a recorded ROS 2 bag instead (a rosbag2 directory, sqlite3 or MCAP, or its ``.mcap`` / ``.db3``
+file; the ``[ros]`` extra): ``--gas-topic`` (``olfaction_msgs/msg/GasSensor`` or ``std_msgs/msg/Float64``) and
+``--pose-topic`` (AMCL's pose, odometry or a ``PoseStamped``) are read with :mod:`gsljax.field.bag`, each reading
+at the pose interpolated at its stamp, moved into the area by ``--origin`` (the area's lower-left corner in the
+pose frame); ``--to-csv FILE`` writes that log in this format. A reading with no pose around it, or outside the
+area, is refused naming its message number (``--skip-bad`` skips it).
 """
 
 from __future__ import annotations
@@ -36,6 +43,7 @@ from pathlib import Path
 import numpy as np
 
 from gsljax import figures
+from gsljax.field import bag
 from gsljax.physics.world import Area, Estimate
 
 COLUMNS = ("t", "x", "y", "value")
@@ -120,6 +128,40 @@ def read_log(path, area: Area, skip_bad: bool = False) -> Log:
     return Log(a[:, 0], a[:, 1], a[:, 2], a[:, 3], np.asarray(lines), tuple(skipped))
 
 
+def from_bag(readings: bag.Readings, area: Area, origin=(0.0, 0.0), skip_bad: bool = False, path="bag") -> Log:
+    """The :class:`Log` of a bag's readings (:func:`gsljax.field.bag.read`): each position less ``origin`` (the
+    area's lower-left corner in the pose frame, m); ``lines`` the readings' message numbers on the gas topic.
+
+    Raises:
+        ValueError: a reading outside the area, naming its message number and point (with ``skip_bad``
+            skipped and listed with the bag's own skipped readings instead), or none left.
+    """
+    x, y = readings.x - origin[0], readings.y - origin[1]
+    inside = (x >= 0) & (x <= area.width) & (y >= 0) & (y <= area.height)
+    skipped = list(readings.skipped)
+    for k in np.flatnonzero(~inside):
+        why = (
+            f"the reading at ({readings.x[k]:g}, {readings.y[k]:g}) m in the pose frame is ({x[k]:g}, {y[k]:g}) m "
+            f"from the origin ({origin[0]:g}, {origin[1]:g}), outside the {area.width:g} x {area.height:g} m area"
+        )
+        if not skip_bad:
+            raise ValueError(f"{path} message {readings.index[k]}: {why} (--origin places the area; --skip-bad)")
+        skipped.append((int(readings.index[k]), why))
+    if not inside.any():
+        raise ValueError(f"{path}: no reading inside the area ({len(skipped)} skipped)")
+    return Log(readings.t[inside], x[inside], y[inside], readings.value[inside], readings.index[inside],
+               tuple(sorted(skipped)))  # fmt: skip
+
+
+def write_log(log: Log, path) -> None:
+    """Writes ``log`` as a ``t,x,y,value`` CSV (:func:`read_log` reads it back; full float64 precision)."""
+    with open(path, "w", newline="", encoding="utf-8") as fh:
+        w = csv.writer(fh)
+        w.writerow(COLUMNS)
+        for row in zip(log.t, log.x, log.y, log.value, strict=True):
+            w.writerow([repr(float(v)) for v in row])
+
+
 def undo_lag(log: Log, sensor_lag: float, path="log") -> np.ndarray:
     """The concentrations behind ``log``'s readings for a sensor of known first-order time constant
     ``sensor_lag`` (s; docs/model.md §5i): the first reading is taken as settled, each later one's lag is undone
@@ -196,7 +238,7 @@ def _two_numbers(value, where: str):
 
 def main(argv=None):
     ap = argparse.ArgumentParser(prog="python -m gsljax.replay", description=__doc__.split("\n\n")[0])
-    ap.add_argument("log", help="CSV with the header t,x,y,value (s, m, m, sensor unit)")
+    ap.add_argument("log", help="CSV with the header t,x,y,value (s, m, m, sensor unit), or a ROS 2 bag")
     ap.add_argument("--area", nargs=2, type=float, required=True, metavar=("W", "H"), help="area in metres")
     ap.add_argument("--grid", nargs=2, type=int, required=True, metavar=("NX", "NY"), help="cells (square)")
     ap.add_argument(
@@ -227,6 +269,18 @@ def main(argv=None):
     ap.add_argument(
         "--map-offset", nargs=2, type=float, metavar=("X", "Y"), help="the area's lower-left corner in the map (m)"
     )
+    ap.add_argument("--gas-topic", default="/PID/Sensor_reading", help="a bag's gas readings (GasSensor or Float64)")
+    ap.add_argument(
+        "--pose-topic", default="/amcl_pose", help="a bag's poses (PoseWithCovarianceStamped, Odometry, PoseStamped)"
+    )
+    ap.add_argument(
+        "--origin", nargs=2, type=float, default=(0.0, 0.0), metavar=("X0", "Y0"),
+        help="a bag's area: its lower-left corner in the pose frame (m; default 0 0)",
+    )  # fmt: skip
+    ap.add_argument(
+        "--max-pose-gap", type=float, default=1.0, metavar="SECONDS", help="a bag's reading needs poses this close"
+    )
+    ap.add_argument("--to-csv", metavar="FILE", help="write a bag's paired readings as a t,x,y,value log")
     ap.add_argument("--config", help="YAML with an optional 'inverse:' section (configs/core.yaml)")
     ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="e.g. inverse.tau_s=100")
     ap.add_argument("--no-figure", action="store_true")
@@ -248,7 +302,15 @@ def main(argv=None):
         if not 0.0 <= args.min_relative <= 1.0:
             raise ValueError(f"--min-relative: must be in [0, 1], got {args.min_relative}")
         out = config_lib.check_output_dir(args.out, "--out")
-        log = read_log(args.log, area, skip_bad=args.skip_bad)
+        from_a_bag = bag.is_bag(args.log)
+        if from_a_bag:
+            readings = bag.read(args.log, args.pose_topic, args.gas_topic, max_pose_gap=args.max_pose_gap,
+                                skip_bad=args.skip_bad)  # fmt: skip
+            log = from_bag(readings, area, args.origin, args.skip_bad, args.log)
+        elif args.to_csv:
+            raise ValueError("--to-csv: writes a bag's readings; the log is a CSV already")
+        else:
+            log = read_log(args.log, area, skip_bad=args.skip_bad)
         undo_lag(log, args.sensor_lag, args.log)  # refuse a log out of time order before the model runs
         if args.map_offset and not args.map:
             raise ValueError("--map-offset: places a --map; give the map too")
@@ -260,6 +322,8 @@ def main(argv=None):
     except (ValueError, FileNotFoundError) as err:
         ap.error(str(err))
     out.mkdir(parents=True, exist_ok=True)
+    if args.to_csv:
+        write_log(log, args.to_csv)
     np.savez(
         out / "estimate.npz",
         f_mean=est.f_mean,
@@ -274,7 +338,19 @@ def main(argv=None):
         "log": str(args.log),
         "readings": int(log.value.size),
         "cells_visited": int(len({tuple(c) for c in area.cell_of(log.points).tolist()})),
-        "skipped": [{"line": line, "reason": why} for line, why in log.skipped],
+        "skipped": [{"message" if from_a_bag else "line": n, "reason": why} for n, why in log.skipped],
+        "bag": None
+        if not from_a_bag
+        else {
+            "gas_topic": args.gas_topic,
+            "gas_type": readings.gas_type,
+            "units": list(readings.units),
+            "pose_topic": args.pose_topic,
+            "pose_type": readings.pose_type,
+            "origin_m": list(args.origin),
+            "start_s": readings.start_s,
+            "max_pose_gap_s": args.max_pose_gap,
+        },
         "area_m": [area.width, area.height],
         "grid": list(area.shape),
         "cell_size_m": area.cell_size,
