@@ -5,6 +5,7 @@ gradient, and what the trainer collects on a floor never crosses a wall (read fr
 import jax
 import jax.numpy as jnp
 import numpy as np
+import pytest
 
 from gsljax.rl import actor_critic
 from gsljax.rl.moves import allowed_moves, mask_walls
@@ -34,6 +35,7 @@ def test_masked_policy_is_the_softmax_over_the_allowed_moves_and_masked_moves_ge
     assert mask_walls(logits, None) is logits
 
 
+@pytest.mark.slow  # compiles a trainer's collection on a floor of its own (~13 s): the slow tier
 def test_what_the_trainer_collects_on_a_floor_never_crosses_a_wall():
     """A tiny run's first collection in a building (5 x 5 rooms, 32 environments x 8 steps, the untrained
     policy near uniform): every move taken is open in the observation's floor channels at the robot's cell, the
