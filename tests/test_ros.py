@@ -1,0 +1,118 @@
+"""``python -m gsljax.ros`` against a fake rosbridge (tests/rosbridge_fake.py: a WebSocket server on 127.0.0.1 backed
+by a simulated robot), driven by the real ``roslibpy`` client in a subprocess: goals at cell centres in the map
+frame, an aborted and an unanswered goal never sent again, measurements that equal the truth where the robot
+stood (never one taken while driving), the estimate published for RViz, a dropped connection survived with no
+measurement lost, the source found; and the one-line errors (exit 2) of a missing topic, a wrong type, no robot."""
+
+import csv
+import json
+import socket
+import subprocess
+import sys
+
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from gsljax.physics import forward
+from tests.conftest import subprocess_env
+from tests.rosbridge_fake import DRIVING, FakeRosbridge
+
+SHAPE, ORIGIN, SOURCE, WIND = (8, 6), (-3.0, 2.0), (6, 3), (0.3, 0.1)  # 1 m cells; K = 1 m²/s
+
+
+def _field():
+    u = np.zeros(SHAPE)
+    u[SOURCE] = 1.0
+    return np.asarray(forward.solve(jnp.asarray(u), jnp.asarray(WIND)), np.float64)
+
+
+def _run(url, out, *extra, timeout=240):
+    cmd = [sys.executable, "-m", "gsljax.ros", "--rosbridge", url, "--policy", "greedy", "--area", "8", "6",
+           "--grid", "8", "6", "--wind", *map(str, WIND), "--diffusivity", "1", "--origin", *map(str, ORIGIN),
+           "--out", str(out), *extra]  # fmt: skip
+    return subprocess.run(cmd, capture_output=True, text=True, timeout=timeout, env=subprocess_env())
+
+
+@pytest.mark.slow  # a live mission end to end: the CLI's process compiles its mission (~20 s)
+def test_a_live_mission_through_rosbridge(tmp_path):
+    f = _field()
+    start = np.array(ORIGIN) + (1.5, 1.5)
+    srv = FakeRosbridge(f, 1.0, ORIGIN, start, abort={3}, silent={5}, drop_after_goal=7, drop_during_goal=10)
+    try:
+        r = _run(srv.url, tmp_path / "m", "--dwell", "0.15", "--waypoints", "24", "--goal-timeout", "1.0",
+                 "--learn-wind")  # fmt: skip
+    finally:
+        srv.close()
+    assert r.returncode == 0, r.stderr[-3000:]
+    record = json.loads((tmp_path / "m" / "mission.json").read_text())
+    goals = record["goals"]
+    assert len(goals) == 24 and len(srv.goals) == 24 + 1  # the goal the dropped connection caught, sent again
+    assert goals[9]["resent"] == 1 and goals[9]["status"] == "succeeded" and srv.goals[9] == srv.goals[10]
+    for g in goals:  # at the centre of a cell, in the map frame
+        centre = (np.array(g["goal_map_m"]) - ORIGIN) / 1.0 - 0.5
+        np.testing.assert_allclose(centre, np.round(centre), atol=1e-9)
+        np.testing.assert_allclose(g["goal_map_m"], np.array(g["waypoint_m"]) + ORIGIN, atol=1e-12)
+    assert goals[2]["status"] == "aborted" and goals[2]["error_code"] == 203 and goals[2]["error_msg"]
+    assert goals[4]["status"] == "timeout"
+    for k in (2, 4):  # unreachable: never asked for again
+        assert all(g["waypoint_m"] != goals[k]["waypoint_m"] for g in goals[k + 1 :])
+    # The connection dropped right after the 7th goal's result (the dwell done again) and while the 10th drove (sent
+    # again): reconnected both times, no measurement lost.
+    assert record["connection_losses"] == 2 and srv.connections == 3 and goals[6]["status"] == "succeeded"
+    reached = sum(g["status"] == "succeeded" for g in goals)
+    rows = list(csv.DictReader(open(tmp_path / "m" / "measurements.csv")))
+    assert len(rows) == len(record["measurements"]) == 1 + reached  # the start and every goal reached
+    for row in rows:  # the truth of the cell the robot stood in, never a reading taken while driving
+        x, y, v = float(row["x"]), float(row["y"]), float(row["value"])
+        assert v < DRIVING
+        assert v == pytest.approx(f[int(x), int(y)], rel=1e-6)
+    # The estimate for RViz: the source map as an OccupancyGrid on the area's cells, the sources as JSON.
+    grids = [m for t, m in srv.published if t == "/gsljax/source_map"]
+    assert len(grids) == len(rows) and srv.advertised["/gsljax/source_map"] == "nav_msgs/msg/OccupancyGrid"
+    info = grids[-1]["info"]
+    assert (info["width"], info["height"], info["resolution"]) == (8, 6, 1.0)
+    assert (info["origin"]["position"]["x"], info["origin"]["position"]["y"]) == ORIGIN
+    data = np.array(grids[-1]["data"]).reshape(6, 8).T  # row-major in y
+    summary = json.loads((tmp_path / "m" / "sources.json").read_text())
+    best = summary["sources"][0]
+    assert data.max() == 100 and tuple(np.unravel_index(np.argmax(data), SHAPE)) == tuple(best["cell"])
+    listed = json.loads([m for t, m in srv.published if t == "/gsljax/sources"][-1]["data"])
+    assert listed[0]["x_map"] == pytest.approx(best["x"] + ORIGIN[0]) and listed[0]["cell"] == best["cell"]
+    assert tuple(best["cell"]) == SOURCE and summary["gas_units"] == ["ppm"]  # the source found
+    np.testing.assert_allclose(summary["estimate_wind_mps"], WIND, atol=0.1)  # learnt from the true one told
+
+
+def test_a_missing_topic_is_one_line_and_exit_2(tmp_path):
+    srv = FakeRosbridge(_field(), 1.0, ORIGIN, np.array(ORIGIN) + 1.5, topics={"/amcl_pose": "geometry_msgs/msg/"
+                        "PoseWithCovarianceStamped", "/scan": "sensor_msgs/msg/LaserScan"})  # fmt: skip
+    try:
+        r = _run(srv.url, tmp_path / "m", "--pose-timeout", "5", timeout=120)
+    finally:
+        srv.close()
+    assert r.returncode == 2 and len(r.stderr.strip().splitlines()) == 1, r.stderr
+    assert "--gas-topic /PID/Sensor_reading: no such topic on the robot; its topics: /amcl_pose" in r.stderr
+    assert "/scan (sensor_msgs/msg/LaserScan)" in r.stderr and not list((tmp_path / "m").iterdir())
+
+
+@pytest.mark.slow  # three more CLI processes
+def test_a_wrong_type_no_rosbridge_and_no_pose_are_one_line_and_exit_2(tmp_path):
+    topics = {"/amcl_pose": "sensor_msgs/msg/Imu", "/PID/Sensor_reading": "std_msgs/msg/Float64"}
+    srv = FakeRosbridge(_field(), 1.0, ORIGIN, np.array(ORIGIN) + 1.5, topics=topics)
+    try:
+        r = _run(srv.url, tmp_path / "a", "--pose-timeout", "5", timeout=120)
+    finally:
+        srv.close()
+    assert r.returncode == 2 and "--pose-topic /amcl_pose is sensor_msgs/msg/Imu, expected one of" in r.stderr
+    with socket.socket() as s:  # a port nothing listens on
+        s.bind(("127.0.0.1", 0))
+        url = f"ws://127.0.0.1:{s.getsockname()[1]}"
+    r = _run(url, tmp_path / "b", "--pose-timeout", "1", timeout=120)
+    assert r.returncode == 2 and f"--rosbridge {url}: no connection within 1 s" in r.stderr, r.stderr
+    assert len(r.stderr.strip().splitlines()) == 1
+    quiet = FakeRosbridge(_field(), 1.0, ORIGIN, np.array(ORIGIN) + 1.5, quiet_pose=True)
+    try:
+        r = _run(quiet.url, tmp_path / "c", "--pose-timeout", "1", timeout=120)
+    finally:
+        quiet.close()
+    assert r.returncode == 2 and "no pose on /amcl_pose within 1 s" in r.stderr, r.stderr
