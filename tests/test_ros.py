@@ -81,6 +81,8 @@ def test_a_live_mission_through_rosbridge(tmp_path):
     assert listed[0]["x_map"] == pytest.approx(best["x"] + ORIGIN[0]) and listed[0]["cell"] == best["cell"]
     assert tuple(best["cell"]) == SOURCE and summary["gas_units"] == ["ppm"]  # the source found
     np.testing.assert_allclose(summary["estimate_wind_mps"], WIND, atol=0.1)  # learnt from the true one told
+    assert summary["wind_learnt"] and summary["readings"] == len(rows) and summary["inverse"]["learn_wind"]
+    assert summary["cells_visited"] == len({(int(float(r["x"])), int(float(r["y"]))) for r in rows})
 
 
 def test_a_missing_topic_is_one_line_and_exit_2(tmp_path):

@@ -32,7 +32,7 @@ import numpy as np
 from gsljax import config as config_lib
 from gsljax import inverse
 from gsljax.field.mission import Mission
-from gsljax.field.replay import Log, write_log
+from gsljax.field.replay import Log, report, write_log
 from gsljax.field.rosbridge import SUCCEEDED, Link, LinkError, occupancy_grid, sources_message
 from gsljax.physics.occupancy import obstacles_for
 from gsljax.physics.world import Area
@@ -162,19 +162,21 @@ def _write(out: Path, args, mission: Mission, rows, goals, link: Link, origin) -
     a = np.asarray(rows, float).reshape(-1, 5)
     write_log(Log(a[:, 0], a[:, 1], a[:, 2], a[:, 3], np.arange(1, len(a) + 1)), out / "measurements.csv")
     est = mission.estimate()
+    auto = args.wind == ["auto"]
     summary = {
-        "readings": len(rows),
-        "area_m": [mission.area.width, mission.area.height],
-        "grid": list(mission.area.shape),
+        "rosbridge": args.rosbridge,
+        **report(
+            est,
+            mission.area,
+            a[:, 1:3],
+            (0.0, 0.0) if auto else mission.wind,
+            args.diffusivity,
+            mission.config,
+            0.1,
+            auto,
+        ),  # fmt: skip
         "origin_m": list(origin),
-        "wind_mps": args.wind if args.wind == ["auto"] else [float(a) for a in args.wind],
-        "estimate_wind_mps": None if est.wind is None else list(est.wind),
-        "diffusivity_m2ps": args.diffusivity,
         "gas_units": sorted(link.units),
-        "noise_sd": est.noise_sd,
-        "relative_noise": est.relative_noise,
-        "shot_noise": est.shot_noise,
-        "sources": est.sources,
     }
     (out / "sources.json").write_text(json.dumps(summary, indent=1))
     record = {

@@ -372,6 +372,11 @@ class Mission:
         """The model's state as the environment holds it (the truth fields are zeros)."""
         return self._state
 
+    @property
+    def config(self) -> inverse.SBLConfig:
+        """The model's settings (the given ``config``, or the policy's own: the default, a trained run's)."""
+        return self._core.env_config.inverse
+
     def rates(self) -> np.ndarray:
         """``E[q]``, the latest emission-rate map (unit·m²/s) ``(NX, NY)``, without the rest of :meth:`estimate`."""
         return np.asarray(self._state.sbl.post.u_mean, np.float64) * self.diffusivity

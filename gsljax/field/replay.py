@@ -226,6 +226,34 @@ def estimate(
     return in_world(post, area, diffusivity, config.significance, min_relative)
 
 
+def report(est: Estimate, area: Area, points, wind, diffusivity: float, config, min_relative: float,
+           auto: bool = False) -> dict:  # fmt: skip
+    """What ``sources.json`` says of an estimate (the replay's, and the live mission's, :mod:`gsljax.field.live`):
+    the readings and cells, the area, the wind told (m/s; ``"auto"`` where none was) and used, the model's
+    settings, the sensor noise it took and the candidate sources, in world units."""
+    cells = area.cell_of(np.asarray(points, np.float64).reshape(-1, 2))
+    return {
+        "readings": int(len(cells)),
+        "cells_visited": int(len({tuple(c) for c in cells.tolist()})),
+        "area_m": [area.width, area.height],
+        "grid": list(area.shape),
+        "cell_size_m": area.cell_size,
+        "wind_mps": "auto" if auto else [float(w) for w in wind],
+        "diffusivity_m2ps": diffusivity,
+        "model_wind_cells": area.model_wind(wind, diffusivity).tolist(),
+        # The wind the estimate used: told, or learnt (the wind over the diffusivity, in m/s at the told one).
+        "estimate_wind_mps": None if est.wind is None else list(est.wind),
+        "wind_learnt": config.learn_wind,
+        "units": {"f": "sensor unit", "rate": "sensor unit * m^2/s (emission rate of a cell, u*K)", "x, y": "m"},
+        "inverse": dataclasses.asdict(config),
+        "min_relative": min_relative,
+        "noise_sd": est.noise_sd,
+        "relative_noise": est.relative_noise,
+        "shot_noise": est.shot_noise,
+        "sources": est.sources,
+    }
+
+
 def _two_numbers(value, where: str):
     try:
         out = tuple(float(a) for a in value)
@@ -298,7 +326,7 @@ def main(argv=None):
         wind, sbl_cfg = told_wind(args.wind[0] if len(args.wind) == 1 else args.wind, sbl_cfg, "--wind")
         wind = _two_numbers(wind, "--wind")
         area = Area(args.area[0], args.area[1], tuple(args.grid))
-        wind_cells = area.model_wind(wind, args.diffusivity)  # refuse a wind the grid cannot carry first
+        area.model_wind(wind, args.diffusivity)  # refuse a wind the grid cannot carry first
         if not 0.0 <= args.min_relative <= 1.0:
             raise ValueError(f"--min-relative: must be in [0, 1], got {args.min_relative}")
         out = config_lib.check_output_dir(args.out, "--out")
@@ -336,8 +364,7 @@ def main(argv=None):
     )
     summary = {
         "log": str(args.log),
-        "readings": int(log.value.size),
-        "cells_visited": int(len({tuple(c) for c in area.cell_of(log.points).tolist()})),
+        **report(est, area, log.points, wind, args.diffusivity, sbl_cfg, args.min_relative, args.wind == ["auto"]),
         "skipped": [{"message" if from_a_bag else "line": n, "reason": why} for n, why in log.skipped],
         "bag": None
         if not from_a_bag
@@ -351,17 +378,6 @@ def main(argv=None):
             "start_s": readings.start_s,
             "max_pose_gap_s": args.max_pose_gap,
         },
-        "area_m": [area.width, area.height],
-        "grid": list(area.shape),
-        "cell_size_m": area.cell_size,
-        "wind_mps": "auto" if args.wind == ["auto"] else list(wind),
-        "diffusivity_m2ps": args.diffusivity,
-        "model_wind_cells": wind_cells.tolist(),
-        # The wind the estimate used: told, or learnt (the wind over the diffusivity, in m/s at the told one).
-        "estimate_wind_mps": None if est.wind is None else list(est.wind),
-        "wind_learnt": sbl_cfg.learn_wind,
-        "units": {"f": "sensor unit", "rate": "sensor unit * m^2/s (emission rate of a cell, u*K)", "x, y": "m"},
-        "inverse": dataclasses.asdict(sbl_cfg),
         "sensor_lag_s": args.sensor_lag,
         "map": None
         if obstacles is None
@@ -371,11 +387,6 @@ def main(argv=None):
             "blocked_cells": int(np.asarray(obstacles.blocked).sum()),
             "walls": int(np.asarray(obstacles.wall_x).sum() + np.asarray(obstacles.wall_y).sum()),
         },
-        "min_relative": args.min_relative,
-        "noise_sd": est.noise_sd,
-        "relative_noise": est.relative_noise,
-        "shot_noise": est.shot_noise,
-        "sources": est.sources,
     }
     (out / "sources.json").write_text(json.dumps(summary, indent=1))
     learnt_sd = sbl_cfg.learn_tau_m or sbl_cfg.learn_additive_noise
