@@ -8,8 +8,9 @@ no measurement may hold); the goals numbered in ``abort`` (from 1) are aborted (
 those in ``silent`` never answered. The pose topic (AMCL's type) gives the robot's position (``quiet_pose``: none),
 the gas topic (``olfaction_msgs/GasSensor`` in ppm) the truth ``field`` of the cell it stands in.
 ``drop_after_goal`` closes the client's socket once, right after that goal's result (the robot standing there),
-``drop_during_goal`` once while that goal drives (it then never answers it). Everything published to the server is
-kept in :attr:`FakeRosbridge.published`.
+``drop_during_goal`` once while that goal drives (it then never answers it). With ``wind`` (m/s, ``map``) an
+anemometer (:data:`ANEMOMETER_TOPIC`) reads it in the robot's frame, the robot facing ``yaw`` (rad). Everything
+published to the server is kept in :attr:`FakeRosbridge.published`.
 """
 
 from __future__ import annotations
@@ -28,6 +29,7 @@ GUID = "258EAFA5-E914-47DA-95CA-C5AB0DC85B11"
 DRIVING = 1e6  # what the gas sensor reads while the robot drives
 POSE_TYPE = "geometry_msgs/msg/PoseWithCovarianceStamped"
 GAS_TYPE = "olfaction_msgs/msg/GasSensor"
+ANEMOMETER_TOPIC = "/Anemometer/WindSensor_reading"
 
 
 class _Client:
@@ -92,13 +94,17 @@ class FakeRosbridge:
     area's lower-left corner at ``origin`` in the map frame; the robot starts at ``start`` (map frame)."""
 
     def __init__(self, field, cell_m: float, origin, start, *, abort=(), silent=(), drive_s=0.05,
-                 drop_after_goal=None, drop_during_goal=None, quiet_pose=False, rate_hz=40.0, topics=None):  # fmt: skip
+                 drop_after_goal=None, drop_during_goal=None, quiet_pose=False, rate_hz=40.0, topics=None,
+                 wind=None, yaw=0.0):  # fmt: skip
         self.field, self.cell_m = np.asarray(field, float), float(cell_m)
         self.origin, self.pos = np.asarray(origin, float), np.asarray(start, float)
         self.abort, self.silent = set(abort), set(silent)
         self.drive_s, self.drop_after_goal, self.drop_during_goal = drive_s, drop_after_goal, drop_during_goal
         self.rate_hz, self.quiet_pose = rate_hz, quiet_pose
         self.topics = topics or {"/amcl_pose": POSE_TYPE, "/PID/Sensor_reading": GAS_TYPE}
+        self.wind, self.yaw = wind, float(yaw)
+        if wind is not None:
+            self.topics[ANEMOMETER_TOPIC] = "olfaction_msgs/msg/Anemometer"
         self.driving = False
         self.goals, self.published, self.advertised, self.connections = [], [], {}, 0
         self._subs, self._lock, self._stop = {}, threading.Lock(), threading.Event()
@@ -225,14 +231,21 @@ class FakeRosbridge:
             x, y = self.pos
             pose = {"header": {"stamp": stamp, "frame_id": "map"},
                     "pose": {"pose": {"position": {"x": x, "y": y, "z": 0.0},
-                                      "orientation": {"x": 0.0, "y": 0.0, "z": 0.0, "w": 1.0}},
+                                      "orientation": {"x": 0.0, "y": 0.0, "z": np.sin(self.yaw / 2),
+                                                      "w": np.cos(self.yaw / 2)}},
                              "covariance": [0.0] * 36}}  # fmt: skip
             raw = DRIVING if self.driving else self.truth_at(self.pos)
             gas = {"header": {"stamp": stamp, "frame_id": "pid"}, "technology": 51, "manufacturer": 0, "mpn": 0,
                    "raw": raw, "raw_units": 3, "raw_air": 0.0, "calib_a": 0.0, "calib_b": 0.0}  # fmt: skip
             with self._lock:
                 subs = {t: set(c) for t, c in self._subs.items()}
-            for topic, msg in (("/amcl_pose", pose), ("/PID/Sensor_reading", gas)):
+            out = [("/amcl_pose", pose), ("/PID/Sensor_reading", gas)]
+            if self.wind is not None:  # the wind's speed and the yaw it blows towards, in the robot's frame
+                towards = float(np.arctan2(self.wind[1], self.wind[0])) - self.yaw
+                out.append((ANEMOMETER_TOPIC, {"header": {"stamp": stamp, "frame_id": "anemometer"},
+                                               "sensor_label": "fake", "wind_speed": float(np.hypot(*self.wind)),
+                                               "wind_direction": towards}))  # fmt: skip
+            for topic, msg in out:
                 if topic == "/amcl_pose" and self.quiet_pose:
                     continue
                 for client in subs.get(topic, ()):

@@ -16,7 +16,7 @@ import pytest
 
 from gsljax.physics import forward
 from tests.conftest import subprocess_env
-from tests.rosbridge_fake import DRIVING, FakeRosbridge
+from tests.rosbridge_fake import ANEMOMETER_TOPIC, DRIVING, FakeRosbridge
 
 SHAPE, ORIGIN, SOURCE, WIND = (8, 6), (-3.0, 2.0), (6, 3), (0.3, 0.1)  # 1 m cells; K = 1 m²/s
 
@@ -118,3 +118,21 @@ def test_a_wrong_type_no_rosbridge_and_no_pose_are_one_line_and_exit_2(tmp_path)
     finally:
         quiet.close()
     assert r.returncode == 2 and "no pose on /amcl_pose within 1 s" in r.stderr, r.stderr
+
+
+@pytest.mark.slow  # a CLI process with its mission
+def test_the_wind_from_the_robots_anemometer(tmp_path):
+    """``--wind anemometer``: the mean of the anemometer's readings over the first dwell, turned from the robot's
+    frame (the robot facing 120°) into ``map``, is the wind the mission is told."""
+    wind = (0.25, -0.15)
+    srv = FakeRosbridge(_field(), 1.0, ORIGIN, np.array(ORIGIN) + 1.5, wind=wind, yaw=np.radians(120))
+    cmd = ["--wind", "anemometer", "--anemometer-topic", ANEMOMETER_TOPIC, "--dwell", "0.2", "--waypoints", "2"]
+    try:
+        r = _run(srv.url, tmp_path / "w", *cmd)
+    finally:
+        srv.close()
+    assert r.returncode == 0, r.stderr[-2000:]
+    summary = json.loads((tmp_path / "w" / "sources.json").read_text())
+    np.testing.assert_allclose(summary["anemometer_wind_mps"], wind, atol=1e-6)
+    np.testing.assert_allclose(summary["wind_mps"], wind, atol=1e-6)
+    np.testing.assert_allclose(summary["model_wind_cells"], np.array(wind) * 1.0 / 1.0, atol=1e-6)  # w h / K

@@ -47,7 +47,15 @@ def parser() -> argparse.ArgumentParser:
     who.add_argument("--checkpoint", metavar="RUN", help="a trained run's directory")
     ap.add_argument("--area", nargs=2, type=float, required=True, metavar=("W", "H"), help="metres")
     ap.add_argument("--grid", nargs=2, type=int, required=True, metavar=("NX", "NY"))
-    ap.add_argument("--wind", nargs="+", required=True, metavar="WX WY | auto", help="m/s, or auto: learnt")
+    ap.add_argument(
+        "--wind",
+        nargs="+",
+        required=True,
+        metavar="WX WY | auto | anemometer",
+        help="m/s; auto: learnt; anemometer: the mean of --anemometer-topic over the first dwell",
+    )
+    ap.add_argument("--anemometer-topic", help="olfaction_msgs/msg/Anemometer readings (the robot's frame)")
+    ap.add_argument("--anemometer-in-map", action="store_true", help="its wind_direction is in map, not the robot's")
     ap.add_argument("--learn-wind", action="store_true", help="the told wind a prior, learnt (docs/model.md §5m)")
     ap.add_argument("--diffusivity", type=float, required=True, metavar="K", help="m^2/s")
     ap.add_argument("--origin", nargs=2, type=float, default=(0.0, 0.0), metavar=("X0", "Y0"),
@@ -82,9 +90,12 @@ def main(argv=None):
         if args.waypoints < 0:
             raise ValueError(f"--waypoints: must be >= 0, got {args.waypoints}")
         out = config_lib.check_output_dir(args.out, "--out")
-        wind = args.wind[0] if args.wind == ["auto"] else tuple(float(a) for a in args.wind)
+        if args.wind == ["anemometer"] and not args.anemometer_topic:
+            raise ValueError("--wind anemometer: give the --anemometer-topic")
+        wind = args.wind[0] if args.wind in (["auto"], ["anemometer"]) else tuple(float(a) for a in args.wind)
         origin = np.asarray(args.origin, float)
-        link = Link(args.rosbridge, args.pose_topic, args.gas_topic, timeout=args.pose_timeout)
+        link = Link(args.rosbridge, args.pose_topic, args.gas_topic, timeout=args.pose_timeout,
+                    anemometer_topic=args.anemometer_topic, anemometer_in_map=args.anemometer_in_map)  # fmt: skip
     except (ValueError, LinkError, ImportError) as err:
         print(f"python -m gsljax.ros: error: {err}", file=sys.stderr)
         return 2
@@ -106,6 +117,15 @@ def _run(args, link: Link, out: Path, wind, origin) -> int:
         base = inverse.SBLConfig() if args.policy else agent.load_config(Path(args.checkpoint)).env.inverse
         config = dataclasses.replace(base, learn_wind=True)
     start = np.asarray(link.wait_pose(args.pose_timeout)) - origin
+    measured_wind = None
+    if wind == "anemometer":  # the robot stands one dwell at its start: the mean wind then is the one told
+        begin = time.monotonic()
+        time.sleep(args.dwell)
+        measured_wind = link.wind_between(begin, time.monotonic())
+        if measured_wind is None:
+            raise LinkError(f"no reading on --anemometer-topic {args.anemometer_topic} within {args.dwell:g} s")
+        wind = measured_wind
+    args.measured_wind = measured_wind
     mission = Mission(area=tuple(args.area), grid=tuple(args.grid), wind=wind, diffusivity=args.diffusivity,
                       policy=args.checkpoint or args.policy, start=start, max_rate=args.max_rate,
                       obstacles=floor, config=config)  # fmt: skip
@@ -176,6 +196,7 @@ def _write(out: Path, args, mission: Mission, rows, goals, link: Link, origin) -
             auto,
         ),  # fmt: skip
         "origin_m": list(origin),
+        "anemometer_wind_mps": args.measured_wind,
         "gas_units": sorted(link.units),
     }
     (out / "sources.json").write_text(json.dumps(summary, indent=1))

@@ -11,6 +11,7 @@ when present (Humble's result is empty).
 from __future__ import annotations
 
 import json
+import math
 import threading
 import time
 from types import SimpleNamespace
@@ -22,6 +23,7 @@ from gsljax.field import bag
 
 POSE_TYPES = bag.POSE_TYPES[:2]  # AMCL's PoseWithCovarianceStamped, nav_msgs/Odometry
 GAS_TYPES = bag.GAS_TYPES[:2]  # olfaction_msgs/GasSensor, std_msgs/Float64
+ANEMOMETER = "olfaction_msgs/msg/Anemometer"
 NAVIGATE = "nav2_msgs/action/NavigateToPose"
 SUCCEEDED, CANCELED, ABORTED = 4, 5, 6
 STATUS = {0: "unknown", 1: "accepted", 2: "executing", 3: "canceling", 4: "succeeded", 5: "canceled", 6: "aborted"}
@@ -39,7 +41,10 @@ def _address(url: str) -> tuple[str, int]:
 
 
 class Link:
-    """A connection to rosbridge at ``url`` listening to ``pose_topic`` and ``gas_topic``.
+    """A connection to rosbridge at ``url`` listening to ``pose_topic`` and ``gas_topic`` (and ``anemometer_topic``:
+    ``olfaction_msgs/msg/Anemometer``, each reading's ``wind_direction`` the yaw the wind blows towards, as MAPIRlab's
+    GSL server reads it, in the robot's frame — turned into ``map`` by the robot's yaw — or, with
+    ``anemometer_in_map``, in ``map`` already).
 
     Raises:
         LinkError: no connection within ``timeout`` s, either topic unknown to the robot (its topics listed) or of
@@ -47,7 +52,8 @@ class Link:
         ImportError: ``roslibpy`` is not installed (``pip install 'gsljax[ros]'``).
     """
 
-    def __init__(self, url: str, pose_topic: str, gas_topic: str, *, timeout: float = 10.0):
+    def __init__(self, url: str, pose_topic: str, gas_topic: str, *, timeout: float = 10.0, anemometer_topic=None,
+                 anemometer_in_map: bool = False):  # fmt: skip
         try:
             import roslibpy
         except ImportError:
@@ -55,7 +61,8 @@ class Link:
         self._roslibpy = roslibpy
         host, port = _address(url)
         self.url, self.drops, self._lock = url, 0, threading.Lock()
-        self.pose, self.readings, self.units = None, [], set()
+        self.pose, self.readings, self.units, self.winds, self.yaw = None, [], set(), [], 0.0
+        self._in_map = anemometer_in_map
         self.ros = roslibpy.Ros(host=host, port=port)
         try:
             self.ros.run(timeout=timeout)
@@ -74,6 +81,10 @@ class Link:
         self._pose_sub.subscribe(self._on_pose)
         self._gas_sub = roslibpy.Topic(self.ros, gas_topic, self.gas_type)
         self._gas_sub.subscribe(self._on_gas)
+        if anemometer_topic is not None:
+            self._check(types, anemometer_topic, (ANEMOMETER,), "--anemometer-topic")
+            self._wind_sub = roslibpy.Topic(self.ros, anemometer_topic, ANEMOMETER)
+            self._wind_sub.subscribe(self._on_wind)
         self._action = None
         self._publishers = {}
 
@@ -91,9 +102,25 @@ class Link:
             self.drops += 1
 
     def _on_pose(self, msg):
-        p = msg["pose"]["pose"]["position"]
+        p, q = msg["pose"]["pose"]["position"], msg["pose"]["pose"]["orientation"]
+        yaw = math.atan2(2 * (q["w"] * q["z"] + q["x"] * q["y"]), 1 - 2 * (q["y"] ** 2 + q["z"] ** 2))
         with self._lock:
-            self.pose = (time.monotonic(), float(p["x"]), float(p["y"]))
+            self.pose, self.yaw = (time.monotonic(), float(p["x"]), float(p["y"])), yaw
+
+    def _on_wind(self, msg):
+        speed, towards = float(msg["wind_speed"]), float(msg["wind_direction"])
+        if not (math.isfinite(speed) and math.isfinite(towards)):
+            return
+        with self._lock:
+            a = towards + (0.0 if self._in_map else self.yaw)
+            self.winds.append((time.monotonic(), speed * math.cos(a), speed * math.sin(a)))
+
+    def wind_between(self, t0: float, t1: float):
+        """The mean wind vector ``(wx, wy)`` (m/s, ``map``) of the anemometer's readings that arrived between
+        ``t0`` and ``t1``, or ``None``."""
+        with self._lock:
+            w = [(x, y) for t, x, y in self.winds if t0 <= t <= t1]
+        return tuple(np.mean(w, axis=0).tolist()) if w else None
 
     def _on_gas(self, msg):
         received = time.monotonic()
