@@ -197,6 +197,13 @@ def _write(out: Path, args, mission: Mission, rows, goals, link: Link, origin) -
         ),  # fmt: skip
         "origin_m": list(origin),
         "anemometer_wind_mps": args.measured_wind,
+        "map": None
+        if mission.obstacles is None
+        else {
+            "path": str(args.map),
+            "blocked_cells": np.argwhere(np.asarray(mission.obstacles.blocked)).tolist(),
+            "walls": int(np.asarray(mission.obstacles.wall_x).sum() + np.asarray(mission.obstacles.wall_y).sum()),
+        },
         "gas_units": sorted(link.units),
     }
     (out / "sources.json").write_text(json.dumps(summary, indent=1))
