@@ -234,6 +234,10 @@ class FakeRosbridge:
                                       "orientation": {"x": 0.0, "y": 0.0, "z": np.sin(self.yaw / 2),
                                                       "w": np.cos(self.yaw / 2)}},
                              "covariance": [0.0] * 36}}  # fmt: skip
+            if self.topics.get("/amcl_pose") == "nav_msgs/msg/Odometry":  # the same pose, as odometry
+                zero = {"x": 0.0, "y": 0.0, "z": 0.0}
+                pose.update(child_frame_id="base_link", twist={"twist": {"linear": zero, "angular": zero},
+                                                               "covariance": [0.0] * 36})  # fmt: skip
             raw = DRIVING if self.driving else self.truth_at(self.pos)
             gas = {"header": {"stamp": stamp, "frame_id": "pid"}, "technology": 51, "manufacturer": 0, "mpn": 0,
                    "raw": raw, "raw_units": 3, "raw_air": 0.0, "calib_a": 0.0, "calib_b": 0.0}  # fmt: skip

@@ -122,16 +122,18 @@ def test_a_wrong_type_no_rosbridge_and_no_pose_are_one_line_and_exit_2(tmp_path)
 
 @pytest.mark.slow  # a CLI process with its mission
 def test_the_wind_from_the_robots_anemometer_and_its_map(tmp_path):
-    """``--wind anemometer``: the mean of the anemometer's readings over the first dwell, turned from the robot's
-    frame (the robot facing 120°) into ``map``, is the wind the mission is told; ``--map``: the robot's map in
-    ``map`` (its origin (-4, 1) m, 0.25 m pixels) placed by ``--origin``: its one obstacle is area cell (2, 2)."""
+    """The pose as odometry. ``--wind anemometer``: the mean of the anemometer's readings over the first dwell,
+    turned from the robot's frame (the robot facing 120°) into ``map``, is the wind the mission is told; ``--map``:
+    the robot's map in ``map`` (its origin (-4, 1) m, 0.25 m pixels) placed by ``--origin``: its one obstacle is
+    area cell (2, 2)."""
     img = np.full((32, 40), 254, np.uint8)  # 10 x 8 m; rows from the top
     img[32 - 16 : 32 - 12, 12:16] = 0  # map x -1..0 m, y 4..5 m = area x 2..3 m, y 2..3 m: cell (2, 2)
     (tmp_path / "map.pgm").write_bytes(b"P5\n40 32\n255\n" + img.tobytes())
     (tmp_path / "map.yaml").write_text("image: map.pgm\nresolution: 0.25\norigin: [-4.0, 1.0, 0.0]\nnegate: 0\n"
                                        "occupied_thresh: 0.65\nfree_thresh: 0.196\n")  # fmt: skip
     wind = (0.25, -0.15)
-    srv = FakeRosbridge(_field(), 1.0, ORIGIN, np.array(ORIGIN) + 1.5, wind=wind, yaw=np.radians(120))
+    topics = {"/amcl_pose": "nav_msgs/msg/Odometry", "/PID/Sensor_reading": "olfaction_msgs/msg/GasSensor"}
+    srv = FakeRosbridge(_field(), 1.0, ORIGIN, np.array(ORIGIN) + 1.5, wind=wind, yaw=np.radians(120), topics=topics)
     cmd = ["--wind", "anemometer", "--anemometer-topic", ANEMOMETER_TOPIC, "--dwell", "0.2", "--waypoints", "2",
            "--map", str(tmp_path / "map.yaml")]  # fmt: skip
     try:
@@ -143,4 +145,8 @@ def test_the_wind_from_the_robots_anemometer_and_its_map(tmp_path):
     np.testing.assert_allclose(summary["anemometer_wind_mps"], wind, atol=1e-6)
     np.testing.assert_allclose(summary["wind_mps"], wind, atol=1e-6)
     np.testing.assert_allclose(summary["model_wind_cells"], np.array(wind) * 1.0 / 1.0, atol=1e-6)  # w h / K
+    assert json.loads((tmp_path / "w" / "mission.json").read_text())["pose_topic"] == [
+        "/amcl_pose",
+        "nav_msgs/msg/Odometry",
+    ]
     assert summary["map"]["blocked_cells"] == [[2, 2]]  # placed by --origin (the map's own origin: (3, 3))
