@@ -278,7 +278,7 @@ def test_in_a_building_the_mission_is_the_environment(tmp_path):
     out = tmp_path / "rooms"
     train.run(tcfg, out, progress=False)
     params = agent.load_params(out, tcfg)
-    # The evaluator's agent moves as the mission does: its best move through no wall and on the grid.
+    # The evaluator's agent moves as the mission does: its best move through no wall (off the grid allowed).
     from gsljax.physics.obstacles import closed_faces
 
     env5 = GasSourceEnv(tcfg.env)
@@ -289,7 +289,6 @@ def test_in_a_building_the_mission_is_the_environment(tmp_path):
     raw = np.asarray(jax.vmap(logits, in_axes=(0, 0, 0, None))(keys, obs5, st5, params))
     pos = np.asarray(st5.pos)
     closed = np.asarray(jax.vmap(closed_faces)(st5.scenario.obstacles))[np.arange(32), :, pos[:, 0], pos[:, 1]]
-    closed |= np.stack([pos[:, 0] >= 4, pos[:, 0] <= 0, pos[:, 1] >= 4, pos[:, 1] <= 0], -1)  # the grid's sides
     np.testing.assert_array_equal(got, np.argmax(np.where(closed, -np.inf, raw), -1))
     assert closed.any() and not closed[np.arange(32), got].any()
     _, s5 = GasSourceEnv(tcfg.env).reset(jax.random.PRNGKey(1))

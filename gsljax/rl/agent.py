@@ -35,8 +35,7 @@ def policy(config: TrainConfig, deterministic: bool = True):
 
     ``deterministic`` (default, as A3C's usual test loop) takes the most probable action; ``False`` samples.
     On a building's floor (the state's ``scenario.obstacles``) only among the moves that cross no wall, as
-    :class:`gsljax.field.mission.Mission` moves it and as it is trained, and never off the grid (in the open area a
-    move off the grid stays the paper's, eq. 16).
+    :class:`gsljax.field.mission.Mission` moves it (a move off the grid stays the paper's, eq. 16).
     Measured on a PPO agent (1000 episodes): argmax 38.1 ± 0.6 ``E_source`` and 7 % of episodes leaving the
     grid, sampling 40.4 ± 0.8 and 25 %. One function object per ``(config, deterministic)``, so a jitted
     rollout of it compiles once; the parameters are its traced argument.
@@ -57,7 +56,7 @@ def _policy(config: TrainConfig, deterministic: bool):
 
     def act(key, obs, state, params):
         logits = scores(key, obs, state, params)
-        # On a floor never through a wall nor off the grid, as it was trained and as a mission moves it.
+        # On a floor never through a wall, as it was trained and as a mission moves it (off the grid: eq. 16's rule).
         logits = mask_walls(logits, None if state is None else allowed_moves(state))
         if deterministic:
             return jnp.argmax(logits).astype(jnp.int32)

@@ -1,10 +1,10 @@
-"""The agent's moves on a building's floor: those through no wall and on the grid, and its policy kept to them.
+"""The agent's moves on a building's floor: those through no wall, and its policy kept to them.
 
 On a floor (``EnvConfig.scenario.layout``) a move through a wall ends the episode as leaving the grid does. The
 agent is trained (:mod:`gsljax.rl.actor_critic`: collection and loss) and deployed (:func:`gsljax.rl.agent.policy`,
-:class:`gsljax.field.mission.Mission`) among the moves through no wall that stay on the grid (a building's outer
-walls are the area's sides): invalid-action masking (Huang and Ontañón, 2022, "A closer look at invalid action
-masking in policy gradient algorithms"), the masked moves' probability exactly 0 and their gradient none.
+:class:`gsljax.field.mission.Mission`) among the moves through no wall: invalid-action masking (Huang and
+Ontañón, 2022, "A closer look at invalid action masking in policy gradient algorithms"), the masked moves'
+probability exactly 0 and their gradient none.
 """
 
 from __future__ import annotations
@@ -20,16 +20,12 @@ WALL_LOGIT = -1e9
 
 def allowed_moves(state):
     """``(4,)`` bool, the moves (in the order of ``grid.MOVES``) from the state's cell that cross no wall of its
-    floor (``state.scenario.obstacles``; a batch of states under ``vmap``) and stay on the grid: a building's outer
-    walls are the area's sides. ``None`` in the open area, where a move off the grid stays the agent's to learn (the
-    paper's eq. 16 ends the episode there)."""
+    floor (``state.scenario.obstacles``; a batch of states under ``vmap``); ``None`` in the open area. A move off
+    the grid stays allowed: the paper's eq. 16 ends the episode there, and the agent learns not to."""
     floor = state.scenario.obstacles
     if floor is None:
         return None
-    nx, ny = floor.blocked.shape[-2:]
-    x, y = state.pos[0], state.pos[1]
-    off = jnp.stack([x >= nx - 1, x <= 0, y >= ny - 1, y <= 0])
-    return ~(closed_faces(floor)[:, x, y] | off)
+    return ~closed_faces(floor)[:, state.pos[0], state.pos[1]]
 
 
 def mask_walls(logits, allowed):
