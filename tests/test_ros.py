@@ -149,4 +149,5 @@ def test_the_wind_from_the_robots_anemometer_and_its_map(tmp_path):
         "/amcl_pose",
         "nav_msgs/msg/Odometry",
     ]
-    assert summary["map"]["blocked_cells"] == [[2, 2]]  # placed by --origin (the map's own origin: (3, 3))
+    # Placed by --origin (the map's own origin would put its obstacle in (3, 3)).
+    assert summary["map"]["blocked"] == [[2, 2]] and summary["map"]["blocked_cells"] == 1

@@ -32,8 +32,9 @@ import numpy as np
 from gsljax import config as config_lib
 from gsljax import inverse
 from gsljax.field.mission import Mission
-from gsljax.field.replay import Log, report, write_log
+from gsljax.field.replay import Log, map_report, report, write_log
 from gsljax.field.rosbridge import SUCCEEDED, Link, LinkError, occupancy_grid, sources_message
+from gsljax.grid import check_positive
 from gsljax.physics.occupancy import obstacles_for
 from gsljax.physics.world import Area
 from gsljax.rl import agent
@@ -76,17 +77,12 @@ def parser() -> argparse.ArgumentParser:
     return ap
 
 
-def _finite_positive(name, v):
-    if not (np.isfinite(v) and v > 0):
-        raise ValueError(f"{name}: must be a finite number > 0, got {v}")
-
-
 def main(argv=None):
     ap = parser()
     args = ap.parse_args(argv)
     try:
         for name in ("dwell", "goal_timeout", "pose_timeout", "reconnect_timeout"):
-            _finite_positive("--" + name.replace("_", "-"), getattr(args, name))
+            check_positive("--" + name.replace("_", "-"), getattr(args, name))
         if args.waypoints < 0:
             raise ValueError(f"--waypoints: must be >= 0, got {args.waypoints}")
         out = config_lib.check_output_dir(args.out, "--out")
@@ -125,13 +121,15 @@ def _run(args, link: Link, out: Path, wind, origin) -> int:
         if measured_wind is None:
             raise LinkError(f"no reading on --anemometer-topic {args.anemometer_topic} within {args.dwell:g} s")
         wind = measured_wind
-    args.measured_wind = measured_wind
     mission = Mission(area=tuple(args.area), grid=tuple(args.grid), wind=wind, diffusivity=args.diffusivity,
                       policy=args.checkpoint or args.policy, start=start, max_rate=args.max_rate,
                       obstacles=floor, config=config)  # fmt: skip
     out.mkdir(parents=True, exist_ok=True)
     t0 = time.monotonic()
     rows, goals = [], []
+
+    def write(est):
+        _write(out, args, mission, est, rows, goals, link, origin, measured_wind)
 
     def measure():
         """Dwell, then observe the mean of the readings that arrived meanwhile, at the pose stood at."""
@@ -153,7 +151,7 @@ def _run(args, link: Link, out: Path, wind, origin) -> int:
         link.publish(args.map_topic, "nav_msgs/msg/OccupancyGrid",
                      occupancy_grid(est.source_map, mission.area.cell_size, origin))  # fmt: skip
         link.publish(args.sources_topic, "std_msgs/msg/String", sources_message(est.sources, origin))
-        _write(out, args, mission, rows, goals, link, origin)
+        write(est)
 
     measure()
     for _ in range(args.waypoints):
@@ -172,16 +170,16 @@ def _run(args, link: Link, out: Path, wind, origin) -> int:
             measure()
         else:
             mission.mark_unreachable(wx, wy)
-            _write(out, args, mission, rows, goals, link, origin)
+            write(mission.estimate())
     print(f"{len(rows)} measurements, {sum(g['code'] == SUCCEEDED for g in goals)} of {len(goals)} goals reached"
           f" ({link.drops} connection losses); wrote {out}/measurements.csv, sources.json, mission.json")  # fmt: skip
     return 0
 
 
-def _write(out: Path, args, mission: Mission, rows, goals, link: Link, origin) -> None:
+def _write(out: Path, args, mission: Mission, est, rows, goals, link: Link, origin, measured_wind) -> None:
+    """Rewrites the three files: the measurements, the estimate ``est`` (``sources.json``), the goals."""
     a = np.asarray(rows, float).reshape(-1, 5)
     write_log(Log(a[:, 0], a[:, 1], a[:, 2], a[:, 3], np.arange(1, len(a) + 1)), out / "measurements.csv")
-    est = mission.estimate()
     auto = args.wind == ["auto"]
     summary = {
         "rosbridge": args.rosbridge,
@@ -196,14 +194,8 @@ def _write(out: Path, args, mission: Mission, rows, goals, link: Link, origin) -
             auto,
         ),  # fmt: skip
         "origin_m": list(origin),
-        "anemometer_wind_mps": args.measured_wind,
-        "map": None
-        if mission.obstacles is None
-        else {
-            "path": str(args.map),
-            "blocked_cells": np.argwhere(np.asarray(mission.obstacles.blocked)).tolist(),
-            "walls": int(np.asarray(mission.obstacles.wall_x).sum() + np.asarray(mission.obstacles.wall_y).sum()),
-        },
+        "anemometer_wind_mps": measured_wind,
+        "map": map_report(mission.obstacles, args.map, args.origin),
         "gas_units": sorted(link.units),
     }
     (out / "sources.json").write_text(json.dumps(summary, indent=1))

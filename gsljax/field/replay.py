@@ -254,6 +254,22 @@ def report(est: Estimate, area: Area, points, wind, diffusivity: float, config, 
     }
 
 
+def map_report(obstacles, path, offset=None) -> dict | None:
+    """What ``sources.json`` says of the map the model was told (``None`` without one): its ``path``, the
+    area's corner in it (``offset_m``), the number of blocked cells and of closed faces (``walls``), and the
+    blocked cells themselves (``blocked``, ``[i, j]`` each)."""
+    if obstacles is None:
+        return None
+    blocked = np.asarray(obstacles.blocked)
+    return {
+        "path": str(path),
+        "offset_m": None if offset is None else [float(v) for v in offset],
+        "blocked_cells": int(blocked.sum()),
+        "walls": int(np.asarray(obstacles.wall_x).sum() + np.asarray(obstacles.wall_y).sum()),
+        "blocked": np.argwhere(blocked).tolist(),
+    }
+
+
 def _two_numbers(value, where: str):
     try:
         out = tuple(float(a) for a in value)
@@ -379,14 +395,7 @@ def main(argv=None):
             "max_pose_gap_s": args.max_pose_gap,
         },
         "sensor_lag_s": args.sensor_lag,
-        "map": None
-        if obstacles is None
-        else {
-            "path": str(args.map),
-            "offset_m": list(args.map_offset) if args.map_offset else None,
-            "blocked_cells": int(np.asarray(obstacles.blocked).sum()),
-            "walls": int(np.asarray(obstacles.wall_x).sum() + np.asarray(obstacles.wall_y).sum()),
-        },
+        "map": map_report(obstacles, args.map, args.map_offset),
     }
     (out / "sources.json").write_text(json.dumps(summary, indent=1))
     learnt_sd = sbl_cfg.learn_tau_m or sbl_cfg.learn_additive_noise
