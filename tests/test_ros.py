@@ -151,3 +151,23 @@ def test_the_wind_from_the_robots_anemometer_and_its_map(tmp_path):
     ]
     # Placed by --origin (the map's own origin would put its obstacle in (3, 3)).
     assert summary["map"]["blocked"] == [[2, 2]] and summary["map"]["blocked_cells"] == 1
+
+
+@pytest.mark.parametrize(
+    "extra, match",
+    [
+        (["--dwell", "0"], "--dwell: must be a finite number > 0, got 0.0"),
+        (["--goal-timeout", "nan"], "--goal-timeout: must be a finite number > 0"),
+        (["--waypoints", "-1"], "--waypoints: must be >= 0, got -1"),
+        (["--wind", "anemometer"], "--wind anemometer: give the --anemometer-topic"),
+        (["--rosbridge", "http://robot:9090"], "--rosbridge: expected ws://HOST:PORT, got 'http://robot:9090'"),
+    ],
+)
+def test_bad_options_are_one_line_and_exit_2_before_connecting(tmp_path, capsys, extra, match):
+    from gsljax.field import live
+
+    base = ["--rosbridge", "ws://127.0.0.1:9", "--policy", "greedy", "--area", "8", "6", "--grid", "8", "6",
+            "--wind", "0.3", "0.1", "--diffusivity", "1", "--out", str(tmp_path / "m")]  # fmt: skip
+    assert live.main(base + extra) == 2
+    err = capsys.readouterr().err
+    assert match in err and len(err.strip().splitlines()) == 1, err
