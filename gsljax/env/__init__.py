@@ -3,6 +3,7 @@
 from gsljax.env.core import NUM_ACTIONS, EnvConfig, EnvParams, EnvState, GasSourceEnv
 from gsljax.env.observations import OBSERVATIONS
 from gsljax.env.rewards import REWARDS, Reward, StepInfo
+from gsljax.env.team import TeamEnv, make
 from gsljax.grid import MOVES
 
 __all__ = [
@@ -16,4 +17,6 @@ __all__ = [
     "GasSourceEnv",
     "Reward",
     "StepInfo",
+    "TeamEnv",
+    "make",
 ]

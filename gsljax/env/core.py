@@ -71,6 +71,9 @@ class EnvConfig:
         walls_known: the robot's model is told the truth's zero-flux sides (``truth.walls``: a map that has them;
             docs/model.md §10): its operator has them, the truth's own. Default ``False``: the walls are unknown,
             the robustness study's ``walls`` axis (its ``known_walls`` axis sets this).
+        robots: robots in the team, all updating one shared posterior (docs/model.md §11): 1 (default) is the
+            paper's task, :class:`GasSourceEnv`; more need :class:`gsljax.env.team.TeamEnv` (a compact* or
+            egocentric* observation, the matched world: the truth's plume and sensor state are one robot's).
 
     The defaults are the main job's environment (``python -m gsljax.train``): the concentration reward
     and the agent-centred window of the model's maps. (Runs saved with the retired keys ``emd_solver``,
@@ -91,9 +94,10 @@ class EnvConfig:
     sensor_lag: float = 0.0
     map_known: bool = True
     walls_known: bool = False
+    robots: int = 1
 
     def __post_init__(self):
-        convert_fields(self, at_least={"t_max": 1, "pixels_per_cell": 1})
+        convert_fields(self, at_least={"t_max": 1, "pixels_per_cell": 1, "robots": 1})
         sensor.check_lag("EnvConfig.sensor_lag", self.sensor_lag)
         if not isinstance(self.scenario, scenario.ScenarioConfig):
             raise ValueError(f"EnvConfig.scenario: expected a ScenarioConfig, got {type(self.scenario).__name__}")
@@ -120,6 +124,21 @@ class EnvConfig:
                 raise ValueError(
                     f"EnvConfig.observation: {self.observation!r} cannot show a floor's walls; with scenario.layout "
                     f"{self.scenario.layout!r} use a compact* or egocentric* observation"
+                )
+
+        if self.robots > 1:
+            nx, ny = self.shape
+            if self.robots > nx * ny:
+                raise ValueError(f"EnvConfig.robots: {self.robots} robots do not fit on a {nx} x {ny} grid")
+            if not self.truth.matched:
+                raise ValueError(
+                    "EnvConfig.robots: a team runs in the matched world only (truth: defaults): the truth's plume "
+                    "and sensor state are one robot's"
+                )
+            if not self.observation.startswith(("compact", "egocentric")):
+                raise ValueError(
+                    f"EnvConfig.observation: {self.observation!r} has no channel for the other robots; with "
+                    "robots > 1 use a compact* or egocentric* observation"
                 )
 
     @property
@@ -194,11 +213,11 @@ class EnvState:
 
     Attributes:
         scenario: the episode's :class:`gsljax.physics.scenario.Scenario` (sources, wind, ``f``).
-        pos: ``(2,)`` int32 robot cell ``(x, y)``.
+        pos: ``(2,)`` int32 robot cell ``(x, y)``; ``(R, 2)``, one row per robot, in a team (:mod:`gsljax.env.team`).
         visited: ``(nx, ny)`` bool, cells measured at least once.
         measured: ``(nx, ny)`` last value measured in each cell (0 where unvisited), as the inverse model
             took it (a known sensor lag undone, ``EnvConfig.sensor_lag``).
-        reading: the sensor's latest reading as read (before a known lag is undone).
+        reading: the sensor's latest reading as read (before a known lag is undone); ``(R,)`` in a team.
         sbl: the robot's :class:`gsljax.inverse.SBLState` after the latest measurement.
         error: the reward's tracked error after the latest measurement (0 if it tracks none).
         t: int32 moves taken in this episode (index of the latest measurement).
@@ -255,6 +274,10 @@ class GasSourceEnv:
     def __init__(self, config: EnvConfig = EnvConfig()):
         if not isinstance(config, EnvConfig):
             raise ValueError(f"config: expected an EnvConfig, got {type(config).__name__}")
+        if config.robots != 1 and type(self) is GasSourceEnv:
+            raise ValueError(
+                f"GasSourceEnv: one robot; for a team of {config.robots} use gsljax.env.TeamEnv (or gsljax.env.make)"
+            )
         # The robot's inverse model runs in the default float dtype (float64 under JAX_ENABLE_X64=1).
         inverse.check_precision(config.shape, jnp.result_type(float))
         self.config = config

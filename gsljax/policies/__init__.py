@@ -86,26 +86,37 @@ def greedy_policy(config: EnvConfig, length: float = 1.0):
         config: the environment's :class:`EnvConfig`.
         length: window length ``ℓ`` in cells, > 0 (1 chosen by measurement; see docs/inverse.md "Model choices").
     """
+    window = window_scores(config, length)
+
+    def scores(key, obs, state):
+        del key, obs
+        return window(state.sbl.post.f_var, state.pos, state.scenario.obstacles)
+
+    return _best_allowed(config, scores)
+
+
+def window_scores(config: EnvConfig, length: float = 1.0):
+    """Greedy's criterion, ``fn(f_var, pos, floor) -> (4,)``: the uncertainty ``f_var`` ``(nx, ny)`` in the
+    Gaussian window (``length`` cells) of each neighbour of ``pos`` (:func:`greedy_policy`; also the
+    coordinated team's, :mod:`gsljax.policies.team`)."""
     if not float(length) > 0:
         raise ValueError(f"length: must be > 0, got {length!r}")
     nx, ny = config.shape
     kx, ky = planners.window_matrix(length, nx), planners.window_matrix(length, ny)
     reach = math.ceil(4 * length)  # a floor's window: cells within this many moves (weights down to e^-8)
 
-    def scores(key, obs, state):
-        del key, obs
-        cells, _ = neighbours(state.pos, config.shape)
-        floor = state.scenario.obstacles
+    def window(f_var, pos, floor):
+        cells, _ = neighbours(pos, config.shape)
         if floor is None:
-            region = kx @ state.sbl.post.f_var @ ky  # separable Gaussian window, region[n] for every cell n
+            region = kx @ f_var @ ky  # separable Gaussian window, region[n] for every cell n
             return region[cells[:, 0], cells[:, 1]]
         # In a building the window follows the moves, not the straight line: a cell behind a wall is as far
         # as the way round through a door (Greedy is not drawn against a wall it cannot pass).
-        d = moves_between(floor, cells, reach).astype(state.sbl.post.f_var.dtype)
+        d = moves_between(floor, cells, reach).astype(f_var.dtype)
         weight = jnp.where(d <= reach, jnp.exp(-(d * d) / (2.0 * length**2)), 0.0)
-        return jnp.sum(weight * state.sbl.post.f_var, (-2, -1))
+        return jnp.sum(weight * f_var, (-2, -1))
 
-    return _best_allowed(config, scores)
+    return window
 
 
 def _best_allowed(config: EnvConfig, scores):
