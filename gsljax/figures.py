@@ -44,6 +44,36 @@ def per_step_errors(results: list[dict], path: str | Path) -> None:
     plt.close(fig)
 
 
+def team_curves(result: dict, path: str | Path) -> None:
+    """The mean source error over the one-robot start error of every team size and policy, against team steps
+    and against readings (:func:`gsljax.evaluation.team.score_teams`'s result): colour the team size, line style
+    the policy, the quarter line dotted."""
+    plt = _plt()
+    fig, axes = plt.subplots(1, 2, figsize=(11, 4), constrained_layout=True)
+    styles = ["-", "--", "-.", ":", (0, (5, 1)), (0, (3, 1, 1, 1))]
+    teams = result["teams"]
+    colours = plt.cm.viridis(np.linspace(0, 0.85, len(teams)))
+    names = list(next(iter(teams.values())))
+    for colour, (r, by_name) in zip(colours, teams.items(), strict=True):
+        for k, name in enumerate(names):
+            curve = np.asarray(by_name[name]["curve_steps"])
+            t = np.arange(curve.size)
+            label = f"R={r} {name}"
+            axes[0].plot(t, curve, ls=styles[k % len(styles)], color=colour, label=label, lw=1.2)
+            axes[1].plot(int(r) * (t + 1), curve, ls=styles[k % len(styles)], color=colour, lw=1.2)
+    for ax, xlabel in zip(axes, ("team step t", "readings R·(t + 1)"), strict=True):
+        ax.axhline(result["fraction"], color="k", lw=0.8, ls=":")
+        ax.set_xlabel(xlabel)
+        ax.set_yscale("log")
+        ax.grid(alpha=0.3)
+    axes[1].set_xlim(0, len(curve))
+    axes[0].set_ylabel("mean EMD(û[t], u) / one robot's start error")
+    axes[0].legend(fontsize=7, ncol=2)
+    fig.suptitle(f"teams on one posterior ({result['episodes']} episodes, seed {result['seed']})")
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
 def example_episode(example: dict, path: str | Path, title: str = "") -> None:
     """True sources, estimated sources and uncertainty at the end of one episode, with its trajectory."""
     plt = _plt()

@@ -26,9 +26,10 @@ from pathlib import Path
 from gsljax import cache, devices, figures, inverse, metrics, policies
 from gsljax import config as config_lib
 from gsljax.env import EnvConfig
+from gsljax.evaluation import team as team_eval
 from gsljax.evaluation.rollout import DEFAULT_SEED, rollouts, scoring_env
 from gsljax.evaluation.scores import over_seeds, reference, summarise, versus
-from gsljax.policies import planners
+from gsljax.policies import planners, team
 from gsljax.rl import agent
 from gsljax.rl.actor_critic import TrainConfig
 
@@ -90,8 +91,17 @@ def main(argv=None):
     ap.add_argument(
         "--policy",
         nargs="+",
-        choices=sorted(policies.POLICIES),
-        help="one or more baseline policies (default: greedy random, or none with --checkpoint)",
+        choices=team.names(),
+        help="one or more baseline policies (default: greedy random, or none with --checkpoint; with --robots "
+        f"{' '.join(team_eval.DEFAULT_POLICIES)}; coordinated_greedy and sweep are team policies)",
+    )
+    ap.add_argument(
+        "--robots",
+        type=int,
+        nargs="+",
+        metavar="R",
+        help="score teams of these sizes on one shared posterior, one robot always included (docs/teams.md): "
+        "E_source, E_con and the time to a quarter of the start error for every policy and team size",
     )
     ap.add_argument("--checkpoint", metavar="DIR", help="a `python -m gsljax.train --out` run: score its agent")
     ap.add_argument("--sample-actions", action="store_true", help="sample the agent's actions (default: argmax)")
@@ -143,6 +153,8 @@ def main(argv=None):
         ap.error("--episodes must be >= 1")
     names = args.policy if args.policy is not None else ([] if args.checkpoint else ["greedy", "random"])
     emd = metrics.EMDOptions(args.emd_solver)
+    if args.robots is not None:
+        return _teams(ap, args, emd)
     try:
         cache.enable()
         devices.use_cpu_cores()  # before anything touches a device
@@ -170,6 +182,8 @@ def main(argv=None):
             pols.update(seeds.runs(tcfg, net_params, deterministic=not args.sample_actions))
         options = {"greedy": {"length": args.greedy_length}}
         for name in names:
+            if name in team.TEAM_POLICIES:
+                raise ValueError(f"--policy: {name} is a team policy; score it with --robots R ...")
             if name != "lookahead":
                 pols[name] = (policies.make(name, env.config, **options.get(name, {})), None)
                 continue
@@ -247,6 +261,51 @@ def main(argv=None):
         figures.example_episode(rolls[first]["example"], example, title=f"{first}, evaluation episode 0")
         print(f"wrote {curves} and {example}")
     return payload
+
+
+def _teams(ap, args, emd) -> dict:
+    """``--robots``: every policy for every team size (:func:`gsljax.evaluation.team.score_teams`)."""
+    try:
+        if args.checkpoint:
+            raise ValueError("--robots: scores the baselines; a trained team is scored by its run's own evaluation")
+        if any(r < 1 for r in args.robots):
+            raise ValueError(f"--robots: team sizes must be >= 1, got {args.robots}")
+        if "lookahead" in (args.policy or ()) and (len(args.horizon) > 1 or len(args.criterion) > 1):
+            raise ValueError("--robots: lookahead takes one --horizon and one --criterion here")
+        cache.enable()
+        devices.use_cpu_cores()
+        if Path(args.out).is_dir():
+            raise ValueError(f"--out: {args.out} is a directory; give the JSON file's path")
+        config_lib.check_output_dir(Path(args.out).parent, "--out")
+        cfg = load_env_config(args.config, args.grid, args.set)
+        for r in args.robots:
+            dataclasses.replace(cfg, robots=r)  # the team's config checks (its fit on the grid, the world)
+        if inverse.enable_float64_if_needed(cfg.shape):
+            print(f"note: {cfg.shape[0]}x{cfg.shape[1]} needs the inverse model in float64; running in float64")
+        names = args.policy or list(team_eval.DEFAULT_POLICIES)
+        options = {
+            "greedy": {"length": args.greedy_length},
+            "coordinated_greedy": {"length": args.greedy_length},
+            "lookahead": {"horizon": args.horizon[0], "criterion": args.criterion[0], "beam": args.beam},
+        }
+        t0 = time.perf_counter()
+        result = team_eval.score_teams(
+            cfg, args.robots, names, args.episodes, args.seed, options=options, emd=emd, progress=not args.quiet,
+            reference=args.versus,
+        )  # fmt: skip
+    except ValueError as err:
+        ap.error(str(err))
+    result["wall_time_s"] = time.perf_counter() - t0
+    print(team_eval.table(result))
+    out = Path(args.out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text(json.dumps(result, indent=1))
+    print(f"wrote {out}")
+    if not args.no_figures:
+        curves = out.with_name(out.stem + "_teams.png")
+        figures.team_curves(result, curves)
+        print(f"wrote {curves}")
+    return result
 
 
 if __name__ == "__main__":
