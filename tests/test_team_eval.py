@@ -66,7 +66,7 @@ def test_teams_share_the_one_robot_threshold(scored):
     two = scored["teams"][2]["coordinated_greedy"]
     start = np.asarray(scored["teams"][1]["greedy"]["curve_steps"])[0]
     assert start == pytest.approx(1.0)
-    assert two["curve_steps"][0] <= 1.0 + 1e-6  # two start readings know at least as much as one, on average
+    assert two["curve_steps"][0] == pytest.approx(1.0, abs=1e-5)  # the same first posterior (robot 0's reading)
     assert two["time_to_quarter"]["ratio_to_one"]["mean"] > 0
     assert "vs_coordinated_greedy" in scored["teams"][2]["greedy"]
     assert scored["reference"] == "coordinated_greedy" and scored["robots"] == [1, 2]

@@ -23,7 +23,7 @@ import sys
 import time
 from pathlib import Path
 
-from gsljax import cache, devices, figures, inverse, metrics, policies
+from gsljax import cache, devices, figures, inverse, metrics
 from gsljax import config as config_lib
 from gsljax.env import EnvConfig
 from gsljax.evaluation import team as team_eval
@@ -60,8 +60,9 @@ def score_run(
     env = scoring_env(config.env)
     seeds = agent.Seeds.of(config)
     runs = seeds.runs(config, params, deterministic)
-    runs["greedy"] = (policies.make("greedy", env.config), None)
-    runs["random"] = (policies.make("random", env.config), None)
+    baselines = ["greedy", "random"] + (["coordinated_greedy"] if config.env.robots > 1 else [])
+    for name in baselines:  # a team's: per robot, and coordinated (docs/teams.md)
+        runs[name] = (team.baseline(name, env.config), None)
     results, summary = [], {}
     # One rollout program for the agent's seeds, Greedy and Random: one compile instead of one per policy.
     rolls = rollouts(env, runs.values(), episodes, DEFAULT_SEED, progress=progress, emd=emd)
@@ -74,6 +75,8 @@ def score_run(
     by_name = {res["policy"]: res for res in results}
     for name in seeds.names:  # each seed against Greedy on the same episodes (docs/model.md §7)
         summary[name]["vs_greedy"] = versus(by_name[name], by_name["greedy"])
+        if "coordinated_greedy" in by_name:
+            summary[name]["vs_coordinated_greedy"] = versus(by_name[name], by_name["coordinated_greedy"])
     if seeds.count > 1:
         summary["agent"] = over_seeds({n: summary[n] for n in seeds.names}, "greedy")
     summary["episodes"] = episodes
@@ -182,16 +185,16 @@ def main(argv=None):
             pols.update(seeds.runs(tcfg, net_params, deterministic=not args.sample_actions))
         options = {"greedy": {"length": args.greedy_length}}
         for name in names:
-            if name in team.TEAM_POLICIES:
+            if name in team.TEAM_POLICIES and cfg.robots == 1:
                 raise ValueError(f"--policy: {name} is a team policy; score it with --robots R ...")
             if name != "lookahead":
-                pols[name] = (policies.make(name, env.config, **options.get(name, {})), None)
+                pols[name] = (team.baseline(name, env.config, **options.get(name, {})), None)
                 continue
             for h in args.horizon:
                 for crit in args.criterion:
                     label = f"lookahead_h{h}" + (f"_{crit}" if len(args.criterion) > 1 else "")
                     options[label] = {"horizon": h, "criterion": crit, "beam": args.beam}
-                    pols[label] = (policies.make("lookahead", env.config, **options[label]), None)
+                    pols[label] = (team.baseline("lookahead", env.config, **options[label]), None)
         ref = reference(pols, args.versus)
     except ValueError as err:
         ap.error(str(err))

@@ -21,10 +21,11 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from gsljax import cache, devices, inverse, metrics, policies
+from gsljax import cache, devices, inverse, metrics
 from gsljax.batching import where_apply
-from gsljax.env import EnvConfig, EnvParams, GasSourceEnv
+from gsljax.env import EnvConfig, EnvParams, GasSourceEnv, make
 from gsljax.evaluation.scores import summarise
+from gsljax.policies import team
 
 EVAL_STREAM = 0x0E7A1  # fold_in tag of the evaluation episodes
 DEFAULT_SEED = 0
@@ -38,8 +39,9 @@ def episode_keys(seed: int) -> jax.Array:
 
 
 def scoring_env(config: EnvConfig) -> GasSourceEnv:
-    """The environment scores are computed in: ``config`` with the cheapest reward (scores do not use it)."""
-    return GasSourceEnv(dataclasses.replace(config, reward="model_free"))
+    """The environment scores are computed in: ``config`` with the cheapest reward (scores do not use it); a
+    :class:`gsljax.env.TeamEnv` for a team."""
+    return make(dataclasses.replace(config, reward="model_free"))
 
 
 def _errors(state, emd: metrics.EMDOptions, counted=None, held=None, significance: float = 0.0):
@@ -397,6 +399,6 @@ def running_greedy(env_config: EnvConfig, episodes: int) -> dict:
     and their level differs by more than the agents do (64 of the 14 × 14 Table 1 episodes: Greedy 33.85 ±
     1.84 against 30.97 ± 0.40 on the 1000). Scored in :func:`greedy_config`."""
     env = scoring_env(greedy_config(env_config))
-    roll = rollout(env, policies.make("greedy", env.config), episodes, RUNNING_SEED, progress=False)
+    roll = rollout(env, team.baseline("greedy", env.config), episodes, RUNNING_SEED, progress=False)
     res = summarise("greedy", roll, env.config.t_max, RUNNING_SEED, env.config)
     return {k: res[k] for k in ("E_source", "E_con")}

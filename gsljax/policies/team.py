@@ -136,6 +136,14 @@ def make(name: str, config: EnvConfig, **options):
     return _make(name, config, tuple(sorted(options.items())))
 
 
+def baseline(name: str, config: EnvConfig, **options):
+    """The baseline ``name`` for ``config``'s environment: :func:`gsljax.policies.make`'s for one robot, :func:`make`'s
+    for a team (what the trainer's evaluations score an agent against)."""
+    if config.robots == 1:
+        return policies.make(name, config, **options)
+    return make(name, config, **options)
+
+
 @functools.cache
 def _make(name, config, options):
     if name in TEAM_POLICIES:

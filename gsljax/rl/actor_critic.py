@@ -34,7 +34,7 @@ from flax.training.train_state import TrainState
 from gsljax import devices
 from gsljax.batching import where_apply
 from gsljax.config import convert_fields
-from gsljax.env import EnvConfig, GasSourceEnv
+from gsljax.env import EnvConfig, make
 from gsljax.rl import networks
 from gsljax.rl.moves import allowed_moves, mask_walls
 
@@ -175,7 +175,7 @@ class Transition(NamedTuple):
     """One collected step of every environment (leading axes ``(num_steps, num_envs)``)."""
 
     obs: jax.Array  # (T, N, *obs_shape) float32
-    action: jax.Array  # (T, N) int32
+    action: jax.Array  # (T, N) int32; a team's fields (T, N, R) (one sample per robot), ep_* (T, N)
     reward: jax.Array  # (T, N) float32
     terminated: jax.Array  # (T, N) bool: the episode ended in a terminal state (nothing follows it)
     truncated: jax.Array  # (T, N) bool: the episode was cut at T_max (its return would have gone on)
@@ -263,9 +263,19 @@ def actor_critic_loss(params, apply_fn, batch: Transition, adv, targets, config:
 
 @functools.cache
 def network(config: TrainConfig) -> tuple:
-    """``(module, obs_ndim)``: the actor-critic of ``config`` and its observation's rank (2: no channel axis)."""
-    obs_ndim = len(GasSourceEnv(config.env).observation_shape())
+    """``(module, obs_ndim)``: the actor-critic of ``config`` and one robot's observation's rank (2: no channel
+    axis; a team's observation has the robots' axis before it, docs/model.md §11)."""
+    obs_ndim = len(make(config.env).observation_shape()) - (config.env.robots > 1)
     return networks.for_observation(config.env.observation, config.network, config.env.pixels_per_cell), obs_ndim
+
+
+def apply_network(net, params, obs, obs_ndim: int):
+    """``(logits, value)`` of ``obs`` with any leading axes (environments, a team's robots: each robot's
+    observation is one sample of the one shared network, IPPO's parameter sharing): ``(..., 4)`` and ``(...)``."""
+    lead = obs.shape[: obs.ndim - obs_ndim]
+    x = obs.reshape((-1,) + obs.shape[len(lead) :]) if len(lead) != 1 else obs
+    logits, value = net.apply(params, networks.add_channel(x, obs_ndim))
+    return logits.reshape(lead + logits.shape[-1:]), value.reshape(lead)
 
 
 def make_update(config: TrainConfig):
@@ -274,15 +284,15 @@ def make_update(config: TrainConfig):
     scan the same ``update``."""
     if not isinstance(config, TrainConfig):
         raise ValueError(f"config: expected a TrainConfig, got {type(config).__name__}")
-    env = GasSourceEnv(config.train_env)
+    env = make(config.train_env)  # a team (robots > 1): IPPO, one network shared by the robots (§11)
     env_params = env.default_params
     net, obs_ndim = network(config)
-    n_env, n_steps = config.num_envs, config.num_steps
+    n_env, n_steps, team = config.num_envs, config.num_steps, config.env.robots > 1
 
     def apply_fn(params, obs):
-        return net.apply(params, networks.add_channel(obs, obs_ndim))
+        return apply_network(net, params, obs, obs_ndim)
 
-    def critic(params, one_obs):  # V of one observation
+    def critic(params, one_obs):  # V of one environment's observation (a team's: one per robot)
         return apply_fn(params, one_obs[None])[1][0].astype(jnp.float32)
 
     # Several devices: the gradient steps run per device under shard_map (XLA's automatic partitioning
@@ -331,7 +341,7 @@ def make_update(config: TrainConfig):
         # bootstrap from V(final observation); only those rows run the critic.
         obs, state, reward, terminated, truncated, info = env.step(key, state, action, params)
         boot = truncated & ~terminated
-        zero = jnp.zeros((), jnp.float32)
+        zero = jnp.zeros(action.shape, jnp.float32)
         final_value = where_apply(boot, lambda o: critic(net_params, o), (info["final_observation"],), zero)
         return obs, state, reward, terminated, truncated, info, final_value
 
@@ -354,10 +364,17 @@ def make_update(config: TrainConfig):
             allowed = None if env_state.scenario.obstacles is None else jax.vmap(allowed_moves)(env_state)
             logits = mask_walls(logits, allowed)
             action = jax.random.categorical(k_act, logits).astype(jnp.int32)
-            logp = jnp.take_along_axis(jax.nn.log_softmax(logits), action[:, None], -1)[:, 0]
+            logp = jnp.take_along_axis(jax.nn.log_softmax(logits), action[..., None], -1)[..., 0]
             obs2, env_state, reward, terminated, truncated, info, final_value = devices.vmap(
                 env_step_one, in_axes=(0, 0, 0, None, None)
             )(jax.random.split(k_env, n_env), env_state, action, env_params, params)
+            if team:  # the team's reward and ends are every robot's (IPPO: one sample per robot)
+                each = functools.partial(jnp.broadcast_to, shape=action.shape)
+                reward, terminated, truncated = (
+                    each(reward[:, None]),
+                    each(terminated[:, None]),
+                    each(truncated[:, None]),
+                )
             # The learner is float32 also where the model runs in float64 (grids above 15 cells a side).
             f32 = functools.partial(jnp.asarray, dtype=jnp.float32)
             tr = Transition(
@@ -409,7 +426,7 @@ def make_update(config: TrainConfig):
                 local, mesh=mesh, in_specs=(P(), P(None, "batch"), P(), P()), out_specs=P(), check_vma=False
             )(ts, (traj, adv, targets), k_ep, lr_scale)
 
-        done = ends.astype(jnp.float32)
+        done = (ends[..., 0] if team else ends).astype(jnp.float32)  # episodes, not robots
         metrics = {
             "loss": loss,
             **parts,

@@ -22,10 +22,10 @@ import jax
 import jax.numpy as jnp
 
 from gsljax import config as config_lib
-from gsljax.env import GasSourceEnv
+from gsljax.env import make
 from gsljax.inverse import SBLConfig
 from gsljax.rl import networks
-from gsljax.rl.actor_critic import TrainConfig, network
+from gsljax.rl.actor_critic import TrainConfig, apply_network, network
 from gsljax.rl.checkpoints import Checkpoints
 from gsljax.rl.moves import allowed_moves, mask_walls
 
@@ -52,14 +52,14 @@ def _policy(config: TrainConfig, deterministic: bool):
 
     def scores(key, obs, state, params):  # the logits: gsljax.field.mission masks them to the allowed moves
         del key, state
-        return net.apply(params, networks.add_channel(obs, obs_ndim))[0]
+        return apply_network(net, params, obs, obs_ndim)[0]  # a team's (R, ...) observation: (R, 4)
 
     def act(key, obs, state, params):
         logits = scores(key, obs, state, params)
         # On a floor never through a wall, as it was trained and as a mission moves it (off the grid: eq. 16's rule).
         logits = mask_walls(logits, None if state is None else allowed_moves(state))
         if deterministic:
-            return jnp.argmax(logits).astype(jnp.int32)
+            return jnp.argmax(logits, -1).astype(jnp.int32)
         return jax.random.categorical(key, logits).astype(jnp.int32)
 
     act.scores = scores
@@ -71,7 +71,7 @@ def abstract_params(config: TrainConfig):
     """The parameter tree of ``config``'s network as ``ShapeDtypeStruct``s (stacked over seeds when
     ``config.seeds > 1``), from ``jax.eval_shape`` of its ``init``: nothing is computed or allocated."""
     net, obs_ndim = network(config)
-    obs = jax.ShapeDtypeStruct((1,) + GasSourceEnv(config.env).observation_shape(), jnp.float32)
+    obs = jax.ShapeDtypeStruct((1,) + make(config.env).observation_shape()[-obs_ndim:], jnp.float32)  # one robot's
     key = jax.ShapeDtypeStruct((2,), jnp.uint32)
     one = jax.eval_shape(lambda k, o: net.init(k, networks.add_channel(o, obs_ndim)), key, obs)
     if config.seeds == 1:

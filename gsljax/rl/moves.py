@@ -19,13 +19,14 @@ WALL_LOGIT = -1e9
 
 
 def allowed_moves(state):
-    """``(4,)`` bool, the moves (in the order of ``grid.MOVES``) from the state's cell that cross no wall of its
-    floor (``state.scenario.obstacles``; a batch of states under ``vmap``); ``None`` in the open area. A move off
-    the grid stays allowed: the paper's eq. 16 ends the episode there, and the agent learns not to."""
+    """``(4,)`` bool (``(R, 4)`` for a team's state), the moves (in the order of ``grid.MOVES``) from the state's
+    cell that cross no wall of its floor (``state.scenario.obstacles``; a batch of states under ``vmap``); ``None``
+    in the open area. A move off the grid stays allowed: the paper's eq. 16 ends the episode there, and the agent
+    learns not to."""
     floor = state.scenario.obstacles
     if floor is None:
         return None
-    return ~closed_faces(floor)[:, state.pos[0], state.pos[1]]
+    return ~jnp.moveaxis(closed_faces(floor)[:, state.pos[..., 0], state.pos[..., 1]], 0, -1)  # a team's: (R, 4)
 
 
 def mask_walls(logits, allowed):

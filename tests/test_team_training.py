@@ -1,0 +1,70 @@
+"""A team trained (IPPO: one network shared by the robots, each robot's observation one sample, the team reward
+every robot's): the collected batch, the shared network's per-robot outputs, the trainer and evaluator CLIs."""
+
+import json
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from gsljax.evaluation import evaluate
+from gsljax.rl import actor_critic, agent
+from gsljax.training import run as train
+from tests.conftest import TINY
+
+TEAM = TINY + ["env.robots=2"]
+
+
+@pytest.fixture(scope="module")
+def team_update():
+    cfg = train.load_config(None, TEAM + ["total_env_steps=256"])
+    init, update = actor_critic.make_update(cfg)
+    runner = jax.jit(init)(jax.random.PRNGKey(0))
+    return cfg, runner, update
+
+
+def test_a_team_batch_has_one_sample_per_robot_with_the_team_reward(team_update):
+    cfg, runner, update = team_update
+    _, _, _, traj = jax.jit(update.collect)(runner.train_state.params, runner.env_state, runner.obs, runner.key)
+    n, r = cfg.num_envs, 2
+    assert traj.obs.shape[:3] == (cfg.num_steps, n, r) and traj.action.shape == (cfg.num_steps, n, r)
+    for field in (traj.reward, traj.terminated, traj.truncated):
+        np.testing.assert_array_equal(field[..., 0], field[..., 1])  # the team's, every robot's
+    assert traj.ep_return.shape == (cfg.num_steps, n)
+    # The shared network on a team's observations is the network on each robot's alone (vmap-vs-loop).
+    net, ndim = actor_critic.network(cfg)
+    logits, value = actor_critic.apply_network(net, runner.train_state.params, traj.obs[0], ndim)
+    for k in range(r):
+        want_l, want_v = net.apply(runner.train_state.params, traj.obs[0][:, k])
+        np.testing.assert_allclose(logits[:, k], want_l, rtol=1e-5, atol=1e-6)
+        np.testing.assert_allclose(value[:, k], want_v, rtol=1e-5, atol=1e-6)
+    np.testing.assert_allclose(traj.value, jnp.stack([traj.value[..., 0], traj.value[..., 1]], -1))
+    # The agent acts for every robot: the argmax of each robot's logits.
+    act = agent.policy(cfg)
+    state = jax.tree.map(lambda x: x[0], runner.env_state)
+    a = act(jax.random.PRNGKey(1), runner.obs[0], state, runner.train_state.params)
+    want = jnp.argmax(net.apply(runner.train_state.params, runner.obs[0])[0], -1)
+    np.testing.assert_array_equal(a, want)
+
+
+def test_a_team_update_steps_finitely(team_update):
+    cfg, runner, update = team_update
+    runner, m = jax.jit(lambda r: update(r, None, total_updates=4))(runner)
+    assert int(runner.update) == 1 and all(np.isfinite(float(v)) for v in m.values())
+    assert float(m["entropy"]) > 1.0  # four moves, barely trained
+
+
+@pytest.mark.slow
+def test_the_cli_trains_and_scores_a_team(tmp_path):
+    out = tmp_path / "team"
+    sets = sum((["--set", s] for s in TEAM + ["total_env_steps=1000", "eval_episodes=4"]), [])
+    train.main(sets + ["--out", str(out), "--quiet", "--eval-episodes", "6"])
+    summary = json.loads((out / "eval.json").read_text())
+    for name in ("agent", "greedy", "random", "coordinated_greedy"):
+        assert np.isfinite(summary[name]["E_source"]["mean"]), name
+    assert "vs_coordinated_greedy" in summary["agent"]
+    res = evaluate.main(["--checkpoint", str(out), "--episodes", "6", "--policy", "coordinated_greedy",
+                         "--out", str(tmp_path / "a.json"), "--no-figures", "--quiet"])  # fmt: skip
+    agent_res = next(r for r in res["runs"] if r["policy"] == "agent")
+    np.testing.assert_allclose(agent_res["E_source"]["mean"], summary["agent"]["E_source"]["mean"], rtol=1e-5)
