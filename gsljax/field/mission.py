@@ -26,7 +26,6 @@ baselines do not (without it the model runs in the data's own unit, §5f).
 from __future__ import annotations
 
 import dataclasses
-import functools
 from pathlib import Path
 
 import jax
@@ -34,73 +33,16 @@ import jax.numpy as jnp
 import numpy as np
 
 from gsljax import inverse, policies
-from gsljax.env import EnvConfig, GasSourceEnv
+from gsljax.env import EnvConfig
 from gsljax.env.core import EnvState
 from gsljax.field.estimate import in_world, told_wind
-from gsljax.grid import MOVES, Boundary, cell_mask
+from gsljax.field.waypoints import FleetCore, RobotCore, Scored
+from gsljax.grid import MOVES, Boundary
 from gsljax.inverse import sensor
 from gsljax.physics.obstacles import Obstacles
 from gsljax.physics.occupancy import obstacles_for
 from gsljax.physics.scenario import Scenario, ScenarioConfig
 from gsljax.physics.world import Area, Estimate
-
-
-class _Core:
-    """The jitted pieces of a mission (hashable by their configuration, so equal missions share programs)."""
-
-    def __init__(self, env_config: EnvConfig, policy, kind: str, sample: bool):
-        self.env_config, self.policy, self.kind, self.sample = env_config, policy, kind, sample
-        self.env = GasSourceEnv(env_config)
-        self._key = (env_config, policy, kind, sample)
-
-    def __hash__(self):
-        return hash(self._key)
-
-    def __eq__(self, other):
-        return isinstance(other, _Core) and self._key == other._key
-
-    @functools.partial(jax.jit, static_argnums=0)
-    def observe(self, state: EnvState, cell, value):
-        sbl = inverse.update_unchecked(state.sbl, cell, value)
-        hit = cell_mask(cell, self.env_config.shape)
-        return state.replace(
-            sbl=sbl,
-            pos=cell,
-            visited=state.visited | hit,
-            measured=jnp.where(hit, value, state.measured),
-            t=state.t + 1,
-        )
-
-    @functools.partial(jax.jit, static_argnums=0)
-    def choose(self, key, state: EnvState, free, floor, params):
-        """``(action, allowed)``: the policy's best move among the allowed ones (``allowed`` ``(4,)``): into a
-        free cell of the area, not through a wall of ``floor`` (the mission's obstacles, or ``None``)."""
-        k_score, k_pick = jax.random.split(key)
-        obs = self.env.get_obs(state)
-        if self.kind == "agent":
-            scores = self.policy.scores(k_score, obs, state, params)
-        else:
-            scores = self.policy.scores(k_score, obs, state)
-        cells, inside = policies.neighbours(state.pos, self.env_config.shape, floor)
-        allowed = inside & free[cells[:, 0], cells[:, 1]]
-        if self.sample:
-            action = jax.random.categorical(k_pick, jnp.where(allowed, scores, -jnp.inf)).astype(jnp.int32)
-        else:
-            action = policies.pick(k_pick, allowed, scores)
-        return action, allowed
-
-
-class _Scored:
-    """A policy without ``scores``, given one: 1 for the move it takes, 0 for the others."""
-
-    def __init__(self, policy, scores):
-        self.policy, self.scores = policy, scores
-
-    def __hash__(self):
-        return hash(self.policy)
-
-    def __eq__(self, other):
-        return isinstance(other, _Scored) and other.policy is self.policy
 
 
 class Mission:
@@ -133,6 +75,12 @@ class Mission:
         sensor_lag: the sensor's first-order time constant in seconds (a MOX sensor's), known: each reading's
             lagged response is undone before the model takes it (docs/model.md §5i), which needs every
             reading's time (``observe(..., t=)``). 0 (default): readings used as read.
+        robots: a fleet of ``R`` robots on one shared posterior (docs/teams.md, "A fleet"): every call then names
+            its robot (``observe(x, y, value, robot=r)``, ``next_waypoint(robot=r)``, ``next_waypoints()``,
+            ``mark_unreachable(x, y, robot=r)``), ``start`` gives one point per robot, and ``policy`` may be
+            ``"coordinated_greedy"`` (Greedy conditioned on the readings the others are heading for), a one-robot
+            policy run per robot, or a run trained with one robot or with ``R``. No robot is sent to a cell
+            another stands in or heads for. 1 (default): one robot, the calls without ``robot=``.
 
     Raises:
         ValueError: anything the mission cannot use, naming it (a point outside the area, a wind the grid
@@ -158,9 +106,13 @@ class Mission:
         sample_actions: bool = False,
         agent_seed: int = 0,
         sensor_lag: float = 0.0,
+        robots: int = 1,
     ):
         self.sensor_lag = sensor.check_lag("sensor_lag", sensor_lag)
-        self._last = None  # (t, reading) of the latest reading, for a known lag
+        if isinstance(robots, bool) or not isinstance(robots, int | np.integer) or robots < 1:
+            raise ValueError(f"robots: must be an integer >= 1, got {robots!r}")
+        self.robots = int(robots)
+        self._last = {}  # robot -> (t, reading) of its latest reading, for a known lag
         try:
             w, h = (float(a) for a in area)
         except (TypeError, ValueError):
@@ -187,7 +139,9 @@ class Mission:
             boundary=boundary,
         )
         self._params = None
-        if isinstance(policy, str | Path) and str(policy) not in policies.POLICIES:
+        fleet = self.robots > 1
+        named = set(policies.POLICIES) | {"coordinated_greedy"}
+        if isinstance(policy, str | Path) and str(policy) not in named:
             if policy_options:
                 raise ValueError("policy_options: only a named policy takes options, not a trained run")
             env_cfg, pol, self._params, sample, on_floor = self._agent(
@@ -205,22 +159,38 @@ class Mission:
             model = config or inverse.SBLConfig()
             model = told_wind("auto", model)[1] if auto else model
             env_cfg = EnvConfig(scenario=sc, inverse=model, observation="compact")
-            pol, kind, sample = self._baseline(policy, env_cfg, policy_options or {}), "baseline", False
+            if policy == "coordinated_greedy":
+                pol, kind, sample = None, "coordinated", False
+            else:
+                pol, kind, sample = self._baseline(policy, env_cfg, policy_options or {}), "baseline", False
             shown = self.obstacles  # a baseline's window follows the moves in the walls (docs/model.md §3)
         self.policy_name = str(policy)
         inverse.enable_float64_if_needed(self.area.shape)
-        self._core = _Core(env_cfg, pol, kind, sample)
+        if fleet:
+            trained = self._trained_robots
+            length = float((policy_options or {}).get("length", 1.0)) if kind == "coordinated" else 1.0
+            env_cfg = dataclasses.replace(env_cfg, robots=self.robots)
+            self._core = FleetCore(env_cfg, pol, kind, sample, length, trained)
+        else:
+            if kind == "coordinated":
+                raise ValueError("policy: 'coordinated_greedy' coordinates a fleet; give robots= > 1 (or 'greedy')")
+            if kind == "agent" and self._trained_robots != 1:
+                raise ValueError(f"policy: {policy} was trained as a team of {self._trained_robots}; give robots=")
+            self._core = RobotCore(env_cfg, pol, kind, sample)
         self._key = jax.random.PRNGKey(seed)
         self._free = np.ones(self.area.shape, bool)
         if self.obstacles is not None:
             self._free &= ~np.asarray(self.obstacles.blocked)
         for p in np.asarray(blocked, np.float64).reshape(-1, 2):
             self._free[tuple(self.area.cell_of(p))] = False
-        start_cell = None if start is None else self.area.cell_of(start)
-        if start_cell is not None and not self._free[tuple(start_cell)]:
-            raise ValueError(f"start: {tuple(start)} m lies in a blocked cell {tuple(start_cell.tolist())}")
-        self._state = self._empty(env_cfg, start_cell, shown)
-        self._positioned = start is not None
+        start_cells = self._starts(start)
+        self._state = self._empty(env_cfg, start_cells, shown)
+        self._positioned = np.full(self.robots, start is not None)
+        self._free = np.repeat(
+            self._free[None], self.robots, 0
+        )  # per robot: what mark_unreachable(robot=) keeps from it
+        self._heading = np.zeros(self.robots, bool)  # a fleet's robots that were sent somewhere and read nothing since
+        self._targets = np.zeros((self.robots, 2), np.int32)
         self.readings = 0
 
     @staticmethod
@@ -236,8 +206,39 @@ class Mission:
             def scores(key, obs, state):
                 return jax.nn.one_hot(act(key, obs, state), 4)
 
-            pol = _Scored(act, scores)
+            pol = Scored(act, scores)
         return pol
+
+    _trained_robots = 1  # the team size a trained agent learnt in (a baseline: 1)
+
+    def _starts(self, start):
+        """The start cell(s): ``None``, or one cell ``(2,)`` (one robot) / ``(R, 2)`` (a fleet), each free and a
+        fleet's distinct."""
+        if start is None:
+            return None
+        points = np.asarray(start, np.float64)
+        want = (2,) if self.robots == 1 else (self.robots, 2)
+        if points.shape != want:
+            raise ValueError(
+                f"start: expected {'(x, y)' if self.robots == 1 else f'{self.robots} points (x, y)'}, got {start!r}"
+            )
+        cells = np.array([self.area.cell_of(p) for p in points.reshape(-1, 2)])
+        for p, c in zip(points.reshape(-1, 2), cells, strict=True):
+            if not self._free[tuple(c)]:
+                raise ValueError(f"start: {tuple(p)} m lies in a blocked cell {tuple(c.tolist())}")
+        if len({tuple(c) for c in cells}) < len(cells):
+            raise ValueError(f"start: two robots start in one cell ({cells.tolist()}); give each its own")
+        return cells[0] if self.robots == 1 else cells
+
+    def _robot(self, robot, what: str) -> int:
+        """``robot`` checked: ``None`` or 0 for one robot; an index below ``robots`` for a fleet, which must name it."""
+        if robot is None:
+            if self.robots > 1:
+                raise ValueError(f"{what}: a fleet of {self.robots} robots: say which, robot=0 … {self.robots - 1}")
+            return 0
+        if isinstance(robot, bool) or not isinstance(robot, int | np.integer) or not 0 <= robot < self.robots:
+            raise ValueError(f"{what}: robot must be an integer in 0 … {self.robots - 1}, got {robot!r}")
+        return int(robot)
 
     def _agent(self, run: Path, sc, config, sample_actions, agent_seed):
         from gsljax.rl import agent
@@ -259,6 +260,9 @@ class Mission:
                 "max_rate: a trained agent sees its maps in units of the strongest source it was trained on; "
                 "give the strongest emission rate you expect (sensor unit·m²/s)"
             )
+        if tcfg.env.robots not in (1, self.robots):
+            raise ValueError(f"policy: {run} was trained as a team of {tcfg.env.robots}; this fleet has {self.robots}")
+        self._trained_robots = tcfg.env.robots
         if not 0 <= agent_seed < tcfg.seeds:
             raise ValueError(f"agent_seed: {run} trained {tcfg.seeds} seed(s), got {agent_seed}")
         env_cfg = dataclasses.replace(tcfg.env, scenario=sc, inverse=config or tcfg.env.inverse)
@@ -277,32 +281,36 @@ class Mission:
         boundary = env_cfg.scenario.boundary
         sbl = inverse.empty_for(v, gamma, env_cfg.inverse, shape, boundary, self.obstacles, scale=scale)
         zeros = jnp.zeros(shape, dtype)
-        pos = jnp.zeros(2, jnp.int32) if start is None else jnp.asarray(start, jnp.int32)
+        pos_shape = (2,) if self.robots == 1 else (self.robots, 2)
+        pos = jnp.zeros(pos_shape, jnp.int32) if start is None else jnp.asarray(start, jnp.int32)
         shown = None if shown is None else jax.tree.map(jnp.asarray, shown)
-        unknown = Scenario(zeros, zeros, v, pos, jnp.zeros((1, 2), jnp.int32), jnp.zeros((), jnp.int32), shown)
+        first = pos if self.robots == 1 else pos[0]
+        unknown = Scenario(zeros, zeros, v, first, jnp.zeros((1, 2), jnp.int32), jnp.zeros((), jnp.int32), shown)
         return EnvState(
             scenario=unknown,  # the truth is unknown: only the ground-truth observations read it (refused)
             pos=pos,
             visited=jnp.zeros(shape, bool),
             measured=zeros,
-            reading=jnp.zeros((), dtype),
+            reading=jnp.zeros(pos_shape[:-1], dtype),
             sbl=sbl,
             error=jnp.zeros((), dtype),
             t=jnp.zeros((), jnp.int32),
             ep_return=jnp.zeros((), dtype),
         )
 
-    def observe(self, x: float, y: float, value: float, t: float | None = None) -> None:
+    def observe(self, x: float, y: float, value: float, t: float | None = None, *, robot: int | None = None) -> None:
         """Adds the reading ``value`` (sensor unit) taken at ``(x, y)`` metres; the robot is now in that cell.
 
         ``t``: the reading's time in seconds, needed with a ``sensor_lag`` (the first reading is taken as
-        settled; each later one's lag is undone over the time since the one before).
+        settled; each later one's lag is undone over the time since the one before). ``robot``: which robot of a
+        fleet took it (required there; its lag, its cell).
 
         Raises:
             ValueError: a point outside the area or not finite, a NaN/inf value, or one float32 cannot carry
                 squared (above ~2.6e15); with a ``sensor_lag``, a missing or non-finite ``t``, or one not
                 after the previous reading's.
         """
+        r = self._robot(robot, "observe")
         cell = self.area.cell_of([x, y])
         if self.obstacles is not None and bool(np.asarray(self.obstacles.blocked)[tuple(cell)]):
             raise ValueError(f"observe: ({x:g}, {y:g}) m lies in blocked cell {tuple(cell.tolist())} of the obstacles")
@@ -312,15 +320,25 @@ class Mission:
             raise ValueError(f"value: expected a number, got {value!r}") from None
         if not np.isfinite(v):
             raise ValueError(f"value at ({x:g}, {y:g}) m: must be finite, got {value!r}")
+        if self.robots > 1:
+            held = [tuple(c) for i, c in enumerate(np.asarray(self._state.pos)) if i != r and self._positioned[i]]
+            if tuple(cell) in held:
+                raise ValueError(f"observe: robot {r} at ({x:g}, {y:g}) m is in cell {tuple(cell.tolist())}, where "
+                                 "another robot of the fleet stands")  # fmt: skip
         if self.sensor_lag:
-            v = self._undo_lag(v, t)
+            v = self._undo_lag(v, t, r)
         dtype = jnp.result_type(float)
         inverse.check_measurement_scale("value", abs(v), dtype, lower=False)
-        self._state = self._core.observe(self._state, np.asarray(cell, np.int32), np.asarray(v, dtype))
-        self._positioned = True
+        args = (np.asarray(cell, np.int32), np.asarray(v, dtype))
+        if self.robots == 1:
+            self._state = self._core.observe(self._state, *args)
+        else:
+            self._state = self._core.observe(self._state, np.int32(r), *args)
+        self._positioned[r] = True
+        self._heading[r] = False
         self.readings += 1
 
-    def _undo_lag(self, reading: float, t) -> float:
+    def _undo_lag(self, reading: float, t, robot: int = 0) -> float:
         """The concentration behind ``reading`` at time ``t`` (s) for the known ``sensor_lag``; remembers it."""
         if t is None:
             raise ValueError(f"t: a mission with sensor_lag={self.sensor_lag:g} s needs each reading's time (s)")
@@ -330,42 +348,80 @@ class Mission:
             raise ValueError(f"t: expected a time in seconds, got {t!r}") from None
         if not np.isfinite(now):
             raise ValueError(f"t: must be finite, got {t!r}")
-        if self._last is None:
-            self._last = (now, reading)
+        if robot not in self._last:
+            self._last[robot] = (now, reading)
             return reading  # the sensor settled before the first reading
-        before, previous = self._last
+        before, previous = self._last[robot]
         if not now > before:
             raise ValueError(f"t: {now:g} s is not after the previous reading's {before:g} s")
-        self._last = (now, reading)
+        self._last[robot] = (now, reading)
         return float(sensor.undo_lag(reading, previous, sensor.lag_keep(now - before, self.sensor_lag)))
 
-    def next_waypoint(self) -> tuple[float, float]:
+    def next_waypoint(self, *, robot: int | None = None) -> tuple[float, float]:
         """The centre (m) of the neighbour cell of the robot's cell that the policy picks among the allowed ones.
+        In a fleet (``robot=`` required) not a cell another robot stands in or was sent to; the robot is sent
+        there (the others avoid it, coordinated Greedy conditions on its reading there) until it next observes.
+        A fleet's robot boxed in by the others waits: its own cell's centre.
 
         Raises:
             ValueError: no reading and no ``start`` yet (the robot's cell is unknown).
             RuntimeError: every neighbour is off the area, blocked, behind a wall or unreachable.
         """
-        if not self._positioned:
+        r = self._robot(robot, "next_waypoint")
+        if not self._positioned[r]:
             raise ValueError("next_waypoint: the robot's cell is unknown; observe() a reading or give start=")
         self._key, key = jax.random.split(self._key)
-        action, allowed = self._core.choose(key, self._state, self._free, self.obstacles, self._params)
-        action, allowed = jax.device_get((action, allowed))
-        if not allowed.any():
-            raise RuntimeError(
-                f"next_waypoint: from cell {self.cell} every neighbour is off the area, blocked or unreachable"
+        if self.robots == 1:
+            action, allowed = self._core.choose(key, self._state, self._free[0], self.obstacles, self._params)
+            action, allowed = jax.device_get((action, allowed))
+            open_ = allowed
+        else:
+            pos = np.asarray(self._state.pos)
+            # Another robot holds its cell (once placed) and, while it heads somewhere, its target too.
+            held = np.concatenate(
+                [np.where(self._positioned[:, None], pos, -1), np.where(self._heading[:, None], self._targets, -1)]
             )
-        target = np.asarray(self._state.pos) + MOVES[int(action)]
+            args = (np.int32(r), self._free[r], self.obstacles, held.astype(np.int32), self._targets, self._heading)
+            action, allowed, open_ = jax.device_get(self._core.choose(key, self._state, *args, self._params))
+        if not open_.any():
+            where = f"robot {r}'s" if self.robots > 1 else "the robot's"
+            raise RuntimeError(
+                f"next_waypoint: from {where} cell {self.cells[r]} every neighbour is off the area, blocked or "
+                "unreachable"
+            )
+        here = np.asarray(self._state.pos).reshape(-1, 2)[r]
+        target = here + MOVES[int(action)] if allowed.any() else here
+        if self.robots > 1:
+            self._targets[r], self._heading[r] = target, True
         return self.area.centre(target)
 
-    def mark_unreachable(self, x: float, y: float) -> None:
-        """The cell of ``(x, y)`` (a waypoint the planner could not reach) is never chosen again."""
-        self._free[tuple(self.area.cell_of([x, y]))] = False
+    def next_waypoints(self) -> list[tuple[float, float]]:
+        """Every robot's next waypoint (m), robot 0 first, each chosen after the ones before it (a fleet)."""
+        if self.robots == 1:
+            return [self.next_waypoint()]
+        return [self.next_waypoint(robot=r) for r in range(self.robots)]
+
+    def mark_unreachable(self, x: float, y: float, *, robot: int | None = None) -> None:
+        """The cell of ``(x, y)`` (a waypoint the planner could not reach) is never chosen again; in a fleet for
+        ``robot`` only (``None``: for every robot), and that robot is no longer heading there."""
+        cell = tuple(self.area.cell_of([x, y]))
+        if self.robots == 1 or robot is None:
+            self._free[:, cell[0], cell[1]] = False
+            self._heading &= ~np.all(self._targets == cell, -1)
+            return
+        r = self._robot(robot, "mark_unreachable")
+        self._free[r, cell[0], cell[1]] = False
+        self._heading[r] &= tuple(self._targets[r]) != cell
 
     @property
     def cell(self) -> tuple[int, int]:
-        """The robot's current cell ``(i, j)``."""
-        return tuple(int(c) for c in np.asarray(self._state.pos))
+        """The robot's current cell ``(i, j)`` (a fleet's: robot 0's; :attr:`cells` has every robot's)."""
+        return self.cells[0]
+
+    @property
+    def cells(self) -> list[tuple[int, int]]:
+        """Every robot's current cell ``(i, j)``, in robot order."""
+        return [tuple(int(v) for v in c) for c in np.asarray(self._state.pos).reshape(-1, 2)]
 
     @property
     def state(self) -> EnvState:

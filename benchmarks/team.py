@@ -1,0 +1,79 @@
+"""Team throughput: readings/s of ``R``-robot teams (``TeamEnv``) against ``R`` times as many one-robot environments.
+
+gsljax: ``jax.vmap(env.step)`` scanned over ``--steps`` steps in one ``jax.jit`` (compile excluded), moves kept
+on the grid (episodes run to ``T_max``, as a trained team's do), ``--teams`` teams of ``R`` robots against
+``R · --teams`` one-robot environments: the same readings per step (a team step reads ``R`` times, each a rank-one
+update of one shared posterior). Issue 43's budget: the team at least 0.8× the one-robot environments' readings/s.
+Baseline: the NumPy/SciPy one-robot environment of ``benchmarks/env.py`` (one environment at a time), readings/s.
+"""
+
+import argparse
+import dataclasses
+import sys
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+from env import numpy_rate
+
+from _common import machine, report, time_jax
+from gsljax.env import EnvConfig, GasSourceEnv, TeamEnv
+from gsljax.env.marl import avail_actions
+from gsljax.evaluation.evaluate import load_env_config
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+
+def steps(env, batch: int, n_steps: int):
+    """Jitted ``run(state, key)``: ``n_steps`` steps of ``batch`` environments (teams or single robots) with random
+    moves among those that stay on the grid and enter no held cell."""
+    shape = env.config.shape
+    team = isinstance(env, TeamEnv)
+
+    @jax.jit
+    def run(state, key):
+        def body(s, k):
+            k_a, k_s = jax.random.split(k)
+            st = s if team else s.replace(pos=s.pos[:, None])
+            ok = jax.vmap(avail_actions, in_axes=(0, None))(st, shape)
+            actions = jnp.argmax(jax.random.uniform(k_a, ok.shape) + ok, -1)
+            actions = actions if team else actions[:, 0]
+            obs, s, r, *_ = jax.vmap(env.step)(jax.random.split(k_s, batch), s, actions)
+            return s, r + obs.reshape(batch, -1).sum(-1)
+
+        return jax.lax.scan(body, state, jax.random.split(key, n_steps))
+
+    return run
+
+
+def readings_per_s(env, batch: int, n_steps: int) -> tuple[float, float]:
+    """``(readings/s, compile s)``: ``batch`` environments of ``env`` stepped ``n_steps`` times."""
+    keys = jax.random.split(jax.random.PRNGKey(0), batch)
+    _, state = jax.jit(jax.vmap(env.reset))(keys)
+    comp, t = time_jax(steps(env, batch, n_steps), state, jax.random.PRNGKey(1), repeats=3)
+    robots = env.config.robots
+    return batch * robots * n_steps / t, comp
+
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--robots", type=int, nargs="+", default=[2, 3, 4])
+    ap.add_argument("--teams", type=int, default=256, help="teams per batch (one-robot envs: R times as many)")
+    ap.add_argument("--steps", type=int, default=20, help="team steps per timed call (scan length)")
+    ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="env.KEY=VALUE overrides")
+    args = ap.parse_args()
+    base = load_env_config(None, None, args.set or ["env.observation=egocentric_model"])
+    print(machine())
+    print(f"grid {base.shape}, observation {base.observation}, reward {base.reward}, {args.steps} steps per call")
+    np_rate = numpy_rate(base.reward, config=EnvConfig(base.scenario, base.inverse, t_max=base.t_max))
+    for r in args.robots:
+        cfg = dataclasses.replace(base, robots=r)
+        team, t_comp = readings_per_s(TeamEnv(cfg), args.teams, args.steps)
+        single, s_comp = readings_per_s(GasSourceEnv(base), args.teams * r, args.steps)
+        report(f"R={r}: {args.teams} teams", team, np_rate, "readings/s", f"(compile {t_comp:.1f} s)")
+        report(f"R={r}: {args.teams * r} one-robot envs", single, np_rate, "readings/s", f"(compile {s_comp:.1f} s)")
+        print(f"R={r}: team / one-robot envs = {team / single:.2f}x readings/s (budget >= 0.8x)")
+
+
+if __name__ == "__main__":
+    main()
