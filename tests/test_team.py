@@ -109,7 +109,7 @@ def team_run():
 
 def test_the_shared_posterior_is_the_inverse_models_on_the_readings_in_order(team_run):
     # The public inverse.update fed robot 0's, then robot 1's, then robot 2's reading of every step, of an
-    # episode that ran through 9 steps (T_max) without an end: 1 + 27 readings, 9 γ refreshes.
+    # episode that ran through 9 steps (T_max) without an end: 3 + 27 readings, 10 γ refreshes.
     env, trace = team_run
     ends = np.array([np.asarray(out[3] | out[4])[:FREE] for _, _, out in trace[1:]])
     e = int(np.argmin(ends[:8].any(0)))  # the first episode that no step 1-8 ended
@@ -121,10 +121,10 @@ def test_the_shared_posterior_is_the_inverse_models_on_the_readings_in_order(tea
     for t in range(10):
         if t:
             state = pick(trace[t][2][5]["final_state"])
-        for r in range(3 if t else 1):  # t = 0: robot 0's start reading only
+        for r in range(3):
             model = inverse.update(model, state.pos[r], state.reading[r])
     got, want = state.sbl.post, inverse.posterior(model)
-    assert int(state.sbl.n_updates) == int(model.n_updates) == 28
+    assert int(state.sbl.n_updates) == int(model.n_updates) == 30
     for name in ("f_mean", "f_var", "u_mean", "u_var", "gamma"):
         np.testing.assert_allclose(getattr(got, name), getattr(want, name), rtol=2e-4, atol=1e-6, err_msg=name)
     # The readings are the true field at the robots' cells (matched world, no noise).
@@ -223,10 +223,9 @@ def test_starts_are_distinct_and_robot_0_starts_where_one_robot_does(team_run):
     assert all(len({tuple(c) for c in p}) == 3 for p in pos)
     # The others' starts spread over the grid (uniform: 96 draws miss fewer than 5 of the 30 cells).
     assert len({tuple(c) for c in pos[:, 1:].reshape(-1, 2)}) >= 25
-    # Only robot 0 reads at t = 0: the team starts from the one robot's first posterior.
-    np.testing.assert_array_equal(np.asarray(team_states.sbl.n_updates), 1)
-    _leaves_equal(team_states.sbl.post, one.sbl.post, 1e-5)
-    _leaves_equal(team_states.error, one.error, 1e-5)
+    np.testing.assert_array_equal(np.asarray(team_states.sbl.n_updates), 3)  # every robot read its start
+    at = (np.arange(N), pos[:, 0, 0], pos[:, 0, 1])  # robot 0's start reading is the one robot's
+    np.testing.assert_allclose(np.asarray(team_states.measured)[at], np.asarray(one.measured)[at], rtol=1e-5)
 
 
 def _greedy_cfg(robots):

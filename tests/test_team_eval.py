@@ -9,6 +9,7 @@ import pytest
 
 from gsljax import cache, policies
 from gsljax.env import EnvConfig, GasSourceEnv
+from gsljax.evaluation import scores
 from gsljax.evaluation import team as team_eval
 from gsljax.evaluation.evaluate import main as evaluate_main
 from gsljax.evaluation.rollout import rollout
@@ -22,6 +23,15 @@ def test_time_to_a_quarter_is_the_first_step_below_it():
     start = np.array([1.0, 1.0, 2.0])
     np.testing.assert_array_equal(team_eval.time_to(e, start), [2.0, np.inf, 1.0])
     np.testing.assert_array_equal(team_eval.time_to(e, start, 0.1), [np.inf, np.inf, 3.0])
+
+
+def test_an_episode_whose_start_finds_the_sources_scores_one():
+    e = np.array([[0.0, 0.0, 0.0, 0.0], [2.0, 1.0, 0.5, 0.5]])
+    roll = {"e_source": e, "e_con": e + 1.0, "t_end": np.array([3, 3]), "nonfinite": np.zeros(2, bool)}
+    roll["left_grid"] = np.zeros(2, bool)
+    res = scores.summarise("x", roll, 3, 0, CFG)
+    assert res["scores"]["E_source"] == [1.0, 2.0] and res["E_source_zero_start_episodes"] == 1
+    assert res["scores"]["E_con"] == [4.0, pytest.approx(1 + 2 / 3 + 1.5 / 3 * 2)]
 
 
 def test_median_ratio_and_its_bootstrap():
@@ -66,7 +76,7 @@ def test_teams_share_the_one_robot_threshold(scored):
     two = scored["teams"][2]["coordinated_greedy"]
     start = np.asarray(scored["teams"][1]["greedy"]["curve_steps"])[0]
     assert start == pytest.approx(1.0)
-    assert two["curve_steps"][0] == pytest.approx(1.0, abs=1e-5)  # the same first posterior (robot 0's reading)
+    assert two["curve_steps"][0] <= 1.0 + 1e-6  # two start readings know at least as much as one, on average
     assert two["time_to_quarter"]["ratio_to_one"]["mean"] > 0
     assert "vs_coordinated_greedy" in scored["teams"][2]["greedy"]
     assert scored["reference"] == "coordinated_greedy" and scored["robots"] == [1, 2]

@@ -4,15 +4,14 @@
 The team moves in *team steps*: every robot takes one of the four moves, in the fixed order robot 0, 1, …, and
 its reading is one rank-one update of the one shared incremental posterior (the Sherman–Morrison step of
 :mod:`gsljax.inverse`; a γ refresh every ``prior_every`` readings, counted over the team). ``T_max`` counts team
-steps, so an episode holds up to ``R·T_max`` readings after the start reading.
+steps, so an episode holds up to ``R·T_max`` readings after the ``R`` start readings.
 
 Rules (one robot, ``R = 1``, is :class:`gsljax.env.GasSourceEnv` exactly — the same observations, states,
 rewards and keys, tested bit for bit):
 
-- **Starts**: robot 0 at the scenario's start; the others at distinct cells drawn uniformly from the rest of
-  the grid (no cell blocked). At ``t = 0`` robot 0 reads its start, as one robot does, so that every team size
-  starts from the same posterior (the same first error, which the scores are normalised by); the others read
-  from their first move on.
+- **Starts**: robot 0 at the scenario's start (its reading the one robot's first); the others at distinct cells
+  drawn uniformly from the rest of the grid (no cell blocked). At ``t = 0`` every robot reads its start, in order
+  (a deployed robot reads where it stands).
 - **Collisions**: moves resolve in order. A robot whose target is held — by a robot before it (where that one
   now is) or after it (where it still is) — stays in its cell and measures it again (``info["blocked"]``). Two
   robots never share a cell; two robots swapping cells both stay.
@@ -37,7 +36,16 @@ import numpy as np
 from gsljax import inverse
 from gsljax.batching import where_apply
 from gsljax.env import spaces
-from gsljax.env.core import NUM_ACTIONS, EnvConfig, EnvParams, EnvState, GasSourceEnv, _check_params, check_action
+from gsljax.env.core import (
+    NUM_ACTIONS,
+    EnvConfig,
+    EnvParams,
+    EnvState,
+    GasSourceEnv,
+    _check_params,
+    _noisy,
+    check_action,
+)
 from gsljax.env.observations import with_floor
 from gsljax.env.rewards import StepInfo
 from gsljax.grid import MOVES, cell_mask, centred_window, is_concrete
@@ -143,15 +151,19 @@ class TeamEnv(GasSourceEnv):
         sbl = inverse.recompute_unchecked(sbl, full=True)  # a new model: always a factorisation
         pos = self._starts(key, scen.start, scen.obstacles)
         hit = cell_mask(pos[0], cfg.shape)
-        # Only robot 0's start is read (t = 0): every team size starts from one robot's first posterior. The
-        # others' sensors have settled at their starts (their last reading, for a known lag: the field there).
-        others_read = scen.f[pos[1:, 0], pos[1:, 1]].astype(value.dtype)
+        visited, measured, readings = hit, jnp.where(hit, value, 0.0), [value]
+        for r in range(1, self.robots):  # the others' start readings, in order (the matched world: checked)
+            v = _noisy(jax.random.fold_in(key, 0x7EA + r), scen.f[pos[r, 0], pos[r, 1]], params).astype(value.dtype)
+            sbl = inverse.recompute_unchecked(inverse.record_unchecked(sbl, pos[r], v))
+            hit = cell_mask(pos[r], cfg.shape)
+            visited, measured = visited | hit, jnp.where(hit, v, measured)
+            readings.append(v)
         state = EnvState(
             scenario=scen,
             pos=pos,
-            visited=hit,
-            measured=jnp.where(hit, value, 0.0),
-            reading=jnp.concatenate([value[None], others_read]),
+            visited=visited,
+            measured=measured,
+            reading=jnp.stack(readings),
             sbl=sbl,
             error=self._error(scen, sbl.post),
             t=jnp.zeros((), jnp.int32),

@@ -16,6 +16,8 @@ def summarise(name: str, roll: dict, t_max: int, seed: int, config: EnvConfig, *
     """Episode scores (eqs. 17-18) with standard errors, each episode's scores (``scores``: ``{"E_source":
     [...], "E_con": [...]}``, in episode order, for :func:`versus`) and the mean normalised per-step curves.
 
+    An episode whose start error is already 0 scores 1 (nothing left to find; counted as
+    ``<score>_zero_start_episodes``).
     Episodes whose model state went non-finite are counted (``nonfinite_episodes``), never averaged in:
     then each score's ``mean`` is NaN and ``finite_mean``/``finite_se`` summarise the other episodes."""
     t_end = jnp.asarray(roll["t_end"])
@@ -26,6 +28,12 @@ def summarise(name: str, roll: dict, t_max: int, seed: int, config: EnvConfig, *
     for key, err in (("E_source", "e_source"), ("E_con", "e_con")):
         e = np.asarray(roll[err])
         bad = broken | ~np.all(np.isfinite(e), axis=-1)
+        # A start that already finds the sources exactly (EMD 0: a robot on a lone source of a tiny grid, or a
+        # team's start readings) has nothing to improve on: its errors count as 0 after the start (score 1).
+        solved = ~bad & (e[:, 0] == 0)
+        if solved.any():
+            result[f"{key}_zero_start_episodes"] = int(solved.sum())
+        e = np.where(solved[:, None], np.eye(1, e.shape[1]), e)
         scores = np.asarray(metrics.episode_score(jnp.asarray(np.where(bad[:, None], 1.0, e)), t_end, t_max))
         scores = np.where(bad, np.nan, scores).astype(np.float64)  # means and paired comparisons in float64
         ok = scores[~bad]

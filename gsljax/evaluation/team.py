@@ -6,11 +6,12 @@ the others at random cells: docs/model.md §11) in one rollout program per ``R``
 
 - ``E_source`` / ``E_con`` (eqs. 17–18 over the team's steps, each episode normalised by its own first error), with
   standard errors and paired against a reference policy of the same team size (``vs_<name>``);
-- the **time to a quarter**: the first team step at which the source error falls below a quarter of the episode's
-  start error (the error after robot 0's start reading, the same for every team size: docs/model.md §11), its
-  median over episodes (``None`` where more than half
-  never reach it), the same in readings (``R·(t + 1)``: the start readings counted), and the median's ratio to one
-  robot's with a paired bootstrap standard error (the same episodes resampled for both);
+- the **time to a quarter**: the first team step at which the source error falls below a quarter of the one-robot
+  episode's start error (the error after robot 0's start reading, the same episode's at ``R = 1``: one threshold
+  per episode, whatever the team reads at its start; docs/model.md §11), its median over episodes (``None``
+  where more than half never reach it), the same in readings (``R·(t + 1)``: the start readings counted), and
+  the median's ratio to one robot's with a paired bootstrap standard error (the same episodes resampled for
+  both);
 - the mean per-step source error over the one-robot start error, against team steps and against readings
   (the figure ``OUT_teams.png``).
 
@@ -102,7 +103,7 @@ def score_teams(
         env = TeamEnv(dataclasses.replace(base, robots=r))
         runs = [(team.make(n, env.config, **options.get(n, {})), None) for n in names]
         got = rollouts(env, runs, episodes, seed, progress=progress, emd=emd)
-        if start is None:  # robots[0] == 1: the start error, every team size's (robot 0's start reading)
+        if start is None:  # robots[0] == 1: the error after the one robot's start reading, per episode
             start = got[0]["e_source"][:, 0]
         teams[r] = {}
         for name, roll in zip(names, got, strict=True):

@@ -57,7 +57,10 @@ class TrainConfig:
 
     Attributes:
         env: the environment (:class:`gsljax.env.EnvConfig`).
-        algorithm: ``"ppo"`` (clipped, epochs × minibatches) or ``"a2c"`` (one gradient step per rollout).
+        algorithm: ``"ppo"`` (clipped, epochs × minibatches) or ``"a2c"`` (one gradient step per rollout); for a team
+            (``env.robots > 1``) both are independent learners sharing one network (IPPO, independent A2C), and
+            ``"mappo"`` is PPO with a centralised critic on the team's observations
+            (:class:`gsljax.rl.networks.CentralisedCritic`; docs/teams.md "Training a team").
         num_envs: environments stepped in parallel.
         num_steps: steps per rollout (the paper's forward steps).
         total_env_steps: training budget; rounded up to whole chunks.
@@ -126,15 +129,17 @@ class TrainConfig:
         )
         if not isinstance(self.env, EnvConfig):
             raise ValueError(f"TrainConfig.env: expected an EnvConfig, got {type(self.env).__name__}")
-        if self.algorithm not in ("a2c", "ppo"):
-            raise ValueError(f"TrainConfig.algorithm: must be 'a2c' or 'ppo', got {self.algorithm!r}")
+        if self.algorithm not in ("a2c", "ppo", "mappo"):
+            raise ValueError(f"TrainConfig.algorithm: must be 'a2c', 'ppo' or 'mappo', got {self.algorithm!r}")
+        if self.algorithm == "mappo" and self.env.robots == 1:
+            raise ValueError("TrainConfig.algorithm: 'mappo' trains a team's centralised critic; set env.robots > 1")
         for name in ("gamma", "gae_lambda"):
             if not 0.0 <= getattr(self, name) <= 1.0:
                 raise ValueError(f"TrainConfig.{name}: must be in [0, 1], got {getattr(self, name)!r}")
         for name in ("ent_coef", "vf_coef"):
             if not getattr(self, name) >= 0.0:
                 raise ValueError(f"TrainConfig.{name}: must be >= 0, got {getattr(self, name)!r}")
-        if self.algorithm == "ppo" and (self.num_envs * self.num_steps) % self.ppo_minibatches:
+        if self.algorithm != "a2c" and (self.num_envs * self.num_steps) % self.ppo_minibatches:
             raise ValueError(
                 f"TrainConfig.ppo_minibatches: must divide num_envs * num_steps = {self.num_envs * self.num_steps}"
             )
@@ -249,7 +254,7 @@ def actor_critic_loss(params, apply_fn, batch: Transition, adv, targets, config:
             mean = jax.lax.pmean(adv.mean(), axis_name)
             var = jax.lax.pmean(jnp.mean((adv - mean) ** 2), axis_name)
             adv = (adv - mean) / (jnp.sqrt(var) + 1e-8)
-    if config.algorithm == "ppo":
+    if config.algorithm != "a2c":  # PPO, MAPPO
         ratio = jnp.exp(logp - batch.log_prob)
         clipped = jnp.clip(ratio, 1.0 - config.ppo_clip, 1.0 + config.ppo_clip)
         pg = -jnp.mean(jnp.minimum(ratio * adv, clipped * adv))
@@ -264,18 +269,31 @@ def actor_critic_loss(params, apply_fn, batch: Transition, adv, targets, config:
 @functools.cache
 def network(config: TrainConfig) -> tuple:
     """``(module, obs_ndim)``: the actor-critic of ``config`` and one robot's observation's rank (2: no channel
-    axis; a team's observation has the robots' axis before it, docs/model.md §11)."""
+    axis; a team's observation has the robots' axis before it, docs/model.md §11). MAPPO's module takes the team's
+    observations whole (:class:`gsljax.rl.networks.CentralisedCritic`)."""
     obs_ndim = len(make(config.env).observation_shape()) - (config.env.robots > 1)
-    return networks.for_observation(config.env.observation, config.network, config.env.pixels_per_cell), obs_ndim
+    net = networks.for_observation(config.env.observation, config.network, config.env.pixels_per_cell)
+    if config.algorithm == "mappo":
+        net = networks.CentralisedCritic(actor=net)
+    return net, obs_ndim
 
 
 def apply_network(net, params, obs, obs_ndim: int):
     """``(logits, value)`` of ``obs`` with any leading axes (environments, a team's robots: each robot's
-    observation is one sample of the one shared network, IPPO's parameter sharing): ``(..., 4)`` and ``(...)``."""
-    lead = obs.shape[: obs.ndim - obs_ndim]
+    observation is one sample of the one shared network, IPPO's parameter sharing): ``(..., 4)`` and ``(...)``.
+    MAPPO's :class:`gsljax.rl.networks.CentralisedCritic` keeps the robots' axis, the last before the observation;
+    given one robot's observation (deployed) its actor alone answers (the value is then 0)."""
+    central = isinstance(net, networks.CentralisedCritic)
+    if central and obs.ndim == obs_ndim:  # one robot's observation: the actor alone
+        logits, _ = net.actor.apply({"params": params["params"]["actor"]}, networks.add_channel(obs, obs_ndim))
+        return logits, jnp.zeros((), logits.dtype)
+    keep = obs_ndim + central  # the axes a sample of the network has
+    lead = obs.shape[: obs.ndim - keep]
     x = obs.reshape((-1,) + obs.shape[len(lead) :]) if len(lead) != 1 else obs
     logits, value = net.apply(params, networks.add_channel(x, obs_ndim))
-    return logits.reshape(lead + logits.shape[-1:]), value.reshape(lead)
+    return logits.reshape(lead + logits.shape[-1 - central :]), value.reshape(
+        lead + value.shape[value.ndim - central :]
+    )
 
 
 def make_update(config: TrainConfig):

@@ -43,7 +43,8 @@ def policy(config: TrainConfig, deterministic: bool = True):
     # The network depends on the observation, not on the reward or the training settings: runs that differ
     # only there share one policy function (and so one compiled rollout).
     env = dataclasses.replace(config.env, reward="model_free")
-    return _policy(TrainConfig(env=env, network=config.network), bool(deterministic))
+    algorithm = "mappo" if config.algorithm == "mappo" else "ppo"  # MAPPO's network holds a critic beside the actor
+    return _policy(TrainConfig(env=env, network=config.network, algorithm=algorithm), bool(deterministic))
 
 
 @functools.cache
@@ -71,7 +72,9 @@ def abstract_params(config: TrainConfig):
     """The parameter tree of ``config``'s network as ``ShapeDtypeStruct``s (stacked over seeds when
     ``config.seeds > 1``), from ``jax.eval_shape`` of its ``init``: nothing is computed or allocated."""
     net, obs_ndim = network(config)
-    obs = jax.ShapeDtypeStruct((1,) + make(config.env).observation_shape()[-obs_ndim:], jnp.float32)  # one robot's
+    shape = make(config.env).observation_shape()
+    shape = shape if config.algorithm == "mappo" else shape[len(shape) - obs_ndim :]  # one robot's (MAPPO: the team's)
+    obs = jax.ShapeDtypeStruct((1,) + shape, jnp.float32)
     key = jax.ShapeDtypeStruct((2,), jnp.uint32)
     one = jax.eval_shape(lambda k, o: net.init(k, networks.add_channel(o, obs_ndim)), key, obs)
     if config.seeds == 1:

@@ -131,6 +131,25 @@ class CentredImageActorCritic(nn.Module):
         return _mlp_heads(x, self.hidden, self.num_actions)
 
 
+class CentralisedCritic(nn.Module):
+    """MAPPO's actor-critic for a team: ``actor`` (one robot's network, shared by the robots) on each robot's
+    observation, and a critic on the team's — every robot's observation stacked along the channels, the robot's own
+    first, then the others' in robot order after it — an MLP of ``hidden`` widths. Input ``(..., R, h, w, c)``,
+    output ``(..., R, 4)`` logits and ``(..., R)`` values (the actor's own value head unused). Deployed, only the
+    actor acts (its parameters ``params["params"]["actor"]``)."""
+
+    actor: nn.Module
+    hidden: tuple[int, ...] = (256, 256)
+
+    @nn.compact
+    def __call__(self, obs: jax.Array) -> tuple[jax.Array, jax.Array]:
+        logits, _ = self.actor(obs)
+        robots = obs.shape[-4]
+        joint = jnp.concatenate([jnp.roll(obs, -k, axis=-4) for k in range(robots)], -1)
+        _, value = GridActorCritic(hidden=self.hidden, name="critic")(joint)
+        return logits, value
+
+
 NETWORKS = {"grid": GridActorCritic, "image": ImageActorCritic, "image_centred": CentredImageActorCritic}
 
 
@@ -165,6 +184,7 @@ def add_channel(obs: jax.Array, ndim: int) -> jax.Array:
 
 __all__ = [
     "NETWORKS",
+    "CentralisedCritic",
     "CentredImageActorCritic",
     "GridActorCritic",
     "ImageActorCritic",
