@@ -1,5 +1,6 @@
 """A team trained (IPPO: one network shared by the robots, each robot's observation one sample, the team reward
-every robot's): the collected batch, the shared network's per-robot outputs, the trainer and evaluator CLIs."""
+every robot's; MAPPO: a critic on the team's observations): the collected batch, the shared network's per-robot
+outputs, the centralised critic, the trainer and evaluator CLIs."""
 
 import json
 
@@ -9,7 +10,7 @@ import numpy as np
 import pytest
 
 from gsljax.evaluation import evaluate
-from gsljax.rl import actor_critic, agent
+from gsljax.rl import actor_critic, agent, networks
 from gsljax.training import run as train
 from tests.conftest import TINY
 
@@ -68,3 +69,37 @@ def test_the_cli_trains_and_scores_a_team(tmp_path):
                          "--out", str(tmp_path / "a.json"), "--no-figures", "--quiet"])  # fmt: skip
     agent_res = next(r for r in res["runs"] if r["policy"] == "agent")
     np.testing.assert_allclose(agent_res["E_source"]["mean"], summary["agent"]["E_source"]["mean"], rtol=1e-5)
+
+
+def test_mappo_critic_sees_the_team_and_its_actor_acts_alone():
+    cfg = train.load_config(None, TEAM + ["algorithm=mappo", "total_env_steps=256"])
+    net, ndim = actor_critic.network(cfg)
+    assert isinstance(net, networks.CentralisedCritic)
+    obs = jax.random.normal(jax.random.PRNGKey(0), (3, 2, 5, 5, 4))  # 3 teams of 2 robots, compact + others
+    params = net.init(jax.random.PRNGKey(1), obs[:1])
+    logits, value = actor_critic.apply_network(net, params, obs, ndim)
+    assert logits.shape == (3, 2, 4) and value.shape == (3, 2)
+    # Robot 0's value changes with robot 1's observation; its logits do not (the actor sees its own only).
+    other = obs.at[:, 1].add(1.0)
+    l2, v2 = actor_critic.apply_network(net, params, other, ndim)
+    np.testing.assert_allclose(l2[:, 0], logits[:, 0], rtol=1e-6)
+    assert np.all(np.abs(np.asarray(v2[:, 0] - value[:, 0])) > 1e-6)
+    # The critic's input is the team's observations, robot r's own first: swapping the robots swaps the values.
+    swapped = actor_critic.apply_network(net, params, obs[:, ::-1], ndim)[1]
+    np.testing.assert_allclose(swapped[:, ::-1], value, rtol=1e-5, atol=1e-6)
+    # Deployed on one robot's observation, the actor alone: the same logits.
+    one, _ = actor_critic.apply_network(net, params, obs[0, 1], ndim)
+    np.testing.assert_allclose(one, logits[0, 1], rtol=1e-5, atol=1e-6)
+    with pytest.raises(ValueError, match="env.robots > 1"):
+        train.load_config(None, TINY + ["algorithm=mappo"])
+
+
+@pytest.mark.slow
+def test_mappo_updates_and_acts():
+    cfg = train.load_config(None, TEAM + ["algorithm=mappo", "total_env_steps=256"])
+    init, update = actor_critic.make_update(cfg)
+    runner, m = jax.jit(lambda k: update(init(k), None, total_updates=4))(jax.random.PRNGKey(2))
+    assert all(np.isfinite(float(v)) for v in m.values())
+    a = agent.policy(cfg)(jax.random.PRNGKey(3), runner.obs[0], jax.tree.map(lambda x: x[0], runner.env_state),
+                          runner.train_state.params)  # fmt: skip
+    assert a.shape == (2,)
