@@ -469,8 +469,11 @@ class GasSourceEnv:
             ep_return=state.ep_return + reward,
             truth=ts,
         )
-        final_obs = self.get_obs(final)
+        return self._end_step(k_reset, params, state, final, reward, terminated, truncated, left, invalid)
 
+    def _end_step(self, k_reset, params, state, final, reward, terminated, truncated, left, invalid):
+        """A step's return from its ``final`` state: ``(obs, state, reward, terminated, truncated, info)``."""
+        final_obs = self.get_obs(final)
         # Same-step auto-reset: where the episode ended, the next episode's first observation and state.
         # Under vmap only the environments that ended pay for it (gsljax.batching.where_apply).
         done = terminated | truncated
@@ -481,7 +484,7 @@ class GasSourceEnv:
             "final_observation": final_obs,
             "final_state": final,
             "episode_return": final.ep_return,
-            "episode_length": t,
+            "episode_length": final.t,
             "left_grid": left,
             "t": state.t,
             "invalid_action": invalid,

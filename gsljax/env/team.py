@@ -34,7 +34,6 @@ import jax.numpy as jnp
 import numpy as np
 
 from gsljax import inverse
-from gsljax.batching import where_apply
 from gsljax.env import spaces
 from gsljax.env.core import (
     NUM_ACTIONS,
@@ -236,23 +235,10 @@ class TeamEnv(GasSourceEnv):
             ep_return=state.ep_return + reward,
             truth=ts,
         )
-        final_obs = self.get_obs(final)
-        done = terminated | truncated
-        obs, new_state = where_apply(done, self._first, (k_reset, params), (final_obs, final), chunk=1 / 16)
-        out = {
-            "terminated": terminated,
-            "truncated": truncated,
-            "final_observation": final_obs,
-            "final_state": final,
-            "episode_return": final.ep_return,
-            "episode_length": t,
-            "left_grid": any_left,
-            "t": state.t,
-            "invalid_action": jnp.any(invalid),
-            "robot_rewards": robot_rewards,
-            "robots_left": left,
-            "blocked": blocked,
-        }
+        obs, new_state, reward, terminated, truncated, out = self._end_step(
+            k_reset, params, state, final, reward, terminated, truncated, any_left, jnp.any(invalid)
+        )
+        out.update(robot_rewards=robot_rewards, robots_left=left, blocked=blocked)
         return obs, new_state, reward, terminated, truncated, out
 
 

@@ -161,9 +161,7 @@ def main(argv=None):
     try:
         cache.enable()
         devices.use_cpu_cores()  # before anything touches a device
-        if Path(args.out).is_dir():
-            raise ValueError(f"--out: {args.out} is a directory; give the JSON file's path")
-        config_lib.check_output_dir(Path(args.out).parent, "--out")  # before the rollouts, not after
+        _check_out(args.out)  # before the rollouts, not after
         pols = {}
         if args.checkpoint:
             if args.config or args.grid:
@@ -252,10 +250,7 @@ def main(argv=None):
             q = row[f"vs_{ref}"]["E_source"]["ratio"]
             extra = f"; / {ref}: {q['mean']:.3f} ± {q['se']:.3f}"
         print(f"   agent: E_source {e['mean']:8.2f} ± {e['se']:.2f} over {tcfg.seeds} seeds{extra}")
-    out = Path(args.out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    out.write_text(json.dumps(payload, indent=1))
-    print(f"wrote {out}")
+    out = _write(args.out, payload)
     if not args.no_figures:
         curves = out.with_name(out.stem + "_per_step.png")
         figures.per_step_errors(results, curves)
@@ -264,6 +259,22 @@ def main(argv=None):
         figures.example_episode(rolls[first]["example"], example, title=f"{first}, evaluation episode 0")
         print(f"wrote {curves} and {example}")
     return payload
+
+
+def _check_out(path: str) -> None:
+    """``--out`` must be a JSON file's path in a directory that can be written (checked before any rollout)."""
+    if Path(path).is_dir():
+        raise ValueError(f"--out: {path} is a directory; give the JSON file's path")
+    config_lib.check_output_dir(Path(path).parent, "--out")
+
+
+def _write(path: str, payload: dict) -> Path:
+    """``payload`` as JSON at ``path`` (its directory made), said."""
+    out = Path(path)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text(json.dumps(payload, indent=1))
+    print(f"wrote {out}")
+    return out
 
 
 def _teams(ap, args, emd) -> dict:
@@ -277,9 +288,7 @@ def _teams(ap, args, emd) -> dict:
             raise ValueError("--robots: lookahead takes one --horizon and one --criterion here")
         cache.enable()
         devices.use_cpu_cores()
-        if Path(args.out).is_dir():
-            raise ValueError(f"--out: {args.out} is a directory; give the JSON file's path")
-        config_lib.check_output_dir(Path(args.out).parent, "--out")
+        _check_out(args.out)
         cfg = load_env_config(args.config, args.grid, args.set)
         for r in args.robots:
             dataclasses.replace(cfg, robots=r)  # the team's config checks (its fit on the grid, the world)
@@ -300,10 +309,7 @@ def _teams(ap, args, emd) -> dict:
         ap.error(str(err))
     result["wall_time_s"] = time.perf_counter() - t0
     print(team_eval.table(result))
-    out = Path(args.out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    out.write_text(json.dumps(result, indent=1))
-    print(f"wrote {out}")
+    out = _write(args.out, result)
     if not args.no_figures:
         curves = out.with_name(out.stem + "_teams.png")
         figures.team_curves(result, curves)
