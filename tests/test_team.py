@@ -295,3 +295,23 @@ def test_others_marks_the_other_robots():
     held = np.asarray(others(pos, (6, 5)))
     assert held.sum() == 6
     assert held[0, 2, 1] and held[0, 3, 4] and not held[0, 0, 0]
+
+
+@pytest.mark.slow
+def test_a_team_in_a_building_never_crosses_a_wall():
+    cfg = EnvConfig(
+        ScenarioConfig(shape=(10, 8), border=1, max_sources=2, layout="rooms", max_wind=0.2),
+        robots=3,
+        observation="egocentric_model",
+        t_max=30,
+    )
+    env = TeamEnv(cfg)
+    n = 16
+    obs, state = jax.vmap(env.reset)(jax.random.split(jax.random.PRNGKey(2), n))
+    assert obs.shape[-1] == 6 + 5 + 1  # the model's maps, the floor's five channels, the others
+    act = jax.jit(jax.vmap(team.make("coordinated_greedy", cfg)))
+    step = jax.jit(jax.vmap(env.step))
+    for t in range(20):
+        keys = jax.random.split(jax.random.PRNGKey(40 + t), n)
+        obs, state, _, _, _, info = step(keys, state, act(keys, obs, state))
+        assert not np.asarray(info["robots_left"]).any() and not np.asarray(info["blocked"]).any()

@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 
 from gsljax.evaluation import evaluate
+from gsljax.field.mission import Mission
 from gsljax.rl import actor_critic, agent, networks
 from gsljax.training import run as train
 from tests.conftest import TINY
@@ -69,6 +70,15 @@ def test_the_cli_trains_and_scores_a_team(tmp_path):
                          "--out", str(tmp_path / "a.json"), "--no-figures", "--quiet"])  # fmt: skip
     agent_res = next(r for r in res["runs"] if r["policy"] == "agent")
     np.testing.assert_allclose(agent_res["E_source"]["mean"], summary["agent"]["E_source"]["mean"], rtol=1e-5)
+    # The trained team flies as a fleet: each robot's move among the free ones, never into another's cell.
+    fleet = Mission(area=(5, 5), grid=(5, 5), wind=(0.2, 0.0), diffusivity=1.0, policy=str(out), max_rate=1.0,
+                    robots=2, start=[(0.5, 0.5), (4.5, 4.5)])  # fmt: skip
+    fleet.observe(0.5, 0.5, 0.1, robot=0)
+    fleet.observe(4.5, 4.5, 0.2, robot=1)
+    a, b = (fleet.area.cell_of(p) for p in fleet.next_waypoints())
+    assert tuple(a) != tuple(b) and tuple(a) not in fleet.cells and tuple(b) not in fleet.cells
+    with pytest.raises(ValueError, match="team of 2"):
+        Mission(area=(5, 5), grid=(5, 5), wind=(0.2, 0.0), diffusivity=1.0, policy=str(out), max_rate=1.0)
 
 
 def test_mappo_critic_sees_the_team_and_its_actor_acts_alone():
