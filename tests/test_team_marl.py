@@ -80,6 +80,8 @@ def test_bad_actions_are_refused(marl):
         marl.step(jax.random.PRNGKey(1), state, {"robot_0": 0, "robot_1": 0})
     with pytest.raises(ValueError, match=r"actions\[1\]"):
         marl.step(jax.random.PRNGKey(1), state, {"robot_0": 0, "robot_1": 9, "robot_2": 0})
+    with pytest.raises(ValueError, match="robot_1.*one move"):
+        marl.step(jax.random.PRNGKey(1), state, {"robot_0": 0, "robot_1": [0, 1], "robot_2": 0})
 
 
 def test_jaxmarl_log_wrapper_counts_the_team_episodes(marl):

@@ -34,9 +34,8 @@ import jax.numpy as jnp
 
 from gsljax.env import spaces
 from gsljax.env.core import NUM_ACTIONS, EnvConfig, EnvParams, EnvState
-from gsljax.env.team import TeamEnv, check_actions, others
+from gsljax.env.team import TeamEnv, check_actions, leaving_moves, others
 from gsljax.grid import MOVES
-from gsljax.physics.obstacles import closed_faces
 
 
 def agent_names(robots: int) -> list[str]:
@@ -87,15 +86,9 @@ class GasSourceMARL:
         obs, state = self.env._first(key, self.params)
         return self._split(obs), state
 
-    def _actions(self, actions) -> jax.Array:
-        if not isinstance(actions, dict) or set(actions) != set(self.agents):
-            got = sorted(actions) if isinstance(actions, dict) else type(actions).__name__
-            raise ValueError(f"actions: expected a dict with one move for each of {self.agents}, got {got}")
-        return jnp.stack([jnp.asarray(actions[a]).reshape(()) for a in self.agents])
-
     def step(self, key: jax.Array, state: EnvState, actions: dict, reset_state: EnvState | None = None):
         """One team step; where the episode ended, the next episode's first (``reset_state``'s if given)."""
-        return self._step(key, state, check_actions(self._actions(actions), self.num_agents), reset_state)
+        return self._step(key, state, check_actions(stack_actions(actions, self.agents), self.num_agents), reset_state)
 
     @functools.partial(jax.jit, static_argnums=0)
     def _step(self, key, state, actions, reset_state):
@@ -125,11 +118,18 @@ class GasSourceMARL:
 
 def avail_actions(state: EnvState, shape) -> jax.Array:
     """``(R, 4)`` bool: the moves of :meth:`GasSourceMARL.get_avail_actions` for a team's state."""
-    target = state.pos[:, None, :] + jnp.asarray(MOVES)[None]
-    ok = jnp.all((target >= 0) & (target < jnp.array(shape)), -1)
-    if state.scenario.obstacles is not None:
-        ok = ok & ~jnp.moveaxis(closed_faces(state.scenario.obstacles)[:, state.pos[:, 0], state.pos[:, 1]], 0, 1)
-    held = others(state.pos, shape)
-    t = jnp.clip(target, 0, jnp.array(shape) - 1)
-    occupied = jax.vmap(lambda h, c: h[c[:, 0], c[:, 1]])(held, t)
-    return ok & ~occupied
+    target = jnp.clip(state.pos[:, None, :] + jnp.asarray(MOVES)[None], 0, jnp.array(shape) - 1)
+    occupied = jax.vmap(lambda h, c: h[c[:, 0], c[:, 1]])(others(state.pos, shape), target)
+    return ~leaving_moves(state, shape) & ~occupied
+
+
+def stack_actions(actions, agents: list[str]) -> jax.Array:
+    """``(R,)``: a dict of one move per agent, in the agents' order (``ValueError`` naming what is missing, extra
+    or not one move); the values themselves are checked by :func:`gsljax.env.team.check_actions`."""
+    if not isinstance(actions, dict) or set(actions) != set(agents):
+        got = sorted(actions) if isinstance(actions, dict) else type(actions).__name__
+        raise ValueError(f"actions: expected a dict with one move for each of {agents}, got {got}")
+    for a in agents:
+        if jnp.size(actions[a]) != 1:
+            raise ValueError(f"actions[{a!r}]: expected one move, got {actions[a]!r}")
+    return jnp.stack([jnp.asarray(actions[a]).reshape(()) for a in agents])

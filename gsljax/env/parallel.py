@@ -25,7 +25,7 @@ from pettingzoo import ParallelEnv
 
 from gsljax.env.core import NUM_ACTIONS
 from gsljax.env.gym import _config, _gym_space, _seed_key
-from gsljax.env.marl import agent_names
+from gsljax.env.marl import agent_names, stack_actions
 from gsljax.env.team import TeamEnv, check_actions
 
 
@@ -80,10 +80,7 @@ class GasSourceParallelEnv(ParallelEnv):
             raise RuntimeError("GasSourceParallelEnv: call reset() before step()")
         if not self.agents:
             raise RuntimeError("GasSourceParallelEnv: the episode has ended (no agents left); call reset()")
-        if not isinstance(actions, dict) or set(actions) != set(self.agents):
-            got = sorted(actions) if isinstance(actions, dict) else type(actions).__name__
-            raise ValueError(f"actions: expected one move for each of {self.agents}, got {got}")
-        a = check_actions(np.array([np.asarray(actions[n]).item() for n in self.agents]), len(self.agents))
+        a = check_actions(stack_actions(actions, self.agents), len(self.agents))
         self._key, k = jax.random.split(self._key)
         _, _, reward, term, trunc, info = self.env.step(k, self._state, a, self.params)
         self._state = info["final_state"]  # no auto-reset here: the episode's own last state

@@ -63,6 +63,17 @@ def others(pos: jax.Array, shape) -> jax.Array:
     return jnp.any(held, 0)[None] & ~held
 
 
+def leaving_moves(state: EnvState, shape) -> jax.Array:
+    """``(R, 4)`` bool: each robot's moves (in the order of ``grid.MOVES``) off the grid or, on a floor, through a
+    wall or into a blocked cell — the moves that end the team's episode (eq. 16)."""
+    target = state.pos[:, None, :] + jnp.asarray(MOVES)[None]
+    off = jnp.any((target < 0) | (target >= jnp.array(shape)), -1)
+    if state.scenario.obstacles is None:
+        return off
+    closed = obstacles.closed_faces(state.scenario.obstacles)[:, state.pos[:, 0], state.pos[:, 1]]  # (4, R)
+    return off | closed.T
+
+
 def check_actions(actions, robots: int) -> jax.Array:
     """Concrete ``actions`` must be ``(robots,)`` integers in ``{0, 1, 2, 3}`` (``ValueError`` naming the first
     bad robot otherwise); traced ones pass (the step clamps them and flags ``info["invalid_action"]``)."""
@@ -180,15 +191,12 @@ class TeamEnv(GasSourceEnv):
 
     def _moves(self, state, actions):
         """``(pos, left, blocked)`` ``(R, 2)``, ``(R,)``, ``(R,)`` after the moves, resolved in order."""
-        cfg = self.config
+        robots = jnp.arange(self.robots)
         target = state.pos + jnp.asarray(MOVES)[actions]
-        left = jnp.any((target < 0) | (target >= jnp.array(cfg.shape)), -1)
-        if state.scenario.obstacles is not None:  # through a wall or into a blocked cell: out, as off the grid
-            closed = obstacles.closed_faces(state.scenario.obstacles)
-            left = left | closed[actions, state.pos[:, 0], state.pos[:, 1]]
+        left = leaving_moves(state, self.config.shape)[robots, actions]
         pos, blocked = state.pos, []
         for r in range(self.robots):
-            held = jnp.any(jnp.all(pos == target[r], -1) & (jnp.arange(self.robots) != r))
+            held = jnp.any(jnp.all(pos == target[r], -1) & (robots != r))
             pos = pos.at[r].set(jnp.where(left[r] | held, state.pos[r], target[r]))
             blocked.append(held & ~left[r])
         return pos, left, jnp.stack(blocked)
