@@ -124,13 +124,9 @@ class FleetCore:
         view = robot_state(state, robot)
         if self.kind == "coordinated":
             sbl = state.sbl
-            cols = planners.columns(sbl, planned)
-            h, tau, unit2 = sbl.post.f_var, sbl.cell_precision, sbl.unit**2
+            cols, h = planners.columns(sbl, planned), sbl.post.f_var
             for j in range(planned.shape[0]):  # the others' pending readings, in order (exact for the current γ)
-                beta, w, new = planners.measure(cols, j, planned[j], tau)
-                on = pending[j] & (j != robot)
-                cols = jnp.where(on, new, cols)
-                h = jnp.where(on, jnp.maximum(h - beta * unit2 * w**2, 0.0), h)
+                cols, h = planners.plan_reading(sbl, cols, h, j, planned[j], pending[j] & (j != robot))
             return self.window(h, view.pos, state.scenario.obstacles)
         if self.kind == "agent":
             obs = self.env.get_obs(state)[robot] if self.agent_robots > 1 else self.one.get_obs(view)

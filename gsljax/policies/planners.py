@@ -7,7 +7,7 @@ a move sequence exactly, without sampling hypothetical measurements, from the co
 cells the sequence can reach. This module holds that arithmetic, for one environment (``vmap`` it):
 
 - :func:`columns`: ``Σ_f[:, cells]`` of an :class:`gsljax.inverse.SBLState` from its factors and chain;
-- :func:`measure`: one rank-one downdate of those columns;
+- :func:`measure`: one rank-one downdate of those columns; :func:`plan_reading`: it and ``Var(f)``'s, together;
 - :func:`tree_scores`: every move sequence of ``H`` steps (a beam beyond ``beam`` nodes per level), each
   scored by a criterion of :data:`CRITERIA`; what :func:`gsljax.policies.lookahead_policy` maximises;
 - :func:`source_belief` / :func:`expected_entropy_drop`: the source-map entropy of the infotaxis policy.
@@ -81,6 +81,16 @@ def measure(cols: jax.Array, j: jax.Array, cell: jax.Array, tau_m):
     beta, _ = _beta(w, cell, tau_m)
     row = cols[:, cell[0], cell[1]]
     return beta, w, cols - beta * row[:, None, None] * w[None]
+
+
+def plan_reading(sbl, cols: jax.Array, f_var: jax.Array, j, cell: jax.Array, on=True):
+    """``(cols, f_var)`` after one more planned reading at ``cell`` (the ``j``-th of the cells ``cols`` hold, as
+    :func:`measure`) where ``on``: the columns downdated and ``Var(f)`` ``(nx, ny)``, in the measurements' units
+    (``sbl.post``'s), lowered by ``β w² · unit²`` (kept ``≥ 0``); both unchanged where ``on`` is false. Exact for the
+    current ``γ``: what a team's coordinated Greedy conditions on (:mod:`gsljax.policies.team`, the fleet mission)."""
+    beta, w, new = measure(cols, j, cell, sbl.cell_precision)
+    lowered = jnp.maximum(f_var - beta * sbl.unit**2 * w**2, 0.0)
+    return jnp.where(on, new, cols), jnp.where(on, lowered, f_var)
 
 
 def source_belief(u_mean: jax.Array, u_var: jax.Array) -> jax.Array:

@@ -65,7 +65,6 @@ def coordinated_greedy_policy(config: EnvConfig, length: float = 1.0):
         near = jax.vmap(lambda p: neighbours(p, config.shape, floor))(state.pos)
         cells = jnp.concatenate([near[0], state.pos[:, None, :]], 1)  # (R, 5, 2)
         cols = planners.columns(sbl, cells.reshape(-1, 2))
-        tau, unit2 = sbl.cell_precision, sbl.unit**2
         h, held, actions = sbl.post.f_var, state.pos, []
         for r in range(n):
             inside = near[1][r]
@@ -75,8 +74,7 @@ def coordinated_greedy_policy(config: EnvConfig, length: float = 1.0):
             moves = free[a]
             j = r * 5 + jnp.where(moves, a, 4)
             cell = cells[r, jnp.where(moves, a, 4)]
-            beta, w, cols = planners.measure(cols, j, cell, tau)
-            h = jnp.maximum(h - beta * unit2 * w**2, 0.0)
+            cols, h = planners.plan_reading(sbl, cols, h, j, cell)
             held = held.at[r].set(jnp.where(moves, cell, state.pos[r]))
             actions.append(a)
         return jnp.stack(actions).astype(jnp.int32)
