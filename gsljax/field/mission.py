@@ -167,15 +167,13 @@ class Mission:
         self.policy_name = str(policy)
         inverse.enable_float64_if_needed(self.area.shape)
         if fleet:
-            trained = self._trained_robots
+            trained = env_cfg.robots  # the team size an agent learnt in (_agent: 1 or this fleet's); a baseline's 1
             length = float((policy_options or {}).get("length", 1.0)) if kind == "coordinated" else 1.0
             env_cfg = dataclasses.replace(env_cfg, robots=self.robots)
             self._core = FleetCore(env_cfg, pol, kind, sample, length, trained)
         else:
             if kind == "coordinated":
                 raise ValueError("policy: 'coordinated_greedy' coordinates a fleet; give robots= > 1 (or 'greedy')")
-            if kind == "agent" and self._trained_robots != 1:
-                raise ValueError(f"policy: {policy} was trained as a team of {self._trained_robots}; give robots=")
             self._core = RobotCore(env_cfg, pol, kind, sample)
         self._key = jax.random.PRNGKey(seed)
         self._free = np.ones(self.area.shape, bool)
@@ -208,8 +206,6 @@ class Mission:
 
             pol = Scored(act, scores)
         return pol
-
-    _trained_robots = 1  # the team size a trained agent learnt in (a baseline: 1)
 
     def _starts(self, start):
         """The start cell(s): ``None``, or one cell ``(2,)`` (one robot) / ``(R, 2)`` (a fleet), each free and a
@@ -262,7 +258,6 @@ class Mission:
             )
         if tcfg.env.robots not in (1, self.robots):
             raise ValueError(f"policy: {run} was trained as a team of {tcfg.env.robots}; this fleet has {self.robots}")
-        self._trained_robots = tcfg.env.robots
         if not 0 <= agent_seed < tcfg.seeds:
             raise ValueError(f"agent_seed: {run} trained {tcfg.seeds} seed(s), got {agent_seed}")
         env_cfg = dataclasses.replace(tcfg.env, scenario=sc, inverse=config or tcfg.env.inverse)
