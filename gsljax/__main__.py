@@ -47,8 +47,7 @@ def main(argv=None):
     except ValueError as err:
         ap.error(str(err))
     sc_cfg, sbl_cfg = cfgs["scenario"], cfgs["inverse"]
-    if inverse.enable_float64_if_needed(sc_cfg.shape):
-        print(f"note: {sc_cfg.shape[0]}x{sc_cfg.shape[1]} needs the inverse model in float64; running in float64")
+    inverse.enable_float64_if_needed(sc_cfg.shape, announce=True)
     devices.use_cpu_cores()  # before anything touches a device
     # Each device its own scenarios (shard_map), as in the trainer and the evaluator.
     fn = devices.per_device(functools.partial(_demo, sc_cfg=sc_cfg, sbl_cfg=sbl_cfg, steps=args.steps))

@@ -174,8 +174,7 @@ def main(argv=None):
         else:
             cfg = load_env_config(args.config, args.grid, args.set)
         # The precision comes first: the environment and the agent's network shapes are traced in it.
-        if inverse.enable_float64_if_needed(cfg.shape):
-            print(f"note: {cfg.shape[0]}x{cfg.shape[1]} needs the inverse model in float64; running in float64")
+        inverse.enable_float64_if_needed(cfg.shape, announce=True)
         env = scoring_env(cfg)
         if args.checkpoint:
             net_params = agent.load_params(args.checkpoint, tcfg)
@@ -292,8 +291,7 @@ def _teams(ap, args, emd) -> dict:
         cfg = load_env_config(args.config, args.grid, args.set)
         for r in args.robots:
             dataclasses.replace(cfg, robots=r)  # the team's config checks (its fit on the grid, the world)
-        if inverse.enable_float64_if_needed(cfg.shape):
-            print(f"note: {cfg.shape[0]}x{cfg.shape[1]} needs the inverse model in float64; running in float64")
+        inverse.enable_float64_if_needed(cfg.shape, announce=True)
         names = args.policy or list(team_eval.DEFAULT_POLICIES)
         options = {
             "greedy": {"length": args.greedy_length},

@@ -65,14 +65,16 @@ def check_precision(shape: tuple[int, int], dtype) -> None:
         )
 
 
-def enable_float64_if_needed(shape: tuple[int, int]) -> bool:
+def enable_float64_if_needed(shape: tuple[int, int], announce: bool = False) -> bool:
     """For command-line entry points: turns on float64 (``jax_enable_x64``) when float32 cannot solve ``shape``.
 
-    Call before creating arrays; returns whether it switched. Library code instead raises (see
-    :func:`check_precision`), leaving the choice to the caller.
+    Call before creating arrays; returns whether it switched, and with ``announce`` (the CLIs) says so on stdout.
+    Library code instead raises (see :func:`check_precision`), leaving the choice to the caller.
     """
     if max(shape) > FLOAT32_MAX_SIDE and not jax.config.read("jax_enable_x64"):
         jax.config.update("jax_enable_x64", True)
+        if announce:
+            print(f"note: {shape[0]}x{shape[1]} needs the inverse model in float64; running in float64")
         return True
     return False
 

@@ -381,8 +381,7 @@ def main(argv=None):
             config_lib.check_output_dir(out, "--resume" if args.resume else "--out")
     except ValueError as err:
         ap.error(str(err))
-    if inverse.enable_float64_if_needed(cfg.env.shape):
-        print(f"note: {cfg.env.shape[0]}x{cfg.env.shape[1]} needs the inverse model in float64; running in float64")
+    inverse.enable_float64_if_needed(cfg.env.shape, announce=True)
     print(
         f"training {cfg.algorithm} on {cfg.env.shape[0]}x{cfg.env.shape[1]}, reward {cfg.env.reward}, "
         f"observation {cfg.env.observation}: {cfg.num_chunks} chunks of "
