@@ -26,6 +26,11 @@ from gsljax.env.team import robot_state
 from gsljax.policies import neighbours, pick, planners
 
 
+def robot_keys(key, robots: int) -> jax.Array:
+    """``(R, 2)``: each robot's key; one robot's is ``key`` itself (a team of one acts as the policy alone)."""
+    return key[None] if robots == 1 else jax.random.split(key, robots)
+
+
 def per_robot(policy):
     """The team policy of a one-robot ``policy``: robot ``r`` acts on its observation ``obs[r]`` and its view
     :func:`robot_state` of the shared state, with its own key (one robot: ``key`` itself, so a team of one acts
@@ -33,7 +38,7 @@ def per_robot(policy):
 
     def team(key, obs, state):
         n = state.pos.shape[0]
-        keys = key[None] if n == 1 else jax.random.split(key, n)
+        keys = robot_keys(key, n)
 
         def one(k, o, r):
             return policy(k, o, robot_state(state, r))
@@ -59,7 +64,7 @@ def coordinated_greedy_policy(config: EnvConfig, length: float = 1.0):
     def policy(key, obs, state):
         del obs
         n = state.pos.shape[0]
-        keys = key[None] if n == 1 else jax.random.split(key, n)
+        keys = robot_keys(key, n)
         sbl, floor = state.sbl, state.scenario.obstacles
         # The columns Σ e_c of every cell a robot may read next: its 4 neighbours and its own cell.
         near = jax.vmap(lambda p: neighbours(p, config.shape, floor))(state.pos)
@@ -93,7 +98,7 @@ def sweep_policy(config: EnvConfig):
 
     def policy(key, obs, state):
         n = state.pos.shape[0]
-        keys = key[None] if n == 1 else jax.random.split(key, n)
+        keys = robot_keys(key, n)
         lo = (jnp.arange(n) * nx) // n
         hi = ((jnp.arange(n) + 1) * nx) // n
 
