@@ -26,6 +26,33 @@ from gsljax.grid import cell_mask
 from gsljax.policies import planners
 
 
+def _recorded(state: EnvState, cell, value, shape) -> EnvState:
+    """``state`` after the reading ``value`` at ``cell``: one incremental update of the (shared) posterior, the cell
+    visited and measured; the robots' cells are the caller's."""
+    hit = cell_mask(cell, shape)
+    return state.replace(
+        sbl=inverse.update_unchecked(state.sbl, cell, value),
+        visited=state.visited | hit,
+        measured=jnp.where(hit, value, state.measured),
+        t=state.t + 1,
+    )
+
+
+def _open_moves(pos, shape, floor, free):
+    """``(cells, open)``: the four neighbour cells of ``pos`` and whether each is on the grid, through no wall of
+    ``floor`` and ``free`` ``(nx, ny)``."""
+    cells, inside = policies.neighbours(pos, shape, floor)
+    return cells, inside & free[cells[:, 0], cells[:, 1]]
+
+
+def _move(key, allowed, scores, sample: bool):
+    """The move among ``allowed``: sampled from the softmax of ``scores`` restricted to them, or their best
+    (:func:`gsljax.policies.pick`, ties at random)."""
+    if sample:
+        return jax.random.categorical(key, jnp.where(allowed, scores, -jnp.inf)).astype(jnp.int32)
+    return policies.pick(key, allowed, scores)
+
+
 class RobotCore:
     """The jitted pieces of one robot's mission (hashable by their configuration, so equal missions share programs)."""
 
@@ -42,15 +69,7 @@ class RobotCore:
 
     @functools.partial(jax.jit, static_argnums=0)
     def observe(self, state: EnvState, cell, value):
-        sbl = inverse.update_unchecked(state.sbl, cell, value)
-        hit = cell_mask(cell, self.env_config.shape)
-        return state.replace(
-            sbl=sbl,
-            pos=cell,
-            visited=state.visited | hit,
-            measured=jnp.where(hit, value, state.measured),
-            t=state.t + 1,
-        )
+        return _recorded(state, cell, value, self.env_config.shape).replace(pos=cell)
 
     @functools.partial(jax.jit, static_argnums=0)
     def choose(self, key, state: EnvState, free, floor, params):
@@ -62,13 +81,8 @@ class RobotCore:
             scores = self.policy.scores(k_score, obs, state, params)
         else:
             scores = self.policy.scores(k_score, obs, state)
-        cells, inside = policies.neighbours(state.pos, self.env_config.shape, floor)
-        allowed = inside & free[cells[:, 0], cells[:, 1]]
-        if self.sample:
-            action = jax.random.categorical(k_pick, jnp.where(allowed, scores, -jnp.inf)).astype(jnp.int32)
-        else:
-            action = policies.pick(k_pick, allowed, scores)
-        return action, allowed
+        _, allowed = _open_moves(state.pos, self.env_config.shape, floor, free)
+        return _move(k_pick, allowed, scores, self.sample), allowed
 
 
 class Scored:
@@ -109,16 +123,8 @@ class FleetCore:
     @functools.partial(jax.jit, static_argnums=0)
     def observe(self, state: EnvState, robot, cell, value):
         """The reading ``value`` robot ``robot`` took at ``cell``: one rank-one update of the shared posterior."""
-        sbl = inverse.update_unchecked(state.sbl, cell, value)
-        hit = cell_mask(cell, self.env_config.shape)
-        return state.replace(
-            sbl=sbl,
-            pos=state.pos.at[robot].set(cell),
-            reading=state.reading.at[robot].set(value),
-            visited=state.visited | hit,
-            measured=jnp.where(hit, value, state.measured),
-            t=state.t + 1,
-        )
+        state = _recorded(state, cell, value, self.env_config.shape)
+        return state.replace(pos=state.pos.at[robot].set(cell), reading=state.reading.at[robot].set(value))
 
     def _scores(self, key, state, robot, planned, pending, params):
         view = robot_state(state, robot)
@@ -142,16 +148,10 @@ class FleetCore:
         ``planned`` ``(R, 2)``, where ``pending``: the cells the others will read next (coordinated Greedy
         conditions on them)."""
         k_score, k_pick = jax.random.split(key)
-        pos = state.pos[robot]
-        cells, inside = policies.neighbours(pos, self.env_config.shape, floor)
-        open_ = inside & free[cells[:, 0], cells[:, 1]]
+        cells, open_ = _open_moves(state.pos[robot], self.env_config.shape, floor, free)
         n = state.pos.shape[0]
         others = jnp.arange(held.shape[0]) % n != robot
         taken = jnp.any(jnp.all(cells[:, None, :] == held[None], -1) & others[None], -1)
         allowed = open_ & ~taken
         scores = self._scores(k_score, state, robot, planned, pending, params)
-        if self.sample:
-            action = jax.random.categorical(k_pick, jnp.where(allowed, scores, -jnp.inf)).astype(jnp.int32)
-        else:
-            action = policies.pick(k_pick, allowed, scores)
-        return action, allowed, open_
+        return _move(k_pick, allowed, scores, self.sample), allowed, open_
