@@ -111,9 +111,10 @@ def score_teams(
             times = time_to(roll["e_source"], start)
             if r == 1:
                 one[name] = times
+            median = _median(times)
             res["time_to_quarter"] = {
-                "median_steps": _median(times),
-                "median_readings": None if _median(times) is None else r * (_median(times) + 1),
+                "median_steps": median,
+                "median_readings": None if median is None else r * (median + 1),
                 "reached": float(np.isfinite(times).mean()),
                 "per_episode": [None if not math.isfinite(t) else int(t) for t in times],
             }
