@@ -395,13 +395,20 @@ def robot_mission(res: dict, path: str | Path) -> None:
         ax.set_ylabel("y (m)")
         ax.set_xlim(0, size)
         ax.set_ylim(0, size)
-    tr = np.asarray(res["trajectory"])
-    axes[2].plot(tr[:, 1], tr[:, 2], "-", color="cyan", lw=1)
-    axes[2].plot(*res["start"], "wo", ms=6)
+    fleet = "trajectories" in res  # a fleet's (gsljax.field.fleet.run_fleet): one colour per robot
+    colours = ("cyan", "lime", "magenta", "yellow", "deepskyblue", "orange")
+    trajectories, starts = res.get("trajectories", [res.get("trajectory")]), res.get("starts", [res["start"]])
+    for i, (tr, start) in enumerate(zip(trajectories, starts, strict=True)):
+        tr, label = np.asarray(tr), f"robot {i}" if fleet else None
+        axes[2].plot(tr[:, 1], tr[:, 2], "-", color=colours[i % len(colours)], lw=1, label=label)
+        axes[2].plot(*start, "o", color="white", ms=6)
+    if fleet:
+        axes[2].legend(fontsize=7, loc="upper right")
     axes[1].step(res["time_s"], res["emd"], where="post")
     axes[1].set_xlabel("time (s)")
     axes[1].set_ylabel("EMD(û, u) (cells)")
-    axes[1].set_title(f"(b) EMD over time ({res['policy']})")
+    team = f", {res['robots']} robots" if fleet else ""
+    axes[1].set_title(f"(b) EMD over time ({res['policy']}{team})")
     axes[1].grid(alpha=0.3)
     fig.savefig(path, dpi=100)
     plt.close(fig)

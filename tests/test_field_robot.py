@@ -5,6 +5,7 @@ import json
 import numpy as np
 import pytest
 
+from gsljax import robot as robot_cli
 from gsljax.field import navigation, robot
 from gsljax.physics.obstacles import Obstacles
 
@@ -33,7 +34,7 @@ def test_path_search_paths_go_around_trees_and_refuse_the_impossible():
 
 def test_a_mission_keeps_clear_of_trees_within_the_robots_limits(tmp_path):
     out = tmp_path / "m"
-    robot.main(["--policy", "greedy", "--seed", "3", "--duration", "60", "--trees", "25", "--out", str(out)])
+    robot_cli.main(["--policy", "greedy", "--seed", "3", "--duration", "60", "--trees", "25", "--out", str(out)])
     res = json.loads((out / "mission.json").read_text())
     trees = np.asarray(res["trees"])
     traj = np.asarray(res["trajectory"])
@@ -74,7 +75,7 @@ def test_bad_input_is_refused(tmp_path, capsys):
         (["--wind-turn", "200"], "wind_turn_deg: must be in [-180, 180]"),
     ):
         with pytest.raises(SystemExit):
-            robot.main(args + ["--seed", "0", "--duration", "5", "--out", str(tmp_path / "o")])
+            robot_cli.main(args + ["--seed", "0", "--duration", "5", "--out", str(tmp_path / "o")])
         assert match in capsys.readouterr().err, args
     with pytest.raises(ValueError, match="tree_radius_m"):
         robot.RobotConfig(tree_radius_m=(2.0, 1.0))
@@ -128,7 +129,7 @@ def test_walls_are_the_floors_closed_faces_and_paths_go_through_the_door():
 @pytest.mark.slow
 def test_a_mission_in_a_building_drives_through_doors_and_learns_the_wind(tmp_path):
     out = tmp_path / "b"
-    robot.main(["--policy", "greedy", "--seed", "3", "--duration", "120", "--layout", "rooms", "--out", str(out)])
+    robot_cli.main(["--policy", "greedy", "--seed", "3", "--duration", "120", "--layout", "rooms", "--out", str(out)])
     res = json.loads((out / "mission.json").read_text())
     walls, traj, trees = np.asarray(res["walls"]), np.asarray(res["trajectory"]), np.asarray(res["trees"])
     assert res["layout"] == "rooms" and len(walls) > 0
@@ -151,7 +152,7 @@ def test_a_mission_in_a_building_drives_through_doors_and_learns_the_wind(tmp_pa
 @pytest.mark.slow
 def test_several_missions_are_summarised(tmp_path):
     out = tmp_path / "s"
-    robot.main(["--policy", "random", "--missions", "3", "--seed", "5", "--duration", "130", "--out", str(out)])
+    robot_cli.main(["--policy", "random", "--missions", "3", "--seed", "5", "--duration", "130", "--out", str(out)])
     s = json.loads((out / "missions.json").read_text())
     assert s["missions"] == 3 and len(s["per_mission"]) == 3 and s["seeds"] == [5, 7]
     e = np.array([m["emd_at_120s"] for m in s["per_mission"]])

@@ -70,6 +70,8 @@ class PathSearch:
         centres = np.stack([gx.ravel(), gy.ravel()], -1)
         occ = (clearance(centres, np.asarray(trees, float).reshape(-1, 3), walls) < inflate).reshape(self.n, self.n)
         self.occupied = occ
+        self.inflate = float(inflate)
+        self._centres = centres
         idx = np.arange(self.n * self.n).reshape(self.n, self.n)
         rows, cols, w = [], [], []
         for dx, dy in ((1, 0), (0, 1), (1, 1), (1, -1)):
@@ -91,19 +93,28 @@ class PathSearch:
     def free(self, p) -> bool:
         return not self.occupied[self._node(p)]
 
-    def path(self, start, goal) -> np.ndarray | None:
-        """Waypoints ``(k, 2)`` from near ``start`` to ``goal`` (metres), or ``None`` if there is none."""
+    def path(self, start, goal, avoid=None) -> np.ndarray | None:
+        """Waypoints ``(k, 2)`` from near ``start`` to ``goal`` (metres), or ``None`` if there is none.
+        ``avoid``: circles ``(m, 3)`` ``(x, y, r)`` kept clear as trees are, for this path only (other robots)."""
+        from scipy.sparse import diags
         from scipy.sparse.csgraph import dijkstra
 
+        occupied, graph = self.occupied, self.graph
+        if avoid is not None and len(avoid):
+            near = clearance(self._centres, np.asarray(avoid, float).reshape(-1, 3), np.zeros((0, 4))) < self.inflate
+            occupied = occupied | near.reshape(self.n, self.n)
+            keep = diags((~occupied).ravel().astype(float))
+            graph = (keep @ graph @ keep).tocsr()
+            graph.eliminate_zeros()
         g = self._node(goal)
-        if self.occupied[g]:
+        if occupied[g]:
             return None
         s = self._node(start)
-        if self.occupied[s]:  # the robot brushed the inflated margin: start from the nearest free cell
-            free = np.argwhere(~self.occupied)
+        if occupied[s]:  # the robot brushed the inflated margin: start from the nearest free cell
+            free = np.argwhere(~occupied)
             s = tuple(free[np.argmin(((free - np.array(s)) ** 2).sum(-1))])
         si, gi = s[0] * self.n + s[1], g[0] * self.n + g[1]
-        dist, pred = dijkstra(self.graph, indices=si, return_predecessors=True)
+        dist, pred = dijkstra(graph, indices=si, return_predecessors=True)
         if not np.isfinite(dist[gi]):
             return None
         nodes = [gi]
@@ -112,22 +123,23 @@ class PathSearch:
         nodes = np.array(nodes[::-1])
         pts = (np.stack([nodes // self.n, nodes % self.n], -1) + 0.5) * self.res
         pts[-1] = goal
-        if self.free(start):
+        if not occupied[self._node(start)]:
             pts[0] = start  # from where the robot is, not from its path-search cell's centre
-        return self._shortcut(pts)
+        return self._shortcut(pts, occupied)
 
-    def _segment_free(self, a, b) -> bool:
+    def _segment_free(self, a, b, occupied) -> bool:
         steps = max(2, int(np.ceil(np.hypot(*(b - a)) / (self.res / 2))) + 1)
         pts = a + np.linspace(0.0, 1.0, steps)[:, None] * (b - a)
         i = np.clip((pts / self.res).astype(int), 0, self.n - 1)
-        return not self.occupied[i[:, 0], i[:, 1]].any()
+        return not occupied[i[:, 0], i[:, 1]].any()
 
-    def _shortcut(self, pts: np.ndarray) -> np.ndarray:
-        """The grid path with every corner dropped that a straight free segment can skip (line of sight)."""
+    def _shortcut(self, pts: np.ndarray, occupied) -> np.ndarray:
+        """The grid path with every corner dropped that a straight segment through cells free in ``occupied`` can
+        skip (line of sight)."""
         out, i = [pts[0]], 0
         while i < len(pts) - 1:
             j = len(pts) - 1
-            while j > i + 1 and not self._segment_free(pts[i], pts[j]):
+            while j > i + 1 and not self._segment_free(pts[i], pts[j], occupied):
                 j -= 1
             out.append(pts[j])
             i = j

@@ -10,7 +10,8 @@ pure-pursuit follower drives it within the speed and turn-rate limits; on arriva
 path search cannot reach (inside an inflated tree, cut off, or not reached in ``waypoint_timeout_s``) is marked
 unreachable and another is asked for. ``--layout rooms`` makes the world a building (the gas in its walls, the
 robot through its doors, the mission told the walls unless ``--map-blind``); ``--wind learn`` / ``auto`` /
-``--wind-turn DEG`` give the mission a wind to learn (docs/field.md).
+``--wind-turn DEG`` give the mission a wind to learn (docs/field.md). ``--robots R``: a fleet of them
+(:mod:`gsljax.field.fleet`).
 
 Writes ``DIR/mission.json`` (``area``, ``trees`` ``[[x, y, r]]``, ``trajectory`` ``[[t, x, y]]`` at 2 Hz,
 ``waypoints``, per measurement ``time_s`` and ``emd`` (EMD of the source estimate to the truth, in cells, the
@@ -23,17 +24,13 @@ Needs SciPy (``pip install 'gsljax[robot]'``).
 
 from __future__ import annotations
 
-import argparse
 import dataclasses
-import json
 import math
-import sys
-import time
 from pathlib import Path
 
 import numpy as np
 
-from gsljax import figures, inverse, policies
+from gsljax import inverse, policies
 from gsljax.config import convert_fields
 from gsljax.field.navigation import PathSearch, clearance, wall_segments
 from gsljax.physics.scenario import ROOMS_MAX_WIND
@@ -186,44 +183,120 @@ def model_config(policy, config: RobotConfig):
     return dataclasses.replace(base, learn_wind=True)
 
 
+@dataclasses.dataclass(frozen=True)
+class Site:
+    """A mission's world (:func:`site`): the scenario, its trees ``(n, 3)`` and walls ``(k, 4)`` (m), the area,
+    the path search, the true and the told wind (m/s), the cells no waypoint may lie in (their centres in an
+    inflated obstacle), and the floor the model is told (or ``None``)."""
+
+    scenario: object
+    trees: np.ndarray
+    walls: np.ndarray
+    area: Area
+    search: PathSearch
+    true_wind: np.ndarray
+    wind: object
+    blocked: list
+    floor: object
+
+    def check_start(self, start, config: RobotConfig) -> None:
+        """Refuses a ``start`` (m) inside a tree or within the robot's radius of a wall."""
+        for x, y, r in self.trees:
+            if math.hypot(start[0] - x, start[1] - y) < r + config.robot_radius_m:
+                raise ValueError(f"start {tuple(start)} m lies inside the tree at ({x:.2f}, {y:.2f}) m, radius "
+                                 f"{r:.2f} m")  # fmt: skip
+        if clearance([start], self.trees[:0], self.walls)[0] < config.robot_radius_m:
+            raise ValueError(f"start {tuple(start)} m lies within the robot's radius ({config.robot_radius_m:g} m) "
+                             "of a wall")  # fmt: skip
+
+    def measure(self, p, rng, noise: float) -> float:
+        """The gas at ``p`` (m): the truth in its cell plus Gaussian noise of std ``noise`` drawn from ``rng``."""
+        c = self.area.cell_of(p)
+        return float(self.scenario.f[c[0], c[1]] + noise * rng.standard_normal())
+
+    def mission(self, config: RobotConfig, policy, seed: int, start, robots: int = 1, mission_class=None):
+        """The :class:`gsljax.field.mission.Mission` (or ``mission_class``) of this world for ``robots``."""
+        from gsljax.field.mission import Mission
+
+        k = config.diffusivity
+        fleet = {} if robots == 1 else {"robots": robots}
+        return (mission_class or Mission)(area=(config.size_m, config.size_m), grid=self.area.shape, wind=self.wind,
+                                          diffusivity=k, policy=policy, blocked=self.blocked, start=start,
+                                          max_rate=k * 1.0, seed=seed, config=model_config(policy, config),
+                                          obstacles=self.floor, **fleet)  # fmt: skip
+
+
+def site(seed: int, config: RobotConfig, start=None) -> tuple[Site, np.ndarray]:
+    """``(site, start)``: the world of :func:`world` with what a mission in it needs; ``start`` checked."""
+    scen, trees, walls, start = world(seed, config, start)
+    area = Area(config.size_m, config.size_m, (config.grid, config.grid))
+    true_wind = np.asarray(scen.wind, float) * config.diffusivity / area.cell_size  # the model wind, in m/s
+    search = config.path_search(trees, walls)
+    xs, ys = area.centres()
+    blocked = [(x, y) for x in xs for y in ys if not search.free((x, y))]
+    floor = scen.obstacles if config.layout == "rooms" and config.map_known else None
+    here = Site(scen, trees, walls, area, search, true_wind, mission_wind(true_wind, config), blocked, floor)
+    here.check_start(start, config)
+    return here, start
+
+
+def report(seed: int, policy, duration: float, config: RobotConfig, where: Site, mission, times, estimates,
+           **own) -> dict:  # fmt: skip
+    """What ``mission.json`` holds of a mission (one robot's or a fleet's) in ``where``: the EMD of each estimate
+    (``estimates``, in the model's unit, at ``times`` s) to the truth, the world, the final estimate; plus
+    ``own`` (the trajectories, waypoints) and the arrays the figure needs (keys starting with ``_``)."""
+    import jax.numpy as jnp
+
+    from gsljax import metrics
+
+    # One batched EMD, padded to a multiple of 64 estimates so that missions of any length share a program.
+    scen, area, k = where.scenario, where.area, config.diffusivity
+    n = len(estimates)
+    est_u = np.stack(estimates + [estimates[-1]] * (-n % 64))
+    emd = np.asarray(metrics.emd(jnp.asarray(est_u), jnp.asarray(np.broadcast_to(scen.u, est_u.shape))))
+    emd = emd[:n].tolist()
+    est = mission.estimate()
+    return {
+        "seed": seed,
+        "policy": policy,
+        "area": [config.size_m, config.size_m],
+        "grid": list(area.shape),
+        "trees": where.trees.round(4).tolist(),
+        "layout": config.layout,
+        "walls": where.walls.round(4).tolist(),
+        **own,
+        "time_s": times,
+        "emd": emd,
+        "emd_at_120s": emd_at(times, emd, 120.0),
+        "emd_final": emd[-1],
+        "duration_s": duration,
+        "max_speed_mps": config.max_speed_mps,
+        "wind_mps": where.true_wind.tolist(),
+        "told_wind_mps": None if isinstance(where.wind, str) else np.asarray(where.wind).tolist(),
+        "estimate_wind_mps": None if est.wind is None else list(est.wind),
+        "sources": [
+            {"x": area.centre(c)[0], "y": area.centre(c)[1], "strength": float(scen.u[c[0], c[1]])}
+            for c in np.asarray(scen.source_cells)[: int(scen.n_sources)]
+        ],  # fmt: skip
+        "estimated_sources": est.sources,
+        "config": dataclasses.asdict(config),
+        "_u_true": np.asarray(scen.u),
+        "_u_est": est.source_map / k,
+    }
+
+
 def run_mission(seed: int, config: RobotConfig, policy: str, duration: float, start=None, mission_class=None) -> dict:
     """One mission; returns what ``mission.json`` holds, plus the arrays the figure needs. ``mission_class``:
     something with :class:`gsljax.field.mission.Mission`'s constructor, ``observe``, ``next_waypoint``,
     ``mark_unreachable``, ``rates`` and ``estimate`` (default: that class; ``benchmarks/robot.py`` passes a
     NumPy one)."""
-    import jax.numpy as jnp
-
-    from gsljax import metrics
-    from gsljax.field.mission import Mission
-
-    scen, trees, walls, start = world(seed, config, start)
-    area = Area(config.size_m, config.size_m, (config.grid, config.grid))
-    for x, y, r in trees:
-        if math.hypot(start[0] - x, start[1] - y) < r + config.robot_radius_m:
-            raise ValueError(f"start {tuple(start)} m lies inside the tree at ({x:.2f}, {y:.2f}) m, radius {r:.2f} m")
-    if clearance([start], trees[:0], walls)[0] < config.robot_radius_m:
-        raise ValueError(f"start {tuple(start)} m lies within the robot's radius ({config.robot_radius_m:g} m) of a "
-                         "wall")  # fmt: skip
-    k = config.diffusivity
-    true_wind = np.asarray(scen.wind, float) * k / area.cell_size  # the scenario's model wind, in m/s
-    wind = mission_wind(true_wind, config)
-    search = config.path_search(trees, walls)
-    xs, ys = area.centres()
-    blocked = [(x, y) for x in xs for y in ys if not search.free((x, y))]
-    floor = scen.obstacles if config.layout == "rooms" and config.map_known else None
-    mission = (mission_class or Mission)(area=(config.size_m, config.size_m), grid=area.shape, wind=wind,
-                                         diffusivity=k, policy=policy, blocked=blocked, start=start,
-                                         max_rate=k * 1.0, seed=seed, config=model_config(policy, config),
-                                         obstacles=floor)  # fmt: skip
+    where, start = site(seed, config, start)
+    trees, walls, search, k = where.trees, where.walls, where.search, config.diffusivity
+    mission = where.mission(config, policy, seed, start, mission_class=mission_class)
     rng = np.random.default_rng(seed + 1)
-
-    def measure(p):
-        c = area.cell_of(p)
-        return float(scen.f[c[0], c[1]] + config.noise * rng.standard_normal())
-
     pose = np.array([start[0], start[1], rng.uniform(-math.pi, math.pi)])
     t, traj, times, estimates, waypoints, unreachable = 0.0, [[0.0, *start]], [], [], [], 0
-    mission.observe(*start, measure(start))
+    mission.observe(*start, where.measure(start, rng, config.noise))
     times.append(0.0)
     estimates.append(mission.rates() / k)
     next_log = 0.5
@@ -243,19 +316,10 @@ def run_mission(seed: int, config: RobotConfig, policy: str, duration: float, st
             if np.hypot(*(goal - pose[:2])) < config.arrive_m:
                 arrived = True
                 break
-            d = np.hypot(*(path - pose[:2]).T)
-            progress = max(progress, int(np.argmin(d[progress:])) + progress)
-            ahead = np.nonzero(d[progress:] > config.lookahead_m)[0]
-            target = path[progress + ahead[0]] if ahead.size else path[-1]
-            alpha = (math.atan2(target[1] - pose[1], target[0] - pose[0]) - pose[2] + math.pi) % (2 * math.pi) - math.pi
-            omega = float(np.clip(2.0 * alpha, -config.max_turn_rate, config.max_turn_rate))
-            speed = config.max_speed_mps * max(0.0, math.cos(alpha)) ** 2 if abs(alpha) < math.pi / 3 else 0.0
-            speed = min(speed, np.hypot(*(goal - pose[:2])) / config.dt_s)
-            new = pose + config.dt_s * np.array([speed * math.cos(pose[2]), speed * math.sin(pose[2]), omega])
-            if clearance([new[:2]], trees, walls)[0] < config.robot_radius_m:
-                new[:2] = pose[:2]  # a step into a tree or a wall is never taken: turn on the spot instead
-            new[:2] = np.clip(new[:2], 0.0, config.size_m)
-            pose = new
+            before = pose[:2].copy()
+            pose, progress = pursue(pose, path, progress, goal, config)
+            if clearance([pose[:2]], trees, walls)[0] < config.robot_radius_m:
+                pose[:2] = before  # a step into a tree or a wall is never taken: turn on the spot instead
             t += config.dt_s
             if t >= next_log - 1e-9:
                 traj.append([round(t, 3), float(pose[0]), float(pose[1])])
@@ -265,140 +329,33 @@ def run_mission(seed: int, config: RobotConfig, policy: str, duration: float, st
                 mission.mark_unreachable(*goal)
                 unreachable += 1
             continue
-        mission.observe(*pose[:2], measure(pose[:2]))
+        mission.observe(*pose[:2], where.measure(pose[:2], rng, config.noise))
         times.append(round(t, 3))
         estimates.append(mission.source_map() / k)
-    # One batched EMD, padded to a multiple of 64 estimates so that missions of any length share a program.
-    n = len(estimates)
-    est_u = np.stack(estimates + [estimates[-1]] * (-n % 64))
-    emd = np.asarray(metrics.emd(jnp.asarray(est_u), jnp.asarray(np.broadcast_to(scen.u, est_u.shape))))
-    emd = emd[:n].tolist()
-    est = mission.estimate()
-    return {
-        "seed": seed,
-        "policy": policy,
-        "area": [config.size_m, config.size_m],
-        "grid": list(area.shape),
-        "trees": trees.round(4).tolist(),
-        "layout": config.layout,
-        "walls": walls.round(4).tolist(),
-        "start": [float(start[0]), float(start[1])],
-        "trajectory": traj,
-        "waypoints": waypoints,
-        "unreachable_waypoints": unreachable,
-        "time_s": times,
-        "emd": emd,
-        "emd_at_120s": emd_at(times, emd, 120.0),
-        "emd_final": emd[-1],
-        "duration_s": duration,
-        "max_speed_mps": config.max_speed_mps,
-        "wind_mps": true_wind.tolist(),
-        "told_wind_mps": None if isinstance(wind, str) else np.asarray(wind).tolist(),
-        "estimate_wind_mps": None if est.wind is None else list(est.wind),
-        "sources": [
-            {"x": area.centre(c)[0], "y": area.centre(c)[1], "strength": float(scen.u[c[0], c[1]])}
-            for c in np.asarray(scen.source_cells)[: int(scen.n_sources)]
-        ],  # fmt: skip
-        "estimated_sources": est.sources,
-        "config": dataclasses.asdict(config),
-        "_u_true": np.asarray(scen.u),
-        "_u_est": est.source_map / k,
-    }
+    return report(seed, policy, duration, config, where, mission, times, estimates,
+                  start=[float(start[0]), float(start[1])], trajectory=traj, waypoints=waypoints,
+                  unreachable_waypoints=unreachable)  # fmt: skip
+
+
+def pursue(pose, path, progress: int, goal, config: RobotConfig):
+    """One ``config.dt_s`` of the pure-pursuit follower: ``(pose, progress)`` after it, the unicycle ``pose``
+    ``(x, y, heading)`` steered towards the point of ``path`` ``(k, 2)`` a lookahead ahead of the nearest one at or
+    after index ``progress`` (its speed falls with the heading error, nil beyond 60°, and never overshoots
+    ``goal``), clipped to the area. Obstacles are the caller's: a step it refuses keeps the old position."""
+    d = np.hypot(*(path - pose[:2]).T)
+    progress = max(progress, int(np.argmin(d[progress:])) + progress)
+    ahead = np.nonzero(d[progress:] > config.lookahead_m)[0]
+    target = path[progress + ahead[0]] if ahead.size else path[-1]
+    alpha = (math.atan2(target[1] - pose[1], target[0] - pose[0]) - pose[2] + math.pi) % (2 * math.pi) - math.pi
+    omega = float(np.clip(2.0 * alpha, -config.max_turn_rate, config.max_turn_rate))
+    speed = config.max_speed_mps * max(0.0, math.cos(alpha)) ** 2 if abs(alpha) < math.pi / 3 else 0.0
+    speed = min(speed, np.hypot(*(goal - pose[:2])) / config.dt_s)
+    new = pose + config.dt_s * np.array([speed * math.cos(pose[2]), speed * math.sin(pose[2]), omega])
+    new[:2] = np.clip(new[:2], 0.0, config.size_m)
+    return new, progress
 
 
 def emd_at(times, emd, t: float) -> float:
     """The EMD of the estimate after the latest measurement at or before ``t`` seconds."""
     i = int(np.searchsorted(np.asarray(times), t, side="right")) - 1
     return float(emd[max(i, 0)])
-
-
-def main(argv=None):
-    ap = argparse.ArgumentParser(prog="python -m gsljax.robot", description=__doc__.split("\n\n")[0])
-    who = ap.add_mutually_exclusive_group()
-    who.add_argument("--policy", default=None, help="greedy (default), random, lookahead (H = 3) or infotaxis")
-    who.add_argument("--checkpoint", metavar="RUN", help="a trained run (python -m gsljax.train --out)")
-    ap.add_argument("--seed", type=int, default=0)
-    ap.add_argument("--missions", type=int, default=1, help="run seeds seed .. seed+N-1 and summarise")
-    ap.add_argument("--duration", type=float, default=800.0, help="seconds per mission")
-    ap.add_argument("--start", nargs=2, type=float, metavar=("X", "Y"), help="start point (m); default: the "
-                    "scenario's start cell")  # fmt: skip
-    ap.add_argument("--noise", type=float, default=0.0, help="measurement noise std (the field's unit)")
-    ap.add_argument("--trees", type=int, default=RobotConfig.trees)
-    ap.add_argument("--max-speed", type=float, default=RobotConfig.max_speed_mps, help="m/s")
-    ap.add_argument("--layout", choices=LAYOUTS, default=RobotConfig.layout, help="open (trees only, the paper's) "
-                    "or rooms: a building of four rooms with two doors each, the gas in its walls")  # fmt: skip
-    ap.add_argument("--map-blind", action="store_true", help="with --layout rooms: the model is not told the walls "
-                    "(the robot still drives around them)")  # fmt: skip
-    ap.add_argument("--wind", choices=WIND_MODES, default=RobotConfig.wind, help="told (the scenario's wind, "
-                    "turned by --wind-turn), learn (that wind a prior, learnt from the readings) or auto (none "
-                    "told)")  # fmt: skip
-    ap.add_argument("--wind-turn", type=float, default=0.0, metavar="DEG", help="the told wind turned by DEG "
-                    "degrees (an anemometer off)")  # fmt: skip
-    ap.add_argument("--out", required=True, metavar="DIR")
-    args = ap.parse_args(argv)
-    from gsljax import cache
-    from gsljax import config as config_lib
-
-    policy = args.checkpoint or args.policy or "greedy"
-    try:
-        import scipy.sparse.csgraph  # noqa: F401
-    except ImportError:
-        ap.error("the path search needs SciPy: pip install 'gsljax[robot]'")
-    try:
-        cache.enable()
-        if args.missions < 1 or not args.duration > 0:
-            raise ValueError("--missions must be >= 1 and --duration > 0")
-        if args.map_blind and args.layout != "rooms":
-            raise ValueError("--map-blind: only with --layout rooms (the open layout has no walls to tell)")
-        cfg = RobotConfig(trees=args.trees, noise=args.noise, max_speed_mps=args.max_speed, layout=args.layout,
-                          map_known=not args.map_blind, wind=args.wind, wind_turn_deg=args.wind_turn)  # fmt: skip
-        out = config_lib.check_output_dir(args.out, "--out")
-        results = []
-        t0 = time.perf_counter()
-        for i in range(args.missions):
-            results.append(run_mission(args.seed + i, cfg, policy, args.duration, args.start))
-            if args.missions > 1:
-                print(f"mission {i + 1}/{args.missions}: EMD at 120 s {results[-1]['emd_at_120s']:.3f}, "
-                      f"at {args.duration:.0f} s {results[-1]['emd_final']:.3f}", file=sys.stderr)  # fmt: skip
-    except ValueError as err:
-        ap.error(str(err))
-    wall = time.perf_counter() - t0
-    first = results[0]
-    (out / "mission.json").write_text(json.dumps({k: v for k, v in first.items() if not k.startswith("_")}))
-    figures.robot_mission(first, out / "mission.png")
-    line = f"{Path(policy).name}: {len(first['time_s'])} measurements in {args.duration:.0f} s"
-    if args.missions > 1:
-        e120 = np.array([r["emd_at_120s"] for r in results])
-        efin = np.array([r["emd_final"] for r in results])
-        from gsljax.metrics import standard_error as se
-
-        summary = {
-            "policy": policy,
-            "missions": args.missions,
-            "seeds": [args.seed, args.seed + args.missions - 1],
-            "duration_s": args.duration,
-            "emd_at_120s": {"mean": float(e120.mean()), "se": se(e120)},
-            "emd_final": {"mean": float(efin.mean()), "se": se(efin)},
-            "per_mission": [
-                {
-                    "seed": r["seed"],
-                    "emd_at_120s": r["emd_at_120s"],
-                    "emd_final": r["emd_final"],
-                    "measurements": len(r["time_s"]),
-                }
-                for r in results
-            ],  # fmt: skip
-            "wall_s": wall,
-        }
-        (out / "missions.json").write_text(json.dumps(summary, indent=1))
-        line = (f"{Path(policy).name}: EMD at 120 s {e120.mean():.3f} ± {se(e120):.3f}, at {args.duration:.0f} s "
-                f"{efin.mean():.3f} ± {se(efin):.3f} over {args.missions} missions ({wall:.1f} s)")  # fmt: skip
-    else:
-        line += f", EMD at 120 s {first['emd_at_120s']:.3f}, at the end {first['emd_final']:.3f} ({wall:.1f} s)"
-    print(line)
-    print(f"wrote {out / 'mission.json'} and mission.png" + (" and missions.json" if args.missions > 1 else ""))
-    return results
-
-
-if __name__ == "__main__":
-    main()
