@@ -11,6 +11,10 @@ the gas topic (``olfaction_msgs/GasSensor`` in ppm) the truth ``field`` of the c
 ``drop_during_goal`` once while that goal drives (it then never answers it). With ``wind`` (m/s, ``map``) an
 anemometer (:data:`ANEMOMETER_TOPIC`) reads it in the robot's frame, the robot facing ``yaw`` (rad). Everything
 published to the server is kept in :attr:`FakeRosbridge.published`.
+
+``fleet``: several robots, ``{namespace: start}``, each with its topics and its ``NavigateToPose`` action under
+``/namespace`` (``/robot1/amcl_pose``, ``/robot1/navigate_to_pose``); a goal is that robot's, its gas that
+robot's cell. :attr:`FakeRosbridge.shared` lists every moment a robot arrived in a cell another one stood in.
 """
 
 from __future__ import annotations
@@ -95,17 +99,26 @@ class FakeRosbridge:
 
     def __init__(self, field, cell_m: float, origin, start, *, abort=(), silent=(), drive_s=0.05,
                  drop_after_goal=None, drop_during_goal=None, quiet_pose=False, rate_hz=40.0, topics=None,
-                 wind=None, yaw=0.0):  # fmt: skip
+                 wind=None, yaw=0.0, fleet=None):  # fmt: skip
         self.field, self.cell_m = np.asarray(field, float), float(cell_m)
-        self.origin, self.pos = np.asarray(origin, float), np.asarray(start, float)
+        self.origin = np.asarray(origin, float)
+        self.fleet = {"": start} if fleet is None else dict(fleet)
+        self.where = {ns: np.asarray(p, float) for ns, p in self.fleet.items()}  # each robot's position (map)
+        self.busy = dict.fromkeys(self.fleet, False)  # each robot driving
+        self.by_robot = {ns: [] for ns in self.fleet}  # each robot's goals
+        self.shared = []
         self.abort, self.silent = set(abort), set(silent)
         self.drive_s, self.drop_after_goal, self.drop_during_goal = drive_s, drop_after_goal, drop_during_goal
         self.rate_hz, self.quiet_pose = rate_hz, quiet_pose
-        self.topics = topics or {"/amcl_pose": POSE_TYPE, "/PID/Sensor_reading": GAS_TYPE}
+        prefixes = [f"/{ns}" if ns else "" for ns in self.fleet]
+        self.topics = topics or {
+            t: ty
+            for pre in prefixes
+            for t, ty in ((f"{pre}/amcl_pose", POSE_TYPE), (f"{pre}/PID/Sensor_reading", GAS_TYPE))
+        }
         self.wind, self.yaw = wind, float(yaw)
         if wind is not None:
-            self.topics[ANEMOMETER_TOPIC] = "olfaction_msgs/msg/Anemometer"
-        self.driving = False
+            self.topics.update({f"{pre}{ANEMOMETER_TOPIC}": "olfaction_msgs/msg/Anemometer" for pre in prefixes})
         self.goals, self.published, self.advertised, self.connections = [], [], {}, 0
         self._subs, self._lock, self._stop = {}, threading.Lock(), threading.Event()
         self._server = socket.create_server(("127.0.0.1", 0))
@@ -113,6 +126,15 @@ class FakeRosbridge:
         self.url = f"ws://127.0.0.1:{self.port}"
         threading.Thread(target=self._accept, daemon=True).start()
         threading.Thread(target=self._publish_loop, daemon=True).start()
+
+    @property
+    def pos(self):
+        """The (one) robot's position (map)."""
+        return self.where[""]
+
+    @property
+    def driving(self) -> bool:
+        return any(self.busy.values())
 
     def close(self) -> None:
         self._stop.set()
@@ -195,62 +217,71 @@ class FakeRosbridge:
         p = msg["args"]["pose"]
         target = np.array([p["pose"]["position"]["x"], p["pose"]["position"]["y"]], float)
         assert p["header"]["frame_id"] == "map" and msg["action_type"] == "nav2_msgs/action/NavigateToPose"
+        ns = next(ns for ns in self.fleet if msg["action"].startswith(f"/{ns}/" if ns else "/"))
         cell = self.cell(target)
-        self.goals.append((target.tolist(), cell))
-        if len(self.goals) in self.silent:
+        with self._lock:
+            self.goals.append((target.tolist(), cell))
+            self.by_robot[ns].append((target.tolist(), cell))
+            n = len(self.goals)
+        if n in self.silent:
             return  # rosbridge can fail to answer a rejected goal
-        if len(self.goals) in self.abort:
+        if n in self.abort:
             status, values = 6, {"error_code": 203, "error_msg": "no valid path"}  # Jazzy's result fields
         else:
-            self.driving = True
+            self.busy[ns] = True
             client.send({"op": "action_feedback", "id": msg["id"], "action": msg["action"],
-                         "values": {"distance_remaining": float(np.linalg.norm(target - self.pos))}})  # fmt: skip
+                         "values": {"distance_remaining": float(np.linalg.norm(target - self.where[ns]))}})  # fmt: skip
             time.sleep(self.drive_s)
-            if self.drop_during_goal is not None and len(self.goals) == self.drop_during_goal:
+            if self.drop_during_goal is not None and n == self.drop_during_goal:
                 self.drop_during_goal = None
-                self.driving = False
+                self.busy[ns] = False
                 client.close()  # the goal's result is lost with the connection
                 return
-            self.pos = target
+            with self._lock:
+                if any(self.cell(q) == cell for o, q in self.where.items() if o != ns):
+                    self.shared.append((ns, cell))
+                self.where[ns] = target
             time.sleep(1.5 / self.rate_hz)  # the pose topic has the new position before the result
-            self.driving = False
+            self.busy[ns] = False
             status, values = 4, {}
         client.send({"op": "action_result", "id": msg["id"], "action": msg["action"], "values": values,
                      "status": status, "result": True})  # fmt: skip
-        if self.drop_after_goal is not None and len(self.goals) == self.drop_after_goal:
+        if self.drop_after_goal is not None and n == self.drop_after_goal:
             self.drop_after_goal = None
             time.sleep(0.02)
             client.close()
 
     def _publish_loop(self):
-        seq = 0
         while not self._stop.wait(1.0 / self.rate_hz):
-            seq += 1
             now = time.time()
             stamp = {"sec": int(now), "nanosec": int((now % 1) * 1e9)}
-            x, y = self.pos
-            pose = {"header": {"stamp": stamp, "frame_id": "map"},
-                    "pose": {"pose": {"position": {"x": x, "y": y, "z": 0.0},
-                                      "orientation": {"x": 0.0, "y": 0.0, "z": np.sin(self.yaw / 2),
-                                                      "w": np.cos(self.yaw / 2)}},
-                             "covariance": [0.0] * 36}}  # fmt: skip
-            if self.topics.get("/amcl_pose") == "nav_msgs/msg/Odometry":  # the same pose, as odometry
-                zero = {"x": 0.0, "y": 0.0, "z": 0.0}
-                pose.update(child_frame_id="base_link", twist={"twist": {"linear": zero, "angular": zero},
-                                                               "covariance": [0.0] * 36})  # fmt: skip
-            raw = DRIVING if self.driving else self.truth_at(self.pos)
-            gas = {"header": {"stamp": stamp, "frame_id": "pid"}, "technology": 51, "manufacturer": 0, "mpn": 0,
-                   "raw": raw, "raw_units": 3, "raw_air": 0.0, "calib_a": 0.0, "calib_b": 0.0}  # fmt: skip
             with self._lock:
                 subs = {t: set(c) for t, c in self._subs.items()}
-            out = [("/amcl_pose", pose), ("/PID/Sensor_reading", gas)]
-            if self.wind is not None:  # the wind's speed and the yaw it blows towards, in the robot's frame
-                towards = float(np.arctan2(self.wind[1], self.wind[0])) - self.yaw
-                out.append((ANEMOMETER_TOPIC, {"header": {"stamp": stamp, "frame_id": "anemometer"},
-                                               "sensor_label": "fake", "wind_speed": float(np.hypot(*self.wind)),
-                                               "wind_direction": towards}))  # fmt: skip
-            for topic, msg in out:
-                if topic == "/amcl_pose" and self.quiet_pose:
-                    continue
-                for client in subs.get(topic, ()):
-                    client.send({"op": "publish", "topic": topic, "msg": msg})
+            for ns in self.fleet:
+                pre = f"/{ns}" if ns else ""
+                for topic, msg in self._messages(ns, pre, stamp):
+                    for client in subs.get(topic, ()):
+                        client.send({"op": "publish", "topic": topic, "msg": msg})
+
+    def _messages(self, ns, pre, stamp):
+        """Robot ``ns``'s pose, gas reading (and the anemometer's) now, as ``(topic, message)``."""
+        x, y = self.where[ns]
+        pose = {"header": {"stamp": stamp, "frame_id": "map"},
+                "pose": {"pose": {"position": {"x": x, "y": y, "z": 0.0},
+                                  "orientation": {"x": 0.0, "y": 0.0, "z": np.sin(self.yaw / 2),
+                                                  "w": np.cos(self.yaw / 2)}},
+                         "covariance": [0.0] * 36}}  # fmt: skip
+        if self.topics.get(f"{pre}/amcl_pose") == "nav_msgs/msg/Odometry":  # the same pose, as odometry
+            zero = {"x": 0.0, "y": 0.0, "z": 0.0}
+            pose.update(child_frame_id="base_link", twist={"twist": {"linear": zero, "angular": zero},
+                                                           "covariance": [0.0] * 36})  # fmt: skip
+        raw = DRIVING if self.busy[ns] else self.truth_at(self.where[ns])
+        gas = {"header": {"stamp": stamp, "frame_id": "pid"}, "technology": 51, "manufacturer": 0, "mpn": 0,
+               "raw": raw, "raw_units": 3, "raw_air": 0.0, "calib_a": 0.0, "calib_b": 0.0}  # fmt: skip
+        out = [(f"{pre}/PID/Sensor_reading", gas)] + ([] if self.quiet_pose else [(f"{pre}/amcl_pose", pose)])
+        if self.wind is not None:  # the wind's speed and the yaw it blows towards, in the robot's frame
+            towards = float(np.arctan2(self.wind[1], self.wind[0])) - self.yaw
+            out.append((f"{pre}{ANEMOMETER_TOPIC}", {"header": {"stamp": stamp, "frame_id": "anemometer"},
+                                                     "sensor_label": "fake", "wind_speed": float(np.hypot(*self.wind)),
+                                                     "wind_direction": towards}))  # fmt: skip
+        return out

@@ -27,8 +27,8 @@ def _field():
     return np.asarray(forward.solve(jnp.asarray(u), jnp.asarray(WIND)), np.float64)
 
 
-def _run(url, out, *extra, timeout=240):
-    cmd = [sys.executable, "-m", "gsljax.ros", "--rosbridge", url, "--policy", "greedy", "--area", "8", "6",
+def _run(url, out, *extra, timeout=240, policy="greedy"):
+    cmd = [sys.executable, "-m", "gsljax.ros", "--rosbridge", url, "--policy", policy, "--area", "8", "6",
            "--grid", "8", "6", "--wind", *map(str, WIND), "--diffusivity", "1", "--origin", *map(str, ORIGIN),
            "--out", str(out), *extra]  # fmt: skip
     return subprocess.run(cmd, capture_output=True, text=True, timeout=timeout, env=subprocess_env())
@@ -161,6 +161,9 @@ def test_the_wind_from_the_robots_anemometer_and_its_map(tmp_path):
         (["--waypoints", "-1"], "--waypoints: must be >= 0, got -1"),
         (["--wind", "anemometer"], "--wind anemometer: give the --anemometer-topic"),
         (["--rosbridge", "http://robot:9090"], "--rosbridge: expected ws://HOST:PORT, got 'http://robot:9090'"),
+        (["--robots", "r1", "/r1/"], "--robots: a namespace given twice: r1 /r1/"),
+        (["--robots", "r1", "2d"], "--robots: '2d' is no ROS namespace"),
+        (["--robots", "a", "b", "c", "--rosbridge", "ws://h:1", "ws://h:2"], "one per robot (3), got 2"),
     ],
 )
 def test_bad_options_are_one_line_and_exit_2_before_connecting(tmp_path, capsys, extra, match):
@@ -171,3 +174,40 @@ def test_bad_options_are_one_line_and_exit_2_before_connecting(tmp_path, capsys,
     assert live.main(base + extra) == 2
     err = capsys.readouterr().err
     assert match in err and len(err.strip().splitlines()) == 1, err
+
+
+@pytest.mark.slow  # a CLI process with a fleet's mission
+def test_a_fleet_through_one_rosbridge_one_namespace_per_robot(tmp_path):
+    """Three robots under /r0, /r1, /r2 of one rosbridge, coordinated Greedy: each robot's goals sent to its own
+    action, each measurement the truth where that robot stood, never a robot arriving where another stands."""
+    f = _field()
+    fleet = {f"r{i}": np.array(ORIGIN) + (1.5 + 2 * i, 1.5) for i in range(3)}
+    srv = FakeRosbridge(f, 1.0, ORIGIN, None, fleet=fleet, abort={4})
+    try:
+        r = _run(srv.url, tmp_path / "m", "--dwell", "0.15", "--waypoints", "5", "--goal-timeout", "2",
+                 "--robots", "r0", "r1", "r2", policy="coordinated_greedy")  # fmt: skip
+    finally:
+        srv.close()
+    assert r.returncode == 0, r.stderr[-3000:]
+    record = json.loads((tmp_path / "m" / "mission.json").read_text())
+    assert record["robots"] == ["r0", "r1", "r2"] and [t for t, _ in record["pose_topic"]] == [
+        "/r0/amcl_pose", "/r1/amcl_pose", "/r2/amcl_pose"]  # fmt: skip
+    assert len(srv.goals) == 15 and all(len(g) == 5 for g in srv.by_robot.values())
+    assert not srv.shared  # no robot ever arrived in a cell another stood in
+    for g in record["goals"]:  # each goal reached the robot that was sent: the fake's goals by namespace
+        assert g["goal_map_m"] in [t for t, _ in srv.by_robot[g["robot"]]]
+    assert sum(g["status"] == "aborted" for g in record["goals"]) == 1
+    goals = record["goals"]  # the robots drive at once, not in turn: two robots' goals overlap in time
+    assert any(a["robot"] != b["robot"] and a["sent_s"] < b["done_s"] and b["sent_s"] < a["done_s"]
+               for a in goals for b in goals)  # fmt: skip
+    rows = record["measurements"]
+    reached = sum(g["status"] == "succeeded" for g in record["goals"])
+    assert len(rows) == 3 + reached and {m["robot"] for m in rows[:3]} == {"r0", "r1", "r2"}
+    for m in rows:  # the truth of the cell that robot stood in, never one taken while driving
+        assert m["value"] < DRIVING and m["value"] == pytest.approx(f[int(m["x_m"]), int(m["y_m"])], rel=1e-6)
+    for name in fleet:  # each robot's own readings walk from its start to neighbouring cells
+        cells = [(int(m["x_m"]), int(m["y_m"])) for m in rows if m["robot"] == name]
+        assert cells[0] == (1 + 2 * int(name[1]), 1) and len(cells) >= 3
+    csv_rows = list(csv.DictReader(open(tmp_path / "m" / "measurements.csv")))
+    assert len(csv_rows) == len(rows)  # one joint log in the replay's format
+    assert json.loads((tmp_path / "m" / "sources.json").read_text())["readings"] == len(rows)

@@ -33,13 +33,6 @@ class LinkError(RuntimeError):
     """What a mission cannot go on without (no rosbridge, a topic missing or of a wrong type, no pose)."""
 
 
-def _address(url: str) -> tuple[str, int]:
-    parsed = urlparse(url)
-    if parsed.scheme not in ("ws", "wss") or not parsed.hostname:
-        raise ValueError(f"--rosbridge: expected ws://HOST:PORT, got {url!r}")
-    return parsed.hostname, parsed.port or 9090
-
-
 class Link:
     """A connection to rosbridge at ``url`` listening to ``pose_topic`` and ``gas_topic`` (and ``anemometer_topic``:
     ``olfaction_msgs/msg/Anemometer``, each reading's ``wind_direction`` the yaw the wind blows towards, as MAPIRlab's
@@ -53,13 +46,14 @@ class Link:
     """
 
     def __init__(self, url: str, pose_topic: str, gas_topic: str, *, timeout: float = 10.0, anemometer_topic=None,
-                 anemometer_in_map: bool = False):  # fmt: skip
+                 anemometer_in_map: bool = False, action: str = "/navigate_to_pose"):  # fmt: skip
+        host, port = self.address(url)
         try:
             import roslibpy
         except ImportError:
             raise ImportError("a live mission needs roslibpy: pip install 'gsljax[ros]'") from None
         self._roslibpy = roslibpy
-        host, port = _address(url)
+        self.pose_topic, self.gas_topic, self.action = pose_topic, gas_topic, action
         self.url, self.drops, self._lock = url, 0, threading.Lock()
         self.pose, self.readings, self.units, self.winds, self.yaw = None, [], set(), [], 0.0
         self._in_map = anemometer_in_map
@@ -87,6 +81,14 @@ class Link:
             self._wind_sub.subscribe(self._on_wind)
         self._action = None
         self._publishers = {}
+
+    @staticmethod
+    def address(url: str) -> tuple[str, int]:
+        """``(host, port)`` of a ``ws://HOST:PORT`` address (port 9090 by default); ``ValueError`` otherwise."""
+        parsed = urlparse(url)
+        if parsed.scheme not in ("ws", "wss") or not parsed.hostname:
+            raise ValueError(f"--rosbridge: expected ws://HOST:PORT, got {url!r}")
+        return parsed.hostname, parsed.port or 9090
 
     @staticmethod
     def _check(types, topic, accepted, option):
