@@ -358,3 +358,15 @@ def random_batch(rng, b, steps, shape):
     cells = rng.integers(0, shape, (b, steps, 2))
     vals = rng.uniform(0, 1, (b, steps))
     return winds, cells, vals, rng.uniform(size=(b, steps)) < 0.7
+
+
+def dense_covariance(config, state) -> np.ndarray:
+    """``(n, n)`` the dense float64 posterior covariance of ``f`` (normalised units, the cells row-major) of one
+    environment ``state`` of ``config`` (an :class:`gsljax.env.EnvConfig`) for its ``γ`` and read counts:
+    ``(Aᵀ D⁻¹ A + τm diag(counts))⁻¹``, ``D = γ + 1/τs`` (docs/model.md §5a)."""
+    sbl = state.sbl
+    a = forward.operator_dense(np.asarray(state.scenario.wind, np.float64), config.shape,
+                               boundary=config.scenario.boundary)  # fmt: skip
+    d = np.asarray(sbl.gamma, np.float64).ravel() + 1.0 / config.inverse.tau_s
+    q = a.T @ np.diag(1.0 / d) @ a + config.inverse.tau_m * np.diag(np.asarray(sbl.counts, np.float64).ravel())
+    return np.linalg.inv(q)

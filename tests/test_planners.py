@@ -10,7 +10,7 @@ import pytest
 from gsljax import policies
 from gsljax.grid import MOVES
 from gsljax.policies import planners
-from tests.helpers import dense_posterior
+from tests.helpers import dense_covariance, dense_posterior
 
 TOL = dict(rtol=2e-3, atol=1e-6)
 
@@ -59,19 +59,6 @@ def _dense(env, state, extra_cells=(), extra_values=None):
     )
 
 
-def _dense_cov(env, state):
-    from gsljax.physics import forward
-
-    sbl = state.sbl
-    nx, ny = env.config.shape
-    a = forward.operator_dense(
-        np.asarray(state.scenario.wind, np.float64), (nx, ny), boundary=env.config.scenario.boundary
-    )
-    d = np.asarray(sbl.gamma, np.float64).ravel() + 1.0 / env.config.inverse.tau_s
-    q = a.T @ np.diag(1.0 / d) @ a + env.config.inverse.tau_m * np.diag(np.asarray(sbl.counts, np.float64).ravel())
-    return np.linalg.inv(q)
-
-
 def test_columns_and_downdates_equal_the_dense_posterior(states):
     env, _, batch = states
     for i in range(3):
@@ -79,7 +66,7 @@ def test_columns_and_downdates_equal_the_dense_posterior(states):
         nx, ny = env.config.shape
         cells = jnp.array([[0, 0], [3, 2], [6, 5], [int(state.pos[0]), int(state.pos[1])]])
         cols = np.asarray(planners.columns(state.sbl, cells))
-        cov = _dense_cov(env, state)
+        cov = dense_covariance(env.config, state)
         for k, (x, y) in enumerate(np.asarray(cells)):
             np.testing.assert_allclose(cols[k].ravel(), cov[:, x * ny + y], rtol=2e-3, atol=1e-6 * cov.max())
         # Three more measurements (one of them a repeat): h after H rank-one downdates == dense h.

@@ -95,3 +95,14 @@ def test_bad_policy_options():
         policies.make("random", SMALL, fallback="stay")
     with pytest.raises(ValueError, match="config: expected an EnvConfig"):
         policies.make("random", {"t_max": 3})
+
+
+def test_pick_never_takes_a_move_scored_minus_infinity_while_another_is_finite():
+    # A planner's move whose every plan was pruned scores -inf; before, an infinite score made the scale infinite
+    # and the ratios NaN, and argmax took the NaN.
+    allowed = jnp.array([True, True, True, False])
+    for seed in range(20):
+        key = jax.random.PRNGKey(seed)
+        assert int(policies.pick(key, allowed, jnp.array([-jnp.inf, 0.2, 0.5, 9.0]))) == 2
+        assert int(policies.pick(key, allowed, jnp.array([-jnp.inf, -3.0, -jnp.inf, 9.0]))) == 1
+        assert int(policies.pick(key, allowed, jnp.full(4, -jnp.inf))) in (0, 1, 2)  # all infinite: still allowed

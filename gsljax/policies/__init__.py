@@ -36,12 +36,16 @@ def neighbours(pos, shape, floor=None):
 
 
 def pick(key, allowed, score=None):
-    """Argmax of ``score`` over allowed actions, ties broken uniformly at random."""
+    """Argmax of ``score`` over allowed actions, ties broken uniformly at random; an allowed action scored
+    ``-inf`` (a planner's move with no surviving plan) only where every allowed one is."""
     noise = jax.random.uniform(key, (4,))
     score = jnp.zeros(4) if score is None else score
-    # Ties within a relative 1e-6 are broken by the noise; disallowed actions never win.
-    scale = jnp.maximum(jnp.max(jnp.abs(jnp.where(allowed, score, 0.0))), 1e-30)
-    total = jnp.where(allowed, score / scale + 1e-6 * noise, -jnp.inf)
+    # Ties within a relative 1e-6 are broken by the noise; disallowed actions never win. The scale is the finite
+    # scores' (an infinite one would make every ratio 0 or NaN).
+    finite = allowed & jnp.isfinite(score)
+    scale = jnp.maximum(jnp.max(jnp.abs(jnp.where(finite, score, 0.0))), 1e-30)
+    ratio = jnp.where(finite, score / scale, -2.0)  # finite ratios lie in [-1, 1]
+    total = jnp.where(allowed, ratio + 1e-6 * noise, -jnp.inf)
     return jnp.argmax(total).astype(jnp.int32)
 
 
@@ -163,6 +167,19 @@ def oracle_policy(config: EnvConfig):
     return policy
 
 
+def plan_options(config: EnvConfig, horizon, criterion: str, beam, length, most: int = 8):
+    """A planner's options checked: ``(horizon, beam, window)``, the ``window`` criterion's
+    :func:`gsljax.policies.planners.window_matrix` pair for ``config``'s grid. ``ValueError`` naming the bad one."""
+    horizon = _check_int("horizon", horizon, 1, most)
+    if criterion not in planners.CRITERIA:
+        raise ValueError(f"criterion: must be one of {planners.CRITERIA}, got {criterion!r}")
+    beam = _check_int("beam", beam, 4)
+    if not float(length) > 0:
+        raise ValueError(f"length: must be > 0, got {length!r}")
+    nx, ny = config.shape
+    return horizon, beam, (planners.window_matrix(length, nx), planners.window_matrix(length, ny))
+
+
 def lookahead_policy(
     config: EnvConfig, horizon: int = 3, criterion: str = "var_f", beam: int = 256, length: float = 1.0
 ):
@@ -183,14 +200,7 @@ def lookahead_policy(
         beam: most partial sequences kept per level, ≥ 4.
         length: the ``window`` criterion's region length in cells (Greedy's ``ℓ``), > 0.
     """
-    horizon = _check_int("horizon", horizon, 1, 8)
-    if criterion not in planners.CRITERIA:
-        raise ValueError(f"criterion: must be one of {planners.CRITERIA}, got {criterion!r}")
-    beam = _check_int("beam", beam, 4)
-    if not float(length) > 0:
-        raise ValueError(f"length: must be > 0, got {length!r}")
-    nx, ny = config.shape
-    window = (planners.window_matrix(length, nx), planners.window_matrix(length, ny))
+    horizon, beam, window = plan_options(config, horizon, criterion, beam, length)
 
     def scores(key, obs, state):
         del key, obs

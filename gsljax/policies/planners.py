@@ -232,3 +232,79 @@ def tree_scores(sbl, pos: jax.Array, shape, horizon: int, criterion: str, *, bea
                 node_cols, node_extra = node_cols[keep], node_extra[keep]
     mine = first[None, :] == jnp.arange(4, dtype=jnp.int32)[:, None]
     return jnp.max(jnp.where(mine, score[None, :], -jnp.inf), axis=1)
+
+
+def team_tree(sbl, pos: jax.Array, shape, horizon: int, criterion: str, *, beam: int, window=None, floor=None):
+    """The best joint plan of a team (:func:`gsljax.policies.team.joint_lookahead_policy`): ``(first, score)``,
+    the first team step's moves ``(R,)`` of the best sequence of ``horizon`` team steps and its score (``-inf``
+    when no sequence is feasible).
+
+    A team step moves the robots in order (robot 0 first), each reading where it arrives, as
+    :class:`gsljax.env.TeamEnv` does; a plan's score is the sum of its ``horizon·R`` readings' scores
+    (:data:`CRITERIA`), each on the posterior after the plan's earlier readings (``γ`` fixed, exact). A move off the
+    grid, through a wall of ``floor``, or into a cell another robot stands in (a later robot: where it stands now;
+    an earlier one: where it has just moved) is never planned, so every plan can be executed as planned. The
+    search goes robot by robot (``horizon·R`` levels of 4 children) and keeps the ``beam`` best partial plans per
+    level (exhaustive while ``4^(horizon·R) ≤ beam``).
+
+    Each partial plan carries the covariance columns of its readings only (``w_i = Σ_i e_{c_i}`` after the plan's
+    earlier readings, with their ``β_i``): a later reading's column is ``Σ e_c − Σ_i β_i w_i (w_i)_c``, so a node
+    costs ``horizon·R`` maps, not one per reachable cell.
+    """
+    nx, ny = shape
+    n_robots = pos.shape[0]
+    levels = horizon * n_robots
+    offsets = diamond(horizon)
+    table = np.full((2 * horizon + 1, 2 * horizon + 1), 0, np.int32)
+    for i, (dx, dy) in enumerate(offsets):
+        table[dx + horizon, dy + horizon] = i
+    table, d = jnp.asarray(table), len(offsets)
+    grid_max = jnp.array([nx - 1, ny - 1])
+    cells = jnp.clip(pos[:, None, :] + jnp.asarray(offsets)[None], 0, grid_max).reshape(-1, 2)  # (R·d, 2)
+    base = columns(sbl, cells)  # (R·d, nx, ny), normalised units
+    moves, tau_m, dtype = jnp.asarray(MOVES), sbl.cell_precision, base.dtype
+    if criterion == "window":
+        kx, ky = window
+        region = kx @ sbl.post.f_var @ ky  # Greedy's region uncertainty of every cell, measurement units
+    elif criterion == "var_u":
+        weight = source_belief(sbl.norm.u_mean, sbl.norm.u_var) * _ratio(sbl) ** 2
+    elif criterion != "var_f":
+        raise ValueError(f"criterion: must be one of {CRITERIA}, got {criterion!r}")
+    closed = None if floor is None else closed_faces(floor)
+
+    def child(node, r, k, level):
+        """Move ``k`` of robot ``r`` from ``node``: its score, feasibility and the child node."""
+        at, ws, bs, score, first = node
+        here = at[r]
+        target = here + moves[k]
+        ok = jnp.all((target >= 0) & (target <= grid_max))
+        if closed is not None:
+            ok = ok & ~closed[k, here[0], here[1]]
+        ok = ok & ~jnp.any(jnp.all(at == target, -1) & (jnp.arange(n_robots) != r))
+        cell = jnp.clip(target, 0, grid_max)
+        off = jnp.clip(cell - pos[r] + horizon, 0, 2 * horizon)
+        j = r * d + table[off[0], off[1]]
+        w = base[j] - jnp.einsum("l,l,lxy->xy", bs, ws[:, cell[0], cell[1]], ws)  # Σ e_c after the plan so far
+        beta, _ = _beta(w, cell, tau_m)
+        if criterion == "var_f":
+            gain = beta * jnp.sum(w**2)
+        elif criterion == "var_u":
+            gain = beta * jnp.sum(weight * apply_stencil(sbl.coef, w) ** 2)
+        else:  # the region's uncertainty before this reading: minus every earlier planned reading's drop
+            drops = jnp.einsum("x,lxy,y->l", kx[cell[0]], ws**2, ky[cell[1]])
+            gain = region[cell[0], cell[1]] - sbl.unit**2 * jnp.sum(bs * drops)
+        node = (at.at[r].set(cell), ws.at[level].set(w), bs.at[level].set(beta),
+                jnp.where(ok, score + gain, -jnp.inf), first if level >= n_robots else first.at[r].set(k))  # fmt: skip
+        return node
+
+    node = (pos[None], jnp.zeros((1, levels, nx, ny), dtype), jnp.zeros((1, levels), dtype), jnp.zeros((1,), dtype),
+            jnp.zeros((1, n_robots), jnp.int32))  # fmt: skip
+    for level in range(levels):
+        r = level % n_robots
+        kids = jax.vmap(lambda nd, r=r, lv=level: jax.vmap(lambda k: child(nd, r, k, lv))(jnp.arange(4)))(node)
+        node = jax.tree.map(lambda x: x.reshape((-1, *x.shape[2:])), kids)
+        if node[3].shape[0] > beam:
+            keep = jax.lax.top_k(node[3], beam)[1]
+            node = jax.tree.map(lambda x, keep=keep: x[keep], node)
+    best = jnp.argmax(node[3])
+    return node[4][best], node[3][best]

@@ -7,6 +7,8 @@
   conditioned on the earlier robots' planned readings — exact rank-one downdates of the covariance (for a fixed
   ``γ`` it does not depend on the values read; docs/model.md §5g), no sampling — and never into a cell another
   robot holds or has claimed.
+- :func:`joint_lookahead_policy`: the lookahead planner over joint moves: the best plan of ``H`` team steps by a
+  beam search robot by robot, every reading scored exactly on the posterior after the plan's earlier ones.
 - :func:`sweep_policy`: the area split into ``R`` strips along ``x``; each robot walks to the nearest unvisited
   cell of its own strip.
 
@@ -87,6 +89,39 @@ def coordinated_greedy_policy(config: EnvConfig, length: float = 1.0):
     return policy
 
 
+def joint_lookahead_policy(
+    config: EnvConfig, horizon: int = 2, criterion: str = "var_f", beam: int = 64, length: float = 1.0
+):
+    """The lookahead planner for a team: the first team step of the best plan of ``horizon`` joint team steps,
+    replanned every step (:func:`gsljax.policies.planners.team_tree`). A plan's readings are scored in the order
+    the environment takes them (robot 0 first in every team step), each exactly on the posterior after the plan's
+    earlier ones (``γ`` fixed; docs/model.md §5g, §11); plans never leave the grid, cross a wall or move a robot
+    into a cell another holds, so the first team step is executed as planned. The search keeps the ``beam`` best
+    partial plans per robot's move (``horizon · R`` levels). One robot: ``lookahead`` with the same options.
+
+    Args:
+        config: the team environment's :class:`EnvConfig`.
+        horizon: team steps per plan, 1 … 4.
+        criterion: a name in :data:`gsljax.policies.planners.CRITERIA` (what a planned reading scores).
+        beam: most partial plans kept per level, ≥ 4.
+        length: the ``window`` criterion's region length in cells, > 0.
+    """
+    horizon, beam, window = policies.plan_options(config, horizon, criterion, beam, length, most=4)
+
+    def policy(key, obs, state):
+        del obs
+        floor = state.scenario.obstacles
+        first, score = planners.team_tree(state.sbl, state.pos, config.shape, horizon, criterion, beam=beam,
+                                          window=window, floor=floor)  # fmt: skip
+        # No feasible plan (every robot boxed in): each robot a random move inside (the environment holds it).
+        keys = robot_keys(key, state.pos.shape[0])
+        inside = jax.vmap(lambda p: neighbours(p, config.shape, floor)[1])(state.pos)
+        fallback = jax.vmap(lambda k, ok: pick(k, ok))(keys, inside)
+        return jnp.where(jnp.isfinite(score), first, fallback).astype(jnp.int32)
+
+    return policy
+
+
 def sweep_policy(config: EnvConfig):
     """A split-area sweep: robot ``r`` of ``R`` covers the strip ``x ∈ [r·nx/R, (r+1)·nx/R)``, walking to its
     strip's nearest unvisited cell (Manhattan; the larger gap first, ties toward lower ``x`` then ``y``); once its
@@ -120,7 +155,11 @@ def sweep_policy(config: EnvConfig):
     return policy
 
 
-TEAM_POLICIES = {"coordinated_greedy": coordinated_greedy_policy, "sweep": sweep_policy}
+TEAM_POLICIES = {
+    "coordinated_greedy": coordinated_greedy_policy,
+    "joint_lookahead": joint_lookahead_policy,
+    "sweep": sweep_policy,
+}
 """The team-only policies; any name of :data:`gsljax.policies.POLICIES` is also a team policy, run per robot."""
 
 
