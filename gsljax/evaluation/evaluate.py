@@ -126,8 +126,8 @@ def main(argv=None):
         "--horizon",
         type=int,
         nargs="+",
-        default=[3],
-        help="lookahead: moves per planned sequence (several: one run each, named lookahead_hH; default 3)",
+        help="lookahead: moves per planned sequence (several: one run each, named lookahead_hH; default 3); "
+        "joint_lookahead (--robots): team steps per plan (one; default 2)",
     )
     ap.add_argument(
         "--criterion",
@@ -136,7 +136,8 @@ def main(argv=None):
         default=["var_f"],
         help="lookahead: what a planned measurement scores (several: one run each; default var_f)",
     )
-    ap.add_argument("--beam", type=int, default=256, help="lookahead: partial sequences kept per level")
+    ap.add_argument("--beam", type=int, help="lookahead: partial sequences kept per level (default 256); "
+                    "joint_lookahead: partial plans per robot's move (default 64)")  # fmt: skip
     ap.add_argument(
         "--emd-solver",
         choices=metrics.SOLVERS,
@@ -187,10 +188,10 @@ def main(argv=None):
             if name != "lookahead":
                 pols[name] = (team.baseline(name, env.config, **options.get(name, {})), None)
                 continue
-            for h in args.horizon:
+            for h in args.horizon or [3]:
                 for crit in args.criterion:
                     label = f"lookahead_h{h}" + (f"_{crit}" if len(args.criterion) > 1 else "")
-                    options[label] = {"horizon": h, "criterion": crit, "beam": args.beam}
+                    options[label] = {"horizon": h, "criterion": crit, "beam": args.beam or 256}
                     pols[label] = (team.baseline("lookahead", env.config, **options[label]), None)
         ref = reference(pols, args.versus)
     except ValueError as err:
@@ -283,8 +284,10 @@ def _teams(ap, args, emd) -> dict:
             raise ValueError("--robots: scores the baselines; a trained team is scored by its run's own evaluation")
         if any(r < 1 for r in args.robots):
             raise ValueError(f"--robots: team sizes must be >= 1, got {args.robots}")
-        if "lookahead" in (args.policy or ()) and (len(args.horizon) > 1 or len(args.criterion) > 1):
-            raise ValueError("--robots: lookahead takes one --horizon and one --criterion here")
+        if {"lookahead", "joint_lookahead"} & set(args.policy or ()) and (
+            len(args.horizon or ()) > 1 or len(args.criterion) > 1
+        ):
+            raise ValueError("--robots: lookahead and joint_lookahead take one --horizon and one --criterion here")
         cache.enable()
         devices.use_cpu_cores()
         _check_out(args.out)
@@ -296,7 +299,16 @@ def _teams(ap, args, emd) -> dict:
         options = {
             "greedy": {"length": args.greedy_length},
             "coordinated_greedy": {"length": args.greedy_length},
-            "lookahead": {"horizon": args.horizon[0], "criterion": args.criterion[0], "beam": args.beam},
+            "lookahead": {
+                "horizon": (args.horizon or [3])[0],
+                "criterion": args.criterion[0],
+                "beam": args.beam or 256,
+            },
+            "joint_lookahead": {
+                "horizon": (args.horizon or [2])[0],
+                "criterion": args.criterion[0],
+                "beam": args.beam or 64,
+            },
         }
         t0 = time.perf_counter()
         result = team_eval.score_teams(
