@@ -398,8 +398,12 @@ np.save(sys.argv[3], np.concatenate([np.ravel(x) for x in jax.tree.leaves(runner
 @pytest.mark.slow
 @pytest.mark.parametrize(
     "overrides",
-    [["algorithm=a2c"], ["algorithm=ppo", "ppo_minibatches=1", "ppo_epochs=2"]],
-    ids=["a2c", "ppo-full-batch"],
+    [
+        ["algorithm=a2c"],
+        ["algorithm=ppo", "ppo_minibatches=1", "ppo_epochs=2"],
+        ["env.robots=2", "algorithm=mappo", "ppo_minibatches=1", "ppo_epochs=2"],
+    ],
+    ids=["a2c", "ppo-full-batch", "team-mappo-full-batch"],
 )
 def test_two_simulated_devices_match_one(tmp_path, overrides):
     """Two simulated CPU devices (``jax_num_cpu_devices``; each steps its own environments and gradient rows
@@ -515,6 +519,20 @@ def test_seeds_in_turn_are_their_one_seed_runs_bit_for_bit(tmp_path):
     np.testing.assert_allclose(float(rows[-1]["mean_return"]), np.mean(returns), rtol=1e-6)
     a0, a1 = (jax.tree.leaves(p)[0] for p in agent.Seeds(0, 2).split(both.train_state.params))
     assert not np.allclose(a0, a1)
+
+
+@pytest.mark.slow
+def test_a_teams_vmapped_seeds_equal_separate_runs(tmp_path):
+    """A team's seeds (IPPO, two robots) in one vmapped program train as their separate runs do."""
+    team = TINY + ["env.robots=2", "total_env_steps=1000"]
+    both = train.run(train.load_config(None, team + ["seed=3", "seeds=2"]), tmp_path / "both", progress=False,
+                     vmap_seeds=True)  # fmt: skip
+    mine = agent.Seeds(0, 2).split(both.train_state.params)
+    for i in range(2):
+        one_cfg = train.load_config(None, team + [f"seed={3 + i}"])
+        one = train.run(one_cfg, tmp_path / f"s{i}", progress=False)
+        start = actor_critic.make_chunks(one_cfg)[0](jax.random.PRNGKey(3 + i)).train_state.params
+        assert_same_training(mine[i], one.train_state.params, start)
 
 
 @pytest.mark.slow
