@@ -401,7 +401,7 @@ np.save(sys.argv[3], np.concatenate([np.ravel(x) for x in jax.tree.leaves(runner
     [
         ["algorithm=a2c"],
         ["algorithm=ppo", "ppo_minibatches=1", "ppo_epochs=2"],
-        ["env.robots=2", "algorithm=mappo", "ppo_minibatches=1", "ppo_epochs=2"],
+        ["env.robots=2", "algorithm=mappo", "ppo_minibatches=1", "ppo_epochs=1"],
     ],
     ids=["a2c", "ppo-full-batch", "team-mappo-full-batch"],
 )
@@ -409,7 +409,10 @@ def test_two_simulated_devices_match_one(tmp_path, overrides):
     """Two simulated CPU devices (``jax_num_cpu_devices``; each steps its own environments and gradient rows
     under ``shard_map``, gradients and advantage statistics averaged over devices) give the one-device
     parameters. PPO with several minibatches draws them per device (so its parameters differ from one
-    device's, as any reshuffle would); with the whole batch as the minibatch the two must agree.
+    device's, as any reshuffle would); with the whole batch as the minibatch the two must agree. A team's MAPPO
+    takes one epoch: PPO's clipped loss has a kink, and over several epochs a float32 round-off difference can
+    carry a sample across it (measured: the same trajectories, the runs split at one update by 3e-4 of the
+    training's move); one gradient step per update is taken at ratio 1, where the loss is smooth.
 
     Slow (~50 s each): ``test_two_processes_match_one`` checks the multi-process update."""
 
@@ -523,8 +526,9 @@ def test_seeds_in_turn_are_their_one_seed_runs_bit_for_bit(tmp_path):
 
 @pytest.mark.slow
 def test_a_teams_vmapped_seeds_equal_separate_runs(tmp_path):
-    """A team's seeds (IPPO, two robots) in one vmapped program train as their separate runs do."""
-    team = TINY + ["env.robots=2", "total_env_steps=1000"]
+    """A team's seeds (IPPO, two robots) in one vmapped program train as their separate runs do. A2C: its loss is
+    smooth, so round-off cannot split the runs (PPO's clip can: ``test_two_simulated_devices_match_one``)."""
+    team = TINY + ["env.robots=2", "algorithm=a2c", "total_env_steps=1000"]
     both = train.run(train.load_config(None, team + ["seed=3", "seeds=2"]), tmp_path / "both", progress=False,
                      vmap_seeds=True)  # fmt: skip
     mine = agent.Seeds(0, 2).split(both.train_state.params)
