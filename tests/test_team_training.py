@@ -63,9 +63,9 @@ def test_the_cli_trains_and_scores_a_team(tmp_path):
     sets = sum((["--set", s] for s in TEAM + ["total_env_steps=1000", "eval_episodes=4"]), [])
     train.main(sets + ["--out", str(out), "--quiet", "--eval-episodes", "6"])
     summary = json.loads((out / "eval.json").read_text())
-    for name in ("agent", "greedy", "random", "coordinated_greedy"):
+    for name in ("agent", "greedy", "random", "coordinated_greedy", "joint_lookahead"):
         assert np.isfinite(summary[name]["E_source"]["mean"]), name
-    assert "vs_coordinated_greedy" in summary["agent"]
+    assert "vs_coordinated_greedy" in summary["agent"] and "vs_joint_lookahead" in summary["agent"]
     res = evaluate.main(["--checkpoint", str(out), "--episodes", "6", "--policy", "coordinated_greedy",
                          "--out", str(tmp_path / "a.json"), "--no-figures", "--quiet"])  # fmt: skip
     agent_res = next(r for r in res["runs"] if r["policy"] == "agent")

@@ -33,6 +33,9 @@ from gsljax.policies import planners, team
 from gsljax.rl import agent
 from gsljax.rl.actor_critic import TrainConfig
 
+# A trained team's final evaluation also scores it against these team baselines (paired: vs_<name>).
+TEAM_REFERENCES = ("coordinated_greedy", "joint_lookahead")
+
 
 def load_env_config(path: str | None = None, grid: int | None = None, overrides=()) -> EnvConfig:
     """The ``env:`` section of a YAML config (unknown sections and keys rejected) with ``env.KEY=VALUE``
@@ -54,14 +57,16 @@ def score_run(
     deterministic: bool = True,
     emd: metrics.EMDOptions = metrics.SCORES,
 ) -> dict:
-    """A trained agent (every seed), Greedy and Random on the same held-out evaluation episodes ->
+    """A trained agent (every seed), Greedy and Random (a team's also :data:`TEAM_REFERENCES`) on the same held-out
+    evaluation episodes ->
     ``out/eval.json``, ``out/eval_per_step.png`` and ``out/learning_curve.png`` (the trainer's final
     evaluation; ``params`` as :func:`gsljax.rl.agent.load` returns them)."""
     env = scoring_env(config.env)
     seeds = agent.Seeds.of(config)
     runs = seeds.runs(config, params, deterministic)
-    baselines = ["greedy", "random"] + (["coordinated_greedy"] if config.env.robots > 1 else [])
-    for name in baselines:  # a team's: per robot, and coordinated (docs/teams.md)
+    references = TEAM_REFERENCES if config.env.robots > 1 else ()
+    baselines = ["greedy", "random", *references]
+    for name in baselines:  # a team's: per robot, coordinated, planned jointly (docs/teams.md)
         runs[name] = (team.baseline(name, env.config), None)
     results, summary = [], {}
     # One rollout program for the agent's seeds, Greedy and Random: one compile instead of one per policy.
@@ -75,8 +80,8 @@ def score_run(
     by_name = {res["policy"]: res for res in results}
     for name in seeds.names:  # each seed against Greedy on the same episodes (docs/model.md §7)
         summary[name]["vs_greedy"] = versus(by_name[name], by_name["greedy"])
-        if "coordinated_greedy" in by_name:
-            summary[name]["vs_coordinated_greedy"] = versus(by_name[name], by_name["coordinated_greedy"])
+        for ref in references:
+            summary[name][f"vs_{ref}"] = versus(by_name[name], by_name[ref])
     if seeds.count > 1:
         summary["agent"] = over_seeds({n: summary[n] for n in seeds.names}, "greedy")
     summary["episodes"] = episodes

@@ -413,15 +413,19 @@ def main(argv=None):
     if args.eval_episodes and jax.process_index() == 0:
         params = agent.host_params(runner.train_state.params)
         summary = evaluate.score_run(cfg, params, out, args.eval_episodes, not args.quiet)
-        for name in ("agent", "greedy", "random"):
+        refs = [r for r in evaluate.TEAM_REFERENCES if r in summary]  # a team's
+        for name in ("agent", "greedy", "random", *refs):
             e, c = summary[name]["E_source"], summary[name]["E_con"]
             print(f"{name:>7}: E_source {e['mean']:8.2f} ± {e['se']:.2f}   E_con {c['mean']:8.2f} ± {c['se']:.2f}")
-        vs = summary["agent"]["vs_greedy"]
         over = "over seeds" if cfg.seeds > 1 else "paired over episodes"
-        print(
-            f"agent / greedy: E_source {vs['E_source']['ratio']['mean']:.3f} ± {vs['E_source']['ratio']['se']:.3f}"
-            f"   E_con {vs['E_con']['ratio']['mean']:.3f} ± {vs['E_con']['ratio']['se']:.3f}   (± {over})"
-        )
+        for ref in ("greedy", *refs):
+            vs = summary["agent"].get(f"vs_{ref}")
+            if vs is None:
+                continue
+            print(
+                f"agent / {ref}: E_source {vs['E_source']['ratio']['mean']:.3f} ± {vs['E_source']['ratio']['se']:.3f}"
+                f"   E_con {vs['E_con']['ratio']['mean']:.3f} ± {vs['E_con']['ratio']['se']:.3f}   (± {over})"
+            )
         print(f"wrote {out / 'eval.json'}, {out / 'eval_per_step.png'}, {out / 'learning_curve.png'}")
 
 
