@@ -200,8 +200,7 @@ def test_team_configs_and_actions_are_checked():
         EnvConfig(SMALL, robots=31)
     with pytest.raises(ValueError, match="compact\\* or egocentric\\*"):
         EnvConfig(SMALL, robots=2, observation="image")
-    with pytest.raises(ValueError, match="matched world"):
-        EnvConfig(SMALL, robots=2, truth=TruthConfig(noise=0.01))
+    assert EnvConfig(SMALL, robots=2, truth=TruthConfig(noise=0.01)).robots == 2  # a mismatched world: one plume
     with pytest.raises(ValueError, match="TeamEnv"):
         GasSourceEnv(_config(2))
     assert type(make(_config(1))) is GasSourceEnv and type(make(_config(2))) is TeamEnv

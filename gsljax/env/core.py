@@ -73,7 +73,7 @@ class EnvConfig:
             the robustness study's ``walls`` axis (its ``known_walls`` axis sets this).
         robots: robots in the team, all updating one shared posterior (docs/model.md §11): 1 (default) is the
             paper's task, :class:`GasSourceEnv`; more need :class:`gsljax.env.team.TeamEnv` (a compact* or
-            egocentric* observation, the matched world: the truth's plume and sensor state are one robot's).
+            egocentric* observation; in a mismatched ``truth`` the robots read one plume, each its own sensor).
 
     The defaults are the main job's environment (``python -m gsljax.train``): the concentration reward
     and the agent-centred window of the model's maps. (Runs saved with the retired keys ``emd_solver``,
@@ -130,11 +130,6 @@ class EnvConfig:
             nx, ny = self.shape
             if self.robots > nx * ny:
                 raise ValueError(f"EnvConfig.robots: {self.robots} robots do not fit on a {nx} x {ny} grid")
-            if not self.truth.matched:
-                raise ValueError(
-                    "EnvConfig.robots: a team runs in the matched world only (truth: defaults): the truth's plume "
-                    "and sensor state are one robot's"
-                )
             if not self.observation.startswith(("compact", "egocentric")):
                 raise ValueError(
                     f"EnvConfig.observation: {self.observation!r} has no channel for the other robots; with "

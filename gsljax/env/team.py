@@ -33,7 +33,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from gsljax import inverse
+from gsljax import inverse, truth
 from gsljax.env import spaces
 from gsljax.env.core import (
     NUM_ACTIONS,
@@ -162,8 +162,16 @@ class TeamEnv(GasSourceEnv):
         pos = self._starts(key, scen.start, scen.obstacles)
         hit = cell_mask(pos[0], cfg.shape)
         visited, measured, readings = hit, jnp.where(hit, value, 0.0), [value]
-        for r in range(1, self.robots):  # the others' start readings, in order (the matched world: checked)
-            v = _noisy(jax.random.fold_in(key, 0x7EA + r), scen.f[pos[r, 0], pos[r, 1]], params).astype(value.dtype)
+        keys = [jax.random.fold_in(key, 0x7EA + r) for r in range(1, self.robots)]
+        if ts is None:
+            true = scen.f[pos[1:, 0], pos[1:, 1]]
+        elif self.robots > 1:  # each sensor settled at its start (the truth's plume, gain, noise)
+            truth_keys = jnp.stack([jax.random.fold_in(k, 1) for k in keys])
+            ts, true = truth.start_team(truth_keys, ts, scen, pos[1:], cfg.truth, self._unit)
+        else:
+            ts = ts.replace(lagged=jnp.reshape(ts.lagged, (1,)))
+        for r in range(1, self.robots):  # the others' start readings, in order
+            v = _noisy(keys[r - 1], true[r - 1], params).astype(value.dtype)
             sbl = inverse.recompute_unchecked(inverse.record_unchecked(sbl, pos[r], v))
             hit = cell_mask(pos[r], cfg.shape)
             visited, measured = visited | hit, jnp.where(hit, v, measured)
@@ -212,9 +220,14 @@ class TeamEnv(GasSourceEnv):
         # The readings, in order: each one rank-one update of the shared posterior and one reward term.
         scen, sbl, ts, error = state.scenario, state.sbl, state.truth, state.error
         visited, measured, readings, rewards = state.visited, state.measured, [], []
+        keys = [k_meas if r == 0 else jax.random.fold_in(k_meas, r + 1) for r in range(self.robots)]
+        if ts is None:
+            true = scen.f[pos[:, 0], pos[:, 1]]
+        else:  # the robots move and dwell together: one plume step, each sensor its own lag (as _measure's keys)
+            truth_keys = jnp.stack([jax.random.fold_in(k, 1) for k in keys])
+            ts, true = truth.measure_team(truth_keys, ts, scen, pos, cfg.truth, self._unit)
         for r in range(self.robots):
-            k = k_meas if r == 0 else jax.random.fold_in(k_meas, r + 1)
-            ts, reading = self._measure(k, state.replace(truth=ts), pos[r], params)
+            reading = _noisy(keys[r], true[r], params)
             value = self._model_value(reading, state.reading[r])
             hit = cell_mask(pos[r], cfg.shape) & ~left[r]
             fresh = ~jnp.any(visited & hit)

@@ -32,6 +32,7 @@ from __future__ import annotations
 
 import flax.struct
 import jax
+import jax.numpy as jnp
 
 from gsljax.grid import Boundary
 from gsljax.truth import sensor
@@ -52,7 +53,9 @@ __all__ = [
     "draw",
     "episode",
     "measure",
+    "measure_team",
     "start_plume",
+    "start_team",
     "steady_field",
     "stencil_with_walls",
     "told_wind",
@@ -106,3 +109,31 @@ def measure(key, state: TruthState, scen, cell, cfg: TruthConfig, unit: float):
         c = scen.f[cell[0], cell[1]]
     lagged = sensor.respond(state.lagged, c, state.mismatch, cfg)
     return state.replace(plume=plume, lagged=lagged), sensor.read(k_read, lagged, state.mismatch, cfg, unit)
+
+
+def measure_team(keys, state: TruthState, scen, cells, cfg: TruthConfig, unit: float):
+    """``(state, values)``: a team's readings after one team step, robot ``r`` at ``cells[r]`` with its key
+    ``keys[r]`` (as :func:`measure`'s): the robots move and dwell together, so the plume moves on once (with robot
+    0's key) and each robot reads it at its own cell; each sensor keeps its own lag (``state.lagged`` ``(R,)``).
+    One robot: :func:`measure`'s reading."""
+    k = jax.vmap(jax.random.split)(keys)  # (R, 2, 2): each robot's plume and reading keys
+    plume = state.plume
+    if plume is not None:
+        plume, c = read_plume(k[0, 0], plume, state.mismatch, cells, cfg, scen.f.shape)
+    else:
+        c = scen.f[cells[:, 0], cells[:, 1]]
+    lagged = sensor.respond(state.lagged, c, state.mismatch, cfg)
+    values = jax.vmap(lambda kk, v: sensor.read(kk, v, state.mismatch, cfg, unit))(k[:, 1], lagged)
+    return state.replace(plume=plume, lagged=lagged), values
+
+
+def start_team(keys, state: TruthState, scen, cells, cfg: TruthConfig, unit: float):
+    """``(state, values)``: the start readings of robots ``1 … R-1`` at ``cells`` ``(R-1, 2)`` (keys ``(R-1,)``),
+    each sensor settled there, beside robot 0's of :func:`episode` (``state.lagged`` becomes ``(R,)``)."""
+    if state.plume is not None:
+        c = jax.vmap(lambda cell: concentration(state.plume, cell, cfg.refine))(cells)
+    else:
+        c = scen.f[cells[:, 0], cells[:, 1]]
+    values = jax.vmap(lambda kk, v: sensor.read(kk, v, state.mismatch, cfg, unit))(keys, c)
+    lagged = jnp.concatenate([jnp.reshape(state.lagged, (1,)), c])
+    return state.replace(lagged=lagged), values

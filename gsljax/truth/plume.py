@@ -92,20 +92,27 @@ def advance(key, plume: Plume, m: Mismatch, cfg: TruthConfig, shape, steps: int)
 
 def read_plume(key, plume: Plume, m: Mismatch, cell, cfg: TruthConfig, shape):
     """``(plume, c)``: the plume after a move (``move_time``) and the concentration ``c`` at ``cell`` then,
-    or its mean over the ``dwell`` that follows."""
+    or its mean over the ``dwell`` that follows. ``cell`` ``(2,)``, or ``(R, 2)`` a team's cells (the robots
+    move and dwell together: one plume, ``c`` ``(R,)``)."""
     k_move, k_dwell = jax.random.split(key)
     plume = advance(k_move, plume, m, cfg, shape, cfg.steps(cfg.move_time))
     n_dwell = cfg.steps(cfg.dwell)
+
+    def at(p):
+        if jnp.ndim(cell) == 2:
+            return jax.vmap(lambda c: concentration(p, c, cfg.refine))(cell)
+        return concentration(p, cell, cfg.refine)
+
     if n_dwell == 0:
-        return plume, concentration(plume, cell, cfg.refine)
+        return plume, at(plume)
     fine = (shape[0] * cfg.refine, shape[1] * cfg.refine)
 
     def one(p, kk):
         p = _hop(kk, p, m, cfg, fine)
-        return p, concentration(p, cell, cfg.refine)
+        return p, at(p)
 
     plume, values = jax.lax.scan(one, plume, jax.random.split(k_dwell, n_dwell))
-    return plume, values.mean()
+    return plume, values.mean(0)
 
 
 def start_plume(
