@@ -99,7 +99,7 @@ class FakeRosbridge:
 
     def __init__(self, field, cell_m: float, origin, start, *, abort=(), silent=(), drive_s=0.05,
                  drop_after_goal=None, drop_during_goal=None, quiet_pose=False, rate_hz=40.0, topics=None,
-                 wind=None, yaw=0.0, fleet=None):  # fmt: skip
+                 wind=None, yaw=0.0, fleet=None, silent_after_goal=None, gas_units=3):  # fmt: skip
         self.field, self.cell_m = np.asarray(field, float), float(cell_m)
         self.origin = np.asarray(origin, float)
         self.fleet = {"": start} if fleet is None else dict(fleet)
@@ -107,6 +107,9 @@ class FakeRosbridge:
         self.busy = dict.fromkeys(self.fleet, False)  # each robot driving
         self.by_robot = {ns: [] for ns in self.fleet}  # each robot's goals
         self.shared = []
+        # The gas topic falls silent once goal ``silent_after_goal`` has been sent; its readings are in ``gas_units``
+        # (olfaction_msgs' raw_units: 3 ppm; 100 °C is no gas reading).
+        self.silent_after_goal, self.gas_units = silent_after_goal, gas_units
         self.abort, self.silent = set(abort), set(silent)
         self.drive_s, self.drop_after_goal, self.drop_during_goal = drive_s, drop_after_goal, drop_during_goal
         self.rate_hz, self.quiet_pose = rate_hz, quiet_pose
@@ -277,8 +280,10 @@ class FakeRosbridge:
                                                            "covariance": [0.0] * 36})  # fmt: skip
         raw = DRIVING if self.busy[ns] else self.truth_at(self.where[ns])
         gas = {"header": {"stamp": stamp, "frame_id": "pid"}, "technology": 51, "manufacturer": 0, "mpn": 0,
-               "raw": raw, "raw_units": 3, "raw_air": 0.0, "calib_a": 0.0, "calib_b": 0.0}  # fmt: skip
-        out = [(f"{pre}/PID/Sensor_reading", gas)] + ([] if self.quiet_pose else [(f"{pre}/amcl_pose", pose)])
+               "raw": raw, "raw_units": self.gas_units, "raw_air": 0.0, "calib_a": 0.0, "calib_b": 0.0}  # fmt: skip
+        live = self.silent_after_goal is None or len(self.goals) < self.silent_after_goal
+        out = ([(f"{pre}/PID/Sensor_reading", gas)] if live else []) + ([] if self.quiet_pose else
+                                                                          [(f"{pre}/amcl_pose", pose)])  # fmt: skip
         if self.wind is not None:  # the wind's speed and the yaw it blows towards, in the robot's frame
             towards = float(np.arctan2(self.wind[1], self.wind[0])) - self.yaw
             out.append((f"{pre}{ANEMOMETER_TOPIC}", {"header": {"stamp": stamp, "frame_id": "anemometer"},

@@ -120,6 +120,29 @@ def test_a_wrong_type_no_rosbridge_and_no_pose_are_one_line_and_exit_2(tmp_path)
     assert r.returncode == 2 and "no pose on /amcl_pose within 1 s" in r.stderr, r.stderr
 
 
+@pytest.mark.slow  # two CLI processes with their missions
+def test_a_gas_topic_that_falls_silent_or_reads_no_gas_stops_the_mission(tmp_path):
+    """The gas topic falls silent at the third goal: the robot does not stand for ever (one line, exit 2, the
+    files of what was measured kept). A sensor reporting °C: every message counted as no concentration, the reason
+    named."""
+    srv = FakeRosbridge(_field(), 1.0, ORIGIN, np.array(ORIGIN) + 1.5, silent_after_goal=3)
+    try:
+        r = _run(srv.url, tmp_path / "a", "--dwell", "0.15", "--waypoints", "400", "--pose-timeout", "1")
+    finally:
+        srv.close()
+    assert r.returncode == 2 and "no gas reading on /PID/Sensor_reading for" in r.stderr, r.stderr[-2000:]
+    assert len(r.stderr.strip().splitlines()) == 1
+    record = json.loads((tmp_path / "a" / "mission.json").read_text())
+    assert len(record["measurements"]) == 3 and record["gas_rejected"] == 0  # the start and the first two goals
+    hot = FakeRosbridge(_field(), 1.0, ORIGIN, np.array(ORIGIN) + 1.5, gas_units=100)
+    try:
+        r = _run(hot.url, tmp_path / "b", "--dwell", "0.15", "--pose-timeout", "1")
+    finally:
+        hot.close()
+    assert r.returncode == 2 and "message(s) were no concentration" in r.stderr, r.stderr[-2000:]
+    assert "raw_units 100 (°C) is not a gas reading" in r.stderr
+
+
 @pytest.mark.slow  # a CLI process with its mission
 def test_the_wind_from_the_robots_anemometer_and_its_map(tmp_path):
     """The pose as odometry. ``--wind anemometer``: the mean of the anemometer's readings over the first dwell,

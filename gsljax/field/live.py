@@ -234,6 +234,7 @@ class _Shared:
             else [args.gas_topic, links[0].gas_type],
             "dwell_s": args.dwell,
             "connection_losses": [link.drops for link in links] if fleet else links[0].drops,
+            "gas_rejected": [link.rejected for link in links] if fleet else links[0].rejected,
             "measurements": [
                 {
                     "t_s": t,
@@ -305,6 +306,7 @@ class _Robot:
     def measure(self) -> None:
         """Dwell, then observe the mean of the readings that arrived meanwhile, at the pose stood at."""
         args, shared, link = self.shared.args, self.shared, self.link
+        quiet = None  # since when the robot has stood without a usable gas reading (a dropped link aside)
         while True:
             link.wait_connected(args.reconnect_timeout)
             drops, begin = link.drops, time.monotonic()
@@ -313,8 +315,10 @@ class _Robot:
             values = link.readings_between(begin, end)
             if link.drops == drops and values:
                 break  # else the link dropped meanwhile, or nothing arrived: stand and measure again
-            if link.drops == drops and end - shared.t0 > args.pose_timeout and not link.readings:
-                raise LinkError(f"no gas reading on {link.gas_topic} within {end - shared.t0:.3g} s")
+            if link.drops == drops:
+                quiet = begin if quiet is None else quiet
+                if end - quiet > args.pose_timeout:  # a silent gas topic: never stand for ever
+                    raise LinkError(link.silent(end - quiet))
         x, y = np.asarray(link.wait_pose(args.pose_timeout)) - shared.origin
         value = float(np.mean(values))
         with shared.lock:

@@ -56,6 +56,7 @@ class Link:
         self.pose_topic, self.gas_topic, self.action = pose_topic, gas_topic, action
         self.url, self.drops, self._lock = url, 0, threading.Lock()
         self.pose, self.readings, self.units, self.winds, self.yaw = None, [], set(), [], 0.0
+        self.rejected, self.rejected_why = 0, None  # gas messages that were no concentration, the first's reason
         self._in_map = anemometer_in_map
         self.ros = roslibpy.Ros(host=host, port=port)
         try:
@@ -129,12 +130,18 @@ class Link:
         try:
             fields = {k: v for k, v in msg.items() if k != "header"}
             value, unit = bag.gas_value(SimpleNamespace(**fields), self.gas_type)
-        except (ValueError, TypeError, KeyError):
-            return  # a reading that is no concentration (the replay refuses it naming it; live, it is not used)
-        if np.isfinite(value):
+            if not np.isfinite(value):
+                raise ValueError(f"a reading of {value!r}")
+        except (ValueError, TypeError, KeyError, AttributeError) as err:
+            # No concentration (the replay refuses it naming it): live it is not used, but counted and its reason
+            # kept (mission.json's gas_rejected; the silent-topic error names it).
             with self._lock:
-                self.readings.append((received, value))
-                self.units.add(unit)
+                self.rejected += 1
+                self.rejected_why = self.rejected_why or f"{type(err).__name__}: {err}"
+            return
+        with self._lock:
+            self.readings.append((received, value))
+            self.units.add(unit)
 
     @property
     def connected(self) -> bool:
@@ -160,6 +167,13 @@ class Link:
             if time.monotonic() > end:
                 raise LinkError(f"no pose on {self._pose_sub.name} within {timeout:g} s")
             time.sleep(0.02)
+
+    def silent(self, seconds: float) -> str:
+        """The one-line reason of a gas topic that gave no usable reading for ``seconds`` s."""
+        why = f"no gas reading on {self.gas_topic} for {seconds:.3g} s"
+        if self.rejected:
+            why += f"; {self.rejected} message(s) were no concentration (the first: {self.rejected_why})"
+        return why
 
     def readings_between(self, t0: float, t1: float) -> list[float]:
         with self._lock:
