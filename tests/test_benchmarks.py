@@ -79,14 +79,3 @@ def test_loop_flops_counts_every_iteration():
 
     f, exact = bd.loop_flops(thrice, x)
     assert not exact and f >= 2 * 14**3
-
-
-def test_the_numpy_joint_lookahead_is_the_planners_plan():
-    from tests.test_team_lookahead import _states
-
-    bench = _bench("team")
-    env, obs, state = _states(2)
-    plan = jax.jit(jax.vmap(bench.team.make("joint_lookahead", env.config, horizon=1, beam=64)))
-    got = np.asarray(plan(jax.random.split(jax.random.PRNGKey(0), len(obs)), obs, state))
-    for i in range(len(obs)):  # 4² plans: exhaustive in both; no ties on a continuous score
-        assert tuple(got[i]) == bench.numpy_joint_lookahead(env.config, state, i, horizon=1, beam=64), i

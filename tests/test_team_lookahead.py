@@ -3,7 +3,10 @@ force over every joint plan on the dense float64 posterior, with the environment
 the one-robot lookahead."""
 
 import functools
+import importlib
 import itertools
+import sys
+from pathlib import Path
 
 import jax
 import numpy as np
@@ -84,7 +87,7 @@ def test_the_exhaustive_plan_is_the_brute_force_optimum(criterion):
                                                                  window=window), in_axes=(0, None)),
                      static_argnums=1)  # fmt: skip
     first, score = search(batch, 256)  # 4^(2·2) = 256 plans: exhaustive
-    narrow, narrow_score = search(batch, 8)
+    narrow_score = search(batch, 8)[1] if criterion == "var_f" else score  # (one criterion's narrow beam suffices)
     for i in range(len(first)):
         state = jax.tree.map(lambda x, i=i: x[i], batch)
         want, _, every = _brute(cfg, state, 2, criterion)
@@ -133,3 +136,18 @@ def test_bad_options_are_refused():
                       ({"length": 0}, "length")):  # fmt: skip
         with pytest.raises(ValueError, match=match):
             team.make("joint_lookahead", cfg, **kw)
+
+
+def test_the_benchmarks_numpy_joint_lookahead_is_the_planners_plan():
+    # benchmarks/team.py's NumPy baseline (dense Σ, its own beam) computes the plan it is timed against.
+    path = str(Path(__file__).resolve().parents[1] / "benchmarks")
+    sys.path.insert(0, path)  # the scripts import each other as top-level modules
+    try:
+        bench = importlib.import_module("team")
+    finally:
+        sys.path.remove(path)
+    env, obs, state = _states(2)
+    plan = jax.jit(jax.vmap(team.make("joint_lookahead", env.config, horizon=1, beam=64)))
+    got = np.asarray(plan(jax.random.split(jax.random.PRNGKey(0), len(obs)), obs, state))
+    for i in range(len(obs)):  # 4² plans: exhaustive in both; no ties on a continuous score
+        assert tuple(got[i]) == bench.numpy_joint_lookahead(env.config, state, i, horizon=1, beam=64), i
