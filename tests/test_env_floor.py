@@ -99,7 +99,8 @@ def test_baselines_never_cross_a_wall_and_vmap_equals_a_loop():
         assert not np.asarray(info["left_grid"]).any()
         for i in range(n):
             o, singles[i], ri, *_ = env.step(ks[i], singles[i], int(a[i]))
-            np.testing.assert_allclose(np.asarray(obs[i]), np.asarray(o), rtol=1e-4, atol=1e-6)
+            # two programs' float32 round-off (2.3e-4 of one cell's Var on an AMD EPYC)
+            np.testing.assert_allclose(np.asarray(obs[i]), np.asarray(o), rtol=5e-4, atol=1e-6)
             np.testing.assert_allclose(float(r[i]), float(ri), rtol=1e-3, atol=1e-6)
     # The oracle's walk stays behind the walls; Random's unvisited neighbours (its first choice) never lie
     # behind one (its fallback, every neighbour visited, may take any move, off the grid as through a wall:

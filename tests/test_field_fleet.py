@@ -38,7 +38,8 @@ def test_the_fleet_shares_one_posterior_in_reading_order():
         ref = inverse.update(ref, cell, v)
     got, want = m.state.sbl.post, inverse.posterior(ref)
     for name in ("f_mean", "f_var", "u_mean", "u_var"):
-        np.testing.assert_allclose(getattr(got, name), getattr(want, name), rtol=2e-4, atol=1e-7, err_msg=name)
+        scale = float(np.abs(np.asarray(getattr(want, name))).max())  # float32 round-off, relative to the map's
+        np.testing.assert_allclose(getattr(got, name), getattr(want, name), rtol=2e-4, atol=1e-5 * scale, err_msg=name)
     assert m.readings == 15 and len(set(m.cells)) == 3
 
 
