@@ -31,6 +31,7 @@ import functools
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from gsljax.env import spaces
 from gsljax.env.core import NUM_ACTIONS, EnvConfig, EnvParams, EnvState
@@ -130,6 +131,8 @@ def stack_actions(actions, agents: list[str]) -> jax.Array:
         got = sorted(actions) if isinstance(actions, dict) else type(actions).__name__
         raise ValueError(f"actions: expected a dict with one move for each of {agents}, got {got}")
     for a in agents:
-        if jnp.size(actions[a]) != 1:
-            raise ValueError(f"actions[{a!r}]: expected one move, got {actions[a]!r}")
+        move = actions[a]
+        size = move.size if hasattr(move, "size") else np.size(move)  # an array or tracer; a list, a number
+        if size != 1:
+            raise ValueError(f"actions[{a!r}]: expected one move, got {move!r}")
     return jnp.stack([jnp.asarray(actions[a]).reshape(()) for a in agents])
