@@ -6,9 +6,9 @@ trainer's final evaluation) runs every episode at once (:func:`gsljax.evaluation
 ``e_source[t] = EMD(û[t], u)`` and ``e_con[t] = ‖f̂[t] - f‖₂`` for ``t = 0 … T_max`` (the last value
 repeated after the episode ends) and writes the scores, their standard errors, each episode's scores, the
 per-step curves and two figures. Every policy plays the same episodes, so each is also compared with one of
-them (``--versus``, default Greedy) pairwise: the mean per-episode difference and the ratio of the scores,
-with standard errors in which the episodes' own difficulty cancels (docs/model.md §7). The rollout engine
-is :mod:`gsljax.evaluation.rollout`, the scores :mod:`gsljax.evaluation.scores`.
+them (``--versus``, default Greedy; a team's coordinated Greedy) pairwise: the mean per-episode difference and
+the ratio of the scores, with standard errors in which the episodes' own difficulty cancels (docs/model.md §7).
+The rollout engine is :mod:`gsljax.evaluation.rollout`, the scores :mod:`gsljax.evaluation.scores`.
 
 Evaluation episodes are drawn from ``fold_in(PRNGKey(seed), EVAL_STREAM)``; the trainer draws from other
 streams, so evaluation scenarios are never trained on.
@@ -153,7 +153,7 @@ def main(argv=None):
         "--versus",
         metavar="NAME",
         help="compare every other policy with this one on the same episodes (paired difference and ratio; "
-        "default: greedy when it is scored)",
+        "default: coordinated_greedy when it is scored, else greedy when it is)",
     )
     ap.add_argument("--no-figures", action="store_true")
     ap.add_argument("--quiet", action="store_true", help="no progress bar")

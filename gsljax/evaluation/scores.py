@@ -72,13 +72,16 @@ def over_seeds(seeds: dict[str, dict], versus: str | None = None) -> dict:
 
 def reference(names, requested: str | None = None) -> str | None:
     """The policy the others are compared with (:func:`versus`): ``requested``, which must be one of two or
-    more ``names`` (``ValueError`` naming ``--versus``), else Greedy when it is one of two or more, else None."""
+    more ``names`` (``ValueError`` naming ``--versus``), else — among two or more — coordinated Greedy where
+    scored (a team's), else Greedy where scored, else None."""
     names = list(names)
     if requested is not None:
         if requested not in names or len(names) < 2:
             raise ValueError(f"--versus: {requested!r} must be one of two or more scored policies, got {names}")
         return requested
-    return "greedy" if "greedy" in names and len(names) > 1 else None
+    if len(names) < 2:
+        return None
+    return next((n for n in ("coordinated_greedy", "greedy") if n in names), None)
 
 
 def versus(result: dict, reference: dict) -> dict:

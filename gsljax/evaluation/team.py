@@ -29,6 +29,7 @@ from gsljax import config as config_lib
 from gsljax import metrics
 from gsljax.env import EnvConfig
 from gsljax.env.team import TeamEnv
+from gsljax.evaluation import scores
 from gsljax.evaluation.rollout import rollouts
 from gsljax.evaluation.scores import summarise, versus
 from gsljax.policies import team
@@ -93,10 +94,7 @@ def score_teams(
     robots = sorted({1, *(int(r) for r in robots)})
     names = list(dict.fromkeys(names))
     options = options or {}
-    if reference is None:
-        reference = next((n for n in ("coordinated_greedy", "greedy") if n in names), None)
-    if reference is not None and (reference not in names or len(names) < 2):
-        raise ValueError(f"--versus: {reference!r} must be one of two or more scored policies, got {names}")
+    reference = scores.reference(names, reference)  # coordinated Greedy where scored, else Greedy
     base = dataclasses.replace(config, reward="model_free")  # the scores use no reward: the cheapest
     teams, start, one = {}, None, {}
     for r in robots:
