@@ -228,10 +228,10 @@ class _Shared:
             **({"robots": self.names} if fleet else {}),
             "pose_topic": [[link.pose_topic, link.pose_type] for link in links]
             if fleet
-            else [args.pose_topic, links[0].pose_type],
+            else [links[0].pose_topic, links[0].pose_type],
             "gas_topic": [[link.gas_topic, link.gas_type] for link in links]
             if fleet
-            else [args.gas_topic, links[0].gas_type],
+            else [links[0].gas_topic, links[0].gas_type],
             "dwell_s": args.dwell,
             "connection_losses": [link.drops for link in links] if fleet else links[0].drops,
             "gas_rejected": [link.rejected for link in links] if fleet else links[0].rejected,
@@ -288,7 +288,7 @@ class _Robot:
             sent, resent = time.monotonic() - shared.t0, 0
             while True:
                 link.wait_connected(args.reconnect_timeout)
-                result = link.navigate(gx, gy, args.goal_timeout, link.action)
+                result = link.navigate(gx, gy, args.goal_timeout)
                 if result["status"] != "dropped":
                     break
                 resent += 1  # the connection was lost while the robot drove: the same goal again

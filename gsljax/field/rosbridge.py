@@ -179,13 +179,14 @@ class Link:
         with self._lock:
             return [v for t, v in self.readings if t0 <= t <= t1]
 
-    def navigate(self, x: float, y: float, timeout: float, action: str = "/navigate_to_pose") -> dict:
-        """Sends a ``NavigateToPose`` goal to ``(x, y)`` in ``map`` and waits for its result: ``{"status",
+    def navigate(self, x: float, y: float, timeout: float) -> dict:
+        """Sends a ``NavigateToPose`` goal (to the link's ``action``) to ``(x, y)`` in ``map`` and waits for its
+        result: ``{"status",
         "code", "error_code", "error_msg"}`` (``status`` ``"timeout"`` and the goal cancelled after ``timeout`` s
         without one, ``"dropped"`` when the connection was lost meanwhile: the caller sends it again)."""
         rl = self._roslibpy
         if self._action is None:
-            self._action = rl.ActionClient(self.ros, action, NAVIGATE)
+            self._action = rl.ActionClient(self.ros, self.action, NAVIGATE)
         now = time.time()
         goal = rl.Goal({
             "pose": {
