@@ -59,12 +59,11 @@ class _Robot:
     until: float = 0.0
 
 
-def _step_free(p, me: int, fleet: list[_Robot], where: Site, config: RobotConfig) -> bool:
-    """Whether robot ``me`` may stand at ``p``: its radius clear of trees and walls, and ``2 · radius + GAP_M``
-    clear of every other robot where that one is now."""
+def _step_free(p, others: np.ndarray, where: Site, config: RobotConfig) -> bool:
+    """Whether a robot may stand at ``p``: its radius clear of trees and walls, and ``2 · radius + GAP_M`` clear of
+    every other robot where that one is now (``others`` ``(R-1, 2)``)."""
     if clearance([p], where.trees, where.walls)[0] < config.robot_radius_m:
         return False
-    others = np.array([b.pose[:2] for i, b in enumerate(fleet) if i != me]).reshape(-1, 2)
     return bool(np.all(np.hypot(*(others - p).T) >= 2 * config.robot_radius_m + GAP_M))
 
 
@@ -129,17 +128,17 @@ def run_fleet(seed: int, config: RobotConfig, policy: str, duration: float, robo
             if t - b.since >= config.waypoint_timeout_s:
                 give_up(r, b)
                 continue
+            others = np.array([o.pose[:2] for i, o in enumerate(fleet) if i != r])  # where they are now
             new, b.progress = pursue(b.pose, b.path, b.progress, b.goal, config)
-            if not _step_free(new[:2], r, fleet, where, config):
+            if not _step_free(new[:2], others, where, config):
                 new[:2] = b.pose[:2]  # turn on the spot instead
-            others = np.array([o.pose[:2] for i, o in enumerate(fleet) if i != r])
             near = np.hypot(*(others - new[:2]).T).min() < 2 * config.robot_radius_m + GAP_M + 1.0
             b.held = b.held + dt if near and np.array_equal(new[:2], b.pose[:2]) else 0.0  # held up by another
             b.pose = new
             if b.held >= REPLAN_S:
                 replans += 1
-                others = [(o.pose[0], o.pose[1], config.robot_radius_m) for i, o in enumerate(fleet) if i != r]
-                path = where.search.path(b.pose[:2], b.goal, avoid=others)
+                circles = np.column_stack([others, np.full(len(others), config.robot_radius_m)])
+                path = where.search.path(b.pose[:2], b.goal, avoid=circles)
                 if path is None:
                     give_up(r, b)  # the others stand in the way: another waypoint
                 else:
