@@ -40,6 +40,16 @@ def diamond(horizon: int) -> np.ndarray:
     return np.array([(dx, dy) for dx in range(-h, h + 1) for dy in range(-h, h + 1) if abs(dx) + abs(dy) <= h])
 
 
+def _diamond_index(horizon: int):
+    """``(offsets, table)``: :func:`diamond`'s offsets and the ``(2H+1, 2H+1)`` table from an offset
+    ``(dx + H, dy + H)`` to its index among them (a planner's columns are the diamond's cells, in this order)."""
+    offsets = diamond(horizon)
+    table = np.full((2 * horizon + 1, 2 * horizon + 1), 0, np.int32)
+    for i, (dx, dy) in enumerate(offsets):
+        table[dx + horizon, dy + horizon] = i
+    return offsets, jnp.asarray(table)
+
+
 def columns(sbl, cells: jax.Array) -> jax.Array:
     """``(k, nx, ny)`` columns ``Σ_f e_c`` of the normalised posterior covariance for ``cells`` ``(k, 2)``.
 
@@ -155,12 +165,8 @@ def tree_scores(sbl, pos: jax.Array, shape, horizon: int, criterion: str, *, bea
     downdates times ``unit²``); ``window = (kx, ky)`` are its :func:`window_matrix` along x and y.
     """
     nx, ny = shape
-    offsets = diamond(horizon)
+    offsets, table = _diamond_index(horizon)
     r = len(offsets)
-    table = np.full((2 * horizon + 1, 2 * horizon + 1), 0, np.int32)  # offset -> its index among the columns
-    for i, (dx, dy) in enumerate(offsets):
-        table[dx + horizon, dy + horizon] = i
-    table = jnp.asarray(table)
     grid_max = jnp.array([nx - 1, ny - 1])
     cells = jnp.clip(pos[None, :] + jnp.asarray(offsets), 0, grid_max)
     cols = columns(sbl, cells)  # (r, nx, ny), normalised units
@@ -254,11 +260,8 @@ def team_tree(sbl, pos: jax.Array, shape, horizon: int, criterion: str, *, beam:
     nx, ny = shape
     n_robots = pos.shape[0]
     levels = horizon * n_robots
-    offsets = diamond(horizon)
-    table = np.full((2 * horizon + 1, 2 * horizon + 1), 0, np.int32)
-    for i, (dx, dy) in enumerate(offsets):
-        table[dx + horizon, dy + horizon] = i
-    table, d = jnp.asarray(table), len(offsets)
+    offsets, table = _diamond_index(horizon)
+    d = len(offsets)
     grid_max = jnp.array([nx - 1, ny - 1])
     cells = jnp.clip(pos[:, None, :] + jnp.asarray(offsets)[None], 0, grid_max).reshape(-1, 2)  # (R·d, 2)
     base = columns(sbl, cells)  # (R·d, nx, ny), normalised units

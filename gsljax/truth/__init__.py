@@ -38,7 +38,7 @@ from gsljax.grid import Boundary
 from gsljax.truth import sensor
 from gsljax.truth.config import PLUMES, TruthConfig
 from gsljax.truth.mismatch import Mismatch, at_centres, draw, steady_field, stencil_with_walls, told_wind
-from gsljax.truth.plume import Plume, advance, concentration, read_plume, start_plume
+from gsljax.truth.plume import Plume, advance, concentration, concentration_at, read_plume, start_plume
 
 __all__ = [
     "PLUMES",
@@ -131,7 +131,7 @@ def start_team(keys, state: TruthState, scen, cells, cfg: TruthConfig, unit: flo
     """``(state, values)``: the start readings of robots ``1 … R-1`` at ``cells`` ``(R-1, 2)`` (keys ``(R-1,)``),
     each sensor settled there, beside robot 0's of :func:`episode` (``state.lagged`` becomes ``(R,)``)."""
     if state.plume is not None:
-        c = jax.vmap(lambda cell: concentration(state.plume, cell, cfg.refine))(cells)
+        c = concentration_at(state.plume, cells, cfg.refine)
     else:
         c = scen.f[cells[:, 0], cells[:, 1]]
     values = jax.vmap(lambda kk, v: sensor.read(kk, v, state.mismatch, cfg, unit))(keys, c)

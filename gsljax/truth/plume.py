@@ -82,6 +82,13 @@ def concentration(plume: Plume, cell, k: int) -> jax.Array:
     return k**2 * jnp.sum(jnp.where(jnp.all((d >= 0) & (d <= 1), -1), plume.mass, 0.0)) / 4
 
 
+def concentration_at(plume: Plume, cell, k: int) -> jax.Array:
+    """:func:`concentration` at ``cell`` ``(2,)``, or ``(R,)`` at each of a team's cells ``(R, 2)``."""
+    if jnp.ndim(cell) == 2:
+        return jax.vmap(lambda c: concentration(plume, c, k))(cell)
+    return concentration(plume, cell, k)
+
+
 def advance(key, plume: Plume, m: Mismatch, cfg: TruthConfig, shape, steps: int) -> Plume:
     """``steps`` filament steps (a scan) on the truth grid of the robot's ``shape``."""
     if steps == 0:
@@ -98,18 +105,13 @@ def read_plume(key, plume: Plume, m: Mismatch, cell, cfg: TruthConfig, shape):
     plume = advance(k_move, plume, m, cfg, shape, cfg.steps(cfg.move_time))
     n_dwell = cfg.steps(cfg.dwell)
 
-    def at(p):
-        if jnp.ndim(cell) == 2:
-            return jax.vmap(lambda c: concentration(p, c, cfg.refine))(cell)
-        return concentration(p, cell, cfg.refine)
-
     if n_dwell == 0:
-        return plume, at(plume)
+        return plume, concentration_at(plume, cell, cfg.refine)
     fine = (shape[0] * cfg.refine, shape[1] * cfg.refine)
 
     def one(p, kk):
         p = _hop(kk, p, m, cfg, fine)
-        return p, at(p)
+        return p, concentration_at(p, cell, cfg.refine)
 
     plume, values = jax.lax.scan(one, plume, jax.random.split(k_dwell, n_dwell))
     return plume, values.mean(0)
