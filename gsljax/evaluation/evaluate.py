@@ -301,19 +301,15 @@ def _teams(ap, args, emd) -> dict:
             dataclasses.replace(cfg, robots=r)  # the team's config checks (its fit on the grid, the world)
         inverse.enable_float64_if_needed(cfg.shape, announce=True)
         names = args.policy or list(team_eval.DEFAULT_POLICIES)
+        # The planners' horizon and beam where given, else each planner's own default (lookahead 3 and 256,
+        # joint_lookahead 2 and 64).
+        plan = {"criterion": args.criterion[0], **({"horizon": args.horizon[0]} if args.horizon else {})}
+        plan.update({"beam": args.beam} if args.beam else {})
         options = {
             "greedy": {"length": args.greedy_length},
             "coordinated_greedy": {"length": args.greedy_length},
-            "lookahead": {
-                "horizon": (args.horizon or [3])[0],
-                "criterion": args.criterion[0],
-                "beam": args.beam or 256,
-            },
-            "joint_lookahead": {
-                "horizon": (args.horizon or [2])[0],
-                "criterion": args.criterion[0],
-                "beam": args.beam or 64,
-            },
+            "lookahead": plan,
+            "joint_lookahead": plan,
         }
         t0 = time.perf_counter()
         result = team_eval.score_teams(
