@@ -370,3 +370,21 @@ def dense_covariance(config, state) -> np.ndarray:
     d = np.asarray(sbl.gamma, np.float64).ravel() + 1.0 / config.inverse.tau_s
     q = a.T @ np.diag(1.0 / d) @ a + config.inverse.tau_m * np.diag(np.asarray(sbl.counts, np.float64).ravel())
     return np.linalg.inv(q)
+
+
+def benchmark(name: str):
+    """The script ``benchmarks/<name>.py`` as a module (its yardsticks checked by the tests)."""
+    import importlib
+    import os
+    import sys
+    from pathlib import Path
+
+    path = str(Path(__file__).resolve().parents[1] / "benchmarks")
+    sys.path.insert(0, path)  # the scripts import each other as top-level modules
+    env = dict(os.environ)  # and may set variables for their own process (inverse.py: OpenBLAS threads)
+    try:
+        return importlib.import_module(name)
+    finally:
+        sys.path.remove(path)
+        os.environ.clear()
+        os.environ.update(env)

@@ -1,38 +1,20 @@
 """The benchmarks' own yardsticks: their NumPy/SciPy baselines compute the model they are timed against, and
 the profile's flop counter agrees with XLA's cost analysis where XLA sees every iteration."""
 
-import importlib
-import os
-import sys
-from pathlib import Path
-
 import jax
 import jax.numpy as jnp
 import numpy as np
 
 from gsljax import inverse
-from tests.helpers import dense_incremental, dense_posterior, rel_err
+from tests.helpers import benchmark, dense_incremental, dense_posterior, rel_err
 from tests.test_inverse import _log
-
-BENCH = str(Path(__file__).resolve().parents[1] / "benchmarks")
-
-
-def _bench(name):
-    sys.path.insert(0, BENCH)  # the scripts import each other as top-level modules
-    env = dict(os.environ)  # and may set variables for their own process (inverse.py: OpenBLAS threads)
-    try:
-        return importlib.import_module(name)
-    finally:
-        sys.path.remove(BENCH)
-        os.environ.clear()
-        os.environ.update(env)
 
 
 def test_benchmark_scipy_baselines_are_the_model():
     """benchmarks/inverse.py's yardsticks compute the model they are timed against: the banded-LAPACK
     iteration (one posterior, every output) and its SciPy incremental schedule (Sherman–Morrison between
     γ refreshes) equal the dense oracle, on the paper's grid and a non-square one."""
-    common, bench_inverse = _bench("_common"), _bench("inverse")
+    common, bench_inverse = benchmark("_common"), benchmark("inverse")
     cfg = inverse.SBLConfig()
     rng = np.random.default_rng(3)
     for shape, wind in (((14, 14), np.array([0.5, -0.3])), ((7, 5), np.array([-1.2, 0.8]))):
@@ -56,7 +38,7 @@ def test_loop_flops_counts_every_iteration():
     """breakdown.loop_flops: a scanned program counts as its unrolled twin, which XLA's cost analysis counts
     in full (it counts a loop body once); vmapped products, elementwise ops and a cond's dearer branch as
     XLA does; a while loop's count is flagged a lower bound."""
-    bd = _bench("breakdown")
+    bd = benchmark("breakdown")
     x = jnp.linspace(0.0, 1.0, 14 * 14).reshape(14, 14)
 
     def chain(a, unroll):

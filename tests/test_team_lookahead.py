@@ -3,10 +3,7 @@ force over every joint plan on the dense float64 posterior, with the environment
 the one-robot lookahead."""
 
 import functools
-import importlib
 import itertools
-import sys
-from pathlib import Path
 
 import jax
 import numpy as np
@@ -18,7 +15,7 @@ from gsljax.env.team import robot_state
 from gsljax.inverse import SBLConfig
 from gsljax.physics.scenario import ScenarioConfig
 from gsljax.policies import planners, team
-from tests.helpers import dense_covariance
+from tests.helpers import benchmark, dense_covariance
 
 MOVES = np.asarray(grid.MOVES)
 SMALL = ScenarioConfig(shape=(6, 5), border=1, max_sources=2)
@@ -140,12 +137,7 @@ def test_bad_options_are_refused():
 
 def test_the_benchmarks_numpy_joint_lookahead_is_the_planners_plan():
     # benchmarks/team.py's NumPy baseline (dense Σ, its own beam) computes the plan it is timed against.
-    path = str(Path(__file__).resolve().parents[1] / "benchmarks")
-    sys.path.insert(0, path)  # the scripts import each other as top-level modules
-    try:
-        bench = importlib.import_module("team")
-    finally:
-        sys.path.remove(path)
+    bench = benchmark("team")
     env, obs, state = _states(2)
     plan = jax.jit(jax.vmap(team.make("joint_lookahead", env.config, horizon=1, beam=64)))
     got = np.asarray(plan(jax.random.split(jax.random.PRNGKey(0), len(obs)), obs, state))
