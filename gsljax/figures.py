@@ -53,9 +53,11 @@ def team_curves(result: dict, path: str | Path) -> None:
     styles = ["-", "--", "-.", ":", (0, (5, 1)), (0, (3, 1, 1, 1))]
     teams = result["teams"]
     colours = plt.cm.viridis(np.linspace(0, 0.85, len(teams)))
-    names = list(next(iter(teams.values())))
+    names = list(dict.fromkeys(n for by_name in teams.values() for n in by_name))  # a trained run: at its R only
     for colour, (r, by_name) in zip(colours, teams.items(), strict=True):
         for k, name in enumerate(names):
+            if name not in by_name:
+                continue
             curve = np.asarray(by_name[name]["curve_steps"])
             t = np.arange(curve.size)
             label = f"R={r} {name}"

@@ -3,9 +3,11 @@ scored as the one-robot evaluator scores it, the CLI end to end."""
 
 import dataclasses
 import json
+import re
 
 import numpy as np
 import pytest
+import yaml
 
 from gsljax import cache, policies
 from gsljax.env import EnvConfig, GasSourceEnv
@@ -108,3 +110,35 @@ def test_the_cli_scores_teams_and_refuses_what_it_cannot(scored, tmp_path, capsy
     with pytest.raises(SystemExit):
         evaluate_main(["--policy", "sweep", "--out", str(out)])
     assert "team policy" in capsys.readouterr().err
+
+
+def test_trained_runs_are_refused_unless_one_per_size_in_one_world(tmp_path, capsys):
+    # Only the runs' config.yaml is read before these refusals: nothing trained or compiled.
+    from gsljax import config as config_lib
+    from gsljax.training import run as train
+    from tests.conftest import TINY
+
+    def run(name, *sets):
+        out = tmp_path / name
+        out.mkdir()
+        cfg = config_lib.to_dict(train.load_config(None, TINY + list(sets)))
+        (out / "config.yaml").write_text(yaml.safe_dump(cfg, sort_keys=False))
+        return str(out)
+
+    one, two, other, long = run("one"), run("two", "env.robots=2"), run("b", "env.robots=2"), run("l", "env.t_max=9")
+    base = ["--robots", "2", "--out", str(tmp_path / "x.json"), "--quiet", "--checkpoint"]
+    for runs, message in (
+        ([one, two, other], r"two runs of 2 robot\(s\)"),
+        ([two, long], "differs from .* in env.t_max"),
+        ([one, "--grid", "7"], "drop --config/--grid"),
+    ):
+        with pytest.raises(SystemExit):
+            evaluate_main(base + runs)
+        assert re.search(message, capsys.readouterr().err), message
+    with pytest.raises(SystemExit):
+        evaluate_main(["--checkpoint", one, two, "--out", str(tmp_path / "x.json")])
+    assert "several only with --robots" in capsys.readouterr().err
+    with pytest.raises(ValueError, match="also baseline names"):
+        team_eval.score_teams(CFG, [2], ["greedy"], 2, trained={2: {"greedy": (None, None)}}, progress=False)
+    with pytest.raises(ValueError, match="nothing to score at R = 1"):
+        team_eval.score_teams(CFG, [2], [], 2, trained={2: {"agent": (None, None)}}, progress=False)

@@ -58,7 +58,7 @@ def test_a_team_update_steps_finitely(team_update):
 
 
 @pytest.mark.slow
-def test_the_cli_trains_and_scores_a_team(tmp_path):
+def test_the_cli_trains_and_scores_a_team(tmp_path, tiny_run):
     out = tmp_path / "team"
     sets = sum((["--set", s] for s in TEAM + ["total_env_steps=1000", "eval_episodes=4"]), [])
     train.main(sets + ["--out", str(out), "--quiet", "--eval-episodes", "6"])
@@ -70,6 +70,26 @@ def test_the_cli_trains_and_scores_a_team(tmp_path):
                          "--out", str(tmp_path / "a.json"), "--no-figures", "--quiet"])  # fmt: skip
     agent_res = next(r for r in res["runs"] if r["policy"] == "agent")
     np.testing.assert_allclose(agent_res["E_source"]["mean"], summary["agent"]["E_source"]["mean"], rtol=1e-5)
+    # Beside one trained robot (the same world, TINY) in the team evaluator: each agent at its own team size.
+    one = str(tiny_run[2])
+    flags = ["--episodes", "6", "--seed", "0", "--no-figures", "--quiet"]
+    teams = evaluate.main(["--robots", "2", "--checkpoint", one, str(out), "--policy", "greedy",
+                           "--out", str(tmp_path / "t.json"), *flags])  # fmt: skip
+    assert set(teams["teams"][1]) == set(teams["teams"][2]) == {"greedy", "agent"}
+    np.testing.assert_allclose(teams["teams"][2]["agent"]["scores"]["E_source"], summary["agent"]["scores"]["E_source"],
+                               rtol=1e-5)  # fmt: skip
+    # The one robot in the team evaluator (TeamEnv at R = 1) as the one-robot evaluator (GasSourceEnv) scores it.
+    alone = evaluate.main(["--checkpoint", one, "--out", str(tmp_path / "o.json"), *flags])
+    np.testing.assert_allclose(teams["teams"][1]["agent"]["scores"]["E_source"], alone["scores"]["E_source"], rtol=1e-5)
+    # The trained team's time to a quarter is compared with the trained robot's, episode by episode.
+    t1, t2 = (
+        np.array([np.inf if t is None else t for t in teams["teams"][r]["agent"]["time_to_quarter"]["per_episode"]])
+        for r in (1, 2)
+    )
+    q = teams["teams"][2]["agent"]["time_to_quarter"]["ratio_to_one"]["mean"]
+    m1, m2 = np.median(t1), np.median(t2)
+    assert (q == m2 / m1) if np.isfinite(m1 * m2) and m1 > 0 else np.isnan(q)
+    assert teams["checkpoints"] == {"1": {"run": one, "actions": "argmax"}, "2": {"run": str(out), "actions": "argmax"}}
     # The trained team flies as a fleet: each robot's move among the free ones, never into another's cell.
     fleet = Mission(area=(5, 5), grid=(5, 5), wind=(0.2, 0.0), diffusivity=1.0, policy=str(out), max_rate=1.0,
                     robots=2, start=[(0.5, 0.5), (4.5, 4.5)])  # fmt: skip

@@ -111,7 +111,13 @@ def main(argv=None):
         help="score teams of these sizes on one shared posterior, one robot always included (docs/teams.md): "
         "E_source, E_con and the time to a quarter of the start error for every policy and team size",
     )
-    ap.add_argument("--checkpoint", metavar="DIR", help="a `python -m gsljax.train --out` run: score its agent")
+    ap.add_argument(
+        "--checkpoint",
+        nargs="+",
+        metavar="DIR",
+        help="a `python -m gsljax.train --out` run: score its agent (with --robots: one run per team size, each "
+        "scored at its own env.robots beside the baselines; a one-robot run is what the others' time is compared with)",
+    )
     ap.add_argument("--sample-actions", action="store_true", help="sample the agent's actions (default: argmax)")
     ap.add_argument("--episodes", type=int, default=1000)
     ap.add_argument("--seed", type=int, default=DEFAULT_SEED, help="evaluation seed (disjoint from training)")
@@ -168,14 +174,13 @@ def main(argv=None):
         cache.enable()
         devices.use_cpu_cores()  # before anything touches a device
         _check_out(args.out)  # before the rollouts, not after
-        pols = {}
+        pols, run = {}, None
         if args.checkpoint:
-            if args.config or args.grid:
-                raise ValueError(
-                    "--checkpoint: the run's own config.yaml sets the environment; drop --config/--grid "
-                    "(--set env.KEY=VALUE changes it)"
-                )
-            tcfg = agent.deployed_config(args.checkpoint, args.set)
+            _no_config(args)
+            if len(args.checkpoint) > 1:
+                raise ValueError("--checkpoint: one run (several only with --robots, one per team size)")
+            run = args.checkpoint[0]
+            tcfg = agent.deployed_config(run, args.set)
             cfg = tcfg.env
         else:
             cfg = load_env_config(args.config, args.grid, args.set)
@@ -183,7 +188,7 @@ def main(argv=None):
         inverse.enable_float64_if_needed(cfg.shape, announce=True)
         env = scoring_env(cfg)
         if args.checkpoint:
-            net_params = agent.load_params(args.checkpoint, tcfg)
+            net_params = agent.load_params(run, tcfg)
             seeds = agent.Seeds.of(tcfg)
             pols.update(seeds.runs(tcfg, net_params, deterministic=not args.sample_actions))
         options = {"greedy": {"length": args.greedy_length}}
@@ -212,7 +217,7 @@ def main(argv=None):
         opts = (
             options.get(name, {})
             if pp is None
-            else {"checkpoint": args.checkpoint, "actions": "sampled" if args.sample_actions else "argmax"}
+            else {"checkpoint": run, "actions": "sampled" if args.sample_actions else "argmax"}
         )
         extra = {"rollout_shared_with": [n for n in batch if n != name]} if len(batch) > 1 else {}
         res = summarise(
@@ -266,6 +271,47 @@ def main(argv=None):
     return payload
 
 
+def _no_config(args) -> None:
+    """``--checkpoint``: the run's own config.yaml sets the environment (``ValueError`` on ``--config``/``--grid``)."""
+    if args.config or args.grid:
+        raise ValueError(
+            "--checkpoint: the run's own config.yaml sets the environment; drop --config/--grid "
+            "(--set env.KEY=VALUE changes it)"
+        )
+
+
+def _team_runs(paths, overrides) -> tuple[EnvConfig, dict]:
+    """``--robots`` with ``--checkpoint RUN ...``: ``(world, {R: (run, TrainConfig)})``, the world the runs share
+    (each run's ``env`` with ``--set`` applied, at one robot; ``ValueError`` where two runs differ in more than
+    ``env.robots`` or two have the same team size)."""
+    world, first, by_size = None, None, {}
+    for path in paths:
+        tcfg = agent.deployed_config(path, overrides)
+        r = tcfg.env.robots
+        if r in by_size:
+            raise ValueError(f"--checkpoint: two runs of {r} robot(s): {by_size[r][0]} and {path}")
+        by_size[r] = (path, tcfg)
+        env = dataclasses.replace(tcfg.env, robots=1, reward="model_free")  # the scores use no reward
+        if world is None:
+            world, first = env, path
+        elif env != world:
+            mine, theirs = _flat(config_lib.to_dict(env)), _flat(config_lib.to_dict(world))
+            keys = sorted(k for k in mine.keys() | theirs.keys() if mine.get(k) != theirs.get(k))
+            raise ValueError(
+                f"--checkpoint: {path}'s world differs from {first}'s in {', '.join('env.' + k for k in keys[:4])} "
+                "(the runs' env may differ in env.robots only: their episodes must be the same)"
+            )
+    return world, by_size
+
+
+def _flat(tree: dict, prefix: str = "") -> dict:
+    """A nested dict's leaves keyed ``a.b.c``."""
+    out = {}
+    for k, v in tree.items():
+        out.update(_flat(v, f"{prefix}{k}.") if isinstance(v, dict) else {f"{prefix}{k}": v})
+    return out
+
+
 def _check_out(path: str) -> None:
     """``--out`` must be a JSON file's path in a directory that can be written (checked before any rollout)."""
     if Path(path).is_dir():
@@ -285,8 +331,6 @@ def _write(path: str, payload: dict) -> Path:
 def _teams(ap, args, emd) -> dict:
     """``--robots``: every policy for every team size (:func:`gsljax.evaluation.team.score_teams`)."""
     try:
-        if args.checkpoint:
-            raise ValueError("--robots: scores the baselines; a trained team is scored by its run's own evaluation")
         if any(r < 1 for r in args.robots):
             raise ValueError(f"--robots: team sizes must be >= 1, got {args.robots}")
         if {"lookahead", "joint_lookahead"} & set(args.policy or ()) and (
@@ -296,10 +340,19 @@ def _teams(ap, args, emd) -> dict:
         cache.enable()
         devices.use_cpu_cores()
         _check_out(args.out)
-        cfg = load_env_config(args.config, args.grid, args.set)
+        if args.checkpoint:
+            _no_config(args)
+            cfg, by_size = _team_runs(args.checkpoint, args.set)
+        else:
+            cfg, by_size = load_env_config(args.config, args.grid, args.set), {}
         for r in args.robots:
             dataclasses.replace(cfg, robots=r)  # the team's config checks (its fit on the grid, the world)
+        # The precision comes first: the environment and the agents' network shapes are traced in it.
         inverse.enable_float64_if_needed(cfg.shape, announce=True)
+        trained = {
+            r: agent.Seeds.of(tcfg).runs(tcfg, agent.load_params(path, tcfg), deterministic=not args.sample_actions)
+            for r, (path, tcfg) in by_size.items()
+        }
         names = args.policy or list(team_eval.DEFAULT_POLICIES)
         # The planners' horizon and beam where given, else each planner's own default (lookahead 3 and 256,
         # joint_lookahead 2 and 64).
@@ -314,11 +367,13 @@ def _teams(ap, args, emd) -> dict:
         t0 = time.perf_counter()
         result = team_eval.score_teams(
             cfg, args.robots, names, args.episodes, args.seed, options=options, emd=emd, progress=not args.quiet,
-            reference=args.versus,
+            reference=args.versus, trained=trained,
         )  # fmt: skip
     except ValueError as err:
         ap.error(str(err))
     result["wall_time_s"] = time.perf_counter() - t0
+    actions = "sampled" if args.sample_actions else "argmax"
+    result["checkpoints"] = {str(r): {"run": path, "actions": actions} for r, (path, _) in by_size.items()}
     print(team_eval.table(result))
     out = _write(args.out, result)
     if not args.no_figures:

@@ -80,31 +80,42 @@ def score_teams(
     emd: metrics.EMDOptions = metrics.SCORES,
     progress: bool = True,
     reference: str | None = None,
+    trained: dict | None = None,
 ) -> dict:
     """Every team policy of ``names`` (:func:`gsljax.policies.team.make`, with ``options[name]``) for every team
-    size in ``robots`` (1 added) on the same ``episodes`` held-out episodes of ``seed``.
+    size in ``robots`` (1 added) on the same ``episodes`` held-out episodes of ``seed``; ``trained``
+    (``{R: {name: (policy, params)}}``, e.g. a trained run's seeds, :meth:`gsljax.rl.agent.Seeds.runs`) adds agents
+    at their own team sizes, in the same rollout program as the baselines (their sizes are added to ``robots``).
 
     Returns ``{"robots", "episodes", "seed", "fraction", "reference", "teams": {R: {name: result}}, "config"}``,
     each result :func:`gsljax.evaluation.scores.summarise`'s plus ``time_to_quarter`` (``median_steps``,
     ``median_readings``, ``reached`` (fraction of episodes), ``per_episode``, ``ratio_to_one`` (steps; at ``R = 1``
-    absent)), ``curve_steps`` (mean ``e_source[t]`` over the one-robot start) and, for the other policies,
+    absent; a name scored at ``R = 1`` too: a trained team is compared with the one trained robot of the same
+    name)), ``curve_steps`` (mean ``e_source[t]`` over the one-robot start) and, for the other policies,
     ``vs_<reference>`` (paired, the same team size). ``reference``: default coordinated Greedy where scored, else
     Greedy where scored, else none.
     """
-    robots = sorted({1, *(int(r) for r in robots)})
+    trained = {int(r): dict(runs) for r, runs in (trained or {}).items()}
+    robots = sorted({1, *(int(r) for r in robots), *trained})
     names = list(dict.fromkeys(names))
     options = options or {}
     reference = scores.reference(names, reference)  # coordinated Greedy where scored, else Greedy
+    if not names and not trained.get(1):
+        raise ValueError("nothing to score at R = 1 (every ratio is to one robot): name a policy or a one-robot run")
+    for r, runs in trained.items():
+        if set(runs) & set(names):
+            raise ValueError(f"trained: {sorted(set(runs) & set(names))} at R = {r} are also baseline names")
     base = dataclasses.replace(config, reward="model_free")  # the scores use no reward: the cheapest
     teams, start, one = {}, None, {}
     for r in robots:
         env = TeamEnv(dataclasses.replace(base, robots=r))
-        runs = [(team.make(n, env.config, **options.get(n, {})), None) for n in names]
-        got = rollouts(env, runs, episodes, seed, progress=progress, emd=emd)
+        runs = {n: (team.make(n, env.config, **options.get(n, {})), None) for n in names}
+        runs.update(trained.get(r, {}))
+        got = rollouts(env, list(runs.values()), episodes, seed, progress=progress, emd=emd)
         if start is None:  # robots[0] == 1: the error after the one robot's start reading, per episode
             start = got[0]["e_source"][:, 0]
         teams[r] = {}
-        for name, roll in zip(names, got, strict=True):
+        for name, roll in zip(runs, got, strict=True):
             res = summarise(name, roll, env.config.t_max, seed, env.config, robots=r)
             times = time_to(roll["e_source"], start)
             if r == 1:
@@ -116,13 +127,13 @@ def score_teams(
                 "reached": float(np.isfinite(times).mean()),
                 "per_episode": [None if not math.isfinite(t) else int(t) for t in times],
             }
-            if r > 1:
+            if r > 1 and name in one:
                 res["time_to_quarter"]["ratio_to_one"] = median_ratio(times, one[name], seed)
             res["curve_steps"] = (np.asarray(roll["e_source"]) / start[:, None]).mean(0).tolist()
             del res["config"]
             teams[r][name] = res
         if reference is not None:
-            for name in names:
+            for name in runs:
                 if name != reference:
                     teams[r][name][f"vs_{reference}"] = versus(teams[r][name], teams[r][reference])
     return {
