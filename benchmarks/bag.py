@@ -19,38 +19,58 @@ from gsljax.field import bag, replay
 from gsljax.physics.world import Area
 
 
+def stamp(store, t: float):
+    """A ``builtin_interfaces/msg/Time`` of ``t`` seconds."""
+    sec = int(np.floor(t))
+    return store.types["builtin_interfaces/msg/Time"](sec=sec, nanosec=int(round((t - sec) * 1e9)))
+
+
+def pose_message(store, msgtype: str, t: float, xy, frame: str = "map"):
+    """A pose at ``xy`` (m) stamped ``t``, level, as ``msgtype`` (one of :data:`gsljax.field.bag.POSE_TYPES`)."""
+    ty = store.types
+    header = ty["std_msgs/msg/Header"](stamp=stamp(store, t), frame_id=frame)
+    point = ty["geometry_msgs/msg/Point"](x=float(xy[0]), y=float(xy[1]), z=0.0)
+    level = ty["geometry_msgs/msg/Quaternion"](0.0, 0.0, 0.0, 1.0)
+    pose = ty["geometry_msgs/msg/Pose"](position=point, orientation=level)
+    if msgtype == "geometry_msgs/msg/PoseStamped":
+        return ty[msgtype](header=header, pose=pose)
+    cov = ty["geometry_msgs/msg/PoseWithCovariance"](pose=pose, covariance=np.zeros(36))
+    if msgtype == "geometry_msgs/msg/PoseWithCovarianceStamped":
+        return ty[msgtype](header=header, pose=cov)
+    still = ty["geometry_msgs/msg/Vector3"](0.0, 0.0, 0.0)
+    twist = ty["geometry_msgs/msg/TwistWithCovariance"](
+        twist=ty["geometry_msgs/msg/Twist"](linear=still, angular=still), covariance=np.zeros(36)
+    )
+    return ty[msgtype](header=header, child_frame_id="base_link", pose=cov, twist=twist)
+
+
+def gas_message(store, t: float, raw: float, units: int = 3, calib=(0.0, 0.0)):
+    """An ``olfaction_msgs/msg/GasSensor`` reading ``raw`` in ``units`` (3: ppm) stamped ``t``, a PID's."""
+    header = store.types["std_msgs/msg/Header"](stamp=stamp(store, t), frame_id="pid")
+    return store.types[bag.GAS_SENSOR](header=header, technology=51, manufacturer=0, mpn=0, raw=float(raw),
+                                       raw_units=units, raw_air=0.0, calib_a=calib[0], calib_b=calib[1])  # fmt: skip
+
+
 def write(path, readings: int, plugin) -> None:
     store = bag.typestore()
-    ty = store.types
     duration = readings / 4.0
     t_pose, t_gas = 0.01 + np.arange(0.0, duration + 1, 0.1), 0.03 + np.arange(readings) / 4.0
+    amcl = "geometry_msgs/msg/PoseWithCovarianceStamped"
 
     def where(t):  # a lawnmower path: 0.5 m/s along x, a 5 m step in y every 100 s
         leg, s = np.divmod(t, 100.0)
         x = np.where(leg % 2 == 0, 0.5 * s, 50.0 - 0.5 * s)
         return x, (5.0 * leg) % 50.0
 
-    def stamp(t):
-        return ty["builtin_interfaces/msg/Time"](sec=int(t), nanosec=int((t % 1) * 1e9))
-
     with Writer(path, version=9, storage_plugin=plugin) as w:
-        pc = w.add_connection("/amcl_pose", "geometry_msgs/msg/PoseWithCovarianceStamped", typestore=store)
+        pc = w.add_connection("/amcl_pose", amcl, typestore=store)
         gc = w.add_connection("/PID/Sensor_reading", bag.GAS_SENSOR, typestore=store)
         events = [(t, 0) for t in t_pose] + [(t, 1) for t in t_gas]
         for t, kind in sorted(events):
-            header = ty["std_msgs/msg/Header"](stamp=stamp(t), frame_id="map")
             if kind == 0:
-                x, y = where(t)
-                point = ty["geometry_msgs/msg/Point"](x=float(x), y=float(y), z=0.0)
-                level = ty["geometry_msgs/msg/Quaternion"](0.0, 0.0, 0.0, 1.0)
-                pose = ty["geometry_msgs/msg/Pose"](position=point, orientation=level)
-                msg = ty["geometry_msgs/msg/PoseWithCovarianceStamped"](
-                    header=header, pose=ty["geometry_msgs/msg/PoseWithCovariance"](pose=pose, covariance=np.zeros(36))
-                )
-                w.write(pc, int(t * 1e9), store.serialize_cdr(msg, "geometry_msgs/msg/PoseWithCovarianceStamped"))
+                w.write(pc, int(t * 1e9), store.serialize_cdr(pose_message(store, amcl, t, where(t)), amcl))
             else:
-                msg = ty[bag.GAS_SENSOR](header=header, technology=51, manufacturer=0, mpn=0, raw=float(np.sin(t) ** 2),
-                                         raw_units=3, raw_air=0.0, calib_a=0.0, calib_b=0.0)  # fmt: skip
+                msg = gas_message(store, t, np.sin(t) ** 2)
                 w.write(gc, int(t * 1e9), store.serialize_cdr(msg, bag.GAS_SENSOR))
 
 

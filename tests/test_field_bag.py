@@ -12,6 +12,7 @@ from rosbags.rosbag2 import StoragePlugin, Writer
 
 from gsljax.field import bag, replay
 from gsljax.physics.world import Area
+from tests.helpers import benchmark
 
 AREA = Area(12.0, 9.0, (8, 6))  # 1.5 m cells
 ORIGIN = (-3.0, 2.0)  # the area's lower-left corner in the map frame
@@ -22,34 +23,8 @@ def path_at(t):
     return P0 + np.outer(t, V0) if np.ndim(t) else P0 + t * V0
 
 
-def _time(store, t):
-    sec = int(np.floor(t))
-    return store.types["builtin_interfaces/msg/Time"](sec=sec, nanosec=int(round((t - sec) * 1e9)))
-
-
-def _pose(store, msgtype, t, xy):
-    ty = store.types
-    header = ty["std_msgs/msg/Header"](stamp=_time(store, t), frame_id="map")
-    point = ty["geometry_msgs/msg/Point"](x=float(xy[0]), y=float(xy[1]), z=0.0)
-    pose = ty["geometry_msgs/msg/Pose"](
-        position=point, orientation=ty["geometry_msgs/msg/Quaternion"](0.0, 0.0, 0.0, 1.0)
-    )
-    if msgtype == "geometry_msgs/msg/PoseStamped":
-        return ty[msgtype](header=header, pose=pose)
-    cov = ty["geometry_msgs/msg/PoseWithCovariance"](pose=pose, covariance=np.zeros(36))
-    if msgtype == "geometry_msgs/msg/PoseWithCovarianceStamped":
-        return ty[msgtype](header=header, pose=cov)
-    twist = ty["geometry_msgs/msg/TwistWithCovariance"](
-        twist=ty["geometry_msgs/msg/Twist"](linear=ty["geometry_msgs/msg/Vector3"](0.0, 0.0, 0.0),
-                                            angular=ty["geometry_msgs/msg/Vector3"](0.0, 0.0, 0.0)),
-        covariance=np.zeros(36))  # fmt: skip
-    return ty[msgtype](header=header, child_frame_id="base_link", pose=cov, twist=twist)
-
-
-def _gas(store, t, raw, units=3, calib=(0.0, 0.0)):
-    header = store.types["std_msgs/msg/Header"](stamp=_time(store, t), frame_id="pid")
-    return store.types[bag.GAS_SENSOR](header=header, technology=51, manufacturer=0, mpn=0, raw=float(raw),
-                                       raw_units=units, raw_air=0.0, calib_a=calib[0], calib_b=calib[1])  # fmt: skip
+_bench = benchmark("bag")  # the benchmark's message builders: one writer of test bags
+_pose, _gas = _bench.pose_message, _bench.gas_message
 
 
 def write_bag(path, pose_times, gas, storage="sqlite3", pose_type="geometry_msgs/msg/PoseWithCovarianceStamped",
