@@ -378,3 +378,11 @@ def test_robustness_cli_strength_zero_is_the_matched_evaluation(tmp_path, capsys
     with pytest.raises(SystemExit):
         robustness.main(["--policy", "greedy", "random", "--versus", "oracle", "--out", str(out)])
     assert "--versus: 'oracle' must be one of" in capsys.readouterr().err
+    # The lookahead's criterion reaches the planner: one move ahead on Greedy's windowed uncertainty is Greedy.
+    robustness.main(["--policy", "greedy", "lookahead", "--horizon", "1", "--criterion", "window", "--episodes", "4",
+                     "--axes", "noise", "--strengths", "noise=0.2", "--config", str(tmp_path / "env.yaml"),
+                     "--out", str(tmp_path / "w"), "--quiet"])  # fmt: skip
+    rows = json.loads((tmp_path / "w" / "robustness.json").read_text())["rows"]
+    for strength in (0.0, 0.2):
+        g, look = ({r["policy"]: r for r in rows if r["strength"] == strength}[n] for n in ("greedy", "lookahead"))
+        assert look["scores"]["E_source"] == g["scores"]["E_source"]

@@ -26,6 +26,7 @@ from pathlib import Path
 from gsljax import cache, devices, figures, inverse, policies
 from gsljax import config as config_lib
 from gsljax.evaluation import evaluate, rollout, scores
+from gsljax.policies import planners
 from gsljax.rl import agent
 from gsljax.truth import TruthConfig
 
@@ -199,6 +200,13 @@ def main(argv=None):
     ap.add_argument("--episodes", type=int, default=500)
     ap.add_argument("--seed", type=int, default=rollout.DEFAULT_SEED)
     ap.add_argument("--horizon", type=int, default=3, help="lookahead's horizon")
+    ap.add_argument(
+        "--criterion",
+        choices=planners.CRITERIA,
+        default="var_f",
+        help="lookahead: what a planned measurement scores (default var_f; window, Greedy's, leads under a noisy "
+        "sensor and in the plume: benchmarks/RESULTS.md)",
+    )
     ap.add_argument("--config", help="YAML with an 'env:' section for the baselines (default: a checkpoint's)")
     ap.add_argument(
         "--set",
@@ -241,7 +249,7 @@ def main(argv=None):
             for name, (act, p) in agent.Seeds.of(tcfg).runs(tcfg, params).items():
                 pols[label if tcfg.seeds == 1 else f"{label}_{name}"] = (act, p, tcfg.env)
         for name in args.policy:
-            opts = {"horizon": args.horizon} if name == "lookahead" else {}
+            opts = {"horizon": args.horizon, "criterion": args.criterion} if name == "lookahead" else {}
             pols[name] = (policies.make(name, base, **opts), None, base)
         versus = scores.reference(pols, args.versus)
     except ValueError as err:
