@@ -36,6 +36,7 @@ from gsljax.batching import where_apply
 from gsljax.config import convert_fields
 from gsljax.env import EnvConfig, make
 from gsljax.rl import networks
+from gsljax.rl import prior as prior_lib
 from gsljax.rl.moves import allowed_moves, mask_walls
 
 TRAIN_STREAM = 0x7A1  # fold_in tag of training randomness (evaluation uses gsljax.evaluation.rollout.EVAL_STREAM)
@@ -93,6 +94,11 @@ class TrainConfig:
             ``env.inverse``'s own estimate, tempered by default: trained tempered the main job's agent scored
             worse in the matched world (seed 1 +0.58 ± 0.21), trained untempered and deployed tempered level with
             untempered (+0.135 ± 0.030) and far better under sensor errors (docs/model.md §5k). :attr:`train_env`.
+        prior: ``None`` (default) or a planner whose move scores, rescaled, are added to the policy's logits
+            (``"greedy"``, ``"lookahead"``): the agent learns a residual on it (:mod:`gsljax.rl.prior`; one robot).
+        prior_horizon, prior_criterion: the ``"lookahead"`` prior's horizon (1 … 4) and criterion
+            (:data:`gsljax.policies.planners.CRITERIA`); ``"window"``, Greedy's, by default.
+        prior_weight: the prior's logit for the best move over the worst (> 0).
     """
 
     env: EnvConfig = EnvConfig()
@@ -119,12 +125,16 @@ class TrainConfig:
     seeds: int = 1
     init_from: str | None = None
     train_noise_temper: float | None = 1.0
+    prior: str | None = None
+    prior_horizon: int = 2
+    prior_criterion: str = "window"
+    prior_weight: float = 3.0
 
     def __post_init__(self):
         ints = ("num_envs", "num_steps", "total_env_steps", "updates_per_chunk", "ppo_epochs", "ppo_minibatches")
         convert_fields(
             self,
-            positive=("lr", "max_grad_norm", "ppo_clip"),
+            positive=("lr", "max_grad_norm", "ppo_clip", "prior_weight"),
             at_least={**dict.fromkeys((*ints, "seeds", "eval_every"), 1), "eval_episodes": 0, "seed": 0},
         )
         if not isinstance(self.env, EnvConfig):
@@ -152,6 +162,15 @@ class TrainConfig:
                 dataclasses.replace(self.env.inverse, noise_temper=self.train_noise_temper)
             except ValueError as err:
                 raise ValueError(f"TrainConfig.train_noise_temper: {err}") from None
+        prior_lib.check(self.prior, self.prior_horizon, self.prior_criterion, self.prior_weight)
+        if self.prior is not None and self.env.robots > 1:
+            raise ValueError("TrainConfig.prior: a planner's prior is for one robot; set env.robots = 1 or prior: null")
+
+    def prior_fn(self, env: EnvConfig | None = None):
+        """The prior logits ``fn(state) -> (4,)`` of :attr:`prior` on ``env``'s grid (default :attr:`env`), or
+        ``None`` without a prior (:func:`gsljax.rl.prior.make`)."""
+        env = self.env if env is None else env
+        return prior_lib.make(env, self.prior, self.prior_horizon, self.prior_criterion, self.prior_weight)
 
     @property
     def train_env(self) -> EnvConfig:
@@ -190,6 +209,7 @@ class Transition(NamedTuple):
     ep_return: jax.Array  # (T, N) return of the episode that ended at this step (where done)
     ep_length: jax.Array  # (T, N) int32
     allowed: jax.Array | None = None  # (T, N, 4) bool, the moves through no wall (on a floor; None in the open area)
+    prior: jax.Array | None = None  # (T, N, 4) float32, the planner's prior logits (TrainConfig.prior; else None)
 
 
 @flax.struct.dataclass
@@ -245,6 +265,8 @@ def actor_critic_loss(params, apply_fn, batch: Transition, adv, targets, config:
     devices' mean gradient is the gradient of the whole minibatch's loss.
     """
     logits, value = apply_fn(params, batch.obs)
+    if batch.prior is not None:  # the policy is the network's logits plus the planner's (gsljax.rl.prior)
+        logits = logits + batch.prior
     logp_all, entropy = categorical(mask_walls(logits, batch.allowed))
     logp = jnp.take_along_axis(logp_all, batch.action[..., None], -1)[..., 0]
     if config.normalize_advantages:
@@ -304,6 +326,7 @@ def make_update(config: TrainConfig):
         raise ValueError(f"config: expected a TrainConfig, got {type(config).__name__}")
     env = make(config.train_env)  # a team (robots > 1): IPPO, one network shared by the robots (§11)
     env_params = env.default_params
+    prior_fn = config.prior_fn(config.train_env)  # on the estimate the agent learns on
     net, obs_ndim = network(config)
     n_env, n_steps, team = config.num_envs, config.num_steps, config.env.robots > 1
 
@@ -379,6 +402,8 @@ def make_update(config: TrainConfig):
             env_state, obs, key = carry
             key, k_act, k_env = jax.random.split(key, 3)
             logits, value = apply_fn(params, obs)
+            prior = None if prior_fn is None else devices.vmap(prior_fn)(env_state)
+            logits = logits if prior is None else logits + prior
             allowed = None if env_state.scenario.obstacles is None else jax.vmap(allowed_moves)(env_state)
             logits = mask_walls(logits, allowed)
             action = jax.random.categorical(k_act, logits).astype(jnp.int32)
@@ -407,6 +432,7 @@ def make_update(config: TrainConfig):
                 f32(info["episode_return"]),
                 info["episode_length"],
                 allowed,
+                prior,
             )
             return (env_state, obs2, key), tr
 

@@ -34,6 +34,7 @@ def policy(config: TrainConfig, deterministic: bool = True):
     """``policy(key, obs, state, params) -> action`` of the trained network (for :mod:`gsljax.evaluation.evaluate`).
 
     ``deterministic`` (default, as A3C's usual test loop) takes the most probable action; ``False`` samples.
+    With a ``prior`` (:mod:`gsljax.rl.prior`) the logits are the network's plus the planner's on ``state``.
     On a building's floor (the state's ``scenario.obstacles``) only among the moves that cross no wall, as
     :class:`gsljax.field.mission.Mission` moves it (a move off the grid stays the paper's, eq. 16).
     Measured on a PPO agent (1000 episodes): argmax 38.1 ± 0.6 ``E_source`` and 7 % of episodes leaving the
@@ -44,16 +45,23 @@ def policy(config: TrainConfig, deterministic: bool = True):
     # only there share one policy function (and so one compiled rollout).
     env = dataclasses.replace(config.env, reward="model_free")
     algorithm = "mappo" if config.algorithm == "mappo" else "ppo"  # MAPPO's network holds a critic beside the actor
-    return _policy(TrainConfig(env=env, network=config.network, algorithm=algorithm), bool(deterministic))
+    prior = {k: getattr(config, k) for k in ("prior", "prior_horizon", "prior_criterion", "prior_weight")}
+    return _policy(TrainConfig(env=env, network=config.network, algorithm=algorithm, **prior), bool(deterministic))
 
 
 @functools.cache
 def _policy(config: TrainConfig, deterministic: bool):
     net, obs_ndim = network(config)
+    prior = config.prior_fn()  # a planner's prior logits on the state's own posterior (gsljax.rl.prior), or None
 
     def scores(key, obs, state, params):  # the logits: gsljax.field.mission masks them to the allowed moves
-        del key, state
-        return apply_network(net, params, obs, obs_ndim)[0]  # a team's (R, ...) observation: (R, 4)
+        del key
+        logits = apply_network(net, params, obs, obs_ndim)[0]  # a team's (R, ...) observation: (R, 4)
+        if prior is None:
+            return logits
+        if state is None:
+            raise ValueError(f"the agent's prior ({config.prior!r}) plans on the state's posterior: give the state")
+        return logits + prior(state)
 
     def act(key, obs, state, params):
         logits = scores(key, obs, state, params)
