@@ -175,6 +175,19 @@ def test_the_sensors_config_is_the_main_job_with_real_sensors():
     assert dataclasses.replace(truth, noise=0.0, gain_noise=0.0, lag=0.0, randomize=False) == default.env.truth
 
 
+def test_the_noisy_config_is_the_sensors_config_read_again_on_a_lookahead():
+    from gsljax.training import run as train
+
+    cfg = train.load_config(str(ROOT / "configs" / "robust" / "noisy.yaml"))
+    sensors = train.load_config(str(ROOT / "configs" / "robust" / "sensors.yaml"))
+    assert (cfg.env.reward, cfg.prior, cfg.prior_horizon, cfg.prior_criterion) == (
+        "concentration_decrease", "lookahead", 2, "window"
+    )  # fmt: skip
+    assert cfg.train_env.inverse.noise_temper == cfg.env.inverse.noise_temper == 4.0  # learns on what it is scored on
+    same = dataclasses.replace(cfg, env=dataclasses.replace(cfg.env, reward="concentration"), prior=None)
+    assert dataclasses.replace(same, train_noise_temper=sensors.train_noise_temper) == sensors
+
+
 @pytest.mark.parametrize(
     "make, match",
     [

@@ -213,7 +213,7 @@ def _expected_rewards(name, states, config=SMALL):
     posts = dense_incremental(
         cells, values, np.asarray(scen.wind), config.shape, icfg.gamma0, icfg.tau_s, icfg.tau_m, icfg.prior_every
     )
-    if name == "concentration":
+    if name in ("concentration", "concentration_decrease"):
         err = [np.abs(p["f_mean"] - f).sum() for p in posts]
     elif name == "uncertainty":
         err = [p["f_var"].sum() for p in posts]
@@ -240,6 +240,8 @@ def _expected_rewards(name, states, config=SMALL):
             out.append(values[t] - params.mf_baseline if fresh else 0.0)  # eq. (9)
         elif name == "ground_truth":
             out.append(1.0 if fresh and u[tuple(cells[t])] > 0 else 0.0)
+        elif name == "concentration_decrease":  # -Δe on every step
+            out.append(err[t - 1] - err[t])
         else:  # eqs. (11), (13), (15): max{-Δe + 0.1, 0.1} on unvisited cells, 0 on revisits
             out.append(max(err[t - 1] - err[t] + 0.1, 0.1) if fresh else 0.0)
     return np.array(out)

@@ -54,6 +54,13 @@ def _shaped(info: StepInfo, params) -> jax.Array:
     return jnp.where(info.fresh, jnp.maximum(r_tilde + bound, bound), 0.0)
 
 
+def decrease(info: StepInfo, params) -> jax.Array:
+    """``r̃ = e[t-1] - e[t]`` on every step, a revisit's as a fresh cell's: no floor, no coverage bonus. The
+    return is then ``e[t-1] - (1 - γ) Σ_k γ^k e[t+k]``: minus the discounted errors to come, up to a constant."""
+    del params
+    return info.error_prev - info.error
+
+
 def model_free(info: StepInfo, params) -> jax.Array:
     """Eq. (9): ``f[c_a] - b`` on an unvisited cell (baseline ``b < 0``), 0 on a revisit."""
     return jnp.where(info.fresh, info.value - params.mf_baseline, 0.0)
@@ -87,6 +94,9 @@ def uncertainty_error(scen, post, config) -> jax.Array:
 REWARDS: dict[str, Reward] = {
     "model_free": Reward(model_free, None, "eq. (9): measured value minus baseline b on unvisited cells"),
     "concentration": Reward(_shaped, concentration_error, "eq. (11): decrease of ‖f - f̂‖₁, bounded below"),
+    "concentration_decrease": Reward(
+        decrease, concentration_error, "the decrease of ‖f - f̂‖₁ on every step, revisits alike, unbounded"
+    ),
     "sources": Reward(_shaped, sources_error, "eq. (13): decrease of EMD(û, u), bounded below"),
     "uncertainty": Reward(_shaped, uncertainty_error, "eq. (15): decrease of ‖h‖₁, bounded below"),
     "ground_truth": Reward(ground_truth, None, "GT agent: 1 for a true source cell sampled the first time"),
