@@ -162,7 +162,7 @@ class TrainConfig:
                 dataclasses.replace(self.env.inverse, noise_temper=self.train_noise_temper)
             except ValueError as err:
                 raise ValueError(f"TrainConfig.train_noise_temper: {err}") from None
-        prior_lib.check(self.prior, self.prior_horizon, self.prior_criterion, self.prior_weight)
+        prior_lib.check(self.prior, self.prior_horizon, self.prior_criterion)
         if self.prior is not None and self.env.robots > 1:
             raise ValueError("TrainConfig.prior: a planner's prior is for one robot; set env.robots = 1 or prior: null")
 

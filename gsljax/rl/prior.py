@@ -39,14 +39,13 @@ def rescale(scores, inside):
     return jnp.where(ok, z, OUTSIDE).astype(jnp.float32)
 
 
-def check(name, horizon, criterion, weight) -> None:
-    """``ValueError`` naming the ``TrainConfig`` field of a prior's setting that is not valid."""
+def check(name, horizon, criterion) -> None:
+    """``ValueError`` naming the ``TrainConfig`` field of a prior's setting that is not valid (``prior_weight``'s
+    range is ``TrainConfig``'s own field check)."""
     if name is None:
         return
     if name not in PRIORS:
         raise ValueError(f"TrainConfig.prior: must be null or one of {PRIORS}, got {name!r}")
-    if not float(weight) > 0:
-        raise ValueError(f"TrainConfig.prior_weight: must be > 0, got {weight!r}")
     if name == "lookahead":
         try:
             policies.plan_options(EnvConfig(), horizon, criterion, 256, 1.0, most=4)
@@ -60,7 +59,7 @@ def make(env: EnvConfig, name: str | None, horizon: int = 2, criterion: str = "w
     ``name`` is ``None`` (no prior). One function per setting, so the programs built on it compile once."""
     if name is None:
         return None
-    check(name, horizon, criterion, weight)
+    check(name, horizon, criterion)
     options = {"horizon": horizon, "criterion": criterion} if name == "lookahead" else {}
     planner = policies.make(name, env, **options)
 
