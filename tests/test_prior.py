@@ -143,3 +143,52 @@ def test_prior_settings_refused_and_saved():
         env = make(cfg.env)
         obs, _ = env.reset(jax.random.PRNGKey(0))
         agent.policy(cfg).scores(None, obs, None, jax.tree.map(jnp.zeros_like, agent.abstract_params(cfg)))
+
+
+@pytest.mark.slow  # an integration check (a prior-guided run trained, scored and deployed): the slow tier
+def test_a_prior_guided_run_is_scored_and_deployed_with_its_prior(tmp_path):
+    """A run trained with Greedy as its prior keeps it wherever it acts: a ``Mission`` driven by it moves by the
+    network's logits plus ``prior_weight`` times Greedy's rescaled scores (here from the network and the planner
+    by hand), and ``evaluate --checkpoint`` scores that policy (the same run saved without its prior scores
+    otherwise)."""
+    import shutil
+
+    from gsljax.env import GasSourceEnv
+    from gsljax.evaluation import evaluate
+    from gsljax.field.mission import Mission
+
+    out = tmp_path / "run"
+    sets = TINY + ["prior=greedy", "prior_weight=3", "total_env_steps=1024"]
+    train.main(sum((["--set", s] for s in sets), []) + ["--out", str(out), "--quiet", "--eval-episodes", "0"])
+    cfg, params = agent.load(out)
+    assert (cfg.prior, cfg.prior_weight) == ("greedy", 3.0)
+    net, ndim = actor_critic.network(cfg)
+    greedy = policies.make("greedy", cfg.env)
+    field = np.add.outer(np.linspace(0.0, 0.3, 5), np.linspace(0.1, 0.0, 5))  # readings rising towards +x
+    m = Mission(area=(5, 5), grid=(5, 5), wind=(0.0, 0.0), diffusivity=1.0, policy=str(out), max_rate=1.0,
+                start=(2.5, 2.5))  # fmt: skip
+    moved_by_prior = 0
+    for _ in range(6):
+        cell = np.asarray(m.state.pos)
+        m.observe(*(cell + 0.5), float(field[cell[0], cell[1]]))
+        obs = GasSourceEnv(m._core.env_config).get_obs(m.state)
+        logits = np.asarray(actor_critic.apply_network(net, params, obs, ndim)[0])
+        _, inside = policies.neighbours(m.state.pos, (5, 5))
+        inside = np.asarray(inside)
+        z = _rescale_by_hand(np.asarray(greedy.scores(None, obs, m.state)), inside)
+        best = int(np.argmax(np.where(inside, logits + 3.0 * z, -np.inf)))
+        moved_by_prior += best != int(np.argmax(np.where(inside, logits, -np.inf)))
+        assert m.next_waypoint() == m.area.centre(np.asarray(m.state.pos) + policies.MOVES[best])
+    assert moved_by_prior >= 1  # the prior decided a move the network alone would not have made
+    # The evaluator scores the prior-guided policy: the same weights saved without the prior score otherwise.
+    bare = tmp_path / "bare"
+    shutil.copytree(out, bare)
+    text = (bare / "config.yaml").read_text()
+    assert "prior: greedy" in text
+    (bare / "config.yaml").write_text(text.replace("prior: greedy", "prior: null"))
+    scores = []
+    for run in (out, bare):
+        argv = ["--checkpoint", str(run), "--episodes", "8", "--out", str(tmp_path / f"{run.name}.json")]
+        res = evaluate.main(argv + ["--no-figures", "--quiet"])
+        scores.append(np.asarray(res["scores"]["E_source"]))  # per episode, the agent alone
+    assert np.all(np.isfinite(scores[0])) and not np.allclose(scores[0], scores[1])
