@@ -100,22 +100,17 @@ def episode(key, scen, cfg: TruthConfig, boundary: Boundary, unit: float):
 
 
 def measure(key, state: TruthState, scen, cell, cfg: TruthConfig, unit: float):
-    """``(state, value)``: the sensor's reading after a move to ``cell`` (the plume moved on, the lag)."""
-    k_plume, k_read = jax.random.split(key)
-    plume = state.plume
-    if plume is not None:
-        plume, c = read_plume(k_plume, plume, state.mismatch, cell, cfg, scen.f.shape)
-    else:
-        c = scen.f[cell[0], cell[1]]
-    lagged = sensor.respond(state.lagged, c, state.mismatch, cfg)
-    return state.replace(plume=plume, lagged=lagged), sensor.read(k_read, lagged, state.mismatch, cfg, unit)
+    """``(state, value)``: the sensor's reading after a move to ``cell`` (the plume moved on, the lag): one
+    robot's :func:`measure_team`."""
+    one = state.replace(lagged=jnp.reshape(state.lagged, (1,)))
+    team, values = measure_team(key[None], one, scen, jnp.asarray(cell)[None], cfg, unit)
+    return team.replace(lagged=jnp.reshape(team.lagged, jnp.shape(state.lagged))), values[0]
 
 
 def measure_team(keys, state: TruthState, scen, cells, cfg: TruthConfig, unit: float):
     """``(state, values)``: a team's readings after one team step, robot ``r`` at ``cells[r]`` with its key
-    ``keys[r]`` (as :func:`measure`'s): the robots move and dwell together, so the plume moves on once (with robot
-    0's key) and each robot reads it at its own cell; each sensor keeps its own lag (``state.lagged`` ``(R,)``).
-    One robot: :func:`measure`'s reading."""
+    ``keys[r]``: the robots move and dwell together, so the plume moves on once (with robot
+    0's key) and each robot reads it at its own cell; each sensor keeps its own lag (``state.lagged`` ``(R,)``)."""
     k = jax.vmap(jax.random.split)(keys)  # (R, 2, 2): each robot's plume and reading keys
     plume = state.plume
     if plume is not None:
