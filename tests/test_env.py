@@ -240,8 +240,8 @@ def _expected_rewards(name, states, config=SMALL):
             out.append(values[t] - params.mf_baseline if fresh else 0.0)  # eq. (9)
         elif name == "ground_truth":
             out.append(1.0 if fresh and u[tuple(cells[t])] > 0 else 0.0)
-        elif name == "concentration_decrease":  # -Δe on every step
-            out.append(err[t - 1] - err[t])
+        elif name == "concentration_decrease":  # -Δe on every step, plus b on unvisited cells
+            out.append(err[t - 1] - err[t] + (params.fresh_bonus if fresh else 0.0))
         else:  # eqs. (11), (13), (15): max{-Δe + 0.1, 0.1} on unvisited cells, 0 on revisits
             out.append(max(err[t - 1] - err[t] + 0.1, 0.1) if fresh else 0.0)
     return np.array(out)

@@ -203,7 +203,7 @@ def test_env_refuses_bad_actions_outside_jit_and_flags_them_inside(small_env):
 @pytest.mark.parametrize(
     "field, value, msg",
     [("noise_std", float("nan"), "finite"), ("noise_std", -0.1, ">= 0"), ("lower_bound", 0.0, "> 0"),
-     ("mf_baseline", float("inf"), "finite"), ("leave_penalty", "x", "number")],
+     ("mf_baseline", float("inf"), "finite"), ("leave_penalty", "x", "number"), ("fresh_bonus", -0.01, ">= 0")],
 )  # fmt: skip
 def test_env_params_are_validated(small_env, field, value, msg):
     from gsljax.env import EnvParams

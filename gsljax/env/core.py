@@ -150,17 +150,21 @@ class EnvParams:
         lower_bound: the lower bound 0.1 of eqs. (11), (13), (15).
         leave_penalty: reward for leaving the grid (eq. 16: -1).
         noise_std: standard deviation of Gaussian measurement noise (docs/model.md §4; off by default).
+        fresh_bonus: ``b ≥ 0`` of the ``concentration_decrease`` reward: the pay for a first reading of a cell on
+            top of the error's decrease (docs/training.md "Reading again").
     """
 
     mf_baseline: float = -0.1
     lower_bound: float = 0.1
     leave_penalty: float = -1.0
     noise_std: float = 0.0
+    fresh_bonus: float = 0.02
 
     def check(self) -> EnvParams:
         """Raises ``ValueError`` naming the field for a concrete value the task cannot use (NaN/inf,
-        ``noise_std < 0``, ``lower_bound <= 0``); traced values (inside ``jit``/``vmap``) pass unchecked."""
-        for name in ("mf_baseline", "lower_bound", "leave_penalty", "noise_std"):
+        ``noise_std < 0``, ``lower_bound <= 0``, ``fresh_bonus < 0``); traced values (inside ``jit``/``vmap``) pass
+        unchecked."""
+        for name in ("mf_baseline", "lower_bound", "leave_penalty", "noise_std", "fresh_bonus"):
             v = getattr(self, name)
             if not is_concrete(v):
                 continue
@@ -169,8 +173,8 @@ class EnvParams:
                 raise ValueError(f"EnvParams.{name}: expected a number, got {v!r}")
             if not np.all(np.isfinite(a)):
                 raise ValueError(f"EnvParams.{name}: must be finite, got {v!r}")
-            if name == "noise_std" and np.any(a < 0):
-                raise ValueError(f"EnvParams.noise_std: must be >= 0, got {v!r}")
+            if name in ("noise_std", "fresh_bonus") and np.any(a < 0):
+                raise ValueError(f"EnvParams.{name}: must be >= 0, got {v!r}")
             if name == "lower_bound" and np.any(a <= 0):
                 raise ValueError(f"EnvParams.lower_bound: must be > 0 (it divides the error reduction), got {v!r}")
         return self

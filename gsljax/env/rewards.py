@@ -55,10 +55,14 @@ def _shaped(info: StepInfo, params) -> jax.Array:
 
 
 def decrease(info: StepInfo, params) -> jax.Array:
-    """``r̃ = e[t-1] - e[t]`` on every step, a revisit's as a fresh cell's: no floor, no coverage bonus. The
-    return is then ``e[t-1] - (1 - γ) Σ_k γ^k e[t+k]``: minus the discounted errors to come, up to a constant."""
-    del params
-    return info.error_prev - info.error
+    """``r̃ + b·[fresh]``: the decrease ``r̃ = e[t-1] - e[t]`` on every step, a revisit's as a fresh cell's (no
+    floor), and ``b = params.fresh_bonus`` for a first reading of a cell. Without ``b`` the return is
+    ``e[t-1] - (1 - γ) Σ_k γ^k e[t+k]``, minus the discounted errors to come up to a constant, and a second
+    reading pays as much as a first wherever it lowers the error as much; ``b`` tips that balance to new cells
+    unless the sensor's noise makes a second reading worth more (0.02: of 0.01, 0.02 and 0.03 the one whose agent
+    led Greedy on every sensor axis; after an episode's first 60 moves a fresh reading lowers the error by 0.004–0.03
+    on average; docs/training.md "Reading again")."""
+    return info.error_prev - info.error + params.fresh_bonus * info.fresh
 
 
 def model_free(info: StepInfo, params) -> jax.Array:
@@ -95,7 +99,7 @@ REWARDS: dict[str, Reward] = {
     "model_free": Reward(model_free, None, "eq. (9): measured value minus baseline b on unvisited cells"),
     "concentration": Reward(_shaped, concentration_error, "eq. (11): decrease of ‖f - f̂‖₁, bounded below"),
     "concentration_decrease": Reward(
-        decrease, concentration_error, "the decrease of ‖f - f̂‖₁ on every step, revisits alike, unbounded"
+        decrease, concentration_error, "decrease of ‖f - f̂‖₁ every step, revisits alike, plus b on unvisited cells"
     ),
     "sources": Reward(_shaped, sources_error, "eq. (13): decrease of EMD(û, u), bounded below"),
     "uncertainty": Reward(_shaped, uncertainty_error, "eq. (15): decrease of ‖h‖₁, bounded below"),
